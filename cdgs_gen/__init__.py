@@ -1,0 +1,45 @@
+"""cdgs-gen: Compositional Diffusion with Guided Search for long panoramas and long videos on diffusers.
+
+The core is domain-agnostic: it sees latents, window plans and one window-denoiser callable, never a UNet,
+transformer or text encoder.
+"""
+
+from .compositor import EvaluationStats, WindowCompositor, WindowRows
+from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
+from .resampling import (
+    ResamplingScheduler,
+    check_scheduler_supported,
+    convert_model_output,
+    resample_count,
+    supported_scheduler_names,
+)
+from .search import METHODS, Anchors, CDGSConfig, SearchResult, StepRecord, guided_search, score_candidates
+from .windows import WindowPlan, plan_windows
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "METHODS",
+    "Anchors",
+    "CDGSConfig",
+    "EvaluationStats",
+    "ResamplingScheduler",
+    "SearchResult",
+    "StepRecord",
+    "WindowCompositor",
+    "WindowPlan",
+    "WindowRows",
+    "aggregate_scores",
+    "check_scheduler_supported",
+    "convert_model_output",
+    "guided_search",
+    "inversion_curvature",
+    "plan_windows",
+    "refill_counts",
+    "refill_index",
+    "resample_count",
+    "score_candidates",
+    "select_elites",
+    "supported_scheduler_names",
+    "__version__",
+]

@@ -1,0 +1,334 @@
+"""RePaint-style iterative resampling around a diffusers scheduler (paper Sec. 3.2, Algorithm 2).
+
+:class:`ResamplingScheduler` wraps a scheduler whose ``set_timesteps`` has been called and gives the guided-search
+loop everything it needs in one vocabulary of *levels*: level ``i`` (``0 <= i < T``) is the noise level of
+``timesteps[i]``, and step ``i`` takes a sample from level ``i`` to the level it lands on (the clean level after the
+last step). Noise levels are read from the scheduler object itself (``alphas_cumprod``, ``sigmas``,
+``final_alpha_cumprod``), never re-derived from its config: CogVideoX shifts its SNR, Karras sigmas reshape theirs.
+
+Every family is described by the variance-preserving (VP) noise level ``abar`` at each level and the factor that
+takes a VP sample to the scheduler's own sample space (1 for VP schedulers, ``sqrt(1 + sigma^2)`` for the
+variance-exploding Euler family). From these, one formula serves all of them:
+
+* ``renoise`` draws ``x_i ~ q(x_i | x_{i+1})`` in one closed-form draw, ``x_i = sqrt(r) x_{i+1} + sqrt(1 - r) z``
+  with ``r = abar_i / abar_{i+1}`` in VP space (the exact forward kernel between the two levels, not a loop over
+  betas);
+* ``predict_x0`` / ``predict_eps`` convert a model output (epsilon, v or sample prediction) at a level into the
+  Tweedie estimate of the clean sample (paper Eq. 2) and the noise it implies.
+
+Multistep solvers keep history from earlier steps; a resampling jump makes that history belong to another
+trajectory, so :meth:`ResamplingScheduler.reset_history` drops it and the next step is first order (DPM-Solver
+multistep, CogVideoXDPM). Second-order single-step and flow-matching schedulers are refused.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from diffusers import (
+    CogVideoXDDIMScheduler,
+    CogVideoXDPMScheduler,
+    DDIMScheduler,
+    DDPMScheduler,
+    DPMSolverMultistepScheduler,
+    EulerAncestralDiscreteScheduler,
+    EulerDiscreteScheduler,
+)
+from diffusers.utils.torch_utils import randn_tensor
+
+Generator = torch.Generator | list[torch.Generator] | None
+ResampleSchedule = str | Callable[[int, int], int]
+RESAMPLE_SCHEDULES = ("paper", "constant")
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+
+
+def resample_count(schedule: ResampleSchedule, step_index: int, num_steps: int, max_resample: int) -> int:
+    """U(t): how many times step ``step_index`` (0-based, of ``num_steps``) is denoised.
+
+    ``"paper"``: ``ceil((T - t + 1) / T * U_T)`` with ``t = T - step_index``, i.e.
+    ``ceil((step_index + 1) / T * U_T)``,
+    growing from about 1 at the noisiest step to ``U_T`` at the last. ``"constant"``: ``U_T`` at every step. A callable
+    ``schedule(step_index, num_steps) -> int`` gives a custom count. Always at least 1 (1 = no resampling).
+    """
+    if schedule == "paper":
+        u = math.ceil((step_index + 1) / num_steps * max_resample - 1e-9)
+    elif schedule == "constant":
+        u = max_resample
+    elif callable(schedule):
+        u = schedule(step_index, num_steps)
+        if not isinstance(u, int) or isinstance(u, bool) or u < 1:
+            raise ValueError(f"a custom resample schedule must return an int >= 1, got {u!r} at step {step_index}.")
+    else:
+        raise ValueError(f"`resample_schedule` must be one of {RESAMPLE_SCHEDULES} or a callable, got {schedule!r}.")
+    return max(1, int(u))
+
+
+class _Adapter:
+    """One scheduler family: noise levels and how to take one step. Subclasses fill the per-level tables."""
+
+    def __init__(self, scheduler, eta: float):
+        self.scheduler = scheduler
+        self.eta = eta
+        self.timesteps = scheduler.timesteps
+        self.num_steps = len(self.timesteps)
+        self.abar_at, self.abar_to, self.scale_at, self.scale_to = self._levels()
+
+    # -- per-family -------------------------------------------------------------------------------------------
+    def _levels(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def step(self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator) -> torch.Tensor:
+        raise NotImplementedError
+
+    def model_input(self, sample: torch.Tensor, i: int) -> torch.Tensor:
+        return self.scheduler.scale_model_input(sample, self.timesteps[i])
+
+    def reset_history(self) -> None:
+        pass
+
+    def reindex(self, index: torch.LongTensor) -> None:
+        pass
+
+
+class _DiscreteVPAdapter(_Adapter):
+    """DDIM, CogVideoXDDIM, CogVideoXDPM, DDPM: VP samples, ``alphas_cumprod`` indexed by integer timesteps."""
+
+    def _prev_timestep(self, t: int) -> int:
+        s = self.scheduler
+        return t - s.config.num_train_timesteps // s.num_inference_steps
+
+    def _final_abar(self) -> torch.Tensor:
+        return self.scheduler.final_alpha_cumprod
+
+    def _levels(self):
+        ac = self.scheduler.alphas_cumprod.to(torch.float64)
+        at, to = [], []
+        for t in self.timesteps.tolist():
+            t = int(t)
+            prev = self._prev_timestep(t)
+            at.append(ac[t])
+            to.append(ac[prev] if prev >= 0 else torch.as_tensor(self._final_abar(), dtype=torch.float64))
+        ones = torch.ones(self.num_steps, dtype=torch.float64)
+        return torch.stack(at), torch.stack(to), ones, ones.clone()
+
+    def step(self, model_output, i, sample, generator):
+        return self.scheduler.step(
+            model_output, self.timesteps[i], sample, eta=self.eta, generator=generator, return_dict=False
+        )[0]
+
+
+class _DDPMAdapter(_DiscreteVPAdapter):
+    def _prev_timestep(self, t: int) -> int:
+        return int(self.scheduler.previous_timestep(t))
+
+    def _final_abar(self) -> torch.Tensor:
+        return self.scheduler.one
+
+    def step(self, model_output, i, sample, generator):
+        return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator, return_dict=False)[0]
+
+
+class _CogVideoXDPMAdapter(_DiscreteVPAdapter):
+    """CogVideoXDPM keeps its history (the previous x0 estimate) outside the scheduler; it lives here."""
+
+    def __init__(self, scheduler, eta):
+        super().__init__(scheduler, eta)
+        self.old_x0: torch.Tensor | None = None
+
+    def step(self, model_output, i, sample, generator):
+        t_back = self.timesteps[i - 1] if i > 0 and self.old_x0 is not None else None
+        prev, self.old_x0 = self.scheduler.step(
+            model_output,
+            self.old_x0,
+            self.timesteps[i],
+            t_back,
+            sample,
+            eta=self.eta,
+            generator=generator,
+            return_dict=False,
+        )
+        return prev
+
+    def reset_history(self):
+        self.old_x0 = None
+
+    def reindex(self, index):
+        if self.old_x0 is not None:
+            self.old_x0 = self.old_x0[index]
+
+
+class _SigmaAdapter(_Adapter):
+    """Euler, Euler-ancestral (variance exploding samples) and DPM-Solver multistep (VP samples): ``sigmas``."""
+
+    variance_exploding = True
+
+    def _levels(self):
+        sig = self.scheduler.sigmas.to(torch.float64)
+        abar = 1.0 / (1.0 + sig**2)
+        scale = (1.0 + sig**2).sqrt() if self.variance_exploding else torch.ones_like(sig)
+        n = self.num_steps
+        return abar[:n], abar[1 : n + 1], scale[:n], scale[1 : n + 1]
+
+    def _set_index(self, i: int) -> None:
+        # The scheduler advances its own step index on every step; resampling steps the same level again.
+        self.scheduler._step_index = i
+
+    def model_input(self, sample, i):
+        self._set_index(i)
+        return self.scheduler.scale_model_input(sample, self.timesteps[i])
+
+    def step(self, model_output, i, sample, generator):
+        self._set_index(i)
+        return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator, return_dict=False)[0]
+
+
+class _DPMSolverMultistepAdapter(_SigmaAdapter):
+    variance_exploding = False
+
+    def reset_history(self):
+        s = self.scheduler
+        s.model_outputs = [None] * s.config.solver_order
+        s.lower_order_nums = 0
+
+    def reindex(self, index):
+        s = self.scheduler
+        s.model_outputs = [None if m is None else m[index] for m in s.model_outputs]
+
+
+# Order matters only for subclasses; the families are matched by isinstance.
+SUPPORTED_SCHEDULERS: dict[type, type[_Adapter]] = {
+    DDIMScheduler: _DiscreteVPAdapter,
+    CogVideoXDDIMScheduler: _DiscreteVPAdapter,
+    CogVideoXDPMScheduler: _CogVideoXDPMAdapter,
+    DDPMScheduler: _DDPMAdapter,
+    EulerDiscreteScheduler: _SigmaAdapter,
+    EulerAncestralDiscreteScheduler: _SigmaAdapter,
+    DPMSolverMultistepScheduler: _DPMSolverMultistepAdapter,
+}
+
+
+def supported_scheduler_names() -> list[str]:
+    return [cls.__name__ for cls in SUPPORTED_SCHEDULERS]
+
+
+def check_scheduler_supported(scheduler) -> None:
+    """Raises a ValueError naming the supported schedulers if ``scheduler`` is not one of them."""
+    if not any(isinstance(scheduler, cls) for cls in SUPPORTED_SCHEDULERS):
+        raise ValueError(
+            f"`scheduler` {type(scheduler).__name__} is not supported by CDGS resampling; supported: "
+            f"{', '.join(supported_scheduler_names())}. Second-order single-step (Heun, DPM-Solver single-step, "
+            "KDPM2) and flow-matching schedulers have no exact one-step forward kernel to resample with. "
+            "Swap it with e.g. `pipe.scheduler = DDIMScheduler.from_config(pipe.scheduler.config)`."
+        )
+    if isinstance(scheduler, DPMSolverMultistepScheduler):
+        if scheduler.config.algorithm_type not in ("dpmsolver++", "sde-dpmsolver++", "dpmsolver", "sde-dpmsolver"):
+            raise ValueError(
+                f"DPMSolverMultistepScheduler with algorithm_type={scheduler.config.algorithm_type!r} is not "
+                "supported; use 'dpmsolver++' or 'sde-dpmsolver++'."
+            )
+        if getattr(scheduler.config, "use_flow_sigmas", False):
+            raise ValueError("DPMSolverMultistepScheduler with use_flow_sigmas=True (flow matching) is not supported.")
+
+
+class ResamplingScheduler:
+    """A diffusers scheduler with the levels, forward kernel and Tweedie estimates CDGS needs.
+
+    Args:
+        scheduler: one of :data:`SUPPORTED_SCHEDULERS`, with ``set_timesteps`` already called.
+        eta: DDIM-family stochasticity (0 = deterministic DDIM); ignored by schedulers that have no ``eta``.
+
+    Raises:
+        ValueError: for an unsupported scheduler (the message lists the supported ones), an unknown
+            ``prediction_type``, a negative ``eta``, or a scheduler whose timesteps are not set.
+    """
+
+    def __init__(self, scheduler, eta: float = 0.0):
+        check_scheduler_supported(scheduler)
+        if getattr(scheduler, "timesteps", None) is None or getattr(scheduler, "num_inference_steps", None) is None:
+            raise ValueError("call `scheduler.set_timesteps(num_inference_steps)` before wrapping it.")
+        if not isinstance(eta, (int, float)) or eta < 0:
+            raise ValueError(f"`eta` must be a float >= 0, got {eta!r}.")
+        self.prediction_type = scheduler.config.prediction_type
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(
+                f"scheduler prediction_type {self.prediction_type!r} is not supported; use one of {PREDICTION_TYPES}."
+            )
+        self.scheduler = scheduler
+        adapter_cls = next(a for cls, a in SUPPORTED_SCHEDULERS.items() if isinstance(scheduler, cls))
+        self.adapter = adapter_cls(scheduler, float(eta))
+
+    @property
+    def timesteps(self) -> torch.Tensor:
+        return self.adapter.timesteps
+
+    @property
+    def num_steps(self) -> int:
+        return self.adapter.num_steps
+
+    def abar(self, i: int) -> float:
+        """VP noise level ``abar`` (alpha-bar) at level ``i``."""
+        return float(self.adapter.abar_at[i])
+
+    def model_input(self, sample: torch.Tensor, i: int) -> torch.Tensor:
+        """The scheduler's ``scale_model_input`` at level ``i``: the VP sample the model takes."""
+        return self.adapter.model_input(sample, i)
+
+    def step(self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator = None):
+        """One scheduler step from level ``i`` on the full latent (randomness only from ``generator``)."""
+        return self.adapter.step(model_output, i, sample, generator)
+
+    def renoise(self, sample: torch.Tensor, i: int, generator: Generator = None) -> torch.Tensor:
+        """Draws ``x_i ~ q(x_i | x_{i+1})``: back from where step ``i`` landed to level ``i``, in one draw."""
+        ad = self.adapter
+        ratio = (ad.abar_at[i] / ad.abar_to[i]).clamp(max=1.0)
+        vp = sample.double() / ad.scale_to[i]
+        noise = randn_tensor(sample.shape, generator=generator, device=sample.device, dtype=sample.dtype)
+        vp = ratio.sqrt() * vp + (1 - ratio).sqrt() * noise.double()
+        return (vp * ad.scale_at[i]).to(sample.dtype)
+
+    def add_noise(self, clean: torch.Tensor, level: int, generator: Generator = None) -> torch.Tensor:
+        """Forward-noises ``clean`` to level ``level`` (``level == num_steps`` is the clean end: no noise).
+
+        Used to inpaint anchors with matched noise (paper Algorithm 2, lines 5-6).
+        """
+        if level >= self.num_steps:
+            abar, scale = float(self.adapter.abar_to[-1]), float(self.adapter.scale_to[-1])
+        else:
+            abar, scale = float(self.adapter.abar_at[level]), float(self.adapter.scale_at[level])
+        noise = randn_tensor(clean.shape, generator=generator, device=clean.device, dtype=clean.dtype)
+        return (math.sqrt(abar) * clean + math.sqrt(1 - abar) * noise) * scale
+
+    def reset_history(self) -> None:
+        """Drops multistep history after a resampling jump (the next step is first order)."""
+        self.adapter.reset_history()
+
+    def reindex(self, index: torch.LongTensor) -> None:
+        """Keeps per-candidate history aligned when the population is rebuilt from elites."""
+        self.adapter.reindex(index)
+
+    def predict_x0(self, model_output: torch.Tensor, model_input: torch.Tensor, abar: float) -> torch.Tensor:
+        """Tweedie estimate of the clean sample (paper Eq. 2) from a model output at VP level ``abar``."""
+        return convert_model_output(model_output, model_input, abar, self.prediction_type)[0]
+
+    def predict_eps(self, model_output: torch.Tensor, model_input: torch.Tensor, abar: float) -> torch.Tensor:
+        return convert_model_output(model_output, model_input, abar, self.prediction_type)[1]
+
+
+def convert_model_output(
+    model_output: torch.Tensor, model_input: torch.Tensor, abar: float, prediction_type: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x0, eps) implied by a model output at VP level ``abar`` for VP input ``x = sqrt(abar) x0 + sqrt(1-abar) eps``.
+
+    Epsilon: x0 = (x - sqrt(1-abar) eps) / sqrt(abar). v: x0 = sqrt(abar) x - sqrt(1-abar) v,
+    eps = sqrt(abar) v + sqrt(1-abar) x. Sample: eps = (x - sqrt(abar) x0) / sqrt(1-abar).
+    """
+    a, s = math.sqrt(abar), math.sqrt(max(1.0 - abar, 0.0))
+    if prediction_type == "epsilon":
+        return (model_input - s * model_output) / a, model_output
+    if prediction_type == "v_prediction":
+        return a * model_input - s * model_output, a * model_output + s * model_input
+    if prediction_type == "sample":
+        return model_output, (model_input - a * model_output) / s
+    raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")

@@ -1,0 +1,111 @@
+"""Window planning along one axis of a latent, and blend weights.
+
+A long latent of ``length`` positions is covered by windows of ``window`` positions whose starts are ``stride``
+apart. The last window sits flush with the end (shifted back, never shrunk), so every position is covered and every
+window has the size the model was trained on. With ``circular=True`` the axis wraps around (360-degree panoramas):
+windows run past the end and take their last positions from the start.
+
+The merge of overlapping window predictions is the Bethe approximation of a chain factor graph (paper, Eq. 1 and
+Eq. 3): the score of a shared variable is the average of the scores its windows give it. ``uniform`` weights give
+exactly that average (with two-fold overlap each window has weight 0.5); ``feathered`` weights fall off linearly
+towards a window's border, which hides seams when windows disagree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+
+BLEND_MODES = ("uniform", "feathered")
+
+
+@dataclass(frozen=True)
+class WindowPlan:
+    """Where the windows lie along one axis.
+
+    Attributes:
+        length: number of positions along the axis.
+        window: positions per window.
+        stride: distance between consecutive window starts (the last window may be closer to its neighbour).
+        circular: whether the axis wraps around.
+        starts: start offset of every window, ascending.
+    """
+
+    length: int
+    window: int
+    stride: int
+    circular: bool
+    starts: tuple[int, ...]
+
+    @property
+    def num_windows(self) -> int:
+        return len(self.starts)
+
+    @cached_property
+    def index(self) -> torch.LongTensor:
+        """`(num_windows, window)` positions along the axis that each window reads (wrapped when circular)."""
+        starts = torch.tensor(self.starts, dtype=torch.long)
+        idx = starts[:, None] + torch.arange(self.window, dtype=torch.long)[None, :]
+        return idx % self.length if self.circular else idx
+
+    def weights(self, blend: str = "uniform") -> torch.Tensor:
+        """`(window,)` float64 blend weights of one window, all strictly positive.
+
+        Args:
+            blend: ``"uniform"`` (every position weight 1: the merge divides by the coverage count) or
+                ``"feathered"`` (a linear ramp 1, 2, ..., peak, ..., 2, 1 so that window borders count least).
+        """
+        if blend == "uniform":
+            return torch.ones(self.window, dtype=torch.float64)
+        if blend == "feathered":
+            pos = torch.arange(self.window, dtype=torch.float64)
+            return torch.minimum(pos + 1, self.window - pos)
+        raise ValueError(f"`blend` must be one of {BLEND_MODES}, got {blend!r}.")
+
+    def coverage(self, blend: str = "uniform") -> torch.Tensor:
+        """`(length,)` float64 sum of blend weights at every position (the merge's denominator)."""
+        w = self.weights(blend).expand(self.num_windows, -1).reshape(-1)
+        return torch.zeros(self.length, dtype=torch.float64).index_add_(0, self.index.reshape(-1), w)
+
+
+def plan_windows(length: int, window: int, stride: int, circular: bool = False) -> WindowPlan:
+    """Plans windows along one axis.
+
+    Args:
+        length: positions along the axis (e.g. latent width, latent frames).
+        window: positions per window; at most ``length``.
+        stride: distance between window starts; ``1 <= stride <= window`` (a larger stride leaves gaps).
+        circular: wrap around the end of the axis. Then ``ceil(length / stride)`` windows start at
+            ``0, stride, 2*stride, ...`` and the ones near the end read positions from the start.
+
+    Returns:
+        The plan. Non-circular plans start at ``0, stride, ...`` and end with one window flush with the end.
+
+    Raises:
+        ValueError: on a non-positive size, ``window > length``, ``stride <= 0`` or ``stride > window``.
+    """
+    for name, value in (("length", length), ("window", window), ("stride", stride)):
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ValueError(f"`{name}` must be an int, got {value!r} ({type(value).__name__}).")
+    if length <= 0:
+        raise ValueError(f"`length` must be positive, got {length}.")
+    if window <= 0 or window > length:
+        raise ValueError(f"`window` must be in [1, length={length}], got {window}.")
+    if stride <= 0:
+        raise ValueError(f"`stride` must be positive, got {stride}.")
+    if stride > window:
+        raise ValueError(
+            f"`stride` must be at most `window`={window} (a larger stride leaves positions no window covers), "
+            f"got {stride}."
+        )
+    if window == length:
+        starts: list[int] = [0]
+    elif circular:
+        starts = list(range(0, length, stride))
+    else:
+        starts = list(range(0, length - window + 1, stride))
+        if starts[-1] + window < length:
+            starts.append(length - window)  # flush with the end: shifted back, never shrunk
+    return WindowPlan(length=length, window=window, stride=stride, circular=bool(circular), starts=tuple(starts))

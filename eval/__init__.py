@@ -1,0 +1,1 @@
+"""cdgs_gen.eval: benchmarks and metrics (installed from the top-level ``eval/`` folder)."""

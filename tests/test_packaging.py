@@ -1,0 +1,47 @@
+"""The distribution installs cdgs_gen, cdgs_gen.pipelines and cdgs_gen.eval, both as a wheel and editable."""
+
+import shutil
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBE = (
+    "import json, cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval, cdgs_gen.eval.toy_chain, cdgs_gen.toy;"
+    "print(json.dumps({m.__name__: m.__file__ for m in (cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval)}))"
+)
+
+
+def _copy_source(dst: Path) -> Path:
+    ignore = shutil.ignore_patterns(
+        ".git", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache", "runs"
+    )
+    shutil.copytree(ROOT, dst, ignore=ignore)
+    return dst
+
+
+@pytest.mark.parametrize("editable", [False, True], ids=["wheel", "editable"])
+def test_install_maps_pipelines_and_eval_into_the_package(tmp_path, editable):
+    src = _copy_source(tmp_path / "src")
+    env_dir = tmp_path / "venv"
+    venv.EnvBuilder(system_site_packages=True, with_pip=False).create(env_dir)
+    python = env_dir / "bin" / "python"
+    cmd = [str(python), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index", "-q"]
+    cmd += ["-e", str(src)] if editable else [str(src)]
+    subprocess.run(cmd, check=True, cwd=tmp_path)
+    out = subprocess.run([str(python), "-c", PROBE], check=True, cwd=tmp_path, capture_output=True, text=True)
+    import json
+
+    files = {k: Path(v) for k, v in json.loads(out.stdout).items()}
+    if editable:
+        assert files["cdgs_gen"] == src / "cdgs_gen" / "__init__.py"
+        assert files["cdgs_gen.pipelines"] == src / "pipelines" / "__init__.py"
+        assert files["cdgs_gen.eval"] == src / "eval" / "__init__.py"
+    else:
+        for name, path in files.items():
+            assert env_dir in path.parents, (name, path)
+            assert path.parent.name == name.split(".")[-1]
+    assert sys.executable  # the probe ran in the venv, not this interpreter

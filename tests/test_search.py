@@ -1,0 +1,316 @@
+import pytest
+import torch
+from diffusers import DDIMScheduler, DPMSolverMultistepScheduler, EulerAncestralDiscreteScheduler
+from helpers import ALL_SUPPORTED, gaussian_denoiser, make_scheduler
+
+from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows, score_candidates
+from cdgs_gen.toy import ToyChain
+
+
+def _search(
+    model,
+    latents,
+    scheduler_cls,
+    config,
+    seed,
+    plans,
+    steps=20,
+    eta=0.0,
+    quiet=None,
+    anchors=None,
+    max_batch=None,
+    scheduler_config=None,
+):
+    scheduler = make_scheduler(scheduler_cls, steps=steps, **(scheduler_config or {}))
+    comp = WindowCompositor(plans, max_batch=max_batch)
+    gen = torch.Generator().manual_seed(seed)
+    result = guided_search(
+        model(scheduler),
+        latents.clone(),
+        ResamplingScheduler(scheduler, eta=eta),
+        comp,
+        config,
+        generator=gen,
+        anchors=anchors,
+        progress_bar=quiet,
+    )
+    return result, comp
+
+
+@pytest.mark.parametrize(
+    "cls,eta",
+    [
+        (DDIMScheduler, 0.0),
+        (DDIMScheduler, 0.7),
+        (EulerAncestralDiscreteScheduler, 0.0),
+        (DPMSolverMultistepScheduler, 0.0),
+    ],
+)
+def test_one_window_covering_everything_equals_plain_sampling(cls, eta, quiet):
+    scheduler = make_scheduler(cls, steps=15)
+    model = gaussian_denoiser(scheduler, 8)
+    x = torch.randn(3, 8) * scheduler.init_noise_sigma
+    gen = torch.Generator().manual_seed(7)
+    plain = x.clone()
+    kwargs = {"eta": eta} if cls is DDIMScheduler else {}
+    for t in scheduler.timesteps:
+        out = model(scheduler.scale_model_input(plain, t), t)
+        plain = scheduler.step(out, t, plain, generator=gen, **kwargs).prev_sample
+    scheduler2 = make_scheduler(cls, steps=15)
+    gen2 = torch.Generator().manual_seed(7)
+    comp = WindowCompositor({1: plan_windows(8, 8, 4)})
+    result = guided_search(
+        gaussian_denoiser(scheduler2, 8),
+        x.clone(),
+        ResamplingScheduler(scheduler2, eta=eta),
+        comp,
+        CDGSConfig(method="multidiffusion", num_candidates=3, num_outputs=3, final_scoring="never"),
+        generator=gen2,
+        progress_bar=quiet,
+    )
+    assert torch.equal(result.latents, plain)
+
+
+def test_u_equal_one_is_no_resampling(quiet):
+    chain = ToyChain(8)
+    x = torch.randn(4, 8, dtype=torch.float64)
+    plans = {1: plan_windows(8, 2, 1)}
+    common = dict(num_candidates=4, num_outputs=4, final_scoring="never")
+    md, _ = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod),
+        x,
+        DDIMScheduler,
+        CDGSConfig(method="multidiffusion", **common),
+        3,
+        plans,
+        eta=1.0,
+        quiet=quiet,
+    )
+    rs, comp = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod),
+        x,
+        DDIMScheduler,
+        CDGSConfig(method="resample", max_resample=1, **common),
+        3,
+        plans,
+        eta=1.0,
+        quiet=quiet,
+    )
+    assert torch.equal(md.latents, rs.latents)
+    assert comp.stats.window_evals == 20 * 4 * 7
+
+
+def test_ddim_step_on_averaged_eps_equals_average_of_window_steps():
+    scheduler = make_scheduler(DDIMScheduler, steps=10)
+    comp = WindowCompositor({2: plan_windows(20, 8, 4)})
+    x = torch.randn(2, 3, 20, dtype=torch.float64)
+    eps_windows = torch.randn(2 * comp.num_windows, 3, 8, dtype=torch.float64)  # windows disagree on overlaps
+    t = scheduler.timesteps[4]
+    composed = scheduler.step(comp.merge(eps_windows, 2), t, x, eta=0.0).prev_sample
+    per_window = scheduler.step(eps_windows, t, comp.split(x), eta=0.0).prev_sample
+    assert torch.allclose(composed, comp.merge(per_window, 2), atol=1e-12)
+
+
+def test_same_seed_same_result_bit_for_bit_and_other_seed_differs(quiet):
+    chain = ToyChain(6)
+    x = torch.randn(10, 6, dtype=torch.float64)
+    cfg = CDGSConfig(method="cdgs", num_candidates=5, num_outputs=2, max_resample=3, pruning_end=1.0)
+    runs = [
+        _search(
+            lambda s: chain.denoiser(s.alphas_cumprod),
+            x,
+            DDIMScheduler,
+            cfg,
+            seed,
+            {1: plan_windows(6, 2, 1)},
+            eta=1.0,
+            quiet=quiet,
+        )[0]
+        for seed in (11, 11, 12)
+    ]
+    assert torch.equal(runs[0].latents, runs[1].latents) and torch.equal(runs[0].scores, runs[1].scores)
+    assert not torch.equal(runs[0].latents, runs[2].latents)
+
+
+def test_max_batch_does_not_change_the_result(quiet):
+    chain = ToyChain(9)
+    x = torch.randn(6, 9, dtype=torch.float64)
+    cfg = CDGSConfig(method="cdgs", num_candidates=3, max_resample=2)
+    args = (lambda s: chain.denoiser(s.alphas_cumprod), x, DDIMScheduler, cfg, 0, {1: plan_windows(9, 2, 1)})
+    full, comp_full = _search(*args, eta=1.0, quiet=quiet)
+    chunked, comp_chunked = _search(*args, eta=1.0, quiet=quiet, max_batch=5)
+    assert torch.equal(full.latents, chunked.latents)
+    assert comp_chunked.stats.model_calls > comp_full.stats.model_calls
+    assert comp_chunked.stats.window_evals == comp_full.stats.window_evals
+
+
+@pytest.mark.parametrize("cls", ALL_SUPPORTED)
+def test_every_supported_scheduler_finds_coherent_chains(cls, quiet):
+    chain = ToyChain(6)
+    trials, b = 12, 6
+    cfg = CDGSConfig(method="cdgs", num_candidates=b, max_resample=4, pruning_end=1.0, inversion_steps=4)
+    scheduler = make_scheduler(cls, steps=20)
+    x = torch.randn(trials * b, 6, dtype=torch.float64) * scheduler.init_noise_sigma
+    result, _ = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod, s.config.prediction_type),
+        x,
+        cls,
+        cfg,
+        0,
+        {1: plan_windows(6, 2, 1)},
+        eta=1.0,
+        quiet=quiet,
+        anchors=chain.anchors(),
+    )
+    assert result.latents.shape == (trials, 6)
+    assert chain.success(result.latents).float().mean() >= 0.75
+
+
+def test_cdgs_beats_multidiffusion_on_the_toy_chain(quiet):
+    chain = ToyChain(10)
+    trials = 40
+    rates = {}
+    for method, b in (("multidiffusion", 1), ("cdgs", 10)):
+        x = torch.randn(trials * b, 10, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        cfg = CDGSConfig(method=method, num_candidates=b)
+        res, _ = _search(
+            lambda s: chain.denoiser(s.alphas_cumprod),
+            x,
+            DDIMScheduler,
+            cfg,
+            1,
+            {1: plan_windows(10, 2, 1)},
+            steps=50,
+            eta=1.0,
+            quiet=quiet,
+            anchors=chain.anchors(),
+            scheduler_config={"beta_schedule": "squaredcos_cap_v2"},
+        )
+        rates[method] = chain.success(res.latents).float().mean().item()
+    assert rates["multidiffusion"] < 0.4
+    assert rates["cdgs"] > 0.9
+
+
+def test_anchors_hold_their_clean_values_at_the_end(quiet):
+    chain = ToyChain(7, anchor_value=0.1)
+    x = torch.randn(4, 7, dtype=torch.float64)
+    res, _ = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod),
+        x,
+        DDIMScheduler,
+        CDGSConfig(method="resample", num_candidates=2, max_resample=3),
+        0,
+        {1: plan_windows(7, 2, 1)},
+        eta=1.0,
+        quiet=quiet,
+        anchors=chain.anchors(),
+    )
+    assert torch.equal(res.latents[:, [0, -1]], torch.full((2, 2), 0.1, dtype=torch.float64))
+
+
+def test_history_records_pruning_in_the_configured_window_and_outputs_best_first(quiet):
+    chain = ToyChain(6)
+    x = torch.randn(2 * 5, 6, dtype=torch.float64)
+    cfg = CDGSConfig(
+        method="cdgs",
+        num_candidates=5,
+        elite_fraction=0.4,
+        max_resample=2,
+        exploration_end=0.2,
+        pruning_end=0.5,
+        num_outputs=3,
+        return_history=True,
+    )
+    scheduler = make_scheduler(DDIMScheduler, steps=10)
+    comp = WindowCompositor({1: plan_windows(6, 2, 1)})
+    model = chain.denoiser(scheduler.alphas_cumprod)
+    rs = ResamplingScheduler(scheduler, eta=1.0)
+    res = guided_search(model, x, rs, comp, cfg, generator=torch.Generator().manual_seed(0), progress_bar=quiet)
+    pruned = [r.step for r in res.history if r.pruned]
+    assert pruned == [2, 3, 4]  # 0.2 <= i / 10 < 0.5
+    first = next(r for r in res.history if r.pruned)
+    # K = 2 elites per group of 5: copies 3 + 2, best first, group offsets 0 and 5
+    for g in range(2):
+        scores = torch.tensor(first.scores[g])
+        best = torch.argsort(scores, stable=True)[:2].tolist()
+        assert first.survivors[5 * g : 5 * g + 5] == [best[0] + 5 * g] * 3 + [best[1] + 5 * g] * 2
+    assert res.latents.shape == (2 * 3, 6)
+    assert (res.scores[:, 1:] >= res.scores[:, :-1]).all()
+    again = score_candidates(model, res.latents, rs, comp, cfg).reshape(2, 3)
+    assert torch.allclose(again, res.scores)
+    assert set(comp.stats.by_phase) == {"sample", "prune", "final"}
+
+
+def test_nfe_matches_the_closed_form_count(quiet):
+    chain = ToyChain(6)
+    steps, b, m = 10, 4, 5
+    cfg = CDGSConfig(
+        method="cdgs", num_candidates=b, max_resample=3, exploration_end=0.2, pruning_end=0.5, inversion_steps=3
+    )
+    res, comp = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod),
+        torch.randn(b, 6, dtype=torch.float64),
+        DDIMScheduler,
+        cfg,
+        0,
+        {1: plan_windows(6, 2, 1)},
+        steps=steps,
+        eta=1.0,
+        quiet=quiet,
+    )
+    from cdgs_gen import resample_count
+
+    sampling = sum(resample_count("paper", i, steps, 3) for i in range(steps)) * b * m
+    pruning = 3 * b * m * 3  # steps 2, 3, 4 prune with P = 3
+    final = b * m * 3
+    assert comp.stats.by_phase == {"sample": sampling, "prune": pruning, "final": final}
+
+
+@pytest.mark.parametrize(
+    "changes,match",
+    [
+        (dict(method="greedy"), "method"),
+        (dict(num_candidates=0), "num_candidates"),
+        (dict(elite_fraction=0.0), "elite_fraction"),
+        (dict(elite_fraction=1.5), "elite_fraction"),
+        (dict(max_resample=-1), "max_resample"),
+        (dict(exploration_end=0.6, pruning_end=0.5), "pruning_end"),
+        (dict(pruning_end=1.2), "pruning_end"),
+        (dict(inversion_steps=1), "inversion_steps"),
+        (dict(inversion_fraction=0), "inversion_fraction"),
+        (dict(score_aggregation="median"), "score_aggregation"),
+        (dict(final_scoring="sometimes"), "final_scoring"),
+        (dict(num_outputs=11), "num_outputs"),
+        (dict(eta=-1.0), "eta"),
+        (dict(resample_schedule="linear"), "resample_schedule"),
+    ],
+)
+def test_config_rejects_bad_values(changes, match):
+    with pytest.raises(ValueError, match=match):
+        CDGSConfig(**changes).validated()
+
+
+def test_population_must_divide_into_groups(quiet):
+    scheduler = make_scheduler(DDIMScheduler, steps=5)
+    with pytest.raises(ValueError, match="multiple of num_candidates"):
+        guided_search(
+            gaussian_denoiser(scheduler, 4),
+            torch.randn(5, 4),
+            ResamplingScheduler(scheduler),
+            WindowCompositor({1: plan_windows(4, 4, 1)}),
+            CDGSConfig(num_candidates=2),
+            progress_bar=quiet,
+        )
+
+
+def test_presets_follow_the_paper():
+    pano, video = CDGSConfig.panorama(), CDGSConfig.video()
+    assert (pano.num_candidates, pano.max_resample, pano.exploration_end, pano.pruning_end, pano.num_elites) == (
+        10,
+        10,
+        0.2,
+        0.5,
+        4,
+    )
+    assert (video.exploration_end, video.pruning_end) == (0.3, 0.6)
+    assert pano.num_inversion_steps(50) == 25 and video.num_inversion_steps(30) == 15

@@ -1,0 +1,34 @@
+import json
+
+from cdgs_gen.eval import toy_chain
+
+
+def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
+    out_json, out_png = tmp_path / "toy.json", tmp_path / "toy.png"
+    payload = toy_chain.main(
+        [
+            "--trials",
+            "6",
+            "--horizons",
+            "4",
+            "8",
+            "--methods",
+            "multidiffusion",
+            "cdgs",
+            "--json",
+            str(out_json),
+            "--plot",
+            str(out_png),
+        ]
+    )
+    printed = capsys.readouterr().out
+    assert "success rate" in printed and "H=8" in printed
+    saved = json.loads(out_json.read_text())
+    assert saved == json.loads(json.dumps(payload))
+    for method in ("multidiffusion", "cdgs"):
+        for h in ("4", "8"):
+            r = saved["results"][method][h]
+            assert 0.0 <= r["success_rate"] <= 1.0 and r["seconds_per_plan"] > 0
+    # cdgs costs more model evaluations than composition alone, by its population and its pruning
+    assert saved["results"]["cdgs"]["8"]["nfe_per_plan"] > 10 * saved["results"]["multidiffusion"]["8"]["nfe_per_plan"]
+    assert out_png.stat().st_size > 10_000 and out_png.read_bytes()[:4] == b"\x89PNG"
