@@ -1,0 +1,134 @@
+"""Pins the signatures of every parent method and scheduler internal the package relies on (private ones too).
+
+A diffusers upgrade that changes one of these fails here, by name, instead of deep inside a generation.
+"""
+
+import inspect
+
+import pytest
+from diffusers import (
+    CogVideoXDPMScheduler,
+    DDIMScheduler,
+    DiffusionPipeline,
+    DPMSolverMultistepScheduler,
+    EulerDiscreteScheduler,
+    StableDiffusionPipeline,
+)
+from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
+from diffusers.utils.torch_utils import randn_tensor
+
+
+def _params(fn):
+    return list(inspect.signature(fn).parameters)
+
+
+@pytest.mark.parametrize(
+    "fn,expected",
+    [
+        (
+            StableDiffusionPipeline.check_inputs,
+            [
+                "self",
+                "prompt",
+                "height",
+                "width",
+                "callback_steps",
+                "negative_prompt",
+                "prompt_embeds",
+                "negative_prompt_embeds",
+                "ip_adapter_image",
+                "ip_adapter_image_embeds",
+                "callback_on_step_end_tensor_inputs",
+            ],
+        ),
+        (
+            StableDiffusionPipeline.encode_prompt,
+            [
+                "self",
+                "prompt",
+                "device",
+                "num_images_per_prompt",
+                "do_classifier_free_guidance",
+                "negative_prompt",
+                "prompt_embeds",
+                "negative_prompt_embeds",
+                "lora_scale",
+                "clip_skip",
+            ],
+        ),
+        (
+            StableDiffusionPipeline.prepare_latents,
+            [
+                "self",
+                "batch_size",
+                "num_channels_latents",
+                "height",
+                "width",
+                "dtype",
+                "device",
+                "generator",
+                "latents",
+            ],
+        ),
+        (StableDiffusionPipeline.run_safety_checker, ["self", "image", "device", "dtype"]),
+        (DiffusionPipeline.progress_bar, ["self", "iterable", "total"]),
+        (DiffusionPipeline.maybe_free_model_hooks, ["self"]),
+        (rescale_noise_cfg, ["noise_cfg", "noise_pred_text", "guidance_rescale"]),
+        (randn_tensor, ["shape", "generator", "device", "dtype", "layout"]),
+        (
+            CogVideoXDPMScheduler.step,
+            [
+                "self",
+                "model_output",
+                "old_pred_original_sample",
+                "timestep",
+                "timestep_back",
+                "sample",
+                "eta",
+                "use_clipped_model_output",
+                "generator",
+                "variance_noise",
+                "return_dict",
+            ],
+        ),
+        (
+            DDIMScheduler.step,
+            [
+                "self",
+                "model_output",
+                "timestep",
+                "sample",
+                "eta",
+                "use_clipped_model_output",
+                "generator",
+                "variance_noise",
+                "return_dict",
+            ],
+        ),
+    ],
+    ids=lambda v: getattr(v, "__qualname__", None),
+)
+def test_parent_signatures(fn, expected):
+    assert _params(fn) == expected
+
+
+def test_parent_properties_and_scheduler_internals_exist():
+    for name in (
+        "do_classifier_free_guidance",
+        "guidance_scale",
+        "guidance_rescale",
+        "clip_skip",
+        "cross_attention_kwargs",
+        "_execution_device",
+    ):
+        assert isinstance(inspect.getattr_static(StableDiffusionPipeline, name, None), property), name
+    euler = EulerDiscreteScheduler()
+    euler.set_timesteps(4)
+    assert hasattr(euler, "_step_index") and hasattr(euler, "sigmas")
+    dpm = DPMSolverMultistepScheduler()
+    dpm.set_timesteps(4)
+    for attr in ("_step_index", "model_outputs", "lower_order_nums", "sigmas"):
+        assert hasattr(dpm, attr), attr
+    ddim = DDIMScheduler()
+    ddim.set_timesteps(4)
+    assert hasattr(ddim, "final_alpha_cumprod") and hasattr(ddim, "alphas_cumprod")
