@@ -3,9 +3,10 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from diffusers import PNDMScheduler
-from tiny_sd import tiny_sd_components
+
+from cdgs_gen.eval.tiny_components import tiny_sd_components
+from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 
 # tiny UNet: sample_size 16 latent px windows; VAE factor 8; 64 x 384 px -> latent 8 x 48 -> 5 windows at stride 8
 

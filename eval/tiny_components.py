@@ -1,4 +1,7 @@
-"""Tiny Stable Diffusion components built in-process: random weights, a CLIP tokenizer built from a local vocab."""
+"""Tiny Stable Diffusion components built in-process (random weights, a CLIP tokenizer from a local vocab).
+
+For offline tests and CPU benchmarks: no hub access, no downloaded weights.
+"""
 
 import json
 from pathlib import Path
