@@ -2,7 +2,6 @@
 
 import shutil
 import subprocess
-import sys
 import venv
 from pathlib import Path
 
@@ -44,4 +43,3 @@ def test_install_maps_pipelines_and_eval_into_the_package(tmp_path, editable):
         for name, path in files.items():
             assert env_dir in path.parents, (name, path)
             assert path.parent.name == name.split(".")[-1]
-    assert sys.executable  # the probe ran in the venv, not this interpreter
