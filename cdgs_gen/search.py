@@ -224,6 +224,7 @@ class SearchResult:
 
 
 StepCallback = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor | None]
+LatentGuidance = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def _default_progress(total: int):
@@ -263,6 +264,7 @@ def guided_search(
     anchors: Anchors | None = None,
     step_callback: StepCallback | None = None,
     progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
+    guidance: LatentGuidance | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning.
 
@@ -277,6 +279,8 @@ def guided_search(
         anchors: positions held at fixed clean values, inpainted with matched noise at every level.
         step_callback: ``step_callback(i, t, latents)`` after each step; may return new latents.
         progress_bar: ``progress_bar(total)`` returning a tqdm-like context (default: tqdm).
+        guidance: ``guidance(i, t, latents) -> latents`` applied at the start of every step, before the model is
+            asked (e.g. SyncDiffusion's perceptual gradient step); None for none.
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
@@ -303,6 +307,8 @@ def guided_search(
     with progress(n) as bar:
         for i in range(n):
             t = scheduler.timesteps[i]
+            if guidance is not None:
+                x = guidance(i, t, x)
             resample = config.resample_at(i, n)
             for u in range(resample):
                 model_in = scheduler.model_input(x, i)

@@ -233,3 +233,147 @@ def test_loads_as_a_diffusers_custom_pipeline(pipe, tmp_path):
     loaded.set_progress_bar_config(disable=True)
     out = loaded("a hill", **FAST, method="multidiffusion", num_candidates=1, generator=_gen())
     assert out.images.shape == (1, 4, 8, 48)
+
+
+def test_width_prompts_change_only_their_region(pipe):
+    """Two placed prompts; changing the right one leaves the left columns bit-identical after two DDIM steps.
+
+    Latent 8 x 96, windows 16 wide at stride 8, prompt centres at columns 24 and 72. Windows whose centre is at or
+    left of 24 use only the left prompt; with two steps information travels two windows, so columns 0..15 (covered
+    only by windows starting at 0 and 8) cannot see the right prompt."""
+    kwargs = dict(
+        height=64,
+        width=768,
+        num_inference_steps=2,
+        output_type="latent",
+        method="multidiffusion",
+        num_candidates=1,
+        prompt_layout="width",
+    )
+    a = pipe(["snowy peaks", "a calm lake"], generator=_gen(), **kwargs).images
+    b = pipe(["snowy peaks", "a red desert"], generator=_gen(), **kwargs).images
+    assert torch.equal(a[..., :16], b[..., :16])
+    assert (a[..., 80:] - b[..., 80:]).abs().max() > 1e-3
+
+
+def test_width_prompt_weights_interpolate_between_neighbours():
+    from cdgs_gen.pipelines.panorama_common import width_prompt_weights
+
+    w = width_prompt_weights(torch.tensor([0, 16, 40, 80]), 16, 96, 2)  # centres 8, 24, 48, 88; prompts at 24, 72
+    assert torch.allclose(w, torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0]], dtype=torch.float64))
+    assert torch.allclose(w.sum(1), torch.ones(4, dtype=torch.float64))
+
+
+def test_width_layout_needs_a_list_of_prompts(pipe):
+    with pytest.raises(ValueError, match="prompt_layout"):
+        pipe("one prompt", **FAST, prompt_layout="width")
+    with pytest.raises(ValueError, match="prompt_layout"):
+        pipe(["a"], **FAST, prompt_layout="diagonal")
+
+
+@pytest.fixture(scope="module")
+def random_lpips():
+    import lpips
+
+    return lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False)
+
+
+def test_syncdiffusion_moves_the_latents_only_while_syncing(pipe, random_lpips):
+    kwargs = dict(**FAST, num_candidates=1, generator=None)
+    md = pipe("a canyon", **{**kwargs, "generator": _gen()}, method="multidiffusion").images
+    off = pipe(
+        "a canyon", **{**kwargs, "generator": _gen()}, method="syncdiffusion", sync_steps=0, sync_lpips=random_lpips
+    )
+    on = pipe(
+        "a canyon", **{**kwargs, "generator": _gen()}, method="syncdiffusion", sync_steps=2, sync_lpips=random_lpips
+    )
+    assert torch.equal(off.images, md)
+    assert not torch.allclose(on.images, md, atol=1e-4)
+    # 5 windows + 1 anchor per synced step, on top of the composition's 5 per step
+    assert on.window_evaluations == {"sample": 4 * 5, "sync": 2 * 6}
+
+
+def test_syncdiffusion_gradient_descends_the_lpips_to_the_anchor(pipe, random_lpips):
+    """One sync step with a small weight lowers the summed LPIPS of the views to the anchor view."""
+    from cdgs_gen import ResamplingScheduler
+    from cdgs_gen.pipelines.panorama_common import (
+        RowConditioning,
+        make_cfg_predictor,
+        panorama_compositor,
+        syncdiffusion_guidance,
+    )
+
+    pipe._guidance_scale, pipe._guidance_rescale, pipe._cross_attention_kwargs = 1.0, 0.0, None
+    cond, _ = pipe.encode_prompt("a canyon", "cpu", 1, False)
+    predict = make_cfg_predictor(pipe, RowConditioning({"encoder_hidden_states": cond}, None, 1), lambda kw: kw)
+    pipe.scheduler.set_timesteps(4)
+    rs = ResamplingScheduler(pipe.scheduler)
+    comp = panorama_compositor(8, 48, 16, 8, False, None)
+    decode = lambda z: pipe.vae.decode(z / pipe.vae.config.scaling_factor, return_dict=False)[0]  # noqa: E731
+    x = torch.randn(1, 4, 8, 48, generator=_gen())
+    t = pipe.scheduler.timesteps[1]
+
+    def total_lpips(latents):
+        with torch.no_grad():
+            windows = comp.split(latents)
+            out = predict(windows, t, comp.rows(1))
+            images = decode(rs.predict_x0(out, windows, rs.abar(1)))
+            return random_lpips(images, images[2:3].expand_as(images)).sum().item()
+
+    moved = syncdiffusion_guidance(predict, comp, rs, decode, random_lpips, 1e-3, 1.0, 5)(1, t, x)
+    assert not torch.equal(moved, x)
+    assert total_lpips(moved) < total_lpips(x)
+
+
+def test_missing_lpips_weights_give_a_helpful_error(monkeypatch):
+    import lpips
+
+    from cdgs_gen.pipelines import panorama_common
+
+    def offline(*args, **kwargs):
+        raise OSError("could not download vgg16")
+
+    monkeypatch.setattr(lpips, "LPIPS", offline)
+    with pytest.raises(RuntimeError, match="vgg16-397923af.pth"):
+        panorama_common.default_lpips()
+
+
+def test_tiled_decode_is_used_for_wide_panoramas_and_restored(pipe):
+    seen = []
+    original = pipe.vae.decode
+
+    def spy(*args, **kwargs):
+        seen.append(pipe.vae.use_tiling)
+        return original(*args, **kwargs)
+
+    pipe.vae.decode = spy
+    try:
+        common = dict(
+            height=64, width=384, num_inference_steps=1, method="multidiffusion", num_candidates=1, output_type="pt"
+        )
+        tiled = pipe("a glacier", **common, decode_mode="auto", generator=_gen()).images  # 48 > 2 x 16 latent px
+        full = pipe("a glacier", **common, decode_mode="full", generator=_gen()).images
+    finally:
+        pipe.vae.decode = original
+    assert seen == [True, False]
+    assert pipe.vae.use_tiling is False
+    assert tiled.shape == full.shape == (1, 3, 64, 384)
+    assert 0 <= tiled.min() and tiled.max() <= 1
+
+
+def test_history_records_pruning_steps(pipe):
+    out = pipe(
+        "a bay",
+        height=64,
+        width=384,
+        num_inference_steps=10,
+        output_type="latent",
+        method="cdgs",
+        num_candidates=3,
+        max_resample=2,
+        generator=_gen(),
+        return_history=True,
+    )
+    assert [r.step for r in out.history if r.pruned] == [2, 3, 4]
+    assert all(len(r.scores[0]) == 3 for r in out.history if r.pruned)
+    assert out.window_evaluations["prune"] == 3 * 3 * 5 * 5  # 3 steps x 3 candidates x 5 windows x P=5
