@@ -1,80 +1,208 @@
-"""Seconds and UNet window-evaluations per panorama for each method, side by side in one run (tiny model, CPU).
+"""Seconds, UNet window-evaluations and peak memory per panorama for each method, side by side in one run.
 
-    python -m cdgs_gen.eval.panorama_bench [--width 768] [--steps 10] [--candidates 4] [--max-resample 4]
+    python -m cdgs_gen.eval.panorama_bench                      # tiny random-weight SD on CPU (seconds)
+    python -m cdgs_gen.eval.panorama_bench --architecture sd2-base --device cuda --dtype float16 \\
+        --height 512 --width 4608 --steps 50 --candidates 10   # SD 2 base architecture, random weights, on a GPU
 
-Random-weight tiny Stable Diffusion components (cdgs_gen.eval.tiny_components): the numbers measure the search's
-cost structure (model evaluations, time per evaluation, where the time goes), not image quality. A window
-evaluation is one window through the UNet with both CFG branches.
+Random weights: the numbers measure the search's cost structure (model evaluations, time per evaluation, where the
+time goes, memory), not image quality. A window evaluation is one window through the UNet with both CFG branches.
+Each method runs in a fresh process on CPU (so peak RSS is its own); on CUDA peak memory is
+``torch.cuda.max_memory_allocated`` after a reset. SyncDiffusion uses a random-backbone LPIPS-VGG (same cost as the
+real one).
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import multiprocessing
+import resource
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from cdgs_gen.eval.tiny_components import tiny_sd_components
-from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+METHODS = ("multidiffusion", "syncdiffusion", "resample", "cdgs", "cdgs-budget")
+# A cost-cut CDGS: 4 candidates, U_T = 2, stride 16, inversion over the first 10% of the schedule (the toy chain's
+# best setting inverted 10%). Whether it keeps the coherence of the paper's setting is for the synthetic benchmark.
+BUDGET = {"num_candidates": 4, "max_resample": 2, "stride": 16, "inversion_fraction": 0.1}
+
+
+def sd2_base_components(folder: Path) -> dict:
+    """Stable Diffusion 2 base architecture (UNet, VAE, 23-layer 1024-wide text encoder) with random weights."""
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    from cdgs_gen.eval.tiny_components import build_clip_tokenizer
+
+    tokenizer = build_clip_tokenizer(folder / "tokenizer")
+    tokenizer.model_max_length = 77
+    unet = UNet2DConditionModel(
+        sample_size=64,
+        cross_attention_dim=1024,
+        attention_head_dim=(5, 10, 20, 20),
+        use_linear_projection=True,
+        block_out_channels=(320, 640, 1280, 1280),
+    )
+    vae = AutoencoderKL(
+        block_out_channels=(128, 256, 512, 512),
+        latent_channels=4,
+        sample_size=768,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        layers_per_block=2,
+    )
+    text_encoder = CLIPTextModel(
+        CLIPTextConfig(
+            hidden_size=1024,
+            intermediate_size=4096,
+            num_attention_heads=16,
+            num_hidden_layers=23,
+            hidden_act="gelu",
+            vocab_size=len(tokenizer),
+            max_position_embeddings=77,
+            projection_dim=512,
+            bos_token_id=len(tokenizer) - 2,
+            eos_token_id=len(tokenizer) - 1,
+            pad_token_id=len(tokenizer) - 1,
+        )
+    )
+    scheduler = DDIMScheduler(
+        beta_start=0.00085,
+        beta_end=0.012,
+        beta_schedule="scaled_linear",
+        clip_sample=False,
+        set_alpha_to_one=False,
+        steps_offset=1,
+    )
+    return {
+        "unet": unet.eval(),
+        "vae": vae.eval(),
+        "text_encoder": text_encoder.eval(),
+        "tokenizer": tokenizer,
+        "scheduler": scheduler,
+        "safety_checker": None,
+        "feature_extractor": None,
+        "image_encoder": None,
+        "requires_safety_checker": False,
+    }
+
+
+def build_pipeline(args):
+    from cdgs_gen.eval.tiny_components import tiny_sd_components
+    from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+
+    with tempfile.TemporaryDirectory() as tmp:
+        build = sd2_base_components if args.architecture == "sd2-base" else tiny_sd_components
+        pipe = CDGSPanoramaPipeline(**build(Path(tmp)))
+    pipe.to(device=args.device, dtype=getattr(torch, args.dtype))
+    pipe.set_progress_bar_config(disable=True)
+    return pipe
+
+
+def measure(method: str, args) -> dict:
+    import lpips
+
+    pipe = build_pipeline(args)
+    cuda = args.device.startswith("cuda")
+    unet_seconds = [0.0]
+    forward = pipe.unet.forward
+
+    def timed(*a, **k):
+        if cuda:
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        out = forward(*a, **k)
+        if cuda:
+            torch.cuda.synchronize()
+        unet_seconds[0] += time.perf_counter() - start
+        return out
+
+    pipe.unet.forward = timed
+    kwargs = {
+        "method": method,
+        "num_candidates": args.candidates,
+        "max_resample": args.max_resample,
+        "stride": args.stride,
+    }
+    if method in ("multidiffusion", "syncdiffusion"):
+        kwargs["num_candidates"] = 1
+    if method == "syncdiffusion":
+        kwargs.update(sync_lpips=lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False), stride=args.sync_stride)
+    if method == "cdgs-budget":
+        kwargs.update(BUDGET, method="cdgs")
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    start = time.perf_counter()
+    out = pipe(
+        "a panorama",
+        height=args.height,
+        width=args.width,
+        num_inference_steps=args.steps,
+        output_type=args.output_type,
+        max_batch_windows=args.max_batch_windows,
+        generator=torch.Generator(args.device).manual_seed(0),
+        **kwargs,
+    )
+    if cuda:
+        torch.cuda.synchronize()
+    seconds = time.perf_counter() - start
+    peak = torch.cuda.max_memory_allocated() if cuda else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return {
+        "seconds": seconds,
+        "unet_seconds": unet_seconds[0],
+        "evals": out.window_evaluations,
+        "peak_bytes": peak,
+        "rss_before_bytes": rss_before * 1024,
+    }
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--architecture", choices=["tiny", "sd2-base"], default="tiny")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=768)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--candidates", type=int, default=4)
     parser.add_argument("--max-resample", type=int, default=4)
     parser.add_argument("--stride", type=int, default=8)
+    parser.add_argument("--sync-stride", type=int, default=16, help="SyncDiffusion's recommended stride")
+    parser.add_argument("--max-batch-windows", type=int, default=None)
+    parser.add_argument("--output-type", default="latent", choices=["latent", "pil"])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     args = parser.parse_args(argv)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    with tempfile.TemporaryDirectory() as tmp:
-        pipe = CDGSPanoramaPipeline(**tiny_sd_components(Path(tmp)))
-    pipe.set_progress_bar_config(disable=True)
-    unet_seconds = [0.0]
-    forward = pipe.unet.forward
-
-    def timed(*a, **k):
-        start = time.perf_counter()
-        out = forward(*a, **k)
-        unet_seconds[0] += time.perf_counter() - start
-        return out
-
-    pipe.unet.forward = timed
     rows = {}
-    for method in ("multidiffusion", "resample", "cdgs"):
-        b = 1 if method == "multidiffusion" else args.candidates
-        unet_seconds[0] = 0.0
-        start = time.perf_counter()
-        out = pipe(
-            "a panorama",
-            height=args.height,
-            width=args.width,
-            num_inference_steps=args.steps,
-            method=method,
-            num_candidates=b,
-            max_resample=args.max_resample,
-            stride=args.stride,
-            output_type="latent",
-            generator=torch.Generator().manual_seed(0),
-        )
-        seconds = time.perf_counter() - start
-        rows[method] = {"seconds": seconds, "unet_seconds": unet_seconds[0], "evals": out.window_evaluations}
-    base = rows["multidiffusion"]
+    for method in args.methods:
+        if args.device == "cpu":  # a fresh process per method, so its peak RSS is its own
+            ctx = multiprocessing.get_context("spawn")
+            with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+                rows[method] = pool.submit(measure, method, args).result()
+        else:
+            rows[method] = measure(method, args)
+    base = rows[args.methods[0]]
     base_evals = sum(base["evals"].values())
     print(
-        f"\ntiny SD, {args.height}x{args.width} px, T={args.steps}, stride {args.stride}, B={args.candidates}, "
-        f"U_T={args.max_resample} (CPU, {torch.get_num_threads()} threads)"
+        f"\n{args.architecture} SD ({args.dtype}, {args.device}), {args.height}x{args.width} px, T={args.steps}, "
+        f"stride {args.stride} (sync {args.sync_stride}), B={args.candidates}, U_T={args.max_resample}"
     )
-    print(f"{'method':<16}{'window evals':>14}{'x MD':>7}{'seconds':>10}{'x MD':>7}{'in UNet':>9}  by phase")
+    mem = "peak GiB" if args.device != "cpu" else "peak RSS GiB"
+    print(f"{'method':<16}{'window evals':>14}{'x':>7}{'seconds':>10}{'x':>7}{'in UNet':>9}{mem:>14}  evals by phase")
     for method, r in rows.items():
         evals = sum(r["evals"].values())
         print(
             f"{method:<16}{evals:>14}{evals / base_evals:>7.1f}{r['seconds']:>10.2f}"
-            f"{r['seconds'] / base['seconds']:>7.1f}{r['unet_seconds'] / r['seconds']:>9.0%}  {r['evals']}"
+            f"{r['seconds'] / base['seconds']:>7.1f}{r['unet_seconds'] / r['seconds']:>9.0%}"
+            f"{r['peak_bytes'] / 2**30:>14.2f}  {r['evals']}"
         )
+    print(
+        f"ratios (x) are to {args.methods[0]}; 'in UNet' is the share of wall time inside UNet forward calls "
+        "(syncdiffusion's backward through UNet and VAE is outside it); cdgs-budget = cdgs with",
+        BUDGET,
+    )
     return rows
 
 

@@ -412,6 +412,8 @@ def generate_panorama(
             )
         if getattr(pipe, "safety_checker", None) is not None:
             image, has_nsfw = pipe.run_safety_checker(image, device, latent_dtype)
+        if getattr(pipe, "watermark", None) is not None:  # SDXL's invisible watermark, when installed
+            image = pipe.watermark.apply_watermark(image)
         do_denormalize = [True] * image.shape[0] if has_nsfw is None else [not n for n in has_nsfw]
         image = pipe.image_processor.postprocess(image, output_type=output_type, do_denormalize=do_denormalize)
     pipe.maybe_free_model_hooks()

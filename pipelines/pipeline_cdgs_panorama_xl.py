@@ -1,0 +1,327 @@
+"""CDGSPanoramaXLPipeline: coherent wide panoramas from SDXL checkpoints by guided compositional search.
+
+Subclasses the living ``StableDiffusionXLPipeline`` (two text encoders, pooled embeddings, LoRA loaders, CPU
+offload, VAE upcasting); only ``check_inputs`` and ``__call__`` are overridden and the panorama plumbing is shared
+with :class:`~cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline` through
+:mod:`cdgs_gen.pipelines.panorama_common`. Each window gets SDXL's added conditioning (pooled text embeds and
+size / crop time ids) for its own size: a window is a whole 1024-px image to the model. Absolute imports only.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from diffusers import StableDiffusionXLPipeline
+from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+
+from cdgs_gen import CDGSConfig
+from cdgs_gen.pipelines.panorama_common import (
+    SYNC_DEFAULTS,
+    CDGSPanoramaPipelineOutput,
+    RowConditioning,
+    check_panorama_args,
+    default_window_size,
+    generate_panorama,
+)
+
+__all__ = ["CDGSPanoramaXLPipeline", "CDGSPanoramaPipelineOutput"]
+
+
+class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
+    r"""Panoramas of any width from an SDXL checkpoint, by Compositional Diffusion with Guided Search.
+
+    Example:
+        ```py
+        >>> model = "stabilityai/stable-diffusion-xl-base-1.0"
+        >>> pipe = CDGSPanoramaXLPipeline.from_pretrained(model, torch_dtype=torch.float16).to("cuda")
+        >>> out = pipe("a photo of a mountain range at twilight", height=1024, width=4096, method="cdgs")
+        ```
+    """
+
+    def check_inputs(
+        self,
+        prompt,
+        prompt_2,
+        height,
+        width,
+        callback_steps,
+        negative_prompt=None,
+        negative_prompt_2=None,
+        prompt_embeds=None,
+        negative_prompt_embeds=None,
+        pooled_prompt_embeds=None,
+        negative_pooled_prompt_embeds=None,
+        ip_adapter_image=None,
+        ip_adapter_image_embeds=None,
+        callback_on_step_end_tensor_inputs=None,
+        window_size: int | None = None,
+        stride: int = 16,
+        method: str = "cdgs",
+        num_candidates: int = 10,
+        num_images_per_prompt: int = 1,
+        max_batch_windows: int | None = None,
+        guidance_rescale: float = 0.0,
+        prompt_layout: str = "batch",
+        decode_mode: str = "auto",
+        sync_weight: float = SYNC_DEFAULTS["sync_weight"],
+        sync_decay: float = SYNC_DEFAULTS["sync_decay"],
+        sync_steps: int = SYNC_DEFAULTS["sync_steps"],
+    ):
+        """The parent's checks, plus the panorama's (shared with the SD pipeline)."""
+        super().check_inputs(
+            prompt,
+            prompt_2,
+            height,
+            width,
+            callback_steps,
+            negative_prompt,
+            negative_prompt_2,
+            prompt_embeds,
+            negative_prompt_embeds,
+            pooled_prompt_embeds,
+            negative_pooled_prompt_embeds,
+            ip_adapter_image,
+            ip_adapter_image_embeds,
+            callback_on_step_end_tensor_inputs,
+        )
+        if (
+            prompt_layout == "width"
+            and prompt_2 is not None
+            and not (isinstance(prompt_2, list) and isinstance(prompt, list) and len(prompt_2) == len(prompt))
+        ):
+            raise ValueError("with `prompt_layout='width'`, `prompt_2` must be None or a list as long as `prompt`.")
+        check_panorama_args(
+            vae_scale_factor=self.vae_scale_factor,
+            scheduler=self.scheduler,
+            height=height,
+            width=width,
+            window_size=window_size if window_size is not None else default_window_size(self.unet),
+            stride=stride,
+            method=method,
+            num_candidates=num_candidates,
+            num_images_per_prompt=num_images_per_prompt,
+            max_batch_windows=max_batch_windows,
+            guidance_rescale=guidance_rescale,
+            prompt=prompt,
+            prompt_layout=prompt_layout,
+            decode_mode=decode_mode,
+            sync_weight=sync_weight,
+            sync_decay=sync_decay,
+            sync_steps=sync_steps,
+        )
+
+    @torch.no_grad()
+    def __call__(
+        self,
+        prompt: str | list[str] | None = None,
+        prompt_2: str | list[str] | None = None,
+        height: int | None = 1024,
+        width: int | None = 4096,
+        num_inference_steps: int = 50,
+        guidance_scale: float = 5.0,
+        negative_prompt: str | list[str] | None = None,
+        negative_prompt_2: str | list[str] | None = None,
+        num_images_per_prompt: int = 1,
+        eta: float = 0.0,
+        generator: torch.Generator | list[torch.Generator] | None = None,
+        latents: torch.Tensor | None = None,
+        prompt_embeds: torch.Tensor | None = None,
+        negative_prompt_embeds: torch.Tensor | None = None,
+        pooled_prompt_embeds: torch.Tensor | None = None,
+        negative_pooled_prompt_embeds: torch.Tensor | None = None,
+        output_type: str = "pil",
+        return_dict: bool = True,
+        cross_attention_kwargs: dict[str, Any] | None = None,
+        guidance_rescale: float = 0.0,
+        original_size: tuple[int, int] | None = None,
+        crops_coords_top_left: tuple[int, int] = (0, 0),
+        target_size: tuple[int, int] | None = None,
+        clip_skip: int | None = None,
+        callback_on_step_end=None,
+        callback_on_step_end_tensor_inputs: list[str] | None = None,
+        window_size: int | None = None,
+        stride: int = 16,
+        circular_padding: bool = False,
+        method: str = "cdgs",
+        num_candidates: int | None = None,
+        elite_fraction: float = 0.4,
+        max_resample: int = 10,
+        exploration_end: float = 0.2,
+        pruning_end: float = 0.5,
+        inversion_fraction: float = 0.5,
+        max_batch_windows: int | None = None,
+        return_history: bool = False,
+        prompt_layout: str = "batch",
+        decode_mode: str = "auto",
+        sync_weight: float = SYNC_DEFAULTS["sync_weight"],
+        sync_decay: float = SYNC_DEFAULTS["sync_decay"],
+        sync_steps: int = SYNC_DEFAULTS["sync_steps"],
+        sync_lpips: torch.nn.Module | None = None,
+    ):
+        r"""Generates SDXL panoramas.
+
+        Arguments are those of ``StableDiffusionXLPipeline`` (``denoising_end``, IP adapters and the negative size
+        conditioning are not offered) plus the panorama ones of ``CDGSPanoramaPipeline.__call__``. Differences:
+        the default window is the UNet's sample size (128 latent px = 1024 px) and the default stride 16 latent px
+        (a 1024x4096 panorama has 25 windows). ``original_size`` / ``target_size`` default to the window's pixel size
+        and ``crops_coords_top_left`` to (0, 0): every window is conditioned as a whole, uncropped SDXL image.
+
+        Returns:
+            :class:`~cdgs_gen.pipelines.panorama_common.CDGSPanoramaPipelineOutput`, or ``(images, scores)``.
+        """
+        if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
+            callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
+        callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
+        if num_candidates is None:
+            num_candidates = 10 if method == "cdgs" else num_images_per_prompt
+        window = window_size if window_size is not None else default_window_size(self.unet)
+        self.check_inputs(
+            prompt,
+            prompt_2,
+            height,
+            width,
+            None,
+            negative_prompt,
+            negative_prompt_2,
+            prompt_embeds,
+            negative_prompt_embeds,
+            pooled_prompt_embeds,
+            negative_pooled_prompt_embeds,
+            None,
+            None,
+            callback_on_step_end_tensor_inputs,
+            window_size=window,
+            stride=stride,
+            method=method,
+            num_candidates=num_candidates,
+            num_images_per_prompt=num_images_per_prompt,
+            max_batch_windows=max_batch_windows,
+            guidance_rescale=guidance_rescale,
+            prompt_layout=prompt_layout,
+            decode_mode=decode_mode,
+            sync_weight=sync_weight,
+            sync_decay=sync_decay,
+            sync_steps=sync_steps,
+        )
+        config = CDGSConfig(
+            method="multidiffusion" if method == "syncdiffusion" else method,
+            num_candidates=num_candidates,
+            elite_fraction=elite_fraction,
+            max_resample=max_resample,
+            exploration_end=exploration_end,
+            pruning_end=pruning_end,
+            inversion_fraction=inversion_fraction,
+            num_outputs=num_images_per_prompt,
+            eta=eta,
+            return_history=return_history,
+        ).validated()
+        self._guidance_scale = guidance_scale
+        self._guidance_rescale = guidance_rescale
+        self._clip_skip = clip_skip
+        self._cross_attention_kwargs = cross_attention_kwargs
+        self._denoising_end = None
+        self._interrupt = False
+
+        width_layout = prompt_layout == "width"
+        if width_layout or isinstance(prompt, str):
+            batch_size = 1
+        elif prompt is not None:
+            batch_size = len(prompt)
+        else:
+            batch_size = prompt_embeds.shape[0]
+        lora_scale = cross_attention_kwargs.get("scale", None) if cross_attention_kwargs is not None else None
+        cond, uncond, pooled, uncond_pooled = self.encode_prompt(
+            prompt=prompt,
+            prompt_2=prompt_2,
+            device=self._execution_device,
+            num_images_per_prompt=1,
+            do_classifier_free_guidance=self.do_classifier_free_guidance,
+            negative_prompt=negative_prompt,
+            negative_prompt_2=negative_prompt_2,
+            prompt_embeds=prompt_embeds,
+            negative_prompt_embeds=negative_prompt_embeds,
+            pooled_prompt_embeds=pooled_prompt_embeds,
+            negative_pooled_prompt_embeds=negative_pooled_prompt_embeds,
+            lora_scale=lora_scale,
+            clip_skip=self.clip_skip,
+        )
+        window_px = window * self.vae_scale_factor
+        window_h_px = min(height, window_px)
+        time_ids = self._get_add_time_ids(
+            tuple(original_size or (window_h_px, window_px)),
+            tuple(crops_coords_top_left),
+            tuple(target_size or (window_h_px, window_px)),
+            dtype=cond.dtype,
+            text_encoder_projection_dim=int(pooled.shape[-1]),
+        ).to(cond.device)
+        time_ids = time_ids.expand(cond.shape[0], -1)
+        positive = {"prompt_embeds": cond, "text_embeds": pooled, "time_ids": time_ids}
+        negative = None
+        if self.do_classifier_free_guidance:
+            negative = {"prompt_embeds": uncond, "text_embeds": uncond_pooled, "time_ids": time_ids}
+        conditioning = RowConditioning(
+            positive,
+            negative,
+            num_candidates,
+            width_layout=(window, width // self.vae_scale_factor) if width_layout else None,
+        )
+
+        def unet_kwargs(kw):
+            added = {"text_embeds": kw["text_embeds"], "time_ids": kw["time_ids"]}
+            return {"encoder_hidden_states": kw["prompt_embeds"], "added_cond_kwargs": added}
+
+        vae_config = self.vae.config
+        mean = getattr(vae_config, "latents_mean", None)
+        std = getattr(vae_config, "latents_std", None)
+
+        def decode(z):
+            z = z.to(self.vae.dtype)
+            if mean is not None and std is not None:
+                m = torch.tensor(mean).view(1, -1, 1, 1).to(z)
+                s = torch.tensor(std).view(1, -1, 1, 1).to(z)
+                z = z * s / vae_config.scaling_factor + m
+            else:
+                z = z / vae_config.scaling_factor
+            return self.vae.decode(z, return_dict=False)[0]
+
+        # SDXL's fp16 VAE overflows: decode in float32 as the parent does, then put it back.
+        needs_upcasting = self.vae.dtype == torch.float16 and vae_config.force_upcast and output_type != "latent"
+        if needs_upcasting:
+            self.vae.to(dtype=torch.float32)
+        try:
+            return generate_panorama(
+                self,
+                conditioning=conditioning,
+                unet_kwargs=unet_kwargs,
+                decode=decode,
+                batch_size=batch_size,
+                latent_dtype=cond.dtype,
+                config=config,
+                height=height,
+                width=width,
+                num_inference_steps=num_inference_steps,
+                window=window,
+                stride=stride,
+                circular_padding=circular_padding,
+                max_batch_windows=max_batch_windows,
+                eta=eta,
+                generator=generator,
+                latents=latents,
+                method=method,
+                sync={
+                    "sync_weight": sync_weight,
+                    "sync_decay": sync_decay,
+                    "sync_steps": sync_steps,
+                    "sync_lpips": sync_lpips,
+                },
+                callback_on_step_end=callback_on_step_end,
+                callback_tensors={"prompt_embeds": cond, "negative_prompt_embeds": uncond, "add_text_embeds": pooled},
+                callback_tensor_inputs=callback_on_step_end_tensor_inputs,
+                decode_mode=decode_mode,
+                output_type=output_type,
+                return_dict=return_dict,
+            )
+        finally:
+            if needs_upcasting:
+                self.vae.to(dtype=torch.float16)
