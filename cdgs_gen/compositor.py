@@ -77,9 +77,18 @@ class WindowCompositor:
             the batch). Several axes give a grid of windows (their product).
         blend: ``"uniform"`` or ``"feathered"`` (see :mod:`cdgs_gen.windows`).
         max_batch: most rows per call of the callable; ``None`` sends everything at once (and halves on OOM).
+        window_weights: optional per-axis `(num_windows, window)` positive weights that replace the blend weights of
+            that axis, e.g. to trust a window less at one position (the long-video pipeline down-weights the first
+            latent frame of windows that start mid-video).
     """
 
-    def __init__(self, plans: dict[int, WindowPlan], blend: str = "uniform", max_batch: int | None = None):
+    def __init__(
+        self,
+        plans: dict[int, WindowPlan],
+        blend: str = "uniform",
+        max_batch: int | None = None,
+        window_weights: dict[int, torch.Tensor] | None = None,
+    ):
         if not plans:
             raise ValueError("`plans` must name at least one axis, got an empty mapping.")
         for dim, plan in plans.items():
@@ -93,6 +102,18 @@ class WindowCompositor:
             raise ValueError(f"`max_batch` must be None or a positive int, got {max_batch!r}.")
         self.plans = dict(sorted(plans.items()))
         self.blend = blend
+        self.window_weights: dict[int, torch.Tensor] = {}
+        for dim, weights in (window_weights or {}).items():
+            plan = self.plans.get(dim)
+            if plan is None:
+                raise ValueError(f"`window_weights` names axis {dim}, which has no plan (axes: {list(self.plans)}).")
+            weights = torch.as_tensor(weights, dtype=torch.float64)
+            if weights.shape != (plan.num_windows, plan.window) or not (weights > 0).all():
+                raise ValueError(
+                    f"`window_weights[{dim}]` must be positive with shape ({plan.num_windows}, {plan.window}), got "
+                    f"shape {tuple(weights.shape)}."
+                )
+            self.window_weights[dim] = weights
         self.max_batch = max_batch
         self.stats = EvaluationStats()
         self._warned_oom = False
@@ -124,6 +145,13 @@ class WindowCompositor:
         if key not in self._cache:
             self._cache[key] = build()
         return self._cache[key]
+
+    def axis_weights(self, dim: int) -> torch.Tensor:
+        """`(num_windows, window)` float64 merge weights of axis ``dim``."""
+        plan = self.plans[dim]
+        if dim in self.window_weights:
+            return self.window_weights[dim]
+        return plan.weights(self.blend).expand(plan.num_windows, -1)
 
     def rows(self, batch_size: int, device: torch.device | str = "cpu") -> WindowRows:
         """Row identities for ``batch_size`` candidates, in the order :meth:`split` emits rows."""
@@ -172,14 +200,10 @@ class WindowCompositor:
                 m_prev *= c
             dev = x.device
             w, flat_index, coverage = self._cached(
-                ("merge", dim, str(dev), acc_dtype),
-                lambda p=plan: (
-                    p.weights(self.blend).to(device=dev, dtype=acc_dtype),
-                    p.index.reshape(-1).to(dev),
-                    p.coverage(self.blend).to(device=dev, dtype=acc_dtype),
-                ),
+                ("merge", dim, str(dev), acc_dtype), lambda d=dim: self._merge_consts(d, dev, acc_dtype)
             )
             y = x.reshape(batch_size, m_prev, plan.num_windows, *x.shape[2:]).movedim(dim + 2, -1)
+            w = w.reshape(plan.num_windows, *([1] * (y.ndim - 4)), plan.window)  # (M, 1, ..., W)
             y = (y * w).movedim(2, -2)  # (B, M_prev, ..., M, W)
             flat = y.reshape(*y.shape[:-2], -1)
             summed = torch.zeros(*flat.shape[:-1], plan.length, dtype=acc_dtype, device=x.device)
@@ -187,6 +211,13 @@ class WindowCompositor:
             summed = summed / coverage
             x = summed.movedim(-1, dim + 1)  # (B, M_prev, *S with this axis restored)
         return x.reshape(batch_size, *x.shape[2:]).to(out_dtype)
+
+    def _merge_consts(self, dim: int, device, dtype):
+        plan = self.plans[dim]
+        weights = self.axis_weights(dim)
+        flat_index = plan.index.reshape(-1)
+        coverage = torch.zeros(plan.length, dtype=torch.float64).index_add_(0, flat_index, weights.reshape(-1))
+        return weights.to(device=device, dtype=dtype), flat_index.to(device), coverage.to(device=device, dtype=dtype)
 
     def evaluate(
         self, predict: WindowPredictor, windows: torch.Tensor, t: torch.Tensor, rows: WindowRows, phase: str = "sample"

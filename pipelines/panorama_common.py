@@ -14,17 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import PIL.Image
 import torch
-from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
 from diffusers.utils import BaseOutput
 
-from cdgs_gen import (
-    ResamplingScheduler,
-    WindowCompositor,
-    WindowRows,
-    check_scheduler_supported,
-    guided_search,
-    plan_windows,
-)
+from cdgs_gen import ResamplingScheduler, WindowCompositor, check_scheduler_supported, guided_search, plan_windows
+from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
 
 PANORAMA_METHODS = ("multidiffusion", "resample", "cdgs", "syncdiffusion")
 PROMPT_LAYOUTS = ("batch", "width")
@@ -136,85 +129,6 @@ def panorama_compositor(
     if latent_height > window:
         plans[2] = plan_windows(latent_height, window, stride)
     return WindowCompositor(plans, max_batch=max_batch)
-
-
-def width_prompt_weights(
-    window_starts: torch.Tensor, window: int, latent_width: int, num_prompts: int
-) -> torch.Tensor:
-    """`(N,)` window starts along the width -> `(N, K)` weights of K prompts placed left to right.
-
-    Prompt k sits at the centre of the k-th of K equal segments; a window takes the prompt(s) at its centre,
-    interpolated linearly between neighbouring prompts (and the end prompts' own beyond the outermost centres).
-    """
-    centre = window_starts.double() + window / 2
-    pos = (centre / latent_width * num_prompts - 0.5).clamp(0, num_prompts - 1)
-    lo = pos.floor().long()
-    hi = (lo + 1).clamp(max=num_prompts - 1)
-    frac = pos - lo
-    weights = torch.zeros(len(window_starts), num_prompts, dtype=torch.float64, device=window_starts.device)
-    weights.scatter_add_(1, lo[:, None], (1 - frac)[:, None])
-    weights.scatter_add_(1, hi[:, None], frac[:, None])
-    return weights
-
-
-class RowConditioning:
-    """Per-row text conditioning: one embedding set per prompt group, or prompts placed along the width.
-
-    Args:
-        tensors: name -> `(G or K, ...)` conditional tensors (e.g. prompt embeds, pooled embeds, time ids).
-        negative: the same names for the unconditional branch (or None without CFG).
-        num_candidates: B, so a row's prompt group is ``sample_index // B``.
-        width_layout: when set, ``(window, latent_width)``: rows interpolate the K entries by window position.
-    """
-
-    def __init__(self, tensors: dict, negative: dict | None, num_candidates: int, width_layout=None):
-        self.tensors, self.negative = tensors, negative
-        self.num_candidates = num_candidates
-        self.width_layout = width_layout
-
-    def _select(self, tensors: dict, rows: WindowRows) -> dict:
-        if self.width_layout is None:
-            group = rows.sample_index // self.num_candidates
-            return {k: v[group.to(v.device)] for k, v in tensors.items()}
-        window, latent_width = self.width_layout
-        out = {}
-        for k, v in tensors.items():
-            w = width_prompt_weights(rows.starts[:, -1], window, latent_width, v.shape[0]).to(v.device, v.dtype)
-            out[k] = torch.einsum("nk,k...->n...", w, v)
-        return out
-
-    def __call__(self, rows: WindowRows) -> tuple[dict, dict | None]:
-        cond = self._select(self.tensors, rows)
-        uncond = None if self.negative is None else self._select(self.negative, rows)
-        return cond, uncond
-
-
-def make_cfg_predictor(pipe, conditioning: RowConditioning, unet_kwargs: Callable[[dict], dict]):
-    """The window denoiser for the core: UNet on both CFG branches of every row, paired explicitly.
-
-    ``unet_kwargs(per_row_tensors)`` turns selected conditioning into UNet keyword arguments. Guidance scale and
-    rescale are read from the pipeline at every call, so a step-end callback may change them.
-    """
-
-    def predict(windows: torch.Tensor, t: torch.Tensor, rows: WindowRows) -> torch.Tensor:
-        cond, uncond = conditioning(rows)
-        if pipe.do_classifier_free_guidance:
-            both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}
-            model_in, kwargs = torch.cat([windows, windows]), unet_kwargs(both)
-        else:
-            model_in, kwargs = windows, unet_kwargs(cond)
-        out = pipe.unet(model_in, t, cross_attention_kwargs=pipe.cross_attention_kwargs, return_dict=False, **kwargs)[
-            0
-        ]
-        if not pipe.do_classifier_free_guidance:
-            return out
-        out_uncond, out_text = out.chunk(2)
-        guided = out_uncond + pipe.guidance_scale * (out_text - out_uncond)
-        if pipe.guidance_rescale > 0.0:
-            guided = rescale_noise_cfg(guided, out_text, guidance_rescale=pipe.guidance_rescale)
-        return guided
-
-    return predict
 
 
 def default_lpips():
@@ -358,7 +272,13 @@ def generate_panorama(
         latents.shape[-2], latents.shape[-1], window, stride, circular_padding, max_batch_windows
     )
     resampler = ResamplingScheduler(pipe.scheduler, eta=eta)
-    predict = make_cfg_predictor(pipe, conditioning, unet_kwargs)
+
+    def unet_call(model_in, t, kwargs):
+        return pipe.unet(
+            model_in, t, cross_attention_kwargs=pipe.cross_attention_kwargs, return_dict=False, **unet_kwargs(kwargs)
+        )[0]
+
+    predict = make_cfg_predictor(pipe, conditioning, unet_call)
     guidance = None
     if method == "syncdiffusion":
         lpips_net = sync["sync_lpips"]

@@ -16,10 +16,10 @@ from diffusers import StableDiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.pipelines.conditioning import RowConditioning
 from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
-    RowConditioning,
     check_panorama_args,
     default_window_size,
     generate_panorama,
@@ -243,7 +243,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             {"encoder_hidden_states": cond},
             {"encoder_hidden_states": uncond} if self.do_classifier_free_guidance else None,
             num_candidates,
-            width_layout=(window, width // self.vae_scale_factor) if width_layout else None,
+            placement=(window, width // self.vae_scale_factor) if width_layout else None,
         )
         scaling = self.vae.config.scaling_factor
         return generate_panorama(

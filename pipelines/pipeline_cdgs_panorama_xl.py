@@ -16,10 +16,10 @@ from diffusers import StableDiffusionXLPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.pipelines.conditioning import RowConditioning
 from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
-    RowConditioning,
     check_panorama_args,
     default_window_size,
     generate_panorama,
@@ -264,7 +264,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
             positive,
             negative,
             num_candidates,
-            width_layout=(window, width // self.vae_scale_factor) if width_layout else None,
+            placement=(window, width // self.vae_scale_factor) if width_layout else None,
         )
 
         def unet_kwargs(kw):

@@ -101,3 +101,25 @@ def test_latent_that_does_not_match_the_plan_is_rejected():
     comp = WindowCompositor({1: plan_windows(10, 4, 2)})
     with pytest.raises(ValueError, match="do not match"):
         comp.split(torch.randn(1, 12))
+
+
+def test_per_window_weights_replace_the_blend_on_their_axis():
+    # windows [0..3] and [2..5]; the second window's first position gets weight 0.25
+    weights = torch.ones(2, 4, dtype=torch.float64)
+    weights[1, 0] = 0.25
+    comp = WindowCompositor({1: plan_windows(6, 4, 2)}, window_weights={1: weights})
+    values = torch.tensor([[1.0, 1, 1, 1], [3.0, 3, 3, 3]], dtype=torch.float64)
+    merged = comp.merge(values, 1)
+    assert merged[0, 2].item() == pytest.approx((1 * 1 + 3 * 0.25) / 1.25)
+    assert merged[0, 3].item() == pytest.approx(2.0)
+    x = torch.randn(3, 6, dtype=torch.float64)
+    assert torch.allclose(comp.merge(comp.split(x), 3), x)  # still an exact inverse of split
+
+
+def test_per_window_weights_are_validated():
+    with pytest.raises(ValueError, match="window_weights"):
+        WindowCompositor({1: plan_windows(6, 4, 2)}, window_weights={1: torch.ones(3, 4)})
+    with pytest.raises(ValueError, match="window_weights"):
+        WindowCompositor({1: plan_windows(6, 4, 2)}, window_weights={1: torch.zeros(2, 4)})
+    with pytest.raises(ValueError, match="no plan"):
+        WindowCompositor({1: plan_windows(6, 4, 2)}, window_weights={2: torch.ones(2, 4)})

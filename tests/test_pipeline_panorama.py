@@ -257,9 +257,9 @@ def test_width_prompts_change_only_their_region(pipe):
 
 
 def test_width_prompt_weights_interpolate_between_neighbours():
-    from cdgs_gen.pipelines.panorama_common import width_prompt_weights
+    from cdgs_gen.pipelines.conditioning import placed_prompt_weights
 
-    w = width_prompt_weights(torch.tensor([0, 16, 40, 80]), 16, 96, 2)  # centres 8, 24, 48, 88; prompts at 24, 72
+    w = placed_prompt_weights(torch.tensor([0, 16, 40, 80]), 16, 96, 2)  # centres 8, 24, 48, 88; prompts at 24, 72
     assert torch.allclose(w, torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0]], dtype=torch.float64))
     assert torch.allclose(w.sum(1), torch.ones(4, dtype=torch.float64))
 
@@ -296,16 +296,13 @@ def test_syncdiffusion_moves_the_latents_only_while_syncing(pipe, random_lpips):
 def test_syncdiffusion_gradient_descends_the_lpips_to_the_anchor(pipe, random_lpips):
     """One sync step with a small weight lowers the summed LPIPS of the views to the anchor view."""
     from cdgs_gen import ResamplingScheduler
-    from cdgs_gen.pipelines.panorama_common import (
-        RowConditioning,
-        make_cfg_predictor,
-        panorama_compositor,
-        syncdiffusion_guidance,
-    )
+    from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
+    from cdgs_gen.pipelines.panorama_common import panorama_compositor, syncdiffusion_guidance
 
     pipe._guidance_scale, pipe._guidance_rescale, pipe._cross_attention_kwargs = 1.0, 0.0, None
     cond, _ = pipe.encode_prompt("a canyon", "cpu", 1, False)
-    predict = make_cfg_predictor(pipe, RowConditioning({"encoder_hidden_states": cond}, None, 1), lambda kw: kw)
+    unet_call = lambda x, t, kw: pipe.unet(x, t, return_dict=False, **kw)[0]  # noqa: E731
+    predict = make_cfg_predictor(pipe, RowConditioning({"encoder_hidden_states": cond}, None, 1), unet_call)
     pipe.scheduler.set_timesteps(4)
     rs = ResamplingScheduler(pipe.scheduler)
     comp = panorama_compositor(8, 48, 16, 8, False, None)

@@ -1,0 +1,90 @@
+"""Per-row text conditioning and the classifier-free-guidance window predictor, shared by every CDGS pipeline.
+
+The core hands the predictor a batch of windows with their :class:`~cdgs_gen.WindowRows`; a row's candidate says
+which prompt it belongs to, and its window position says which placed prompt(s) it sees. Absolute imports only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
+
+from cdgs_gen import WindowRows
+
+
+def placed_prompt_weights(window_starts: torch.Tensor, window: int, length: int, num_prompts: int) -> torch.Tensor:
+    """`(N,)` window starts along an axis -> `(N, K)` weights of K prompts placed along it (left to right, or in time).
+
+    Prompt k sits at the centre of the k-th of K equal segments; a window takes the prompt(s) at its centre,
+    interpolated linearly between neighbouring prompts (and the end prompts' own beyond the outermost centres).
+    """
+    centre = window_starts.double() + window / 2
+    pos = (centre / length * num_prompts - 0.5).clamp(0, num_prompts - 1)
+    lo = pos.floor().long()
+    hi = (lo + 1).clamp(max=num_prompts - 1)
+    frac = pos - lo
+    weights = torch.zeros(len(window_starts), num_prompts, dtype=torch.float64, device=window_starts.device)
+    weights.scatter_add_(1, lo[:, None], (1 - frac)[:, None])
+    weights.scatter_add_(1, hi[:, None], frac[:, None])
+    return weights
+
+
+class RowConditioning:
+    """Per-row text conditioning: one embedding set per prompt group, or prompts placed along the windowed axis.
+
+    Args:
+        tensors: name -> `(G or K, ...)` conditional tensors (e.g. prompt embeds, pooled embeds, time ids).
+        negative: the same names for the unconditional branch (or None without CFG).
+        num_candidates: B, so a row's prompt group is ``sample_index // B``.
+        placement: when set, ``(window, length)`` of the last windowed axis: rows interpolate the K entries by their
+            window's centre on that axis (prompts along a panorama's width, or a prompt schedule along time).
+    """
+
+    def __init__(self, tensors: dict, negative: dict | None, num_candidates: int, placement=None):
+        self.tensors, self.negative = tensors, negative
+        self.num_candidates = num_candidates
+        self.placement = placement
+
+    def _select(self, tensors: dict, rows: WindowRows) -> dict:
+        if self.placement is None:
+            group = rows.sample_index // self.num_candidates
+            return {k: v[group.to(v.device)] for k, v in tensors.items()}
+        window, length = self.placement
+        out = {}
+        for k, v in tensors.items():
+            w = placed_prompt_weights(rows.starts[:, -1], window, length, v.shape[0]).to(v.device, v.dtype)
+            out[k] = torch.einsum("nk,k...->n...", w, v)
+        return out
+
+    def __call__(self, rows: WindowRows) -> tuple[dict, dict | None]:
+        cond = self._select(self.tensors, rows)
+        uncond = None if self.negative is None else self._select(self.negative, rows)
+        return cond, uncond
+
+
+def make_cfg_predictor(pipe, conditioning: RowConditioning, model_call: Callable):
+    """The window denoiser for the core: the model on both CFG branches of every row, paired explicitly.
+
+    ``model_call(model_input, t, per_row_tensors) -> output`` runs the denoiser (UNet or transformer). The guidance
+    scale (and ``guidance_rescale`` where the pipeline has it) is read from the pipeline at every call, so a step-end
+    callback or a dynamic schedule may change it.
+    """
+
+    def predict(windows: torch.Tensor, t: torch.Tensor, rows: WindowRows) -> torch.Tensor:
+        cond, uncond = conditioning(rows)
+        if pipe.do_classifier_free_guidance:
+            both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}
+            out = model_call(torch.cat([windows, windows]), t, both)
+        else:
+            out = model_call(windows, t, cond)
+        if not pipe.do_classifier_free_guidance:
+            return out
+        out_uncond, out_text = out.chunk(2)
+        guided = out_uncond + pipe.guidance_scale * (out_text - out_uncond)
+        if getattr(pipe, "guidance_rescale", 0.0) > 0.0:
+            guided = rescale_noise_cfg(guided, out_text, guidance_rescale=pipe.guidance_rescale)
+        return guided
+
+    return predict
