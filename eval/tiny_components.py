@@ -167,3 +167,102 @@ def tiny_sdxl_components(folder: Path, seed: int = 0) -> dict:
         "feature_extractor": None,
         "force_zeros_for_empty_prompt": True,
     }
+
+
+def build_t5_tokenizer(max_length: int = 16):
+    """A small Unigram T5 tokenizer built in-process (letters, digits, punctuation): no hub, no sentencepiece file."""
+    import string
+
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from transformers import T5TokenizerFast
+
+    pieces = [("<pad>", 0.0), ("</s>", 0.0), ("<unk>", 0.0)]
+    pieces += [("▁" + c, -1.0) for c in string.ascii_lowercase]
+    pieces += [(c, -2.0) for c in string.ascii_lowercase + string.digits + string.punctuation] + [("▁", -3.0)]
+    tok = Tokenizer(models.Unigram(pieces, unk_id=2))
+    tok.pre_tokenizer = pre_tokenizers.Metaspace()
+    tok.decoder = decoders.Metaspace()
+    return T5TokenizerFast(
+        tokenizer_object=tok,
+        eos_token="</s>",
+        unk_token="<unk>",
+        pad_token="<pad>",
+        extra_ids=0,
+        model_max_length=max_length,
+    )
+
+
+def tiny_cogvideox_components(seed: int = 0, style: str = "2b") -> dict:
+    """Tiny CogVideoX: ``style="2b"`` (3-D sin-cos positions), ``"5b"`` (rotary) or ``"1.5"`` (rotary, patch_size_t=2).
+
+    The native clip is ``sample_frames=9`` pixel frames = 3 latent frames (4 with patch_size_t=2 padding).
+    """
+    from diffusers import AutoencoderKLCogVideoX, CogVideoXDDIMScheduler, CogVideoXTransformer3DModel
+    from transformers import T5Config, T5EncoderModel
+
+    if style not in ("2b", "5b", "1.5"):
+        raise ValueError(f"`style` must be '2b', '5b' or '1.5', got {style!r}.")
+    torch.manual_seed(seed)
+    rotary = style != "2b"
+    transformer = CogVideoXTransformer3DModel(
+        num_attention_heads=2,
+        attention_head_dim=16,
+        in_channels=4,
+        out_channels=4,
+        time_embed_dim=4,
+        text_embed_dim=16,
+        num_layers=1,
+        sample_width=8,
+        sample_height=8,
+        sample_frames=9 if style != "1.5" else 13,
+        patch_size=2,
+        patch_size_t=2 if style == "1.5" else None,
+        temporal_compression_ratio=4,
+        max_text_seq_length=16,
+        use_rotary_positional_embeddings=rotary,
+        use_learned_positional_embeddings=False,
+        patch_bias=style != "1.5",
+    )
+    vae = AutoencoderKLCogVideoX(
+        in_channels=3,
+        out_channels=3,
+        down_block_types=("CogVideoXDownBlock3D",) * 4,
+        up_block_types=("CogVideoXUpBlock3D",) * 4,
+        block_out_channels=(8, 8, 8, 8),
+        latent_channels=4,
+        layers_per_block=1,
+        norm_num_groups=2,
+        temporal_compression_ratio=4,
+    )
+    text_encoder = T5EncoderModel(
+        T5Config(
+            vocab_size=128,
+            d_model=16,
+            d_kv=8,
+            d_ff=32,
+            num_layers=1,
+            num_heads=2,
+            relative_attention_num_buckets=8,
+            decoder_start_token_id=0,
+            pad_token_id=0,
+            eos_token_id=1,
+        )
+    )
+    scheduler = CogVideoXDDIMScheduler(
+        prediction_type="v_prediction",
+        timestep_spacing="trailing",
+        rescale_betas_zero_snr=True,
+        snr_shift_scale=3.0,
+        clip_sample=False,
+        set_alpha_to_one=True,
+        beta_schedule="scaled_linear",
+        beta_start=0.00085,
+        beta_end=0.012,
+    )
+    return {
+        "transformer": transformer.eval(),
+        "vae": vae.eval(),
+        "text_encoder": text_encoder.eval(),
+        "tokenizer": build_t5_tokenizer(),
+        "scheduler": scheduler,
+    }

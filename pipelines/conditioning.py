@@ -64,22 +64,26 @@ class RowConditioning:
         return cond, uncond
 
 
-def make_cfg_predictor(pipe, conditioning: RowConditioning, model_call: Callable):
+def make_cfg_predictor(pipe, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None):
     """The window denoiser for the core: the model on both CFG branches of every row, paired explicitly.
 
     ``model_call(model_input, t, per_row_tensors) -> output`` runs the denoiser (UNet or transformer). The guidance
     scale (and ``guidance_rescale`` where the pipeline has it) is read from the pipeline at every call, so a step-end
-    callback or a dynamic schedule may change it.
+    callback or a dynamic schedule may change it. ``use_cfg`` fixes whether both branches run; by default the
+    pipeline's ``do_classifier_free_guidance`` decides at every call.
     """
+
+    def cfg_on() -> bool:
+        return pipe.do_classifier_free_guidance if use_cfg is None else use_cfg
 
     def predict(windows: torch.Tensor, t: torch.Tensor, rows: WindowRows) -> torch.Tensor:
         cond, uncond = conditioning(rows)
-        if pipe.do_classifier_free_guidance:
+        if cfg_on():
             both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}
             out = model_call(torch.cat([windows, windows]), t, both)
         else:
             out = model_call(windows, t, cond)
-        if not pipe.do_classifier_free_guidance:
+        if not cfg_on():
             return out
         out_uncond, out_text = out.chunk(2)
         guided = out_uncond + pipe.guidance_scale * (out_text - out_uncond)

@@ -8,6 +8,8 @@ import inspect
 import pytest
 from diffusers import (
     CogVideoXDPMScheduler,
+    CogVideoXPipeline,
+    CogVideoXTransformer3DModel,
     DDIMScheduler,
     DiffusionPipeline,
     DPMSolverMultistepScheduler,
@@ -129,6 +131,51 @@ def _params(fn):
                 "latents",
             ],
         ),
+        (
+            CogVideoXPipeline.check_inputs,
+            [
+                "self",
+                "prompt",
+                "height",
+                "width",
+                "negative_prompt",
+                "callback_on_step_end_tensor_inputs",
+                "prompt_embeds",
+                "negative_prompt_embeds",
+            ],
+        ),
+        (
+            CogVideoXPipeline.encode_prompt,
+            [
+                "self",
+                "prompt",
+                "negative_prompt",
+                "do_classifier_free_guidance",
+                "num_videos_per_prompt",
+                "prompt_embeds",
+                "negative_prompt_embeds",
+                "max_sequence_length",
+                "device",
+                "dtype",
+            ],
+        ),
+        (
+            CogVideoXPipeline.prepare_latents,
+            [
+                "self",
+                "batch_size",
+                "num_channels_latents",
+                "num_frames",
+                "height",
+                "width",
+                "dtype",
+                "device",
+                "generator",
+                "latents",
+            ],
+        ),
+        (CogVideoXPipeline.decode_latents, ["self", "latents"]),
+        (CogVideoXPipeline._prepare_rotary_positional_embeddings, ["self", "height", "width", "num_frames", "device"]),
         (DiffusionPipeline.progress_bar, ["self", "iterable", "total"]),
         (DiffusionPipeline.maybe_free_model_hooks, ["self"]),
         (rescale_noise_cfg, ["noise_cfg", "noise_pred_text", "guidance_rescale"]),
@@ -168,6 +215,20 @@ def _params(fn):
 )
 def test_parent_signatures(fn, expected):
     assert _params(fn) == expected
+
+
+def test_cogvideox_transformer_takes_the_keywords_we_pass():
+    params = set(_params(CogVideoXTransformer3DModel.forward))
+    assert {
+        "hidden_states",
+        "encoder_hidden_states",
+        "timestep",
+        "image_rotary_emb",
+        "attention_kwargs",
+        "return_dict",
+    } <= params
+    for name in ("guidance_scale", "attention_kwargs", "_execution_device"):
+        assert isinstance(inspect.getattr_static(CogVideoXPipeline, name, None), property), name
 
 
 def test_parent_properties_and_scheduler_internals_exist():

@@ -1,0 +1,384 @@
+"""CDGSLongVideoPipeline: long, subject-consistent videos from CogVideoX by temporal composition with guided search.
+
+Subclasses the living ``CogVideoXPipeline`` (T5 prompt encoding, the causal VAE, LoRA loading, CPU offload); only
+``check_inputs`` and ``__call__`` are overridden and the denoising is the domain-agnostic core. Windows run along
+the latent frames; each window is a native-length clip that sees positions 0..L-1, as in training (2B: sin-cos
+positions recomputed by the patch embedding for the window; 5B / 1.5: rotary embeddings built once for the window).
+
+The causal VAE makes latent frame 0 of a clip stand for one pixel frame and every later latent for four. A window
+that starts mid-video hands the model, at its first position, a four-frame latent where it expects an image latent.
+Every such frame is also inside the previous window at an interior position (stride < window), so the merge trusts
+that window more there: the first latent of a window starting mid-video gets weight ``first_latent_weight``
+(default 0.1; 1.0 treats it like any other position). Absolute imports only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import PIL.Image
+import torch
+from diffusers import CogVideoXDDIMScheduler, CogVideoXDPMScheduler, CogVideoXPipeline, DDIMScheduler
+from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+from diffusers.utils import BaseOutput
+
+from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
+from cdgs_gen.pipelines.panorama_common import vae_tiling
+
+VIDEO_METHODS = ("multidiffusion", "resample", "cdgs")
+VIDEO_SCHEDULERS = (CogVideoXDDIMScheduler, CogVideoXDPMScheduler, DDIMScheduler)
+VIDEO_PROMPT_LAYOUTS = ("batch", "time")
+
+__all__ = ["CDGSLongVideoPipeline", "CDGSLongVideoPipelineOutput"]
+
+
+@dataclass
+class CDGSLongVideoPipelineOutput(BaseOutput):
+    """Output of :class:`CDGSLongVideoPipeline`.
+
+    Attributes:
+        frames: `batch_size * num_videos_per_prompt` videos, per prompt the best candidate first: a list of lists of
+            PIL images, a numpy array `(N, F, H, W, 3)` in [0, 1], a tensor `(N, F, 3, H, W)`, or latents
+            `(N, F_latent, C, H / 8, W / 8)`.
+        scores: `(batch_size, num_videos_per_prompt)` final curvature scores (lower is better), or None.
+        history: per-step search records when requested.
+        window_evaluations: transformer window-evaluations per phase; a CFG pair counts once.
+    """
+
+    frames: list[list[PIL.Image.Image]] | np.ndarray | torch.Tensor
+    scores: torch.Tensor | None
+    history: list | None
+    window_evaluations: dict[str, int]
+
+
+def dynamic_guidance_scale(guidance_scale: float, step_index: int, num_steps: int) -> float:
+    """CogVideoX's dynamic CFG, computed from the step's progress (diffusers mixes in the raw timestep, #9641)."""
+    progress = step_index / num_steps
+    return 1 + guidance_scale * (1 - math.cos(math.pi * progress**5.0)) / 2
+
+
+class CDGSLongVideoPipeline(CogVideoXPipeline):
+    r"""Videos many times longer than CogVideoX's native clip, by Compositional Diffusion with Guided Search.
+
+    Example:
+        ```py
+        >>> pipe = CDGSLongVideoPipeline.from_pretrained("zai-org/CogVideoX-2b", torch_dtype=torch.float16).to("cuda")
+        >>> out = pipe("a golden retriever running on a beach", num_frames=349, method="cdgs", num_candidates=10)
+        >>> export_to_video(out.frames[0], "long.mp4", fps=8)
+        ```
+    """
+
+    def native_latent_frames(self) -> int:
+        """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
+        cfg = self.transformer.config
+        frames = (cfg.sample_frames - 1) // self.vae_scale_factor_temporal + 1
+        p_t = cfg.patch_size_t
+        return frames if not p_t else -(-frames // p_t) * p_t
+
+    def check_inputs(
+        self,
+        prompt,
+        height,
+        width,
+        negative_prompt,
+        callback_on_step_end_tensor_inputs,
+        prompt_embeds=None,
+        negative_prompt_embeds=None,
+        num_frames: int = 49,
+        window_frames: int | None = None,
+        stride: int | None = None,
+        method: str = "cdgs",
+        num_candidates: int = 10,
+        num_videos_per_prompt: int = 1,
+        max_batch_windows: int | None = None,
+        prompt_layout: str = "batch",
+        first_latent_weight: float = 0.1,
+    ):
+        """The parent's checks, plus the long video's: 4k+1 frames, windows that fit, knobs, scheduler."""
+        super().check_inputs(
+            prompt,
+            height,
+            width,
+            negative_prompt,
+            callback_on_step_end_tensor_inputs,
+            prompt_embeds,
+            negative_prompt_embeds,
+        )
+        temporal = self.vae_scale_factor_temporal
+        if not isinstance(num_frames, int) or num_frames < 1 or (num_frames - 1) % temporal:
+            raise ValueError(f"`num_frames` must be of the form {temporal}k+1 (e.g. 49, 97, 349), got {num_frames!r}.")
+        latent_frames = (num_frames - 1) // temporal + 1
+        window = window_frames if window_frames is not None else self.native_latent_frames()
+        if not isinstance(window, int) or window < 1 or window > latent_frames:
+            raise ValueError(
+                f"`window_frames` must be an int in [1, {latent_frames}] latent frames (num_frames={num_frames} "
+                f"gives {latent_frames}), got {window!r}."
+            )
+        p_t = self.transformer.config.patch_size_t
+        if p_t and window % p_t:
+            raise ValueError(
+                f"`window_frames` must be a multiple of the transformer's patch_size_t={p_t}, got {window}."
+            )
+        step = stride if stride is not None else -(-window // 2)
+        if not isinstance(step, int) or not 1 <= step <= window:
+            raise ValueError(f"`stride` must be an int in [1, window_frames={window}] latent frames, got {stride!r}.")
+        if method not in VIDEO_METHODS:
+            raise ValueError(f"`method` must be one of {VIDEO_METHODS}, got {method!r}.")
+        if not isinstance(num_candidates, int) or num_candidates < 1:
+            raise ValueError(f"`num_candidates` must be a positive int, got {num_candidates!r}.")
+        if not isinstance(num_videos_per_prompt, int) or not 1 <= num_videos_per_prompt <= num_candidates:
+            raise ValueError(
+                f"`num_videos_per_prompt` must be in [1, num_candidates={num_candidates}] (the best of the "
+                f"population are returned), got {num_videos_per_prompt!r}."
+            )
+        if max_batch_windows is not None and (not isinstance(max_batch_windows, int) or max_batch_windows < 1):
+            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {max_batch_windows!r}.")
+        if prompt_layout not in VIDEO_PROMPT_LAYOUTS:
+            raise ValueError(f"`prompt_layout` must be one of {VIDEO_PROMPT_LAYOUTS}, got {prompt_layout!r}.")
+        if prompt_layout == "time" and not (
+            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
+        ):
+            raise ValueError(
+                "`prompt_layout='time'` is a prompt schedule along one video; `prompt` must be a non-empty list of "
+                f"str, got {prompt!r}."
+            )
+        if not isinstance(first_latent_weight, (int, float)) or not 0 < first_latent_weight <= 1:
+            raise ValueError(f"`first_latent_weight` must be in (0, 1], got {first_latent_weight!r}.")
+        if not isinstance(self.scheduler, VIDEO_SCHEDULERS):
+            raise ValueError(
+                f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
+                f"{', '.join(c.__name__ for c in VIDEO_SCHEDULERS)}."
+            )
+
+    @torch.no_grad()
+    def __call__(
+        self,
+        prompt: str | list[str] | None = None,
+        negative_prompt: str | list[str] | None = None,
+        height: int | None = None,
+        width: int | None = None,
+        num_frames: int = 349,
+        num_inference_steps: int = 30,
+        guidance_scale: float = 6.0,
+        use_dynamic_cfg: bool = False,
+        num_videos_per_prompt: int = 1,
+        eta: float = 0.0,
+        generator: torch.Generator | list[torch.Generator] | None = None,
+        latents: torch.Tensor | None = None,
+        prompt_embeds: torch.Tensor | None = None,
+        negative_prompt_embeds: torch.Tensor | None = None,
+        output_type: str = "pil",
+        return_dict: bool = True,
+        attention_kwargs: dict[str, Any] | None = None,
+        callback_on_step_end=None,
+        callback_on_step_end_tensor_inputs: list[str] | None = None,
+        max_sequence_length: int = 226,
+        window_frames: int | None = None,
+        stride: int | None = None,
+        method: str = "cdgs",
+        num_candidates: int | None = None,
+        elite_fraction: float = 0.4,
+        max_resample: int = 10,
+        exploration_end: float = 0.3,
+        pruning_end: float = 0.6,
+        inversion_fraction: float = 0.5,
+        max_batch_windows: int | None = None,
+        return_history: bool = False,
+        prompt_layout: str = "batch",
+        first_latent_weight: float = 0.1,
+        vae_tiling_decode: bool = False,
+    ):
+        r"""Generates long videos.
+
+        Args:
+            prompt, negative_prompt, height, width, num_inference_steps, guidance_scale, use_dynamic_cfg, eta,
+            generator, prompt_embeds, negative_prompt_embeds, output_type, return_dict, attention_kwargs,
+            callback_on_step_end, callback_on_step_end_tensor_inputs, max_sequence_length:
+                as in ``CogVideoXPipeline``; dynamic CFG is computed from the step index. ``generator`` is one
+                generator or one per candidate (batch x num_candidates).
+            num_frames: pixel frames, of the form 4k+1 (349 = 88 latent frames, the paper's length).
+            num_videos_per_prompt: how many of the population to return per prompt, best first.
+            latents: `(batch * num_candidates, F_latent, C, H / 8, W / 8)` initial noise.
+            window_frames: window length in latent frames (default the native clip: 13 for 49-frame models).
+            stride: latent frames between windows (default ceil(window / 2), e.g. 7 for 13).
+            method: ``"multidiffusion"`` (= GSC / Gen-L-Video), ``"resample"`` or ``"cdgs"``.
+            num_candidates, elite_fraction, max_resample, exploration_end, pruning_end, inversion_fraction: the
+                paper's video defaults (B = 10, K = 0.4 B, U_T = 10, k_e = 0.3, k_p = 0.6, P = T / 2).
+            max_batch_windows: most windows per transformer call (each a CFG pair); None = all, halving on OOM.
+            return_history: keep the per-step search records.
+            prompt_layout: ``"batch"`` or ``"time"`` (a prompt schedule: the list is placed along the video and each
+                window uses the embedding at its centre, interpolated between neighbours).
+            first_latent_weight: merge weight of the first latent of windows that start mid-video (see module doc).
+            vae_tiling_decode: decode with the VAE's spatial tiling (for 720p and up on small GPUs).
+
+        Returns:
+            :class:`CDGSLongVideoPipelineOutput`, or ``(frames, scores)`` when ``return_dict=False``.
+        """
+        if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
+            callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
+        callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
+        cfg = self.transformer.config
+        height = height or cfg.sample_height * self.vae_scale_factor_spatial
+        width = width or cfg.sample_width * self.vae_scale_factor_spatial
+        if num_candidates is None:
+            num_candidates = 10 if method == "cdgs" else num_videos_per_prompt
+        window = window_frames if window_frames is not None else self.native_latent_frames()
+        stride = stride if stride is not None else -(-window // 2)
+        self.check_inputs(
+            prompt,
+            height,
+            width,
+            negative_prompt,
+            callback_on_step_end_tensor_inputs,
+            prompt_embeds,
+            negative_prompt_embeds,
+            num_frames=num_frames,
+            window_frames=window,
+            stride=stride,
+            method=method,
+            num_candidates=num_candidates,
+            num_videos_per_prompt=num_videos_per_prompt,
+            max_batch_windows=max_batch_windows,
+            prompt_layout=prompt_layout,
+            first_latent_weight=first_latent_weight,
+        )
+        config = CDGSConfig(
+            method=method,
+            num_candidates=num_candidates,
+            elite_fraction=elite_fraction,
+            max_resample=max_resample,
+            exploration_end=exploration_end,
+            pruning_end=pruning_end,
+            inversion_fraction=inversion_fraction,
+            num_outputs=num_videos_per_prompt,
+            eta=eta,
+            return_history=return_history,
+        ).validated()
+        self._guidance_scale = guidance_scale
+        self._attention_kwargs = attention_kwargs
+        self._current_timestep = None
+        self._interrupt = False
+
+        time_layout = prompt_layout == "time"
+        if time_layout or isinstance(prompt, str):
+            batch_size = 1
+        elif prompt is not None:
+            batch_size = len(prompt)
+        else:
+            batch_size = prompt_embeds.shape[0]
+        device = self._execution_device
+        do_cfg = guidance_scale > 1.0
+        cond, uncond = self.encode_prompt(
+            prompt,
+            negative_prompt,
+            do_cfg,
+            num_videos_per_prompt=1,
+            prompt_embeds=prompt_embeds,
+            negative_prompt_embeds=negative_prompt_embeds,
+            max_sequence_length=max_sequence_length,
+            device=device,
+        )
+
+        self.scheduler.set_timesteps(num_inference_steps, device=device)
+        self._num_timesteps = len(self.scheduler.timesteps)
+        latents = self.prepare_latents(
+            batch_size * num_candidates,
+            cfg.in_channels,
+            num_frames,
+            height,
+            width,
+            cond.dtype,
+            device,
+            generator,
+            latents,
+        )
+        latent_frames = latents.shape[1]
+        plan = plan_windows(latent_frames, window, stride)
+        weights = None
+        if first_latent_weight < 1:
+            weights = torch.ones(plan.num_windows, window, dtype=torch.float64)
+            weights[[m for m, s in enumerate(plan.starts) if s > 0], 0] = first_latent_weight
+        compositor = WindowCompositor(
+            {1: plan}, max_batch=max_batch_windows, window_weights={1: weights} if weights is not None else None
+        )
+        rotary = (
+            self._prepare_rotary_positional_embeddings(height, width, window, device)
+            if cfg.use_rotary_positional_embeddings
+            else None
+        )
+        conditioning = RowConditioning(
+            {"prompt_embeds": cond},
+            {"prompt_embeds": uncond} if do_cfg else None,
+            num_candidates,
+            placement=(window, latent_frames) if time_layout else None,
+        )
+
+        def transformer_call(model_in, t, kw):
+            model_in = model_in.to(self.transformer.dtype)
+            timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
+            return self.transformer(
+                hidden_states=model_in,
+                encoder_hidden_states=kw["prompt_embeds"],
+                timestep=timestep,
+                image_rotary_emb=rotary,
+                attention_kwargs=self.attention_kwargs,
+                return_dict=False,
+            )[0].float()
+
+        predict = make_cfg_predictor(self, conditioning, transformer_call, use_cfg=do_cfg)
+        num_steps = self._num_timesteps
+
+        def set_guidance(i, t, current):
+            self._current_timestep = t
+            if use_dynamic_cfg:
+                self._guidance_scale = dynamic_guidance_scale(guidance_scale, i, num_steps)
+            return current
+
+        def step_callback(i, t, current):
+            if callback_on_step_end is None:
+                return None
+            local = {"latents": current, "prompt_embeds": cond, "negative_prompt_embeds": uncond}
+            outputs = callback_on_step_end(self, i, t, {k: local[k] for k in callback_on_step_end_tensor_inputs}) or {}
+            return outputs.get("latents")
+
+        result = guided_search(
+            predict,
+            latents,
+            ResamplingScheduler(self.scheduler, eta=eta),
+            compositor,
+            config,
+            generator=generator,
+            step_callback=step_callback,
+            progress_bar=lambda n: self.progress_bar(total=n),
+            guidance=set_guidance,
+        )
+        self._current_timestep = None
+        final = result.latents.to(cond.dtype)
+        if output_type == "latent":
+            frames = final
+        else:
+            # one video at a time: never hold every decoded candidate at once
+            videos = []
+            with vae_tiling(self.vae, vae_tiling_decode):
+                for k in range(final.shape[0]):
+                    decoded = self.decode_latents(final[k : k + 1].to(self.vae.dtype))
+                    videos.append(self.video_processor.postprocess_video(video=decoded, output_type=output_type))
+            if output_type == "pil":
+                frames = [v[0] for v in videos]
+            elif output_type == "np":
+                frames = np.concatenate(videos)
+            else:
+                frames = torch.cat(videos)
+        self.maybe_free_model_hooks()
+        if not return_dict:
+            return frames, result.scores
+        return CDGSLongVideoPipelineOutput(
+            frames=frames,
+            scores=result.scores,
+            history=result.history,
+            window_evaluations=dict(result.stats.by_phase),
+        )

@@ -1,0 +1,204 @@
+import pytest
+import torch
+from diffusers import CogVideoXDPMScheduler, CogVideoXPipeline, EulerDiscreteScheduler
+
+from cdgs_gen.eval.tiny_components import tiny_cogvideox_components
+from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline, dynamic_guidance_scale
+
+# tiny CogVideoX: native clip 9 frames = 3 latent frames; 33 frames = 9 latent frames -> windows of 3 at stride 2: 4
+
+
+def _pipe(style="2b", scheduler=None):
+    comps = tiny_cogvideox_components(style=style)
+    if scheduler is not None:
+        comps["scheduler"] = scheduler.from_config(comps["scheduler"].config)
+    pipe = CDGSLongVideoPipeline(**comps)
+    pipe.set_progress_bar_config(disable=True)
+    return pipe
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    return _pipe()
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+FAST = dict(height=64, width=64, num_inference_steps=3, max_sequence_length=16, output_type="latent")
+
+
+def test_one_window_equals_the_cogvideox_parent():
+    comps = tiny_cogvideox_components()
+    parent = CogVideoXPipeline(**comps)
+    parent.set_progress_bar_config(disable=True)
+    ours = CDGSLongVideoPipeline(**comps)
+    ours.set_progress_bar_config(disable=True)
+    kwargs = dict(prompt="a fox", num_frames=9, **FAST, guidance_scale=6.0)
+    expected = parent(**kwargs, generator=_gen(4)).frames
+    got = ours(**kwargs, generator=_gen(4), method="multidiffusion", num_candidates=1).frames
+    assert got.shape == expected.shape == (1, 3, 4, 8, 8)
+    assert torch.allclose(got, expected, atol=1e-5), (got - expected).abs().max()
+
+
+@pytest.mark.parametrize("method", ["multidiffusion", "resample", "cdgs"])
+def test_every_method_makes_a_long_video_from_overlapping_windows(pipe, method):
+    out = pipe(
+        "a dog runs",
+        num_frames=33,
+        **FAST,
+        method=method,
+        num_candidates=3,
+        num_videos_per_prompt=2,
+        max_resample=2,
+        stride=2,
+        generator=_gen(),
+    )
+    assert out.frames.shape == (2, 9, 4, 8, 8)
+    assert out.scores.shape == (1, 2) and (out.scores[:, 1:] >= out.scores[:, :-1]).all()
+    # 4 windows (starts 0, 2, 4, 6) x 3 candidates per model pass
+    assert out.window_evaluations["sample"] % (4 * 3) == 0
+
+
+@pytest.mark.parametrize("style", ["5b", "1.5"])
+def test_rotary_transformers_run_with_window_sized_embeddings(style):
+    pipe = _pipe(style)
+    native = pipe.native_latent_frames()
+    assert native == (3 if style == "5b" else 4)  # 1.5: 13 frames -> 4 latent frames, a multiple of patch_size_t
+    latent_frames = 3 * native  # three native clips long: several overlapping windows
+    out = pipe(
+        "a bird",
+        num_frames=4 * (latent_frames - 1) + 1,
+        **FAST,
+        method="resample",
+        num_candidates=1,
+        max_resample=2,
+        generator=_gen(),
+        return_history=True,
+    )
+    assert out.frames.shape[1] == latent_frames
+    assert torch.isfinite(out.frames).all()
+    windows = len(range(0, latent_frames - native + 1, -(-native // 2)))
+    assert out.window_evaluations["sample"] == windows * sum(r.resample for r in out.history)
+
+
+def test_patch_size_t_requires_window_multiple():
+    pipe = _pipe("1.5")
+    with pytest.raises(ValueError, match="patch_size_t"):
+        pipe("a bird", num_frames=33, **FAST, window_frames=3)
+
+
+def test_decoded_frames_have_the_requested_length(pipe):
+    out = pipe(
+        "a cat",
+        num_frames=33,
+        height=64,
+        width=64,
+        num_inference_steps=2,
+        max_sequence_length=16,
+        output_type="np",
+        method="multidiffusion",
+        num_candidates=1,
+        generator=_gen(),
+    )
+    assert out.frames.shape == (1, 33, 64, 64, 3)
+    pil = pipe(
+        "a cat",
+        num_frames=17,
+        height=64,
+        width=64,
+        num_inference_steps=2,
+        max_sequence_length=16,
+        method="multidiffusion",
+        num_candidates=1,
+        generator=_gen(),
+    ).frames
+    assert len(pil) == 1 and len(pil[0]) == 17 and pil[0][0].size == (64, 64)
+
+
+def test_same_seed_same_video(pipe):
+    a = pipe("a horse", num_frames=25, **FAST, method="cdgs", num_candidates=2, max_resample=2, generator=_gen(1))
+    b = pipe("a horse", num_frames=25, **FAST, method="cdgs", num_candidates=2, max_resample=2, generator=_gen(1))
+    assert torch.equal(a.frames, b.frames)
+
+
+def test_prompt_schedule_changes_only_late_windows(pipe):
+    """Two prompts along 13 latent frames (windows of 3 at stride 2); changing the second leaves frame 0 alone
+    after one step (frame 0 is only in the first window, whose centre is before the first prompt's centre)."""
+    kwargs = dict(
+        num_frames=49,
+        **{**FAST, "num_inference_steps": 1},
+        method="multidiffusion",
+        num_candidates=1,
+        stride=2,
+        prompt_layout="time",
+    )
+    a = pipe(["a calm sea", "a storm"], generator=_gen(), **kwargs).frames
+    b = pipe(["a calm sea", "a forest"], generator=_gen(), **kwargs).frames
+    assert torch.equal(a[:, :2], b[:, :2])
+    assert (a[:, -2:] - b[:, -2:]).abs().max() > 1e-4
+
+
+def test_first_latent_weight_changes_only_mid_video_window_starts(pipe):
+    common = dict(
+        num_frames=33, **{**FAST, "num_inference_steps": 1}, method="multidiffusion", num_candidates=1, stride=2
+    )
+    plain = pipe("a car", generator=_gen(), first_latent_weight=1.0, **common).frames
+    weighted = pipe("a car", generator=_gen(), first_latent_weight=0.1, **common).frames
+    changed = (plain - weighted).flatten(2).abs().amax(-1)[0]
+    # windows start at 0, 2, 4, 6: frames 2, 4, 6 are first latents of mid-video windows; 0, 1, 3, 5, 7, 8 are not
+    assert (changed[[2, 4, 6]] > 1e-6).all()
+    assert torch.all(changed[[0, 1, 3, 5, 7, 8]] == 0)
+
+
+def test_dynamic_cfg_uses_the_step_index(pipe):
+    assert dynamic_guidance_scale(6.0, 0, 30) == 1.0
+    assert dynamic_guidance_scale(6.0, 29, 30) > dynamic_guidance_scale(6.0, 15, 30) > 1.0
+    seen = []
+
+    def callback(p, i, t, kwargs):
+        seen.append(p.guidance_scale)
+        return {}
+
+    pipe(
+        "a fox",
+        num_frames=9,
+        **FAST,
+        method="multidiffusion",
+        num_candidates=1,
+        use_dynamic_cfg=True,
+        callback_on_step_end=callback,
+        generator=_gen(),
+    )
+    assert seen == [dynamic_guidance_scale(6.0, i, 3) for i in range(3)]
+
+
+def test_cogvideox_dpm_scheduler_runs_with_resampling():
+    pipe = _pipe(scheduler=CogVideoXDPMScheduler)
+    out = pipe("a tree", num_frames=17, **FAST, method="cdgs", num_candidates=2, max_resample=2, generator=_gen())
+    assert out.frames.shape == (1, 5, 4, 8, 8) and torch.isfinite(out.frames).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(num_frames=34), "4k\\+1"),
+        (dict(num_frames=33, window_frames=12), "window_frames"),
+        (dict(num_frames=33, stride=0), "stride"),
+        (dict(num_frames=33, stride=4), "stride"),
+        (dict(num_frames=33, method="syncdiffusion"), "method"),
+        (dict(num_frames=33, num_candidates=1, num_videos_per_prompt=2), "num_videos_per_prompt"),
+        (dict(num_frames=33, first_latent_weight=0.0), "first_latent_weight"),
+        (dict(num_frames=33, prompt_layout="time"), "prompt_layout"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(pipe, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        pipe("a sea", **{**FAST, **kwargs})
+
+
+def test_unsupported_scheduler_is_refused():
+    pipe = _pipe(scheduler=EulerDiscreteScheduler)
+    with pytest.raises(ValueError, match="CogVideoXDDIMScheduler"):
+        pipe("a sea", num_frames=17, **FAST)
