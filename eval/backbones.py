@@ -1,0 +1,253 @@
+"""Backbones for the metrics: real weights from a local file, a directory in an environment variable, or the
+Hugging Face / torch cache — never downloaded silently, never random unless the caller says so.
+
+Every loader here tags what it loads as pretrained. A metric given a backbone that is not tagged refuses to run
+unless it was built with ``allow_random_weights=True`` (tests and cost benchmarks do that explicitly), so a number
+computed on random weights cannot pass for a real one.
+
+Where weights are looked for, in order: the ``path`` argument; ``$CDGS_EVAL_WEIGHTS/<file name>``; the torch hub
+checkpoint cache (``$TORCH_HOME/hub/checkpoints``); for hub models, the Hugging Face cache (offline).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+WEIGHTS_ENV = "CDGS_EVAL_WEIGHTS"
+_PRETRAINED_FLAG = "_cdgs_pretrained"
+
+
+class MissingWeightsError(FileNotFoundError):
+    """A backbone's weights are not on this machine; the message says which file, where to put it, where from."""
+
+
+def mark_pretrained(module):
+    """Tags a backbone as carrying real (published) weights."""
+    setattr(module, _PRETRAINED_FLAG, True)
+    return module
+
+
+def is_pretrained(module) -> bool:
+    return bool(getattr(module, _PRETRAINED_FLAG, False))
+
+
+def check_backbone(module, allow_random_weights: bool, what: str) -> None:
+    """Refuses an untagged backbone unless random weights were explicitly allowed."""
+    if not is_pretrained(module) and not allow_random_weights:
+        raise ValueError(
+            f"the {what} backbone given is not marked as pretrained (cdgs_gen.eval.backbones.mark_pretrained); a "
+            "metric on random weights is meaningless, so pass `allow_random_weights=True` if that is what you want "
+            "(tests, cost benchmarks), or load real weights with the loaders in cdgs_gen.eval.backbones."
+        )
+
+
+def resolve_backbone(backbone, default_loader, allow_random_weights: bool, what: str):
+    """A module, a zero-argument factory, or None (the default loader); checked for real weights."""
+    if backbone is None:
+        backbone = default_loader()
+    elif not isinstance(backbone, nn.Module) and callable(backbone) and not hasattr(backbone, "encode_image"):
+        backbone = backbone()
+    check_backbone(backbone, allow_random_weights, what)
+    return backbone
+
+
+def _search_dirs() -> list[Path]:
+    dirs = []
+    if os.environ.get(WEIGHTS_ENV):
+        dirs.append(Path(os.environ[WEIGHTS_ENV]))
+    torch_home = Path(os.environ.get("TORCH_HOME", Path.home() / ".cache" / "torch"))
+    dirs.append(torch_home / "hub" / "checkpoints")
+    return dirs
+
+
+def find_weight_file(filename: str, url: str, what: str, path: str | os.PathLike | None = None) -> Path:
+    """The local path of a weight file, or a MissingWeightsError that says exactly what to do."""
+    candidates = [Path(path)] if path is not None else [d / filename for d in _search_dirs()]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    looked = "\n  ".join(str(c) for c in candidates)
+    raise MissingWeightsError(
+        f"{what}: weight file {filename!r} not found. Looked in:\n  {looked}\n"
+        f"Download it from {url} and put it in ${WEIGHTS_ENV} (or {_search_dirs()[-1]}), or pass its path."
+    )
+
+
+# --- LPIPS-VGG -------------------------------------------------------------------------------------------------
+
+VGG16_FILE, VGG16_URL = "vgg16-397923af.pth", "https://download.pytorch.org/models/vgg16-397923af.pth"
+VGG19_FILE, VGG19_URL = "vgg19-dcbb9e9d.pth", "https://download.pytorch.org/models/vgg19-dcbb9e9d.pth"
+
+
+def load_lpips_vgg(path: str | None = None) -> nn.Module:
+    """LPIPS v0.1 with the VGG-16 backbone: the linear heads ship with ``lpips``, VGG-16 from a local file."""
+    import lpips
+
+    weights = find_weight_file(VGG16_FILE, VGG16_URL, "LPIPS-VGG backbone (torchvision VGG-16)", path)
+    net = lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False)
+    state = torch.load(weights, map_location="cpu", weights_only=True)
+    features = {k.removeprefix("features."): v for k, v in state.items() if k.startswith("features.")}
+    # lpips splits torchvision's vgg16().features into five slices that keep the original layer indices
+    own = {}
+    for name, _ in net.net.named_parameters():
+        slice_name, index, kind = name.split(".")
+        own[name] = features[f"{index}.{kind}"]
+    net.net.load_state_dict(own)
+    return mark_pretrained(net.eval())
+
+
+# --- VGG-19 style features ---------------------------------------------------------------------------------------
+
+STYLE_LAYERS = (0, 2, 5, 7, 10)  # conv1_1, conv1_2, conv2_1, conv2_2, conv3_1 of torchvision's vgg19().features
+
+
+class StyleFeatures(nn.Module):
+    """Pre-ReLU activations of chosen conv layers of a VGG-style ``features`` stack, on ImageNet-normalised input.
+
+    Args:
+        features: an ``nn.Sequential`` (e.g. ``torchvision.models.vgg19().features``).
+        layers: indices in ``features`` whose outputs (before the following ReLU) are returned.
+
+    Call with images `(N, 3, H, W)` in [-1, 1]; returns a list of `(N, C_l, H_l, W_l)` tensors.
+    """
+
+    mean = (0.485, 0.456, 0.406)
+    std = (0.229, 0.224, 0.225)
+
+    def __init__(self, features: nn.Sequential, layers=STYLE_LAYERS):
+        super().__init__()
+        self.layers = tuple(layers)
+        self.features = features[: max(self.layers) + 1]
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        mean = torch.tensor(self.mean, device=images.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, device=images.device).view(1, 3, 1, 1)
+        x = ((images + 1) / 2 - mean) / std
+        out = []
+        for index, layer in enumerate(self.features):
+            x = layer(x)
+            if index in self.layers:
+                out.append(x.clone())  # the next ReLU is in place
+        return out
+
+
+def load_vgg19_style(path: str | None = None) -> StyleFeatures:
+    from torchvision.models import vgg19
+
+    weights = find_weight_file(VGG19_FILE, VGG19_URL, "Intra-Style-L backbone (torchvision VGG-19)", path)
+    model = vgg19()
+    model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    return mark_pretrained(StyleFeatures(model.features).eval())
+
+
+# --- CLIP -------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ClipBackbone:
+    """A CLIP model with its tokenizer and image normalisation.
+
+    Attributes:
+        model: has ``encode_image(pixels)`` and ``encode_text(tokens)`` (open_clip models do).
+        tokenizer: ``tokenizer(list_of_str) -> tokens``.
+        image_size: square input side.
+        mean, std: per-channel normalisation of [0, 1] pixels.
+    """
+
+    model: nn.Module
+    tokenizer: object
+    image_size: int = 224
+    mean: tuple = (0.48145466, 0.4578275, 0.40821073)
+    std: tuple = (0.26862954, 0.26130258, 0.27577711)
+
+    def encode_image(self, images: torch.Tensor) -> torch.Tensor:
+        """`(N, 3, H, W)` in [0, 1] -> `(N, D)` embeddings (resized to the input size, bicubic, as CLIP does)."""
+        x = torch.nn.functional.interpolate(
+            images, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False, antialias=True
+        ).clamp(0, 1)
+        mean = torch.tensor(self.mean, device=x.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, device=x.device).view(1, 3, 1, 1)
+        return self.model.encode_image((x - mean) / std)
+
+    def encode_text(self, texts: list[str]) -> torch.Tensor:
+        tokens = self.tokenizer(texts)
+        device = next(self.model.parameters()).device
+        return self.model.encode_text(tokens.to(device))
+
+    @property
+    def _cdgs_pretrained(self) -> bool:
+        return is_pretrained(self.model)
+
+
+CLIP_SOURCES = {
+    "ViT-B-16": "hf-hub:timm/vit_base_patch16_clip_224.openai (open_clip 'openai' ViT-B-16)",
+    "ViT-L-14": "hf-hub:timm/vit_large_patch14_clip_224.openai (open_clip 'openai' ViT-L-14)",
+}
+
+
+def load_clip(name: str = "ViT-B-16", path: str | None = None) -> ClipBackbone:
+    """An OpenAI CLIP through open_clip, from a local checkpoint file or the Hugging Face cache (offline)."""
+    import open_clip
+
+    if name not in CLIP_SOURCES:
+        raise ValueError(f"`name` must be one of {sorted(CLIP_SOURCES)}, got {name!r}.")
+    filename = f"open_clip_{name}_openai.bin"
+    try:
+        weights = find_weight_file(filename, CLIP_SOURCES[name], f"CLIP {name}", path)
+        model, _, _ = open_clip.create_model_and_transforms(name, pretrained=str(weights))
+    except MissingWeightsError:
+        try:  # the Hugging Face cache, offline
+            model, _, _ = open_clip.create_model_and_transforms(name, pretrained="openai")
+        except Exception as error:
+            raise MissingWeightsError(
+                f"CLIP {name}: no local weights. Put the open_clip checkpoint for {CLIP_SOURCES[name]} at "
+                f"${WEIGHTS_ENV}/{filename}, or have it in the Hugging Face cache ({type(error).__name__})."
+            ) from error
+    return ClipBackbone(mark_pretrained(model.eval()), open_clip.get_tokenizer(name))
+
+
+# --- DINO (subject consistency) and the LAION aesthetic head -----------------------------------------------------
+
+DINO_HUB_ID = "facebook/dino-vitb16"
+
+
+def load_dino(model_id_or_path: str = DINO_HUB_ID) -> nn.Module:
+    """DINO ViT-B/16 from a local directory or the Hugging Face cache: CLS features after the final LayerNorm."""
+    from transformers import ViTModel
+
+    try:
+        model = ViTModel.from_pretrained(model_id_or_path, local_files_only=True, add_pooling_layer=False)
+    except Exception as error:
+        raise MissingWeightsError(
+            f"DINO ViT-B/16: {model_id_or_path!r} is not a local directory or in the Hugging Face cache. Download "
+            f"the hub model {DINO_HUB_ID} (huggingface-cli download {DINO_HUB_ID}) or pass a local directory."
+        ) from error
+    return mark_pretrained(ViTCLSFeatures(model).eval())
+
+
+class ViTCLSFeatures(nn.Module):
+    """Wraps a transformers ``ViTModel``: `(N, 3, H, W)` normalised pixels -> `(N, D)` CLS token (post-LayerNorm)."""
+
+    def __init__(self, vit):
+        super().__init__()
+        self.vit = vit
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.vit(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state[:, 0]
+
+
+AESTHETIC_FILE = "sa_0_4_vit_l_14_linear.pth"
+AESTHETIC_URL = "https://github.com/LAION-AI/aesthetic-predictor/raw/main/sa_0_4_vit_l_14_linear.pth"
+
+
+def load_aesthetic_head(path: str | None = None) -> nn.Module:
+    """LAION aesthetic predictor V1: a Linear(768, 1) on L2-normalised CLIP ViT-L/14 image features."""
+    weights = find_weight_file(AESTHETIC_FILE, AESTHETIC_URL, "LAION aesthetic predictor V1", path)
+    head = nn.Linear(768, 1)
+    head.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    return mark_pretrained(head.eval())

@@ -1,0 +1,413 @@
+"""``cdgs-eval``: the paper's panorama and video metrics over a folder of outputs.
+
+    cdgs-eval runs/pano                      # panoramas (PNG/JPEG) and videos (MP4/GIF) under runs/pano
+    cdgs-eval runs/pano --metrics intra_lpips clip_score --crop 512 --style-aggregation mean
+
+What is read: ``manifest.jsonl`` in the folder when present (one JSON object a line with ``file`` relative to the
+folder, ``prompt`` and ``method``; the batch CLI writes it), otherwise every image and video below the folder, the
+method taken from the first sub-folder (``runs/pano/cdgs/x.png`` -> ``cdgs``) and the prompt from a ``<stem>.txt``
+beside the file. Files are grouped by method and prompt.
+
+What is written (in ``--out``, default the folder): ``results.json`` (settings, per-file values, per-method mean /
+std / count), ``results.csv`` (per file), ``results.md`` (a table of mean +- std per method, like the paper's),
+``fig_<metric>.png`` (a bar per method) and ``strip.png`` (each method's first panorama, or first video's frames,
+side by side). Backbones need real weights (see :mod:`cdgs_gen.eval.backbones`); ``--allow-random-weights`` runs on
+random ones for a dry run, and every output then says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from tqdm.auto import tqdm
+
+from .backbones import MissingWeightsError
+from .image_metrics import STYLE_AGGREGATIONS, intra_lpips, intra_style_loss, panorama_clip_score
+from .video_metrics import aesthetic_quality, prompt_alignment, subject_consistency, temporal_flickering
+
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".webp"}
+VIDEO_EXTS = {".mp4", ".gif", ".webm", ".mov", ".avi"}
+PANORAMA_METRICS = ("intra_lpips", "intra_style", "clip_score")
+VIDEO_METRICS = ("subject_consistency", "temporal_flickering", "aesthetic", "prompt_alignment")
+ALL_METRICS = PANORAMA_METRICS + VIDEO_METRICS
+NEEDS_PROMPT = {"clip_score", "prompt_alignment"}
+
+
+@dataclass
+class Item:
+    path: Path
+    kind: str  # "panorama" or "video"
+    method: str
+    prompt: str | None
+
+
+@dataclass
+class EvalSettings:
+    metrics: tuple[str, ...] = ALL_METRICS
+    crop: int = 512
+    stride: int = 512
+    style_aggregation: str = "sum"
+    clip_views: str = "random"
+    clip_seed: int = 2023
+    allow_random_weights: bool = False
+    device: str = "cpu"
+    extra: dict = field(default_factory=dict)
+
+
+def discover(root: Path) -> list[Item]:
+    """The items to evaluate, from ``manifest.jsonl`` or the folder layout (see the module doc)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"`folder` {str(root)!r} is not a directory.")
+    manifest = root / "manifest.jsonl"
+    items = []
+    if manifest.is_file():
+        for n, line in enumerate(manifest.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                path = (root / row["file"]).resolve()
+            except (json.JSONDecodeError, KeyError, TypeError) as error:
+                raise ValueError(f"{manifest}:{n}: not a manifest line with a 'file' ({error}).") from error
+            if root.resolve() not in path.parents or not path.is_file():
+                raise ValueError(f"{manifest}:{n}: file {row['file']!r} is not a file inside {root}.")
+            items.append(Item(path, _kind(path), str(row.get("method", "default")), row.get("prompt")))
+    else:
+        for path in sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS):
+            if path.name.startswith(("fig_", "strip")) and path.parent == root:
+                continue  # our own figures
+            rel = path.relative_to(root)
+            method = rel.parts[0] if len(rel.parts) > 1 else "default"
+            sidecar = path.with_suffix(".txt")
+            prompt = sidecar.read_text().strip() if sidecar.is_file() else None
+            items.append(Item(path, _kind(path), method, prompt))
+    if not items:
+        raise ValueError(f"no images or videos found under {root} (looked for {sorted(IMAGE_EXTS | VIDEO_EXTS)}).")
+    return items
+
+
+def _kind(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix in IMAGE_EXTS:
+        return "panorama"
+    if suffix in VIDEO_EXTS:
+        return "video"
+    raise ValueError(f"{path}: not an image or video ({suffix}).")
+
+
+def load_image(path: Path) -> torch.Tensor:
+    """`(3, H, W)` float in [0, 1]."""
+    with Image.open(path) as img:
+        return torch.from_numpy(np.asarray(img.convert("RGB")).copy()).permute(2, 0, 1).float() / 255
+
+
+def load_video(path: Path) -> torch.Tensor:
+    """`(F, 3, H, W)` uint8 (imageio; MP4 through imageio-ffmpeg)."""
+    import imageio.v3 as iio
+
+    frames = iio.imread(path)
+    if frames.ndim == 3:  # a single frame
+        frames = frames[None]
+    return torch.from_numpy(np.ascontiguousarray(frames[..., :3])).permute(0, 3, 1, 2)
+
+
+def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
+    """Real-weight backbones for the requested metrics, or same-architecture random ones when explicitly allowed."""
+    from . import backbones as bb
+
+    wanted, out = set(metrics), {}
+    random_ok = allow_random_weights
+
+    def clip(name):
+        if not random_ok:
+            return bb.load_clip(name)
+        import open_clip
+
+        return bb.ClipBackbone(open_clip.create_model(name, pretrained=None).eval(), open_clip.get_tokenizer(name))
+
+    if "intra_lpips" in wanted:
+        if random_ok:
+            import lpips
+
+            out["lpips"] = lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False).eval()
+        else:
+            out["lpips"] = bb.load_lpips_vgg()
+    if "intra_style" in wanted:
+        if random_ok:
+            from torchvision.models import vgg19
+
+            out["style"] = bb.StyleFeatures(vgg19().features).eval()
+        else:
+            out["style"] = bb.load_vgg19_style()
+    if wanted & {"clip_score", "prompt_alignment"}:
+        out["clip"] = clip("ViT-B-16")
+    if "aesthetic" in wanted:
+        out["clip_l14"] = clip("ViT-L-14")
+        out["aesthetic_head"] = torch.nn.Linear(768, 1).eval() if random_ok else bb.load_aesthetic_head()
+    if "subject_consistency" in wanted:
+        if random_ok:
+            from transformers import ViTConfig, ViTModel
+
+            out["dino"] = bb.ViTCLSFeatures(ViTModel(ViTConfig(), add_pooling_layer=False)).eval()
+        else:
+            out["dino"] = bb.load_dino()
+    for value in out.values():
+        target = value.model if isinstance(value, bb.ClipBackbone) else value
+        target.to(device)
+        bb.check_backbone(value, allow_random_weights, type(value).__name__)
+    return out
+
+
+def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -> list[dict]:
+    """Per-file metric values (a metric that does not apply to a file, or lacks its prompt, is absent)."""
+    rows = []
+    device = settings.device
+    for item in tqdm(items, desc="cdgs-eval", unit="file"):
+        row = {"file": str(item.path), "kind": item.kind, "method": item.method, "prompt": item.prompt}
+        if item.kind == "panorama":
+            image = load_image(item.path)[None].to(device)
+            signed = image * 2 - 1
+            for metric in settings.metrics:
+                if metric not in PANORAMA_METRICS or (metric in NEEDS_PROMPT and not item.prompt):
+                    continue
+                if metric == "intra_lpips":
+                    value = intra_lpips(signed, backbones["lpips"], settings.crop, settings.stride)
+                elif metric == "intra_style":
+                    value = intra_style_loss(
+                        signed, backbones["style"], settings.crop, settings.stride, settings.style_aggregation
+                    )
+                else:
+                    value = panorama_clip_score(
+                        image,
+                        [item.prompt],
+                        backbones["clip"],
+                        settings.crop,
+                        settings.clip_views,
+                        generator=settings.extra["clip_generator"],
+                    )
+                row[metric] = float(value[0])
+        else:
+            video = load_video(item.path).to(device)
+            for metric in settings.metrics:
+                if metric not in VIDEO_METRICS or (metric in NEEDS_PROMPT and not item.prompt):
+                    continue
+                if metric == "temporal_flickering":
+                    value = temporal_flickering(video)
+                elif metric == "subject_consistency":
+                    value = subject_consistency(video, backbones["dino"])
+                elif metric == "aesthetic":
+                    value = aesthetic_quality(video, backbones["clip_l14"], backbones["aesthetic_head"])
+                else:
+                    value = prompt_alignment(video, item.prompt, backbones["clip"])
+                row[metric] = float(value)
+        rows.append(row)
+    return rows
+
+
+def summarise(rows: list[dict], metrics) -> dict:
+    """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean."""
+    by_method: dict = defaultdict(lambda: defaultdict(list))
+    by_prompt: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    for row in rows:
+        for metric in metrics:
+            if metric in row:
+                by_method[row["method"]][metric].append(row[metric])
+                by_prompt[row["method"]][row["prompt"] or ""][metric].append(row[metric])
+
+    def stats(values):
+        t = torch.tensor(values, dtype=torch.float64)
+        return {"mean": t.mean().item(), "std": t.std().item() if len(values) > 1 else 0.0, "n": len(values)}
+
+    methods = {m: {k: stats(v) for k, v in d.items()} for m, d in by_method.items()}
+    prompts = {
+        m: {p: {k: float(np.mean(v)) for k, v in d.items()} for p, d in pd.items()} for m, pd in by_prompt.items()
+    }
+    return {"by_method": methods, "by_prompt": prompts}
+
+
+METRIC_LABELS = {
+    "intra_lpips": "Intra-LPIPS (lower better)",
+    "intra_style": "Intra-Style-L (lower better)",
+    "clip_score": "Mean-CLIP-S (higher better)",
+    "subject_consistency": "Subject consistency (higher better)",
+    "temporal_flickering": "Temporal flickering (higher better)",
+    "aesthetic": "Aesthetic quality (higher better)",
+    "prompt_alignment": "Prompt alignment, CLIP x100 (higher better)",
+}
+
+
+def write_outputs(out: Path, items, rows, summary, settings: EvalSettings) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = [m for m in settings.metrics if any(m in r for r in rows)]
+    notes = {
+        "intra_style": f"{settings.style_aggregation} over view pairs"
+        + (
+            " (SyncDiffusion's published aggregation: grows with the pair count)"
+            if settings.style_aggregation == "sum"
+            else " (mean over pairs)"
+        ),
+        "clip_score": f"x100 cosine, clamped at 0, {settings.clip_views} {settings.crop}-px view(s), seed "
+        f"{settings.clip_seed}",
+        "views": f"{settings.crop}-px views at stride {settings.stride}",
+    }
+    if settings.allow_random_weights:
+        notes["WARNING"] = "computed on RANDOM backbone weights: not comparable with any published number"
+    payload = {
+        "settings": {k: v for k, v in settings.__dict__.items() if k != "extra"},
+        "notes": notes,
+        "files": rows,
+        "summary": summary,
+    }
+    written = [out / "results.json", out / "results.csv", out / "results.md"]
+    written[0].write_text(json.dumps(payload, indent=2))
+    with written[1].open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["file", "kind", "method", "prompt", *metrics])
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
+    lines = []
+    if settings.allow_random_weights:
+        lines += [f"**{notes['WARNING']}**", ""]
+    lines += ["| method | " + " | ".join(METRIC_LABELS[m] for m in metrics) + " |", "|---|" + "---|" * len(metrics)]
+    for method, stats in summary["by_method"].items():
+        cells = [
+            f"{stats[m]['mean']:.4f} ± {stats[m]['std']:.4f} (n={stats[m]['n']})" if m in stats else "–"
+            for m in metrics
+        ]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    lines += ["", *[f"- {k}: {v}" for k, v in notes.items()]]
+    written[2].write_text("\n".join(lines) + "\n")
+    written += _figures(out, items, summary, metrics, settings)
+    return written
+
+
+def _figures(out: Path, items, summary, metrics, settings) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    methods = list(summary["by_method"])
+    for metric in metrics:
+        present = [m for m in methods if metric in summary["by_method"][m]]
+        means = [summary["by_method"][m][metric]["mean"] for m in present]
+        stds = [summary["by_method"][m][metric]["std"] for m in present]
+        fig, ax = plt.subplots(figsize=(1.6 + 1.2 * len(present), 3.2))
+        ax.bar(present, means, yerr=stds, capsize=4, color=[f"C{i}" for i in range(len(present))])
+        ax.set_title(
+            METRIC_LABELS[metric] + (" [RANDOM WEIGHTS]" if settings.allow_random_weights else ""), fontsize=9
+        )
+        fig.tight_layout()
+        path = out / f"fig_{metric}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    firsts = {}
+    for item in items:  # each method's first panorama and first video
+        firsts.setdefault((item.method, item.kind), item)
+    fig, axes = plt.subplots(len(firsts), 1, figsize=(10, 1.6 * len(firsts) + 0.4), squeeze=False)
+    for ax, ((method, _), item) in zip(axes[:, 0], sorted(firsts.items(), key=lambda kv: (kv[0][1], kv[0][0]))):
+        if item.kind == "panorama":
+            picture = load_image(item.path).permute(1, 2, 0).numpy()
+        else:
+            video = load_video(item.path)
+            idx = np.linspace(0, len(video) - 1, min(8, len(video))).round().astype(int)
+            picture = torch.cat(list(video[idx]), dim=-1).permute(1, 2, 0).numpy()
+        ax.imshow(picture)
+        ax.set_title(f"{method}: {item.path.name}", fontsize=8, loc="left")
+        ax.axis("off")
+    fig.tight_layout()
+    path = out / "strip.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return [*written, path]
+
+
+def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: EvalSettings | None = None) -> dict:
+    """Discovers, evaluates and writes everything; returns the summary. Injected ``backbones`` skip loading."""
+    settings = settings or EvalSettings()
+    unknown = [m for m in settings.metrics if m not in ALL_METRICS]
+    if unknown:
+        raise ValueError(f"unknown metrics {unknown}; choose from {ALL_METRICS}.")
+    if settings.style_aggregation not in STYLE_AGGREGATIONS:
+        raise ValueError(
+            f"`style_aggregation` must be one of {STYLE_AGGREGATIONS}, got {settings.style_aggregation!r}."
+        )
+    items = discover(Path(folder))
+    kinds = {i.kind for i in items}
+    settings.metrics = tuple(
+        m
+        for m in settings.metrics
+        if (m in PANORAMA_METRICS and "panorama" in kinds) or (m in VIDEO_METRICS and "video" in kinds)
+    )
+    if backbones is None:
+        backbones = build_backbones(settings.metrics, settings.allow_random_weights, settings.device)
+    else:
+        from .backbones import check_backbone
+
+        for name, module in backbones.items():
+            check_backbone(module, settings.allow_random_weights, name)
+    settings.extra["clip_generator"] = torch.Generator().manual_seed(settings.clip_seed)
+    rows = evaluate_items(items, backbones, settings)
+    summary = summarise(rows, settings.metrics)
+    written = write_outputs(Path(out or folder), items, rows, summary, settings)
+    return {"summary": summary, "written": [str(p) for p in written], "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="cdgs-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("folder", type=Path)
+    parser.add_argument("--out", type=Path, default=None, help="where to write the results (default: the folder)")
+    parser.add_argument("--metrics", nargs="+", default=list(ALL_METRICS), choices=list(ALL_METRICS))
+    parser.add_argument("--crop", type=int, default=512, help="view size in px (SyncDiffusion: 512)")
+    parser.add_argument("--stride", type=int, default=512, help="view stride in px (SyncDiffusion: 512)")
+    parser.add_argument("--style-aggregation", choices=STYLE_AGGREGATIONS, default="sum")
+    parser.add_argument("--clip-views", choices=("random", "all"), default="random")
+    parser.add_argument("--clip-seed", type=int, default=2023)
+    parser.add_argument(
+        "--weights-dir", type=Path, default=None, help="directory of weight files (else $CDGS_EVAL_WEIGHTS)"
+    )
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--allow-random-weights", action="store_true", help="dry run on random backbones (outputs are marked as such)"
+    )
+    args = parser.parse_args(argv)
+    if args.weights_dir is not None:
+        os.environ["CDGS_EVAL_WEIGHTS"] = str(args.weights_dir)
+    settings = EvalSettings(
+        metrics=tuple(args.metrics),
+        crop=args.crop,
+        stride=args.stride,
+        style_aggregation=args.style_aggregation,
+        clip_views=args.clip_views,
+        clip_seed=args.clip_seed,
+        allow_random_weights=args.allow_random_weights,
+        device=args.device,
+    )
+    try:
+        result = evaluate_folder(args.folder, args.out, settings=settings)
+    except (MissingWeightsError, ValueError) as error:
+        print(f"cdgs-eval: error: {error}", file=sys.stderr)
+        return 2
+    for method, stats in result["summary"]["by_method"].items():
+        print(method + ": " + ", ".join(f"{k}={v['mean']:.4f}±{v['std']:.4f}" for k, v in stats.items()))
+    print("wrote: " + ", ".join(Path(p).name for p in result["written"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""Panorama metrics of the SyncDiffusion protocol (the paper's panorama table): Intra-LPIPS, Intra-Style-L and
+Mean-CLIP-S. A functional form and a Metric class (``update`` / ``compute`` / ``reset``) for each.
+
+Images are `(N, 3, H, W)` float tensors in [-1, 1] (Intra-LPIPS, Intra-Style-L) or [0, 1] / uint8 (CLIP score),
+as each function says; shapes and ranges are checked and a wrong one is named in the error.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from .backbones import load_clip, load_lpips_vgg, load_vgg19_style, resolve_backbone
+
+STYLE_AGGREGATIONS = ("sum", "mean")
+
+
+def check_images(images: torch.Tensor, value_range: tuple[float, float], name: str = "images") -> torch.Tensor:
+    """Validates `(N, 3, H, W)` float images in ``value_range`` (uint8 is converted when the range is [0, 1])."""
+    if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[1] != 3:
+        shape = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+        raise ValueError(f"`{name}` must be a (N, 3, H, W) tensor, got {shape}.")
+    if images.dtype == torch.uint8:
+        if value_range != (0.0, 1.0):
+            raise ValueError(f"`{name}` must be float in {list(value_range)}, got uint8.")
+        images = images.float() / 255
+    low, high = float(images.min()), float(images.max())
+    if low < value_range[0] - 1e-3 or high > value_range[1] + 1e-3:
+        raise ValueError(f"`{name}` must lie in {list(value_range)}, got values in [{low:.3f}, {high:.3f}].")
+    return images.float()
+
+
+def crop_starts(size: int, crop: int, stride: int) -> list[int]:
+    """Starts of crops of ``crop`` px every ``stride`` px that fit inside ``size`` (no padding, no partial crop)."""
+    if crop < 1 or stride < 1:
+        raise ValueError(f"`crop` and `stride` must be positive, got crop={crop}, stride={stride}.")
+    if crop > size:
+        raise ValueError(f"`crop` {crop} px is larger than the image side {size} px.")
+    return list(range(0, size - crop + 1, stride))
+
+
+def view_crops(image: torch.Tensor, crop: int = 512, stride: int = 512) -> torch.Tensor:
+    """`(3, H, W)` -> `(V, 3, crop, crop)` views on a grid (SyncDiffusion: 512 px views at stride 512)."""
+    hs, ws = crop_starts(image.shape[-2], crop, stride), crop_starts(image.shape[-1], crop, stride)
+    return torch.stack([image[:, h : h + crop, w : w + crop] for h in hs for w in ws])
+
+
+def intra_lpips(images: torch.Tensor, net, crop: int = 512, stride: int = 512) -> torch.Tensor:
+    """Mean LPIPS over all pairs of non-overlapping views of each panorama. `(N, 3, H, W)` in [-1, 1] -> `(N,)`."""
+    images = check_images(images, (-1.0, 1.0))
+    scores = []
+    for image in images:
+        views = view_crops(image, crop, stride)
+        pairs = list(itertools.combinations(range(len(views)), 2))
+        if not pairs:
+            raise ValueError(
+                f"a panorama of {tuple(image.shape[-2:])} px has one {crop}-px view: no pairs to compare."
+            )
+        i, j = (torch.tensor(p) for p in zip(*pairs))
+        with torch.no_grad():
+            d = net(views[i], views[j]).flatten()
+        scores.append(d.mean())
+    return torch.stack(scores)
+
+
+def gram_matrix(features: torch.Tensor) -> torch.Tensor:
+    """`(N, C, H, W)` -> `(N, C, C)` Gram matrix F F^T / (C * H * W) (Gatys et al.; SyncDiffusion's normalisation)."""
+    n, c, h, w = features.shape
+    f = features.reshape(n, c, h * w)
+    return f @ f.transpose(1, 2) / (c * h * w)
+
+
+def style_loss(features_a: list[torch.Tensor], features_b: list[torch.Tensor]) -> torch.Tensor:
+    """Sum over layers of the MSE between Gram matrices. Lists of `(N, C_l, H_l, W_l)` -> `(N,)`."""
+    total = 0
+    for fa, fb in zip(features_a, features_b, strict=True):
+        total = total + ((gram_matrix(fa) - gram_matrix(fb)) ** 2).mean(dim=(1, 2))
+    return total
+
+
+def intra_style_loss(
+    images: torch.Tensor, features, crop: int = 512, stride: int = 512, aggregation: str = "sum"
+) -> torch.Tensor:
+    """Style loss between all pairs of views of each panorama. `(N, 3, H, W)` in [-1, 1] -> `(N,)`.
+
+    ``aggregation="sum"`` is what SyncDiffusion's published code (and so the paper's table) reports: the SUM over
+    pairs, which grows with the number of pairs; ``"mean"`` is the average over pairs, comparable across widths.
+    """
+    if aggregation not in STYLE_AGGREGATIONS:
+        raise ValueError(f"`aggregation` must be one of {STYLE_AGGREGATIONS}, got {aggregation!r}.")
+    images = check_images(images, (-1.0, 1.0))
+    scores = []
+    for image in images:
+        views = view_crops(image, crop, stride)
+        pairs = list(itertools.combinations(range(len(views)), 2))
+        if not pairs:
+            raise ValueError(
+                f"a panorama of {tuple(image.shape[-2:])} px has one {crop}-px view: no pairs to compare."
+            )
+        with torch.no_grad():
+            feats = features(views)
+        i, j = (torch.tensor(p) for p in zip(*pairs))
+        losses = style_loss([f[i] for f in feats], [f[j] for f in feats])
+        scores.append(losses.sum() if aggregation == "sum" else losses.mean())
+    return torch.stack(scores)
+
+
+def clip_score(images: torch.Tensor, texts: list[str], clip) -> torch.Tensor:
+    """100 * max(cos(image, text), 0) per pair (torchmetrics' CLIPScore). Images `(N, 3, H, W)` in [0, 1] or uint8."""
+    images = check_images(images, (0.0, 1.0))
+    if len(texts) != images.shape[0]:
+        raise ValueError(f"`texts` must have one prompt per image ({images.shape[0]}), got {len(texts)}.")
+    with torch.no_grad():
+        img = torch.nn.functional.normalize(clip.encode_image(images).float(), dim=-1)
+        txt = torch.nn.functional.normalize(clip.encode_text(list(texts)).float(), dim=-1)
+    return (100 * (img * txt).sum(-1)).clamp(min=0)
+
+
+def panorama_clip_score(
+    images: torch.Tensor,
+    texts: list[str],
+    clip,
+    crop: int = 512,
+    views: str = "random",
+    seed: int = 2023,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Mean-CLIP-S per panorama: CLIP score of one seeded random `crop` x `crop` view (SyncDiffusion, seed 2023), or
+    the mean over all non-overlapping views (``views="all"``). Images in [0, 1] or uint8 -> `(N,)`."""
+    images = check_images(images, (0.0, 1.0))
+    if views not in ("random", "all"):
+        raise ValueError(f"`views` must be 'random' or 'all', got {views!r}.")
+    generator = generator or torch.Generator().manual_seed(seed)
+    scores = []
+    for image, text in zip(images, texts, strict=True):
+        h, w = image.shape[-2:]
+        if views == "random":
+            if crop > h or crop > w:
+                raise ValueError(f"`crop` {crop} px is larger than the panorama {h}x{w} px.")
+            top = int(torch.randint(0, h - crop + 1, (1,), generator=generator))
+            left = int(torch.randint(0, w - crop + 1, (1,), generator=generator))
+            crops = image[None, :, top : top + crop, left : left + crop]
+        else:
+            crops = view_crops(image, crop, crop)
+        scores.append(clip_score(crops, [text] * len(crops), clip).mean())
+    return torch.stack(scores)
+
+
+class _Metric:
+    """torchmetrics-shaped accumulator: ``update`` adds per-sample values, ``compute`` returns their mean."""
+
+    def __init__(self):
+        self.values: list[torch.Tensor] = []
+
+    def reset(self) -> None:
+        self.values = []
+
+    def _add(self, values: torch.Tensor) -> torch.Tensor:
+        self.values.append(values.detach().cpu())
+        return values
+
+    def compute(self) -> torch.Tensor:
+        if not self.values:
+            raise ValueError(f"{type(self).__name__}.compute() called before any update().")
+        return torch.cat(self.values).mean()
+
+    def per_sample(self) -> torch.Tensor:
+        return torch.cat(self.values) if self.values else torch.empty(0)
+
+
+class IntraLPIPS(_Metric):
+    """Intra-LPIPS (lower = more coherent views). ``net``: an LPIPS module or factory (default LPIPS-VGG)."""
+
+    def __init__(self, net=None, crop: int = 512, stride: int = 512, allow_random_weights: bool = False):
+        super().__init__()
+        self.net = resolve_backbone(net, load_lpips_vgg, allow_random_weights, "LPIPS")
+        self.crop, self.stride = crop, stride
+
+    def update(self, images: torch.Tensor) -> torch.Tensor:
+        return self._add(intra_lpips(images, self.net, self.crop, self.stride))
+
+
+class IntraStyleLoss(_Metric):
+    """Intra-Style-L (lower = more uniform style). ``aggregation`` ``"sum"`` (published) or ``"mean"`` over pairs."""
+
+    def __init__(
+        self,
+        features=None,
+        crop: int = 512,
+        stride: int = 512,
+        aggregation: str = "sum",
+        allow_random_weights: bool = False,
+    ):
+        super().__init__()
+        if aggregation not in STYLE_AGGREGATIONS:
+            raise ValueError(f"`aggregation` must be one of {STYLE_AGGREGATIONS}, got {aggregation!r}.")
+        self.features = resolve_backbone(features, load_vgg19_style, allow_random_weights, "VGG-19 style")
+        self.crop, self.stride, self.aggregation = crop, stride, aggregation
+
+    def update(self, images: torch.Tensor) -> torch.Tensor:
+        return self._add(intra_style_loss(images, self.features, self.crop, self.stride, self.aggregation))
+
+
+class MeanCLIPScore(_Metric):
+    """Mean-CLIP-S (higher = better prompt alignment), default backbone CLIP ViT-B/16 as published."""
+
+    def __init__(
+        self, clip=None, crop: int = 512, views: str = "random", seed: int = 2023, allow_random_weights: bool = False
+    ):
+        super().__init__()
+        self.clip = resolve_backbone(clip, load_clip, allow_random_weights, "CLIP")
+        self.crop, self.views, self.seed = crop, views, seed
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def reset(self) -> None:
+        super().reset()
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def update(self, images: torch.Tensor, texts: list[str]) -> torch.Tensor:
+        # one seeded stream of crops over all updates: the same crops however the panoramas are batched
+        return self._add(
+            panorama_clip_score(images, texts, self.clip, self.crop, self.views, generator=self.generator)
+        )

@@ -1,0 +1,117 @@
+"""VBench-style video metrics (formulas as in VBench; see REFERENCES.md): subject consistency, temporal flickering,
+aesthetic quality and prompt alignment. A functional form and a Metric class for each.
+
+Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench works on 0..255 frames.
+Imaging quality (MUSIQ) is not offered: no maintained package ships the architecture with loadable weights offline.
+ViCLIP alignment is not offered either; prompt alignment is the x100 CLIP score over frames, the scale the paper's
+"prompt alignment" numbers (~25) fit.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .backbones import load_aesthetic_head, load_clip, load_dino, resolve_backbone
+from .image_metrics import _Metric, clip_score
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def check_video(video: torch.Tensor, name: str = "video") -> torch.Tensor:
+    """Validates `(F, 3, H, W)` uint8 or [0, 1] float frames (F >= 2); returns float frames in [0, 255]."""
+    if not isinstance(video, torch.Tensor) or video.ndim != 4 or video.shape[1] != 3 or video.shape[0] < 2:
+        shape = tuple(video.shape) if isinstance(video, torch.Tensor) else type(video).__name__
+        raise ValueError(f"`{name}` must be a (F >= 2, 3, H, W) tensor, got {shape}.")
+    if video.dtype == torch.uint8:
+        return video.float()
+    low, high = float(video.min()), float(video.max())
+    if low < -1e-3 or high > 1 + 1e-3:
+        raise ValueError(f"`{name}` must be uint8 or float in [0, 1], got float values in [{low:.3f}, {high:.3f}].")
+    return video.float() * 255
+
+
+def temporal_flickering(video: torch.Tensor) -> torch.Tensor:
+    """(255 - mean_t mean |f_{t+1} - f_t|) / 255 on 0..255 frames; 1.0 for a still video."""
+    frames = check_video(video).round()  # VBench compares uint8 frames
+    mean_abs = (frames[1:] - frames[:-1]).abs().mean()
+    return (255 - mean_abs) / 255
+
+
+def consistency_from_features(features: torch.Tensor) -> torch.Tensor:
+    """VBench's subject consistency of `(F, D)` frame features:
+    1/(F-1) sum_{i>=1} (max(0, cos(f_i, f_{i-1})) + max(0, cos(f_i, f_0))) / 2."""
+    f = F.normalize(features.float(), dim=-1)
+    prev = (f[1:] * f[:-1]).sum(-1).clamp(min=0)
+    first = (f[1:] * f[:1]).sum(-1).clamp(min=0)
+    return ((prev + first) / 2).mean()
+
+
+def dino_preprocess(video: torch.Tensor, size: int = 224) -> torch.Tensor:
+    """0..255 frames -> shorter side ``size`` (bilinear, no antialias, no crop), ImageNet-normalised (VBench)."""
+    frames = check_video(video) / 255
+    h, w = frames.shape[-2:]
+    scale = size / min(h, w)
+    frames = F.interpolate(
+        frames, size=(round(h * scale), round(w * scale)), mode="bilinear", align_corners=False, antialias=False
+    )
+    mean = torch.tensor(IMAGENET_MEAN, device=frames.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=frames.device).view(1, 3, 1, 1)
+    return (frames - mean) / std
+
+
+def subject_consistency(video: torch.Tensor, dino) -> torch.Tensor:
+    """Subject consistency with a DINO-style backbone: `(F, 3, H, W)` -> scalar in [0, 1]."""
+    with torch.no_grad():
+        features = dino(dino_preprocess(video).to(next(dino.parameters()).device))
+    return consistency_from_features(features)
+
+
+def aesthetic_quality(video: torch.Tensor, clip, head) -> torch.Tensor:
+    """LAION aesthetic V1 on L2-normalised CLIP ViT-L/14 image features, /10, mean over frames."""
+    frames = check_video(video) / 255
+    with torch.no_grad():
+        features = F.normalize(clip.encode_image(frames).float(), dim=-1)
+        return (head(features).squeeze(-1) / 10).mean()
+
+
+def prompt_alignment(video: torch.Tensor, prompt: str, clip) -> torch.Tensor:
+    """x100 CLIP score of every frame against the prompt, mean over frames (clamped at 0 per frame)."""
+    frames = check_video(video) / 255
+    return clip_score(frames, [prompt] * frames.shape[0], clip).mean()
+
+
+class TemporalFlickering(_Metric):
+    def update(self, video: torch.Tensor) -> torch.Tensor:
+        return self._add(temporal_flickering(video)[None])
+
+
+class SubjectConsistency(_Metric):
+    """``dino``: a module mapping normalised frames to `(F, D)` features (default DINO ViT-B/16 CLS)."""
+
+    def __init__(self, dino=None, allow_random_weights: bool = False):
+        super().__init__()
+        self.dino = resolve_backbone(dino, load_dino, allow_random_weights, "DINO")
+
+    def update(self, video: torch.Tensor) -> torch.Tensor:
+        return self._add(subject_consistency(video, self.dino)[None])
+
+
+class AestheticQuality(_Metric):
+    def __init__(self, clip=None, head=None, allow_random_weights: bool = False):
+        super().__init__()
+        self.clip = resolve_backbone(clip, lambda: load_clip("ViT-L-14"), allow_random_weights, "CLIP ViT-L/14")
+        self.head = resolve_backbone(head, load_aesthetic_head, allow_random_weights, "aesthetic head")
+
+    def update(self, video: torch.Tensor) -> torch.Tensor:
+        return self._add(aesthetic_quality(video, self.clip, self.head)[None])
+
+
+class PromptAlignment(_Metric):
+    def __init__(self, clip=None, allow_random_weights: bool = False):
+        super().__init__()
+        self.clip = resolve_backbone(clip, load_clip, allow_random_weights, "CLIP")
+
+    def update(self, video: torch.Tensor, prompt: str) -> torch.Tensor:
+        return self._add(prompt_alignment(video, prompt, self.clip)[None])

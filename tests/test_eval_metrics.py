@@ -1,0 +1,273 @@
+import itertools
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from cdgs_gen.eval import backbones as bb
+from cdgs_gen.eval.image_metrics import (
+    IntraLPIPS,
+    IntraStyleLoss,
+    MeanCLIPScore,
+    clip_score,
+    crop_starts,
+    gram_matrix,
+    intra_lpips,
+    intra_style_loss,
+    panorama_clip_score,
+    view_crops,
+)
+from cdgs_gen.eval.video_metrics import (
+    SubjectConsistency,
+    TemporalFlickering,
+    consistency_from_features,
+    subject_consistency,
+    temporal_flickering,
+)
+
+
+class MeanDistance(nn.Module):
+    """A stand-in LPIPS: |mean(a) - mean(b)| per pair, so every pair's value is known."""
+
+    def forward(self, a, b):
+        return (a.mean(dim=(1, 2, 3)) - b.mean(dim=(1, 2, 3))).abs().view(-1, 1, 1, 1)
+
+
+def _panorama(levels, crop=8):
+    """Views of constant value: levels[k] in [-1, 1] for the k-th crop-wide block."""
+    return torch.cat([torch.full((1, 3, crop, crop), float(v)) for v in levels], dim=-1)
+
+
+# --- temporal flickering ------------------------------------------------------------------------------------
+
+
+def test_temporal_flickering_of_a_still_video_is_one():
+    video = torch.full((6, 3, 4, 4), 117, dtype=torch.uint8)
+    assert temporal_flickering(video).item() == 1.0
+
+
+def test_temporal_flickering_of_known_pixel_steps():
+    frames = torch.zeros(5, 3, 4, 4, dtype=torch.uint8)
+    frames[1::2] = 10  # 0, 10, 0, 10, 0: every step moves every pixel by 10
+    assert temporal_flickering(frames).item() == pytest.approx((255 - 10) / 255)
+    half = frames.clone()
+    half[1::2, :, :2] = 0  # only half the pixels move
+    assert temporal_flickering(half).item() == pytest.approx((255 - 5) / 255)
+    # float [0, 1] frames give the same number
+    assert temporal_flickering(frames.float() / 255).item() == pytest.approx((255 - 10) / 255)
+
+
+def test_video_checks_name_shape_and_range():
+    with pytest.raises(ValueError, match=r"\(F >= 2, 3, H, W\)"):
+        temporal_flickering(torch.zeros(1, 3, 4, 4))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        temporal_flickering(torch.full((3, 3, 4, 4), 2.0))
+    metric = TemporalFlickering()
+    metric.update(torch.zeros(3, 3, 2, 2, dtype=torch.uint8))
+    assert metric.compute().item() == 1.0
+
+
+# --- subject consistency -----------------------------------------------------------------------------------
+
+
+def test_consistency_formula_on_features_with_known_cosines():
+    a = math.pi / 3
+    feats = torch.tensor([[1.0, 0.0], [math.cos(a), math.sin(a)], [-1.0, 0.0]])
+    # i=1: cos(f1,f0)=0.5, cos(f1,f0)=0.5 -> 0.5 ; i=2: cos(f2,f1)=-0.5 -> 0, cos(f2,f0)=-1 -> 0 -> 0
+    assert consistency_from_features(feats).item() == pytest.approx((0.5 + 0.0) / 2)
+    assert consistency_from_features(torch.ones(4, 3)).item() == pytest.approx(1.0)
+
+
+def test_subject_consistency_on_a_fixed_random_vit():
+    from transformers import ViTConfig, ViTModel
+
+    torch.manual_seed(0)
+    vit = ViTModel(
+        ViTConfig(
+            hidden_size=32,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            intermediate_size=64,
+            image_size=32,
+            patch_size=16,
+        ),
+        add_pooling_layer=False,
+    ).eval()
+    dino = bb.ViTCLSFeatures(vit)
+    still = torch.randint(0, 255, (1, 3, 40, 60), dtype=torch.uint8).expand(4, -1, -1, -1).clone()
+    assert subject_consistency(still, dino).item() == pytest.approx(1.0, abs=1e-5)
+    changing = torch.randint(0, 255, (4, 3, 40, 60), dtype=torch.uint8)
+    from cdgs_gen.eval.video_metrics import dino_preprocess
+
+    with torch.no_grad():
+        expected = consistency_from_features(dino(dino_preprocess(changing)))
+    assert dino_preprocess(changing).shape[-2:] == (224, 336)  # shorter side 224, no crop
+    metric = SubjectConsistency(dino, allow_random_weights=True)
+    metric.update(changing)
+    assert metric.compute().item() == pytest.approx(expected.item(), abs=1e-6)
+    assert metric.compute().item() < 1.0
+
+
+# --- Intra-LPIPS and crops ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("width,views", [(512, 1), (1024, 2), (4608, 9), (4700, 9)])
+def test_view_enumeration_is_non_overlapping_and_complete(width, views):
+    starts = crop_starts(width, 512, 512)
+    assert len(starts) == views and starts == [512 * k for k in range(views)]
+
+
+def test_intra_lpips_is_the_mean_over_all_view_pairs():
+    levels = [-1.0, 0.0, 0.5, 1.0]
+    pano = _panorama(levels)
+    got = intra_lpips(pano, MeanDistance(), crop=8, stride=8)
+    pairs = list(itertools.combinations(levels, 2))
+    assert len(pairs) == 6
+    assert got.item() == pytest.approx(sum(abs(a - b) for a, b in pairs) / 6)
+    metric = IntraLPIPS(MeanDistance(), crop=8, stride=8, allow_random_weights=True)
+    metric.update(torch.cat([pano, _panorama([0.0, 0.0, 0.0, 0.0])]))
+    assert metric.per_sample().tolist() == pytest.approx([got.item(), 0.0])
+
+
+def test_image_range_is_checked():
+    with pytest.raises(ValueError, match=r"\[-1.0, 1.0\]"):
+        intra_lpips(torch.full((1, 3, 8, 16), 3.0), MeanDistance(), crop=8, stride=8)
+    with pytest.raises(ValueError, match=r"\(N, 3, H, W\)"):
+        intra_lpips(torch.zeros(3, 8, 16), MeanDistance(), crop=8, stride=8)
+    with pytest.raises(ValueError, match="one 8-px view"):
+        intra_lpips(torch.zeros(1, 3, 8, 8), MeanDistance(), crop=8, stride=8)
+
+
+# --- style loss ------------------------------------------------------------------------------------------------
+
+
+def _tiny_vgg():
+    torch.manual_seed(3)
+    net = nn.Sequential(
+        nn.Conv2d(3, 4, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(4, 5, 3, padding=1), nn.ReLU(inplace=True)
+    )
+    for p in net.parameters():
+        nn.init.uniform_(p, -0.5, 0.5)
+    return bb.StyleFeatures(net, layers=(0, 2)).eval()
+
+
+def test_gram_is_normalised_by_c_h_w():
+    f = torch.arange(2 * 3 * 4, dtype=torch.float32).reshape(1, 2, 3, 4)
+    flat = f.reshape(2, 12)
+    assert torch.allclose(gram_matrix(f)[0], flat @ flat.T / (2 * 3 * 4))
+
+
+def test_style_loss_matches_a_direct_computation_sum_and_mean():
+    feats = _tiny_vgg()
+    torch.manual_seed(0)
+    pano = torch.rand(1, 3, 8, 24) * 2 - 1  # three 8-px views
+    views = view_crops(pano[0], 8, 8)
+    direct = []
+    with torch.no_grad():
+        for i, j in itertools.combinations(range(3), 2):
+            loss = 0.0
+            for layer in (0, 2):
+                x_i, x_j = views[i : i + 1], views[j : j + 1]
+                # pre-ReLU activations of the same conv layers, computed by hand
+                mean = torch.tensor(feats.mean).view(1, 3, 1, 1)
+                std = torch.tensor(feats.std).view(1, 3, 1, 1)
+                a, b = ((x_i + 1) / 2 - mean) / std, ((x_j + 1) / 2 - mean) / std
+                a0, b0 = feats.features[0](a), feats.features[0](b)
+                if layer == 2:
+                    a0 = feats.features[2](torch.relu(a0))
+                    b0 = feats.features[2](torch.relu(b0))
+                c, h, w = a0.shape[1:]
+                ga = a0.reshape(c, -1) @ a0.reshape(c, -1).T / (c * h * w)
+                gb = b0.reshape(c, -1) @ b0.reshape(c, -1).T / (c * h * w)
+                loss += ((ga - gb) ** 2).mean().item()
+            direct.append(loss)
+    summed = intra_style_loss(pano, feats, crop=8, stride=8, aggregation="sum").item()
+    mean = intra_style_loss(pano, feats, crop=8, stride=8, aggregation="mean").item()
+    assert summed == pytest.approx(sum(direct), rel=1e-5)
+    assert mean == pytest.approx(sum(direct) / 3, rel=1e-5)
+    with pytest.raises(ValueError, match="aggregation"):
+        IntraStyleLoss(feats, aggregation="median", allow_random_weights=True)
+
+
+# --- CLIP score ----------------------------------------------------------------------------------------------
+
+
+class FakeClip:
+    """Image embedding = (mean red, mean green); text embedding looked up: known cosines."""
+
+    def __init__(self, texts):
+        self.texts = texts
+
+    def encode_image(self, images):
+        return images[:, :2].mean(dim=(2, 3))
+
+    def encode_text(self, texts):
+        return torch.stack([self.texts[t] for t in texts])
+
+
+def test_clip_score_is_100_cosine_clamped_at_zero():
+    clip = FakeClip(
+        {"red": torch.tensor([1.0, 0.0]), "diag": torch.tensor([1.0, 1.0]), "anti": torch.tensor([-1.0, 0.0])}
+    )
+    red = torch.zeros(1, 3, 4, 4)
+    red[:, 0] = 1.0
+    assert clip_score(red, ["red"], clip).item() == pytest.approx(100.0)
+    assert clip_score(red, ["diag"], clip).item() == pytest.approx(100 / math.sqrt(2))
+    assert clip_score(red, ["anti"], clip).item() == 0.0  # cosine -1 clamps to 0
+    assert clip_score((red * 255).to(torch.uint8), ["red"], clip).item() == pytest.approx(100.0)
+
+
+def test_panorama_clip_score_random_view_is_seeded_and_all_views_average():
+    clip = FakeClip({"red": torch.tensor([1.0, 0.0])})
+    pano = torch.zeros(1, 3, 8, 16)
+    pano[:, 0, :, :8] = 1.0  # left view red, right view green
+    pano[:, 1, :, 8:] = 1.0
+    all_views = panorama_clip_score(pano, ["red"], clip, crop=8, views="all")
+    assert all_views.item() == pytest.approx(50.0)
+    a = panorama_clip_score(pano, ["red"], clip, crop=8, seed=2023)
+    b = panorama_clip_score(pano, ["red"], clip, crop=8, seed=2023)
+    assert torch.equal(a, b)
+    metric = MeanCLIPScore(clip, crop=8, allow_random_weights=True)
+    for _ in range(2):
+        metric.update(pano, ["red"])
+    batched = MeanCLIPScore(clip, crop=8, allow_random_weights=True)
+    batched.update(torch.cat([pano, pano]), ["red", "red"])
+    assert torch.allclose(metric.per_sample(), batched.per_sample())  # same crops however batched
+
+
+# --- offline behaviour -----------------------------------------------------------------------------------------
+
+
+def test_missing_weight_file_says_which_where_and_from_where(tmp_path, monkeypatch):
+    monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path / "weights"))
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    with pytest.raises(bb.MissingWeightsError) as info:
+        bb.load_vgg19_style()
+    message = str(info.value)
+    assert bb.VGG19_FILE in message and bb.VGG19_URL in message and "CDGS_EVAL_WEIGHTS" in message
+    with pytest.raises(bb.MissingWeightsError, match="sa_0_4_vit_l_14_linear.pth"):
+        bb.load_aesthetic_head()
+    with pytest.raises(bb.MissingWeightsError, match="facebook/dino-vitb16"):
+        bb.load_dino(str(tmp_path / "no-such-dir"))
+
+
+def test_untagged_backbones_are_refused_unless_random_weights_are_allowed():
+    with pytest.raises(ValueError, match="allow_random_weights"):
+        IntraLPIPS(MeanDistance())
+    IntraLPIPS(MeanDistance(), allow_random_weights=True)
+    IntraLPIPS(bb.mark_pretrained(MeanDistance()))  # tagged: accepted
+    IntraLPIPS(lambda: bb.mark_pretrained(MeanDistance()))  # a zero-argument factory
+
+
+def test_lpips_vgg_loader_maps_torchvision_vgg16_weights(tmp_path):
+    from torchvision.models import vgg16
+
+    torch.manual_seed(0)
+    reference = vgg16()
+    path = tmp_path / bb.VGG16_FILE
+    torch.save(reference.state_dict(), path)
+    net = bb.load_lpips_vgg(str(path))
+    assert bb.is_pretrained(net)
+    assert torch.equal(net.net.slice1[0].weight, reference.features[0].weight)
+    assert torch.equal(getattr(net.net.slice5, "28").bias, reference.features[28].bias)

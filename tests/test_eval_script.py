@@ -1,0 +1,133 @@
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from torch import nn
+
+from cdgs_gen.eval import backbones as bb
+from cdgs_gen.eval.evaluate import EvalSettings, discover, evaluate_folder, main
+
+
+class MeanDistance(nn.Module):
+    def forward(self, a, b):
+        return (a.mean(dim=(1, 2, 3)) - b.mean(dim=(1, 2, 3))).abs().view(-1, 1, 1, 1)
+
+
+class HashClip:
+    """Image embedding: mean RGB; text embedding: a fixed vector per prompt (deterministic)."""
+
+    def encode_image(self, images):
+        return images.mean(dim=(2, 3))
+
+    def encode_text(self, texts):
+        return torch.stack([torch.tensor([1.0, 0.5, float(len(t) % 3)]) for t in texts])
+
+
+class MeanPool(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.proj = nn.Linear(3, 4)
+
+    def forward(self, pixels):
+        return self.proj(pixels.mean(dim=(2, 3)))
+
+
+def _folder(tmp_path):
+    rng = np.random.default_rng(0)
+    root = tmp_path / "runs"
+    for method in ("multidiffusion", "cdgs"):
+        (root / method).mkdir(parents=True)
+        for k in range(2):
+            pixels = rng.integers(0, 255, (8, 32, 3), dtype=np.uint8)
+            if method == "cdgs":
+                pixels[:] = pixels[:, :8].mean(axis=(0, 1)).astype(np.uint8)  # coherent: one colour everywhere
+            Image.fromarray(pixels).save(root / method / f"pano_{k}.png")
+            (root / method / f"pano_{k}.txt").write_text("a mountain range")
+        video = rng.integers(0, 255, (5, 16, 16, 3), dtype=np.uint8)
+        iio.imwrite(root / method / "clip_0.gif", video)
+        (root / method / "clip_0.txt").write_text("a fox running")
+    return root
+
+
+def _backbones():
+    torch.manual_seed(0)
+    conv = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.ReLU(), nn.Conv2d(4, 4, 3, padding=1))
+    return {
+        "lpips": MeanDistance(),
+        "style": bb.StyleFeatures(conv, layers=(0, 2)),
+        "clip": HashClip(),
+        "clip_l14": HashClip(),
+        "aesthetic_head": nn.Linear(3, 1),
+        "dino": MeanPool(),
+    }
+
+
+def test_script_runs_end_to_end_and_writes_every_output(tmp_path):
+    root = _folder(tmp_path)
+    out = tmp_path / "report"
+    settings = EvalSettings(crop=8, stride=8, allow_random_weights=True)
+    result = evaluate_folder(root, out, backbones=_backbones(), settings=settings)
+    names = {p.split("/")[-1] for p in result["written"]}
+    assert {"results.json", "results.csv", "results.md", "strip.png"} <= names
+    assert {
+        f"fig_{m}.png"
+        for m in (
+            "intra_lpips",
+            "intra_style",
+            "clip_score",
+            "subject_consistency",
+            "temporal_flickering",
+            "aesthetic",
+            "prompt_alignment",
+        )
+    } <= names
+    payload = json.loads((out / "results.json").read_text())
+    assert "RANDOM" in payload["notes"]["WARNING"]
+    summary = payload["summary"]["by_method"]
+    assert summary["cdgs"]["intra_lpips"]["n"] == 2 and summary["multidiffusion"]["temporal_flickering"]["n"] == 1
+    # the one-colour "cdgs" panoramas have identical views: zero LPIPS and zero style loss
+    assert summary["cdgs"]["intra_lpips"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    assert summary["cdgs"]["intra_style"]["mean"] == pytest.approx(0.0, abs=1e-9)
+    assert summary["multidiffusion"]["intra_lpips"]["mean"] > 0
+    table = (out / "results.md").read_text()
+    assert "| cdgs |" in table and "Intra-LPIPS" in table and "sum over view pairs" in table
+    csv_lines = (out / "results.csv").read_text().splitlines()
+    assert len(csv_lines) == 1 + 6
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_manifest_is_read_and_paths_outside_are_refused(tmp_path):
+    root = _folder(tmp_path)
+    lines = [{"file": "cdgs/pano_0.png", "prompt": "a lake", "method": "cdgs-b10"}]
+    (root / "manifest.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    items = discover(root)
+    assert [(i.method, i.prompt, i.kind) for i in items] == [("cdgs-b10", "a lake", "panorama")]
+    (root / "manifest.jsonl").write_text(json.dumps({"file": "../../etc/passwd"}) + "\n")
+    with pytest.raises(ValueError, match="manifest.jsonl:1"):
+        discover(root)
+
+
+def test_cli_without_weights_exits_2_with_the_missing_file(tmp_path, monkeypatch, capsys):
+    root = _folder(tmp_path)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    code = main([str(root), "--metrics", "intra_lpips", "--weights-dir", str(tmp_path / "empty")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "vgg16-397923af.pth" in err and "download.pytorch.org" in err
+
+
+def test_cli_rejects_a_missing_folder(tmp_path, capsys):
+    assert main([str(tmp_path / "nope"), "--metrics", "temporal_flickering"]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_cli_temporal_flickering_needs_no_model(tmp_path, capsys):
+    root = _folder(tmp_path)
+    assert main([str(root), "--metrics", "temporal_flickering", "--out", str(tmp_path / "o")]) == 0
+    payload = json.loads((tmp_path / "o" / "results.json").read_text())
+    values = [r["temporal_flickering"] for r in payload["files"] if "temporal_flickering" in r]
+    assert len(values) == 2 and all(0 < v < 1 for v in values)
