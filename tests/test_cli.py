@@ -1,0 +1,223 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from cdgs_gen import cli
+
+FAST = ["--method", "multidiffusion", "--steps", "2"]
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_txt_prompts_skip_blanks_and_comments_and_keep_line_numbers(tmp_path):
+    lines = cli.parse_prompt_file(
+        _write(tmp_path / "p.txt", "# header\n\na lake\n  \na city # not a comment\n"), "panorama"
+    )
+    assert [(p.line, p.prompt) for p in lines] == [(3, "a lake"), (5, "a city # not a comment")]
+
+
+def test_jsonl_prompts_carry_typed_overrides(tmp_path):
+    text = '{"prompt": "a lake", "seed": 4, "width": 1024}\n{"prompt": "a city", "guidance_scale": 5}\n'
+    lines = cli.parse_prompt_file(_write(tmp_path / "p.jsonl", text), "panorama")
+    assert lines[0].overrides == {"seed": 4, "width": 1024} and lines[1].overrides == {"guidance_scale": 5}
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ('{"prompt": "ok"}\n{"prompt": "a", "width": "wide"}\n', r"p.jsonl:2: 'width' must be int"),
+        ('{"prompt": "ok"}\n\n{not json}\n', r"p.jsonl:3: not valid JSON"),
+        ('{"text": "a"}\n', r"p.jsonl:1: .*'prompt'"),
+        ('{"prompt": "a", "__import__": "os"}\n', r"p.jsonl:1: unknown key"),
+        ('{"prompt": "a", "num_frames": 49}\n', r"p.jsonl:1: unknown key 'num_frames'"),
+    ],
+)
+def test_malformed_lines_are_reported_with_file_and_line(tmp_path, text, match):
+    with pytest.raises(cli.CLIError, match=match):
+        cli.parse_prompt_file(_write(tmp_path / "p.jsonl", text), "panorama")
+
+
+def test_seed_ranges():
+    assert cli.parse_seeds("0-3") == [0, 1, 2, 3]
+    assert cli.parse_seeds("1,4, 7") == [1, 4, 7]
+    for bad in ("3-1", "a", "1,1", "-2"):
+        with pytest.raises(cli.CLIError, match="--seeds"):
+            cli.parse_seeds(bad)
+
+
+def test_items_and_seeds_do_not_depend_on_the_split():
+    lines = [cli.PromptLine(1, "a"), cli.PromptLine(2, "b", {"seed": 9}), cli.PromptLine(5, "c")]
+    items = cli.build_items(lines, [0, 1, 2], {"method": "cdgs"})
+    assert [i.id for i in items] == [
+        "p0001-s0",
+        "p0001-s1",
+        "p0001-s2",
+        "p0002-s9",
+        "p0005-s0",
+        "p0005-s1",
+        "p0005-s2",
+    ]
+    for count in (1, 2, 3, 5):
+        shards = [cli.shard(items, k, count) for k in range(count)]
+        flat = [i.id for s in shards for i in s]
+        assert sorted(flat) == sorted(i.id for i in items) and len(flat) == len(set(flat))
+        assert {i.id: i.seed for s in shards for i in s} == {i.id: i.seed for i in items}
+
+
+def test_atomic_path_leaves_nothing_on_failure_and_the_file_on_success(tmp_path):
+    final = tmp_path / "x.png"
+    with pytest.raises(RuntimeError), cli.atomic_path(final) as tmp:
+        tmp.write_bytes(b"half")
+        raise RuntimeError("killed")
+    assert not final.exists() and list(tmp_path.iterdir()) == []
+    with cli.atomic_path(final) as tmp:
+        assert tmp.parent == tmp_path and tmp.name.startswith(".x.")
+        tmp.write_bytes(b"whole")
+    assert final.read_bytes() == b"whole" and [p.name for p in tmp_path.iterdir()] == ["x.png"]
+
+
+def _manifest(out):
+    return [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+
+
+def test_resume_after_a_crash_between_file_and_manifest(tmp_path, capsys):
+    prompts = _write(tmp_path / "p.txt", "a wide landscape panorama\na panorama at night\n")
+    out = tmp_path / "out"
+    assert cli.main(["panorama", "--prompts", str(prompts), "--out", str(out), "--device", "cpu", *FAST]) == 0
+    assert "bundled demo panorama model" in capsys.readouterr().out
+    rows = _manifest(out)
+    assert [r["id"] for r in rows] == ["p0001-s0", "p0002-s0"]
+    assert rows[0]["file"] == "p0001-s0.png" and rows[0]["seed"] == 0 and rows[0]["model"] == "cdgs-gen-demo"
+    assert rows[0]["nfe_total"] == 2 * 7 and "torch" in rows[0]["versions"]
+    kept_mtime = (out / "p0001-s0.png").stat().st_mtime_ns
+    # simulate: the second file was written, then the process died before its manifest line; a torn line remains
+    (out / "manifest.jsonl").write_text(json.dumps(rows[0]) + "\n" + '{"id": "p0002-s0", "fi')
+    (out / ".p0003-s0.abc.partial.png").write_bytes(b"half")  # a partial from a kill -9
+    assert cli.main(["panorama", "--prompts", str(prompts), "--out", str(out), "--device", "cpu", *FAST]) == 0
+    assert "resuming" in capsys.readouterr().out
+    ids = [r["id"] for r in _manifest_lines(out)]
+    assert ids.count("p0001-s0") == 1 and ids.count("p0002-s0") == 1
+    assert (out / "p0001-s0.png").stat().st_mtime_ns == kept_mtime  # the finished item was skipped
+    assert not list(out.glob(".*partial*"))
+
+
+def _manifest_lines(out):
+    rows = []
+    for raw in (out / "manifest.jsonl").read_text().splitlines():
+        try:
+            rows.append(json.loads(raw))
+        except json.JSONDecodeError:
+            pass
+    return rows
+
+
+def test_video_cli_writes_an_mp4_per_item(tmp_path):
+    prompts = _write(tmp_path / "v.jsonl", '{"prompt": "a blue subject moving", "seed": 3, "num_frames": 17}\n')
+    out = tmp_path / "vid"
+    assert cli.main(["video", "--prompts", str(prompts), "--out", str(out), "--device", "cpu", *FAST]) == 0
+    row = _manifest(out)[0]
+    assert row["id"] == "p0001-s3" and row["file"] == "p0001-s3.mp4" and row["arguments"]["num_frames"] == 17
+    import imageio.v3 as iio
+
+    assert iio.imread(out / row["file"]).shape[0] == 17
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--method", "greedy"], "--method must be one of"),
+        (["--width", "100"], "width"),
+        (["--width", "64"], "window_size"),
+        (["--num-candidates", "0"], "num-candidates"),
+        (["--seeds", "5-1"], "--seeds"),
+        (["--model", "no-such-org/no-such-model"], "cannot load model 'no-such-org/no-such-model'"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_code_2_before_any_work(tmp_path, capsys, extra, match, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    prompts = _write(tmp_path / "p.txt", "a lake\n")
+    out = tmp_path / "out"
+    code = cli.main(["panorama", "--prompts", str(prompts), "--out", str(out), "--device", "cpu", *FAST, *extra])
+    errors = [x for x in capsys.readouterr().err.splitlines() if x.startswith("cdgs-gen: error:")]
+    assert code == 2 and len(errors) == 1
+    assert __import__("re").search(match, errors[0]), errors
+    assert not (out / "manifest.jsonl").exists()
+
+
+def test_missing_prompt_file_and_unwritable_output(tmp_path, capsys):
+    assert cli.main(["panorama", "--prompts", str(tmp_path / "none.txt"), "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    blocker = _write(tmp_path / "file", "x")
+    prompts = _write(tmp_path / "p.txt", "a lake\n")
+    assert cli.main(["panorama", "--prompts", str(prompts), "--out", str(blocker / "sub")]) == 2
+    assert "not writable" in capsys.readouterr().err
+
+
+def test_two_accelerate_processes_make_each_item_once(tmp_path):
+    prompts = _write(tmp_path / "p.txt", "a wide landscape panorama\na panorama at sunset\n")
+    out = tmp_path / "multi"
+    cmd = [
+        sys.executable,
+        "-m",
+        "accelerate.commands.launch",
+        "--num_processes",
+        "2",
+        "--cpu",
+        "--num_machines",
+        "1",
+        "--mixed_precision",
+        "no",
+        "--dynamo_backend",
+        "no",
+        "-m",
+        "cdgs_gen.cli",
+        "panorama",
+        "--prompts",
+        str(prompts),
+        "--seeds",
+        "0-2",
+        "--out",
+        str(out),
+        *FAST,
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=300)
+    rows = _manifest(out)
+    ids = [r["id"] for r in rows]
+    assert sorted(ids) == sorted(f"p000{p}-s{s}" for p in (1, 2) for s in range(3)) and len(set(ids)) == 6
+    # the same item made by a single process (same thread count) is the same picture: seeds do not depend on the split
+    single = tmp_path / "single"
+    one = _write(tmp_path / "one.txt", "a wide landscape panorama\n")
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdgs_gen.cli",
+            "panorama",
+            "--prompts",
+            str(one),
+            "--seeds",
+            "2",
+            "--out",
+            str(single),
+            "--device",
+            "cpu",
+            *FAST,
+        ],
+        check=True,
+        env=env,
+        capture_output=True,
+        timeout=300,
+    )
+    a = np.asarray(Image.open(out / "p0001-s2.png"))
+    b = np.asarray(Image.open(single / "p0001-s2.png"))
+    assert np.array_equal(a, b)
