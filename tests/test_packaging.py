@@ -10,6 +10,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PROBE = (
     "import json, cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval, cdgs_gen.eval.toy_chain, cdgs_gen.toy;"
+    "from cdgs_gen.synthetic import DEMO_DIR;"
+    "missing = [str(p) for p in ('panorama/unet/config.json', 'panorama/unet/diffusion_pytorch_model.safetensors',"
+    " 'panorama/tokenizer/tokenizer.json', 'video/transformer/diffusion_pytorch_model.safetensors',"
+    " 'video/tokenizer/tokenizer.json') if not (DEMO_DIR / p).is_file()];"
+    "assert not missing, missing;"
     "print(json.dumps({m.__name__: m.__file__ for m in (cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval)}))"
 )
 
