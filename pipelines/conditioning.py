@@ -11,7 +11,7 @@ from collections.abc import Callable
 import torch
 from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
 
-from cdgs_gen import WindowRows
+from cdgs_gen import CDGSConfig, WindowRows
 
 
 def placed_prompt_weights(window_starts: torch.Tensor, window: int, length: int, num_prompts: int) -> torch.Tensor:
@@ -92,3 +92,17 @@ def make_cfg_predictor(pipe, conditioning: RowConditioning, model_call: Callable
         return guided
 
     return predict
+
+
+def prompt_batch_size(prompt, prompt_embeds, placed: bool) -> int:
+    """How many outputs-per-candidate groups a call makes: 1 for a placed prompt list or a single prompt."""
+    if placed or isinstance(prompt, str):
+        return 1
+    if prompt is not None:
+        return len(prompt)
+    return prompt_embeds.shape[0]
+
+
+def search_config(method: str, **knobs) -> CDGSConfig:
+    """The core's config for a pipeline method (SyncDiffusion is multidiffusion plus its own guidance hook)."""
+    return CDGSConfig(method="multidiffusion" if method == "syncdiffusion" else method, **knobs).validated()

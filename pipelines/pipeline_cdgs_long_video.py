@@ -25,8 +25,8 @@ from diffusers import CogVideoXDDIMScheduler, CogVideoXDPMScheduler, CogVideoXPi
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from diffusers.utils import BaseOutput
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
-from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
+from cdgs_gen import ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor, prompt_batch_size, search_config
 from cdgs_gen.pipelines.panorama_common import vae_tiling
 
 VIDEO_METHODS = ("multidiffusion", "resample", "cdgs")
@@ -246,8 +246,8 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             prompt_layout=prompt_layout,
             first_latent_weight=first_latent_weight,
         )
-        config = CDGSConfig(
-            method=method,
+        config = search_config(
+            method,
             num_candidates=num_candidates,
             elite_fraction=elite_fraction,
             max_resample=max_resample,
@@ -257,19 +257,14 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             num_outputs=num_videos_per_prompt,
             eta=eta,
             return_history=return_history,
-        ).validated()
+        )
         self._guidance_scale = guidance_scale
         self._attention_kwargs = attention_kwargs
         self._current_timestep = None
         self._interrupt = False
 
         time_layout = prompt_layout == "time"
-        if time_layout or isinstance(prompt, str):
-            batch_size = 1
-        elif prompt is not None:
-            batch_size = len(prompt)
-        else:
-            batch_size = prompt_embeds.shape[0]
+        batch_size = prompt_batch_size(prompt, prompt_embeds, time_layout)
         device = self._execution_device
         do_cfg = guidance_scale > 1.0
         cond, uncond = self.encode_prompt(

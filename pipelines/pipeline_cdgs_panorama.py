@@ -15,8 +15,7 @@ import torch
 from diffusers import StableDiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
-from cdgs_gen import CDGSConfig
-from cdgs_gen.pipelines.conditioning import RowConditioning
+from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size, search_config
 from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
@@ -201,8 +200,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             sync_decay=sync_decay,
             sync_steps=sync_steps,
         )
-        config = CDGSConfig(
-            method="multidiffusion" if method == "syncdiffusion" else method,
+        config = search_config(
+            method,
             num_candidates=num_candidates,
             elite_fraction=elite_fraction,
             max_resample=max_resample,
@@ -212,7 +211,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             num_outputs=num_images_per_prompt,
             eta=eta,
             return_history=return_history,
-        ).validated()
+        )
         self._guidance_scale = guidance_scale
         self._guidance_rescale = guidance_rescale
         self._clip_skip = clip_skip
@@ -220,12 +219,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         self._interrupt = False
 
         width_layout = prompt_layout == "width"
-        if width_layout or isinstance(prompt, str):
-            batch_size = 1
-        elif prompt is not None:
-            batch_size = len(prompt)
-        else:
-            batch_size = prompt_embeds.shape[0]
+        batch_size = prompt_batch_size(prompt, prompt_embeds, width_layout)
         lora_scale = cross_attention_kwargs.get("scale", None) if cross_attention_kwargs is not None else None
         # One embedding per prompt (or per placed prompt); candidates share it, rows look it up.
         cond, uncond = self.encode_prompt(
