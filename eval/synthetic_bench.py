@@ -167,6 +167,12 @@ def run(args) -> dict:
     return results
 
 
+def _checkpoint(out: Path, results: dict) -> None:
+    """Writes what is done so far, so an interrupted run loses nothing."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.partial.json").write_text(json.dumps(results, indent=2, default=str))
+
+
 def _table(results: dict) -> str:
     lines = []
     for world_name, per_world in results["worlds"].items():
@@ -180,7 +186,7 @@ def _table(results: dict) -> str:
             ]
             for method, r in block["methods"].items():
                 name = method + (f" (N={r['candidates']})" if method == "best-of-n" else "")
-                name += " (random LPIPS)" if method == "syncdiffusion" else ""
+                name += f" (random LPIPS, {r['seeds']} seeds)" if method == "syncdiffusion" else ""
                 lines.append(
                     f"| {name} | {r['coherence_rate']:.2f} | {r['mean_nll']:.2f} | {r['worst_nll']:.2f} | "
                     f"{r['switches']:.2f} | {r['nfe']:.0f} | {r['nfe_ratio']:.1f} | {r['seconds']:.3f} | "
@@ -263,12 +269,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--sweep-candidates", type=int, nargs="+", default=[2, 5, 10])
     parser.add_argument("--sweep-resample", type=int, nargs="+", default=[1, 5, 10])
     parser.add_argument("--sweep-seeds", type=int, default=10)
+    parser.add_argument(
+        "--sync-seeds",
+        type=int,
+        default=20,
+        help="seeds for syncdiffusion, whose LPIPS backward is slow on CPU (default 20)",
+    )
     parser.add_argument("--no-sweep", action="store_true")
     parser.add_argument("--quick", action="store_true", help="2 seeds, 8 steps, B=3, U_T=2, no sweep (a smoke run)")
     parser.add_argument("--out", type=Path, default=Path("runs/synthetic"))
     args = parser.parse_args(argv)
     if args.quick:
         args.seeds, args.steps, args.candidates, args.max_resample, args.no_sweep = 2, 8, 3, 2, True
+        args.sync_seeds = 2
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
     results = run(args)

@@ -3,8 +3,8 @@ aesthetic quality and prompt alignment. A functional form and a Metric class for
 
 Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench works on 0..255 frames.
 Imaging quality (MUSIQ) is not offered yet: the maintained ``pyiqa`` package provides the architecture (and would
-need its weight file offline); wiring it in is left for a later version. ViCLIP alignment is not offered either; prompt alignment is the x100 CLIP score over frames, the scale the paper's
-"prompt alignment" numbers (~25) fit.
+need its weight file offline); wiring it in is left for a later version. ViCLIP alignment is not offered either;
+prompt alignment is the x100 CLIP score over frames, the scale the paper's "prompt alignment" numbers (~25) fit.
 """
 
 from __future__ import annotations
