@@ -131,15 +131,20 @@ def run(args) -> dict:
                     p = max(2, round(0.5 * steps))
                     windows = 7 if world_name == "panorama" else 5
                     candidates = max(2, round(rows["cdgs"]["nfe"] / (windows * (steps + p))))
+                seeds = min(args.seeds, args.sync_seeds) if method == "syncdiffusion" else args.seeds
                 samples, nfe, seconds = _generate(
-                    pipe, world_name, prompt, method, args.seeds, steps, candidates, args.max_resample, lpips_net
+                    pipe, world_name, prompt, method, seeds, steps, candidates, args.max_resample, lpips_net
                 )
                 rows[method] = {
                     "nfe": nfe,
                     "seconds": seconds,
                     "candidates": candidates,
+                    "seeds": seeds,
                     **_judge(world, samples, world_name, spec, threshold),
                 }
+                _checkpoint(
+                    args.out, {**results, "partial": {"world": world_name, "prompt": prompt_kind, "rows": rows}}
+                )
                 samples_for_figure[(world_name, prompt_kind, method)] = samples[:3]
             base = rows["multidiffusion"]
             for r in rows.values():
