@@ -79,7 +79,8 @@ class WindowCompositor:
         max_batch: most rows per call of the callable; ``None`` sends everything at once (and halves on OOM).
         window_weights: optional per-axis `(num_windows, window)` positive weights that replace the blend weights of
             that axis, e.g. to trust a window less at one position (the long-video pipeline down-weights the first
-            latent frame of windows that start mid-video).
+            latent frame of windows that start mid-video), or a rule ``weights(plan) -> tensor`` that builds them
+            for any plan of that axis (so shifted tilings get them too).
     """
 
     def __init__(
@@ -103,10 +104,14 @@ class WindowCompositor:
         self.plans = dict(sorted(plans.items()))
         self.blend = blend
         self.window_weights: dict[int, torch.Tensor] = {}
+        self.weight_rules: dict[int, Callable[[WindowPlan], torch.Tensor]] = {}
         for dim, weights in (window_weights or {}).items():
             plan = self.plans.get(dim)
             if plan is None:
                 raise ValueError(f"`window_weights` names axis {dim}, which has no plan (axes: {list(self.plans)}).")
+            if callable(weights):
+                self.weight_rules[dim] = weights
+                weights = weights(plan)
             weights = torch.as_tensor(weights, dtype=torch.float64)
             if weights.shape != (plan.num_windows, plan.window) or not (weights > 0).all():
                 raise ValueError(
@@ -118,6 +123,20 @@ class WindowCompositor:
         self.stats = EvaluationStats()
         self._warned_oom = False
         self._cache: dict = {}  # (kind, key, device, dtype) -> constant tensors reused on every step
+
+    def with_plan(self, dim: int, plan: WindowPlan) -> WindowCompositor:
+        """A compositor with axis ``dim`` re-planned (e.g. a shifted tiling) that shares this one's statistics and
+        batching budget. Per-axis weight rules are applied to the new plan; fixed weight tensors are dropped there."""
+        plans = {**self.plans, dim: plan}
+        weights = {d: rule for d, rule in self.weight_rules.items()}
+        other = WindowCompositor(plans, blend=self.blend, max_batch=self.max_batch, window_weights=weights)
+        other.stats = self.stats
+        return other
+
+    @property
+    def chain_axis(self) -> int:
+        """The last planned axis: the chain along which candidates are spliced and windows are run in sequence."""
+        return next(reversed(self.plans))
 
     @property
     def num_windows(self) -> int:
@@ -248,8 +267,15 @@ class WindowCompositor:
             self.stats.add(n, len(outs), phase)
             return outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)
 
+    def compose(
+        self, predict: WindowPredictor, latents: torch.Tensor, t: torch.Tensor, phase: str = "sample"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like :meth:`__call__`, and also returns the per-window outputs `(B * num_windows, *window_shape)` (the
+        free overlap-disagreement score reads them)."""
+        rows = self.rows(latents.shape[0], latents.device)
+        out = self.evaluate(predict, self.split(latents), t, rows, phase=phase)
+        return self.merge(out, latents.shape[0]), out
+
     def __call__(self, predict: WindowPredictor, latents: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Composed model output for full latents `(B, *S)`: split, evaluate, merge (paper Eq. 3)."""
-        rows = self.rows(latents.shape[0], latents.device)
-        out = self.evaluate(predict, self.split(latents), t, rows)
-        return self.merge(out, latents.shape[0])
+        return self.compose(predict, latents, t)[0]

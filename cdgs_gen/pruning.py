@@ -26,6 +26,7 @@ import torch
 
 from .compositor import WindowRows
 from .resampling import convert_model_output
+from .windows import WindowPlan, chain_overlaps
 
 SCORE_AGGREGATIONS = ("sum", "mean", "max")
 
@@ -112,3 +113,166 @@ def refill_index(elites: torch.LongTensor, population: int) -> torch.LongTensor:
     per_group = elites.repeat_interleave(counts, dim=1)  # (G, B)
     offsets = torch.arange(groups, device=elites.device)[:, None] * population
     return (per_group + offsets).reshape(-1)
+
+
+# -- selection by window: splice candidates along the chain ---------------------------------------------------------
+
+
+def overlap_costs(window_x0: torch.Tensor, plan: WindowPlan, axis: int, groups: int, candidates: int) -> torch.Tensor:
+    """Disagreement of consecutive windows on their overlaps, between every pair of candidates of a group.
+
+    Args:
+        window_x0: `(G * B * M_other * M, *window_shape)` per-window Tweedie estimates, rows ordered as the
+            compositor splits (candidate-major, then the other axes' windows, then the chain's windows fastest).
+        plan: the chain axis' plan (M windows).
+        axis: the chain's axis inside a window (the full latent's axis minus one).
+        groups: G prompt groups.
+        candidates: B candidates per group.
+
+    Returns:
+        `(G, P, B, B)` float64: entry ``[g, p, a, b]`` is the mean squared difference, over the ``p``-th overlap
+        (see :func:`~cdgs_gen.windows.chain_overlaps`), between window ``m`` of candidate ``a`` and window ``m + 1``
+        of candidate ``b``. The diagonal ``a == b`` is each candidate's own overlap disagreement: free (no model call)
+        and high where neighbouring windows pull towards different modes; off the diagonal it is the cost of
+        splicing ``a``'s segment to ``b``'s. Pairs of windows that do not overlap cost 0.
+    """
+    m = plan.num_windows
+    x = window_x0.double().reshape(groups, candidates, -1, m, *window_x0.shape[1:])  # (G, B, M_other, M, *window)
+    costs = []
+    for offset, size, pair in chain_overlaps(plan):
+        if size == 0:
+            costs.append(x.new_zeros(groups, candidates, candidates))
+            continue
+        left = x[:, :, :, pair].narrow(axis + 2, offset, size).flatten(2)  # (G, B, F)
+        right = x[:, :, :, (pair + 1) % m].narrow(axis + 2, 0, size).flatten(2)
+        sq = (left**2).sum(-1)[:, :, None] + (right**2).sum(-1)[:, None, :] - 2 * left @ right.transpose(1, 2)
+        costs.append(sq.clamp(min=0) / left.shape[-1])
+    if not costs:  # a single window: nothing to disagree about
+        return x.new_zeros(groups, 0, candidates, candidates)
+    return torch.stack(costs, dim=1)
+
+
+def own_disagreement(costs: torch.Tensor) -> torch.Tensor:
+    """`(G, P, B, B)` overlap costs -> `(G, B)` each candidate's summed own disagreement (the free score)."""
+    return costs.diagonal(dim1=-2, dim2=-1).sum(dim=1)
+
+
+def splice_paths(
+    unary: torch.Tensor, costs: torch.Tensor, circular: bool = False
+) -> tuple[torch.LongTensor, torch.Tensor]:
+    """Best splice of a population along a chain of windows, by dynamic programming (Viterbi).
+
+    A path picks one candidate per window; its cost is the sum of the picked windows' ``unary`` scores plus, for
+    each consecutive pair, the overlap cost between the two picked windows (``costs[g, p, a, b]``; staying on one
+    candidate pays that candidate's own disagreement, switching pays the splice). The search is linear in the number
+    of windows M (O(M B^2)), where choosing whole candidates needs one candidate that is right in every window at
+    once, a chance that falls geometrically with M.
+
+    Args:
+        unary: `(G, B, M)` per-window scores (lower is better; zeros when only the overlaps are scored).
+        costs: `(G, P, B, B)` from :func:`overlap_costs`; P = M - 1, or M on circular chains (the pair (M-1, 0)
+            closes the loop).
+        circular: the chain closes on itself.
+
+    Returns:
+        ``paths`` `(G, B, M)` long and ``total`` `(G, B)`: for every end candidate ``b`` the cheapest path that
+        ends there (circular: that starts and ends consistently), and its cost. Sort ``total`` to rank them.
+    """
+    g, b, m = unary.shape
+    if circular and m > 1:
+        # fix the first window's candidate s, run the open chain, close the loop with pair (M-1 -> 0); keep, for each
+        # end candidate, the best start. B open-chain programmes of O(M B^2) each.
+        best_total = torch.full((g, b), float("inf"), dtype=unary.dtype, device=unary.device)
+        best_paths = torch.zeros(g, b, m, dtype=torch.long, device=unary.device)
+        for start in range(b):
+            first = torch.full_like(unary[:, :, 0], float("inf"))
+            first[:, start] = unary[:, start, 0]
+            paths, total = _viterbi(unary, costs[:, : m - 1], first)
+            total = total + costs[:, m - 1, :, start]
+            better = total < best_total
+            best_total = torch.where(better, total, best_total)
+            best_paths = torch.where(better[..., None], paths, best_paths)
+        return best_paths, best_total
+    return _viterbi(unary, costs, unary[:, :, 0])
+
+
+def _viterbi(unary: torch.Tensor, costs: torch.Tensor, first: torch.Tensor):
+    g, b, m = unary.shape
+    total = first.clone()
+    back = []
+    for k in range(1, m):
+        cand = total[:, :, None] + costs[:, k - 1]  # (G, from, to)
+        total, arg = cand.min(dim=1)
+        total = total + unary[:, :, k]
+        back.append(arg)
+    paths = torch.zeros(g, b, m, dtype=torch.long, device=unary.device)
+    cur = torch.arange(b, device=unary.device).expand(g, b)
+    paths[:, :, m - 1] = cur
+    for k in range(m - 1, 0, -1):
+        cur = torch.gather(back[k - 1], 1, cur)
+        paths[:, :, k - 1] = cur
+    return paths, total
+
+
+def select_paths(paths: torch.LongTensor, total: torch.Tensor, num_paths: int) -> torch.LongTensor:
+    """`(G, B, M)` paths and `(G, B)` costs -> `(G, K, M)` the K cheapest *distinct* paths, best first (when fewer
+    than K are distinct, the cheapest are repeated so every group keeps K)."""
+    g = paths.shape[0]
+    order = torch.sort(total, dim=1, stable=True).indices
+    chosen = []
+    for gi in range(g):
+        seen, picked = set(), []
+        for j in order[gi].tolist():
+            key = tuple(paths[gi, j].tolist())
+            if key not in seen:
+                seen.add(key)
+                picked.append(j)
+            if len(picked) == num_paths:
+                break
+        while len(picked) < num_paths:
+            picked.append(picked[len(picked) % max(1, len(seen))])
+        chosen.append(paths[gi, picked])
+    return torch.stack(chosen)
+
+
+def splice(
+    latents: torch.Tensor, paths: torch.LongTensor, owner: torch.LongTensor, axis: int, candidates: int
+) -> torch.Tensor:
+    """Builds spliced candidates: position ``p`` of path ``k`` comes from candidate ``paths[g, k, owner[p]]``.
+
+    Args:
+        latents: `(G * B, *S)` the population (group-major).
+        paths: `(G, K, M)` candidate per window (indices within the group).
+        owner: `(L,)` the window each position of the chain axis belongs to (:func:`~cdgs_gen.windows.owner_windows`).
+        axis: the chain axis of ``latents`` (>= 1).
+        candidates: B.
+
+    Returns:
+        `(G * K, *S)` spliced latents.
+    """
+    g, k, _ = paths.shape
+    owner = owner.to(paths.device)
+    source = paths[:, :, owner]  # (G, K, L): candidate per position
+    source = source + torch.arange(g, device=paths.device)[:, None, None] * candidates
+    moved = latents.movedim(axis, 1)  # (N, L, ...)
+    pos = torch.arange(moved.shape[1], device=latents.device)
+    out = moved[source.reshape(g * k, -1), pos[None, :]]  # (G*K, L, ...)
+    return out.movedim(1, axis)
+
+
+def distinct_elites(scores: torch.Tensor, latents: torch.Tensor, num_elites: int) -> torch.LongTensor:
+    """Like :func:`select_elites`, but a candidate bit-identical to a better one takes no elite slot while distinct
+    candidates remain (copies of one elite must not crowd out the others)."""
+    groups, b = scores.shape
+    order = torch.sort(scores, dim=1, stable=True).indices
+    flat = latents.reshape(groups, b, -1)
+    chosen = []
+    for gi in range(groups):
+        picked, dupes = [], []
+        for j in order[gi].tolist():
+            if any(torch.equal(flat[gi, j], flat[gi, q]) for q in picked):
+                dupes.append(j)
+            else:
+                picked.append(j)
+        chosen.append((picked + dupes)[:num_elites])
+    return torch.tensor(chosen, dtype=torch.long, device=scores.device)

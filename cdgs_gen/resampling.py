@@ -300,6 +300,23 @@ class ResamplingScheduler:
         noise = randn_tensor(clean.shape, generator=generator, device=clean.device, dtype=clean.dtype)
         return (math.sqrt(abar) * clean + math.sqrt(1 - abar) * noise) * scale
 
+    def ancestral_step(
+        self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator = None
+    ) -> torch.Tensor:
+        """One stochastic step from level ``i``: a draw from the DDPM posterior q(x_{i+1} | x_i, x0_hat) (DDIM with
+        eta = 1), whatever the wrapped scheduler is. It keeps the marginals of the deterministic step, so it is used
+        where copies of one candidate must diverge (after a prune refills the population) even when the sampler
+        itself adds no noise (eta = 0, or the noise-free last steps).
+        """
+        ad = self.adapter
+        abar_i, abar_n = float(ad.abar_at[i]), float(ad.abar_to[i])
+        vp = sample.double() / float(ad.scale_at[i])
+        x0, eps = convert_model_output(model_output.double(), vp, abar_i, self.prediction_type)
+        var = 0.0 if abar_i >= 1 else (1 - abar_n) / (1 - abar_i) * max(0.0, 1 - abar_i / abar_n)
+        noise = randn_tensor(sample.shape, generator=generator, device=sample.device, dtype=sample.dtype).double()
+        vp_next = math.sqrt(abar_n) * x0 + math.sqrt(max(0.0, 1 - abar_n - var)) * eps + math.sqrt(var) * noise
+        return (vp_next * float(ad.scale_to[i])).to(sample.dtype)
+
     def reset_history(self) -> None:
         """Drops multistep history after a resampling jump (the next step is first order)."""
         self.adapter.reset_history()

@@ -24,6 +24,7 @@ result bit for bit on CPU.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
@@ -31,11 +32,32 @@ import torch
 from tqdm.auto import tqdm
 
 from .compositor import EvaluationStats, WindowCompositor, WindowPredictor
-from .pruning import SCORE_AGGREGATIONS, aggregate_scores, inversion_curvature, refill_index, select_elites
+from .pruning import (
+    SCORE_AGGREGATIONS,
+    aggregate_scores,
+    distinct_elites,
+    inversion_curvature,
+    overlap_costs,
+    own_disagreement,
+    refill_counts,
+    refill_index,
+    select_paths,
+    splice,
+    splice_paths,
+)
 from .resampling import RESAMPLE_SCHEDULES, Generator, ResampleSchedule, ResamplingScheduler, resample_count
+from .windows import owner_windows, shifted_tiling
 
-METHODS = ("multidiffusion", "resample", "cdgs")
+METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential")
 FINAL_SCORING = ("auto", "always", "never")
+SELECTIONS = ("candidate", "window")
+PRUNE_SCORES = ("curvature", "disagreement")
+COMPOSITIONS = ("overlap", "spot")
+# Where the video default differs from the panorama default (the dataclass defaults).
+_VIDEO_DEFAULTS: dict = {}
+# Weyl sequence step for SpotDiffusion shifts: equidistributed over [0, 1) and reproducible without drawing randomness
+# from the caller's generator (which would change every other method's noise stream).
+_GOLDEN = 0.6180339887498949
 
 
 @dataclass
@@ -59,6 +81,16 @@ class CDGSConfig:
         num_outputs: how many candidates per prompt to return (best first); at most B.
         eta: DDIM-family stochasticity of the sampling step.
         return_history: keep per-step records (resample counts, candidate scores, survivors).
+        selection: how a prune builds the next population: ``"candidate"`` (the paper: the K best whole
+            candidates) or ``"window"`` (splice: a dynamic programme along the chain of windows picks, per window, the
+            candidate to take it from, paying each switch's overlap disagreement; the K cheapest distinct splices
+            survive; see :func:`~cdgs_gen.pruning.splice_paths`).
+        prune_score: what a prune ranks by: ``"curvature"`` (the paper's inversion curvature, P model calls per
+            window) or ``"disagreement"`` (how much neighbouring windows' Tweedie estimates disagree on their overlaps:
+            read from the step's own model outputs, no extra model call).
+        prune_every: prune on every k-th step inside [exploration_end, pruning_end).
+        composition: ``"overlap"`` (average overlapping windows, MultiDiffusion) or ``"spot"`` (non-overlapping
+            tiles on a grid shifted at every model evaluation, SpotDiffusion).
     """
 
     method: str = "cdgs"
@@ -75,17 +107,60 @@ class CDGSConfig:
     num_outputs: int = 1
     eta: float = 0.0
     return_history: bool = False
+    selection: str = "candidate"
+    prune_score: str = "curvature"
+    prune_every: int = 1
+    composition: str = "overlap"
+
+    @classmethod
+    def paper_panorama(cls, **overrides) -> CDGSConfig:
+        """The paper's panorama settings (appendix table): B=10, U_T=10 (U grows with progress), k_e=0.2, k_p=0.5,
+        K=0.4B, P=T/2 inversion steps (T=50 on the scheduler), whole-candidate selection by inversion curvature."""
+        paper = dict(
+            method="cdgs",
+            num_candidates=10,
+            elite_fraction=0.4,
+            max_resample=10,
+            resample_schedule="paper",
+            exploration_end=0.2,
+            pruning_end=0.5,
+            inversion_fraction=0.5,
+            inversion_steps=None,
+            score_aggregation="sum",
+            selection="candidate",
+            prune_score="curvature",
+            prune_every=1,
+            composition="overlap",
+        )
+        return cls(**{**paper, **overrides}).validated()
+
+    @classmethod
+    def paper_video(cls, **overrides) -> CDGSConfig:
+        """The paper's video settings: as :meth:`paper_panorama` with k_e=0.3, k_p=0.6 (T=30 on the scheduler)."""
+        return cls.paper_panorama(**{"exploration_end": 0.3, "pruning_end": 0.6, **overrides})
 
     @classmethod
     def panorama(cls, **overrides) -> CDGSConfig:
-        """The paper's panorama settings: B=10, U_T=10, k_e=0.2, k_p=0.5, K=0.4B, P=T/2 (T=50 on the scheduler)."""
+        """This package's default panorama settings (the dataclass defaults; chosen on the synthetic worlds)."""
         return cls(**overrides).validated()
 
     @classmethod
     def video(cls, **overrides) -> CDGSConfig:
-        """The paper's video settings: T=30 (set on the scheduler), B=10, U_T=10, k_e=0.3, k_p=0.6, K=0.4B, P=T/2."""
-        base = {"exploration_end": 0.3, "pruning_end": 0.6}
-        return cls(**{**base, **overrides}).validated()
+        """This package's default video settings (chosen on the synthetic worlds)."""
+        return cls(**{**_VIDEO_DEFAULTS, **overrides}).validated()
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> CDGSConfig:
+        """A named preset: ``"panorama"``, ``"video"``, ``"paper_panorama"`` or ``"paper_video"``."""
+        presets = {
+            "panorama": cls.panorama,
+            "video": cls.video,
+            "paper_panorama": cls.paper_panorama,
+            "paper_video": cls.paper_video,
+        }
+        if name not in presets:
+            raise ValueError(f"`preset` must be one of {tuple(presets)}, got {name!r}.")
+        return presets[name](**overrides)
 
     def replace(self, **changes) -> CDGSConfig:
         return replace(self, **changes).validated()
@@ -141,6 +216,16 @@ class CDGSConfig:
             )
         if not isinstance(self.eta, (int, float)) or self.eta < 0:
             raise ValueError(f"`eta` must be a float >= 0, got {self.eta!r}.")
+        for name, allowed in (
+            ("selection", SELECTIONS),
+            ("prune_score", PRUNE_SCORES),
+            ("composition", COMPOSITIONS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        positive_int("prune_every", self.prune_every)
+        if self.method == "spotdiffusion" and self.composition != "spot":
+            raise ValueError("`method='spotdiffusion'` composes with shifted tiles: leave `composition` as 'spot'.")
         return self
 
     @property
@@ -152,15 +237,22 @@ class CDGSConfig:
         return max(2, min(int(p), num_steps))
 
     def resample_at(self, step_index: int, num_steps: int) -> int:
-        if self.method == "multidiffusion":
+        if self.method in ("multidiffusion", "spotdiffusion"):
             return 1
         return resample_count(self.resample_schedule, step_index, num_steps, self.max_resample)
 
     def prunes_at(self, step_index: int, num_steps: int) -> bool:
-        if self.method != "cdgs" or self.num_elites >= self.num_candidates:
+        """Whether step ``step_index`` prunes. Never the last step: no noise follows it, so refilled copies could
+        not diverge (the final ranking already chooses among the finished population)."""
+        if self.method != "cdgs" or step_index >= num_steps - 1:
+            return False
+        if self.selection == "candidate" and self.num_elites >= self.num_candidates:
             return False
         progress = step_index / num_steps
-        return self.exploration_end <= progress < self.pruning_end
+        if not self.exploration_end <= progress < self.pruning_end:
+            return False
+        first = math.ceil(self.exploration_end * num_steps - 1e-9)
+        return (step_index - first) % self.prune_every == 0
 
     def scores_final(self) -> bool:
         return self.final_scoring == "always" or (
@@ -231,7 +323,7 @@ def _default_progress(total: int):
     return tqdm(total=total, desc="CDGS", leave=False)
 
 
-def score_candidates(
+def window_curvature(
     predict: WindowPredictor,
     clean: torch.Tensor,
     scheduler: ResamplingScheduler,
@@ -239,7 +331,7 @@ def score_candidates(
     config: CDGSConfig,
     phase: str = "prune",
 ) -> torch.Tensor:
-    """`(N, *S)` clean samples -> `(N,)` curvature scores (lower is better), every window inverted in batches."""
+    """`(N, *S)` clean samples -> `(N, M)` inversion curvature of every window (Eq. 4), all windows in batches."""
     n = scheduler.num_steps
     p = config.num_inversion_steps(n)
     levels = list(range(n - 1, n - 1 - p, -1))  # from the clean end towards noise, the sampler's own levels
@@ -251,7 +343,94 @@ def score_candidates(
         return compositor.evaluate(predict, windows, t, r, phase=phase)
 
     g = inversion_curvature(evaluate, compositor.split(clean), rows, abars, timesteps, scheduler.prediction_type)
-    return aggregate_scores(g.reshape(clean.shape[0], compositor.num_windows), config.score_aggregation)
+    return g.reshape(clean.shape[0], compositor.num_windows)
+
+
+def score_candidates(
+    predict: WindowPredictor,
+    clean: torch.Tensor,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    config: CDGSConfig,
+    phase: str = "prune",
+) -> torch.Tensor:
+    """`(N, *S)` clean samples -> `(N,)` curvature scores (lower is better), every window inverted in batches."""
+    g = window_curvature(predict, clean, scheduler, compositor, config, phase)
+    return aggregate_scores(g, config.score_aggregation)
+
+
+class _Composer:
+    """The composed model output of one evaluation: overlapping windows, or SpotDiffusion's shifted tiles (a new
+    shift at every evaluation, resampling iterations included)."""
+
+    def __init__(self, compositor: WindowCompositor, composition: str):
+        self.base = compositor
+        self.spot = composition == "spot"
+        self.count = 0
+        self._tilings: dict[int, WindowCompositor] = {}
+
+    def __call__(self, predict, model_in, t) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if not self.spot:
+            return self.base.compose(predict, model_in, t)
+        axis = self.base.chain_axis
+        plan = self.base.plans[axis]
+        shift = int((self.count * _GOLDEN) % 1.0 * plan.window)
+        self.count += 1
+        if shift not in self._tilings:
+            tiling = shifted_tiling(plan.length, plan.window, shift, circular=plan.circular)
+            self._tilings[shift] = self.base.with_plan(axis, tiling)
+        return self._tilings[shift].compose(predict, model_in, t)[0], None
+
+
+def _prune(predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups):
+    """One prune: rank (whole candidates or window splices), rebuild the population. Returns the new latents, model
+    outputs, a `(G * B,)` bool mask of refilled copies (they take a diverging step), the record's scores and the
+    survivors (source row of every new candidate; None for splices)."""
+    b = config.num_candidates
+    abar = scheduler.abar(i)
+    need_windows = config.selection == "window" or config.prune_score == "disagreement"
+    if need_windows and window_out is None:  # spot composition: score on the overlapping plan (counted as prune)
+        window_out = compositor.compose(predict, model_in, t, phase="prune")[1]
+    costs = None
+    if need_windows:
+        window_x0 = scheduler.predict_x0(window_out, compositor.split(model_in), abar)
+        axis = compositor.chain_axis
+        costs = overlap_costs(window_x0, compositor.plans[axis], axis - 1, groups, b)
+    unary = None
+    if config.prune_score == "curvature":
+        x0 = scheduler.predict_x0(out, model_in, abar)
+        g = window_curvature(predict, x0, scheduler, compositor, config)  # (G*B, M)
+        unary = g.reshape(groups, b, -1)
+    k = config.num_elites if config.selection == "candidate" or config.num_elites < b else b
+    counts = torch.tensor(refill_counts(b, k), device=x.device)
+    first_copy = torch.zeros(b, dtype=torch.bool, device=x.device)
+    first_copy[torch.cumsum(counts, 0) - counts] = True
+    copies = (~first_copy).repeat(groups)
+    if config.selection == "candidate":
+        if unary is not None:
+            scores = aggregate_scores(unary.reshape(groups * b, -1), config.score_aggregation).reshape(groups, b)
+        else:
+            scores = own_disagreement(costs)
+        index = refill_index(distinct_elites(scores, x, k), b)
+        scheduler.reindex(index)
+        return x[index], out[index], copies, scores, index.tolist()
+    axis = compositor.chain_axis
+    plan = compositor.plans[axis]
+    m_chain = plan.num_windows
+    if unary is None:
+        unary = torch.zeros(groups, b, m_chain, dtype=torch.float64, device=x.device)
+    else:  # curvature per chain window (summed over the other axes), on the disagreement's scale
+        unary = unary.reshape(groups, b, -1, m_chain).sum(2).double()
+        diag = costs.diagonal(dim1=-2, dim2=-1)
+        unary = unary * (diag.mean() / unary.mean().clamp(min=1e-12))
+    paths, total = splice_paths(unary, costs, circular=plan.circular)
+    chosen = select_paths(paths, total, k)  # (G, K, M)
+    refilled = chosen.repeat_interleave(counts, dim=1)  # (G, B, M)
+    owner = owner_windows(plan)
+    scheduler.reset_history()  # a spliced candidate has no single history
+    new_x = splice(x, refilled, owner, axis, b)
+    new_out = splice(out, refilled, owner, axis, b)
+    return new_x, new_out, copies, torch.sort(total, dim=1).values, None
 
 
 def guided_search(
@@ -296,6 +475,10 @@ def guided_search(
             f"`generator` is a list of {len(generator)}; pass one generator or one per candidate row "
             f"({latents.shape[0]})."
         )
+    if config.method == "sequential":
+        return sequential_generation(
+            predict, latents, scheduler, compositor, config, generator, anchors, step_callback, progress_bar, guidance
+        )
     groups = latents.shape[0] // b
     n = scheduler.num_steps
     x = latents
@@ -303,6 +486,7 @@ def guided_search(
         x = anchors.inpaint(x, 0, scheduler, generator)
     history: list[StepRecord] | None = [] if config.return_history else None
     progress = progress_bar or _default_progress
+    compose = _Composer(compositor, config.composition)
 
     with progress(n) as bar:
         for i in range(n):
@@ -312,7 +496,7 @@ def guided_search(
             resample = config.resample_at(i, n)
             for u in range(resample):
                 model_in = scheduler.model_input(x, i)
-                out = compositor(predict, model_in, t)
+                out, window_out = compose(predict, model_in, t)
                 if u < resample - 1:
                     x_next = scheduler.step(out, i, x, generator)
                     if anchors is not None:
@@ -320,16 +504,22 @@ def guided_search(
                     x = scheduler.renoise(x_next, i, generator)
                     scheduler.reset_history()
             record = StepRecord(step=i, timestep=float(t), resample=resample, pruned=False)
+            copies = None
             if config.prunes_at(i, n):
-                x0 = scheduler.predict_x0(out, model_in, scheduler.abar(i))
-                scores = score_candidates(predict, x0, scheduler, compositor, config).reshape(groups, b)
-                index = refill_index(select_elites(scores, config.num_elites), b)
-                x, out = x[index], out[index]
-                scheduler.reindex(index)
+                x, out, copies, scores, survivors = _prune(
+                    predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups
+                )
                 record.pruned = True
                 if history is not None:
-                    record.scores, record.survivors = scores.tolist(), index.tolist()
-            x = scheduler.step(out, i, x, generator)
+                    record.scores, record.survivors = scores.tolist(), survivors
+            x_next = scheduler.step(out, i, x, generator)
+            if copies is not None and copies.any():
+                # refilled copies of one elite would stay bit-identical under a noise-free step: they take the
+                # ancestral (eta = 1) step instead, which keeps the marginals and makes them diverge
+                diverged = scheduler.ancestral_step(out, i, x, generator)
+                shape = (-1,) + (1,) * (x.ndim - 1)
+                x_next = torch.where(copies.reshape(shape), diverged, x_next)
+            x = x_next
             if anchors is not None:
                 x = anchors.inpaint(x, i + 1, scheduler, generator)
             if step_callback is not None:
@@ -340,15 +530,109 @@ def guided_search(
                 history.append(record)
             bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
             bar.update()
+    return _finish(predict, x, scheduler, compositor, config, groups, history)
 
+
+def _finish(predict, x, scheduler, compositor, config, groups, history) -> SearchResult:
+    """Final ranking: the best ``num_outputs`` distinct candidates per group first."""
+    b = config.num_candidates
     scores = None
     k = config.num_outputs
     order = torch.arange(k, device=x.device).expand(groups, k)
     if config.scores_final():
         all_scores = score_candidates(predict, x, scheduler, compositor, config, phase="final").reshape(groups, b)
-        order = torch.sort(all_scores, dim=1, stable=True).indices[:, :k]
+        order = distinct_elites(all_scores, x, k)
         scores = torch.gather(all_scores, 1, order)
     flat = (order + torch.arange(groups, device=x.device)[:, None] * b).reshape(-1)
     return SearchResult(
         latents=x[flat], scores=scores, population_index=order, history=history, stats=compositor.stats
     )
+
+
+def sequential_generation(
+    predict: WindowPredictor,
+    latents: torch.Tensor,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    config: CDGSConfig,
+    generator: Generator = None,
+    anchors: Anchors | None = None,
+    step_callback: StepCallback | None = None,
+    progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
+    guidance: LatentGuidance | None = None,
+) -> SearchResult:
+    """The sequential baseline (``method="sequential"``): windows one after another (left to right, first frame to
+    last), each denoised on its own while the positions earlier windows finished are held as anchors, inpainted with
+    matched noise at every level and resampled U(t) times (RePaint), so each window continues its finished
+    neighbour. Every window starts from the caller's noise at its positions. Costs M * sum_t U(t) window evaluations
+    per candidate, i.e. MultiDiffusion's count at U = 1; B > 1 candidates are ranked at the end as usual.
+    ``step_callback`` is called after each window's last step with the window index as ``i``; ``guidance`` at every
+    step of every window, with that window's latents.
+    """
+    b = config.num_candidates
+    groups = latents.shape[0] // b
+    n = scheduler.num_steps
+    batch = latents.shape[0]
+    rows_all = compositor.rows(batch, latents.device)
+    m_total = compositor.num_windows
+    noise_windows = compositor.split(latents)  # (batch * M, *window)
+    finished = torch.zeros(1, *latents.shape[1:], dtype=torch.bool, device=latents.device)
+    clean = torch.zeros_like(latents)
+    if anchors is not None:
+        finished = finished | anchors.mask.to(latents.device).expand_as(finished)
+        clean = torch.where(finished, anchors.values.to(latents).expand_as(latents), clean)
+    progress = progress_bar or _default_progress
+    history: list[StepRecord] | None = [] if config.return_history else None
+    with progress(m_total * n) as bar:
+        for m in range(m_total):
+            select = torch.arange(batch, device=latents.device) * m_total + m
+            rows = rows_all.select(select)
+            held = compositor.split(finished.expand(batch, *finished.shape[1:]))[select]
+            held_values = compositor.split(clean)[select]
+            window_anchor = Anchors(mask=held, values=held_values)
+            x = window_anchor.inpaint(noise_windows[select], 0, scheduler, generator)
+            scheduler.reset_history()
+            for i in range(n):
+                t = scheduler.timesteps[i]
+                if guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
+                    x = guidance(i, t, x)
+                resample = config.resample_at(i, n)
+                for u in range(resample):
+                    out = compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
+                    x_next = window_anchor.inpaint(scheduler.step(out, i, x, generator), i + 1, scheduler, generator)
+                    if u < resample - 1:
+                        x = scheduler.renoise(x_next, i, generator)
+                        scheduler.reset_history()
+                x = x_next
+                if history is not None:
+                    history.append(StepRecord(step=m * n + i, timestep=float(t), resample=resample, pruned=False))
+                bar.update()
+            clean = _write_window(compositor, clean, torch.where(held, held_values.to(x), x), m)
+            finished = _write_window(compositor, finished, torch.ones_like(held[:1]), m)
+            if step_callback is not None:
+                changed = step_callback(m, scheduler.timesteps[-1], clean)
+                if changed is not None:
+                    clean = changed
+    return _finish(predict, clean, scheduler, compositor, config, groups, history)
+
+
+def _write_window(compositor: WindowCompositor, full: torch.Tensor, window: torch.Tensor, m: int) -> torch.Tensor:
+    """Writes window ``m``'s values `(B, *window)` into ``full`` `(B, *S)` (a copy) at that window's positions."""
+    counts = [p.num_windows for p in compositor.plans.values()]
+    flat = m
+    per_axis = []
+    for c in reversed(counts):  # window index is row-major over the plans, the last plan fastest
+        per_axis.append(flat % c)
+        flat //= c
+    per_axis.reverse()
+    out = full.clone()
+    index: list = [slice(None)] * full.ndim
+    dims = list(compositor.plans)
+    for k, (dim, plan) in enumerate(compositor.plans.items()):
+        shape = [1] * len(dims)
+        shape[k] = plan.window
+        index[dim] = plan.index[per_axis[k]].to(full.device).reshape(shape)
+    # advanced indices on several axes broadcast together; the window axes stay in place when they are adjacent
+    # or when there is one of them (the panorama grid: H and W are adjacent; video: one axis)
+    out[tuple(index)] = window.to(out.dtype)
+    return out

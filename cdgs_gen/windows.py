@@ -109,3 +109,57 @@ def plan_windows(length: int, window: int, stride: int, circular: bool = False) 
         if starts[-1] + window < length:
             starts.append(length - window)  # flush with the end: shifted back, never shrunk
     return WindowPlan(length=length, window=window, stride=stride, circular=bool(circular), starts=tuple(starts))
+
+
+def shifted_tiling(length: int, window: int, shift: int, circular: bool = False) -> WindowPlan:
+    """Non-overlapping windows whose grid is moved by ``shift`` (SpotDiffusion's composition).
+
+    The tiles start at ``shift + k * window``. Without wrap-around the two ends, which no whole tile covers, get one
+    window flush with each end (they overlap the neighbouring tile, and the merge averages there); with ``circular``
+    the tiles wrap and, when ``window`` divides ``length``, never overlap. A seam at one shift is interior to a tile
+    at the next, so seams are healed by later steps instead of averaged away by overlap (Frolov et al., 2024).
+
+    Args:
+        length: positions along the axis.
+        window: positions per tile (at most ``length``).
+        shift: offset of the tile grid, in ``[0, window)``.
+        circular: wrap around the end of the axis.
+    """
+    if not isinstance(shift, int) or isinstance(shift, bool) or not 0 <= shift < window:
+        raise ValueError(f"`shift` must be an int in [0, window={window}), got {shift!r}.")
+    base = plan_windows(length, window, window, circular=circular)  # validates length and window
+    if window == length:
+        return base
+    if circular:
+        starts = sorted({(shift + k * window) % length for k in range(-(-length // window))})
+    else:
+        inner = range(shift, length - window + 1, window)
+        starts = sorted({0, length - window, *inner})
+    return WindowPlan(length=length, window=window, stride=window, circular=bool(circular), starts=tuple(starts))
+
+
+def owner_windows(plan: WindowPlan) -> torch.LongTensor:
+    """`(length,)` the window each position belongs to when a sample is cut into one segment per window.
+
+    A position belongs to the window whose centre is nearest (cyclic distance on circular axes), i.e. consecutive
+    windows hand over in the middle of their overlap. Used to splice candidates window by window.
+    """
+    pos = torch.arange(plan.length, dtype=torch.float64) + 0.5
+    centres = torch.tensor(plan.starts, dtype=torch.float64) + plan.window / 2
+    dist = (pos[:, None] - centres[None, :]).abs()
+    if plan.circular:
+        dist = torch.minimum(dist, plan.length - dist)
+    return dist.argmin(dim=1)
+
+
+def chain_overlaps(plan: WindowPlan) -> list[tuple[int, int, int]]:
+    """For each consecutive pair of windows ``(m, m + 1)`` (and ``(M - 1, 0)`` on circular axes), the overlap as
+    ``(offset, size, pair_index)``: window ``m`` reads the shared positions at local ``[offset, offset + size)`` and
+    the next window at local ``[0, size)``. Pairs that do not overlap have ``size == 0``."""
+    out = []
+    m_count = plan.num_windows
+    pairs = m_count if plan.circular and m_count > 1 else m_count - 1
+    for m in range(pairs):
+        offset = (plan.starts[(m + 1) % m_count] - plan.starts[m]) % plan.length
+        out.append((offset, max(0, plan.window - offset), m))
+    return out

@@ -103,6 +103,32 @@ def prompt_batch_size(prompt, prompt_embeds, placed: bool) -> int:
     return prompt_embeds.shape[0]
 
 
-def search_config(method: str, **knobs) -> CDGSConfig:
-    """The core's config for a pipeline method (SyncDiffusion is multidiffusion plus its own guidance hook)."""
-    return CDGSConfig(method="multidiffusion" if method == "syncdiffusion" else method, **knobs).validated()
+def resolve_method(
+    method: str | None, num_candidates: int | None, num_outputs: int, search: CDGSConfig | None, preset: str
+) -> tuple[str, int]:
+    """The pipeline method and population size a call asks for, before its inputs are checked.
+
+    ``method=None`` takes ``search.method`` (or ``"cdgs"``); ``num_candidates=None`` takes ``search.num_candidates``,
+    the preset's default for cdgs, or one candidate per output for the baselines.
+    """
+    if search is not None and not isinstance(search, CDGSConfig):
+        raise ValueError(f"`search` must be a cdgs_gen.CDGSConfig or None, got {type(search).__name__}.")
+    if method is None:
+        method = search.method if search is not None else "cdgs"
+    if num_candidates is None:
+        if search is not None:
+            num_candidates = search.num_candidates
+        elif method == "cdgs":
+            num_candidates = CDGSConfig.preset(preset).num_candidates
+        else:
+            num_candidates = num_outputs
+    return method, num_candidates
+
+
+def search_config(method: str, search: CDGSConfig | None = None, preset: str = "panorama", **knobs) -> CDGSConfig:
+    """The core's config for a pipeline call: ``search`` (or the preset's defaults) with every flat knob the caller
+    set (not None) on top; validated once, in :class:`CDGSConfig`. SyncDiffusion is multidiffusion plus its own
+    guidance hook."""
+    base = search if search is not None else CDGSConfig.preset(preset)
+    knobs = {k: v for k, v in knobs.items() if v is not None}
+    return base.replace(method="multidiffusion" if method == "syncdiffusion" else method, **knobs)

@@ -19,7 +19,7 @@ from diffusers.utils import BaseOutput
 from cdgs_gen import ResamplingScheduler, WindowCompositor, check_scheduler_supported, guided_search, plan_windows
 from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
 
-PANORAMA_METHODS = ("multidiffusion", "resample", "cdgs", "syncdiffusion")
+PANORAMA_METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential", "syncdiffusion")
 PROMPT_LAYOUTS = ("batch", "width")
 DECODE_MODES = ("auto", "full", "tiled")
 # SyncDiffusion's README-recommended settings (REFERENCES.md): w0 = 20, decay 0.95, 10 sync steps, stride 16.

@@ -25,11 +25,17 @@ from diffusers import CogVideoXDDIMScheduler, CogVideoXDPMScheduler, CogVideoXPi
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from diffusers.utils import BaseOutput
 
-from cdgs_gen import ResamplingScheduler, WindowCompositor, guided_search, plan_windows
-from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor, prompt_batch_size, search_config
+from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen.pipelines.conditioning import (
+    RowConditioning,
+    make_cfg_predictor,
+    prompt_batch_size,
+    resolve_method,
+    search_config,
+)
 from cdgs_gen.pipelines.panorama_common import vae_tiling
 
-VIDEO_METHODS = ("multidiffusion", "resample", "cdgs")
+VIDEO_METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential")
 VIDEO_SCHEDULERS = (CogVideoXDDIMScheduler, CogVideoXDPMScheduler, DDIMScheduler)
 VIDEO_PROMPT_LAYOUTS = ("batch", "time")
 
@@ -179,18 +185,19 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         max_sequence_length: int = 226,
         window_frames: int | None = None,
         stride: int | None = None,
-        method: str = "cdgs",
+        method: str | None = None,
         num_candidates: int | None = None,
-        elite_fraction: float = 0.4,
-        max_resample: int = 10,
-        exploration_end: float = 0.3,
-        pruning_end: float = 0.6,
-        inversion_fraction: float = 0.5,
+        elite_fraction: float | None = None,
+        max_resample: int | None = None,
+        exploration_end: float | None = None,
+        pruning_end: float | None = None,
+        inversion_fraction: float | None = None,
         max_batch_windows: int | None = None,
         return_history: bool = False,
         prompt_layout: str = "batch",
         first_latent_weight: float = 0.1,
         vae_tiling_decode: bool = False,
+        search: CDGSConfig | None = None,
     ):
         r"""Generates long videos.
 
@@ -224,8 +231,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         cfg = self.transformer.config
         height = height or cfg.sample_height * self.vae_scale_factor_spatial
         width = width or cfg.sample_width * self.vae_scale_factor_spatial
-        if num_candidates is None:
-            num_candidates = 10 if method == "cdgs" else num_videos_per_prompt
+        method, num_candidates = resolve_method(method, num_candidates, num_videos_per_prompt, search, "video")
         window = window_frames if window_frames is not None else self.native_latent_frames()
         stride = stride if stride is not None else -(-window // 2)
         self.check_inputs(
@@ -248,6 +254,8 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         )
         config = search_config(
             method,
+            search=search,
+            preset="video",
             num_candidates=num_candidates,
             elite_fraction=elite_fraction,
             max_resample=max_resample,
@@ -293,12 +301,16 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         )
         latent_frames = latents.shape[1]
         plan = plan_windows(latent_frames, window, stride)
-        weights = None
-        if first_latent_weight < 1:
-            weights = torch.ones(plan.num_windows, window, dtype=torch.float64)
-            weights[[m for m, s in enumerate(plan.starts) if s > 0], 0] = first_latent_weight
+
+        def first_latent_rule(any_plan):
+            weights = torch.ones(any_plan.num_windows, any_plan.window, dtype=torch.float64)
+            weights[[m for m, s in enumerate(any_plan.starts) if s > 0], 0] = first_latent_weight
+            return weights
+
         compositor = WindowCompositor(
-            {1: plan}, max_batch=max_batch_windows, window_weights={1: weights} if weights is not None else None
+            {1: plan},
+            max_batch=max_batch_windows,
+            window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
         )
         rotary = (
             self._prepare_rotary_positional_embeddings(height, width, window, device)

@@ -15,7 +15,8 @@ import torch
 from diffusers import StableDiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
-from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size, search_config
+from cdgs_gen import CDGSConfig
+from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size, resolve_method, search_config
 from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
@@ -122,13 +123,13 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         window_size: int | None = None,
         stride: int = 8,
         circular_padding: bool = False,
-        method: str = "cdgs",
+        method: str | None = None,
         num_candidates: int | None = None,
-        elite_fraction: float = 0.4,
-        max_resample: int = 10,
-        exploration_end: float = 0.2,
-        pruning_end: float = 0.5,
-        inversion_fraction: float = 0.5,
+        elite_fraction: float | None = None,
+        max_resample: int | None = None,
+        exploration_end: float | None = None,
+        pruning_end: float | None = None,
+        inversion_fraction: float | None = None,
         max_batch_windows: int | None = None,
         return_history: bool = False,
         prompt_layout: str = "batch",
@@ -137,6 +138,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         sync_decay: float = SYNC_DEFAULTS["sync_decay"],
         sync_steps: int = SYNC_DEFAULTS["sync_steps"],
         sync_lpips: torch.nn.Module | None = None,
+        search: CDGSConfig | None = None,
     ):
         r"""Generates panoramas.
 
@@ -173,8 +175,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
         callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
-        if num_candidates is None:
-            num_candidates = 10 if method == "cdgs" else num_images_per_prompt
+        method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)
         self.check_inputs(
             prompt,
@@ -202,6 +203,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         )
         config = search_config(
             method,
+            search=search,
+            preset="panorama",
             num_candidates=num_candidates,
             elite_fraction=elite_fraction,
             max_resample=max_resample,

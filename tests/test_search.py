@@ -303,8 +303,8 @@ def test_population_must_divide_into_groups(quiet):
         )
 
 
-def test_presets_follow_the_paper():
-    pano, video = CDGSConfig.panorama(), CDGSConfig.video()
+def test_paper_presets_follow_the_paper():
+    pano, video = CDGSConfig.paper_panorama(), CDGSConfig.paper_video()
     assert (pano.num_candidates, pano.max_resample, pano.exploration_end, pano.pruning_end, pano.num_elites) == (
         10,
         10,
