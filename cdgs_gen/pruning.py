@@ -143,8 +143,8 @@ def overlap_costs(window_x0: torch.Tensor, plan: WindowPlan, axis: int, groups: 
         if size == 0:
             costs.append(x.new_zeros(groups, candidates, candidates))
             continue
-        left = x[:, :, :, pair].narrow(axis + 2, offset, size).flatten(2)  # (G, B, F)
-        right = x[:, :, :, (pair + 1) % m].narrow(axis + 2, 0, size).flatten(2)
+        left = x[:, :, :, pair].narrow(axis + 3, offset, size).flatten(2)  # (G, B, F)
+        right = x[:, :, :, (pair + 1) % m].narrow(axis + 3, 0, size).flatten(2)
         sq = (left**2).sum(-1)[:, :, None] + (right**2).sum(-1)[:, None, :] - 2 * left @ right.transpose(1, 2)
         costs.append(sq.clamp(min=0) / left.shape[-1])
     if not costs:  # a single window: nothing to disagree about

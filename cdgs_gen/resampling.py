@@ -267,6 +267,11 @@ class ResamplingScheduler:
     def num_steps(self) -> int:
         return self.adapter.num_steps
 
+    @property
+    def init_noise_scale(self) -> float:
+        """The factor from unit Gaussian noise to a sample at the first level (``init_noise_sigma``)."""
+        return float(getattr(self.scheduler, "init_noise_sigma", 1.0))
+
     def abar(self, i: int) -> float:
         """VP noise level ``abar`` (alpha-bar) at level ``i``."""
         return float(self.adapter.abar_at[i])
@@ -316,6 +321,14 @@ class ResamplingScheduler:
         noise = randn_tensor(sample.shape, generator=generator, device=sample.device, dtype=sample.dtype).double()
         vp_next = math.sqrt(abar_n) * x0 + math.sqrt(max(0.0, 1 - abar_n - var)) * eps + math.sqrt(var) * noise
         return (vp_next * float(ad.scale_to[i])).to(sample.dtype)
+
+    def nearest_level(self, abar: float) -> tuple[float, torch.Tensor]:
+        """The training timestep whose noise level is nearest to VP level ``abar``, as ``(its abar, timestep)``, the
+        timestep in the dtype and device of the scheduler's timesteps (for model calls off the sampling grid)."""
+        table = self.scheduler.alphas_cumprod.to(torch.float64)
+        index = int((table - abar).abs().argmin())
+        timestep = torch.tensor(index, device=self.timesteps.device).to(self.timesteps.dtype)
+        return float(table[index]), timestep
 
     def reset_history(self) -> None:
         """Drops multistep history after a resampling jump (the next step is first order)."""

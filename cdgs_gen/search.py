@@ -29,9 +29,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
 import torch
+from diffusers.utils.torch_utils import randn_tensor
 from tqdm.auto import tqdm
 
 from .compositor import EvaluationStats, WindowCompositor, WindowPredictor
+from .multiscale import apply_global_view, global_view_weight
 from .pruning import (
     SCORE_AGGREGATIONS,
     aggregate_scores,
@@ -52,7 +54,7 @@ METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential")
 FINAL_SCORING = ("auto", "always", "never")
 SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
-COMPOSITIONS = ("overlap", "spot")
+COMPOSITIONS = ("overlap", "spot", "sequential")
 # Where the video default differs from the panorama default (the dataclass defaults).
 _VIDEO_DEFAULTS: dict = {}
 # Weyl sequence step for SpotDiffusion shifts: equidistributed over [0, 1) and reproducible without drawing randomness
@@ -89,8 +91,14 @@ class CDGSConfig:
             window) or ``"disagreement"`` (how much neighbouring windows' Tweedie estimates disagree on their overlaps:
             read from the step's own model outputs, no extra model call).
         prune_every: prune on every k-th step inside [exploration_end, pruning_end).
-        composition: ``"overlap"`` (average overlapping windows, MultiDiffusion) or ``"spot"`` (non-overlapping
-            tiles on a grid shifted at every model evaluation, SpotDiffusion).
+        composition: ``"overlap"`` (average overlapping windows, MultiDiffusion), ``"spot"`` (non-overlapping
+            tiles on a grid shifted at every model evaluation, SpotDiffusion) or ``"sequential"`` (one window after
+            another, each continuing the finished ones as anchors; with ``method="cdgs"`` the population is pruned
+            after every ``prune_every``-th window by the summed curvature of its finished windows).
+        global_view_end: progress fraction until which a downsampled global window (the whole latent pooled to one
+            window, one extra model row per candidate and evaluation) sets the coarse band of the composed estimate;
+            0 turns it off (see :mod:`cdgs_gen.multiscale`).
+        global_view_weight: its weight at the first step, decaying to 0 at ``global_view_end``; in (0, 1].
     """
 
     method: str = "cdgs"
@@ -111,6 +119,8 @@ class CDGSConfig:
     prune_score: str = "curvature"
     prune_every: int = 1
     composition: str = "overlap"
+    global_view_end: float = 0.0
+    global_view_weight: float = 1.0
 
     @classmethod
     def paper_panorama(cls, **overrides) -> CDGSConfig:
@@ -131,6 +141,7 @@ class CDGSConfig:
             prune_score="curvature",
             prune_every=1,
             composition="overlap",
+            global_view_end=0.0,
         )
         return cls(**{**paper, **overrides}).validated()
 
@@ -224,9 +235,15 @@ class CDGSConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         positive_int("prune_every", self.prune_every)
-        if self.method == "spotdiffusion" and self.composition != "spot":
-            raise ValueError("`method='spotdiffusion'` composes with shifted tiles: leave `composition` as 'spot'.")
+        fraction("global_view_end", self.global_view_end)
+        fraction("global_view_weight", self.global_view_weight, low_open=True)
         return self
+
+    @property
+    def effective_composition(self) -> str:
+        """``method="spotdiffusion"`` composes with shifted tiles and ``method="sequential"`` window by window,
+        whatever ``composition`` says; the other methods use ``composition``."""
+        return {"spotdiffusion": "spot", "sequential": "sequential"}.get(self.method, self.composition)
 
     @property
     def num_elites(self) -> int:
@@ -361,25 +378,34 @@ def score_candidates(
 
 class _Composer:
     """The composed model output of one evaluation: overlapping windows, or SpotDiffusion's shifted tiles (a new
-    shift at every evaluation, resampling iterations included)."""
+    shift at every evaluation, resampling iterations included), plus the global view while it is on."""
 
-    def __init__(self, compositor: WindowCompositor, composition: str):
+    def __init__(self, compositor: WindowCompositor, scheduler: ResamplingScheduler, config: CDGSConfig):
         self.base = compositor
-        self.spot = composition == "spot"
+        self.scheduler = scheduler
+        self.config = config
+        self.spot = config.effective_composition == "spot"
         self.count = 0
         self._tilings: dict[int, WindowCompositor] = {}
 
-    def __call__(self, predict, model_in, t) -> tuple[torch.Tensor, torch.Tensor | None]:
-        if not self.spot:
-            return self.base.compose(predict, model_in, t)
-        axis = self.base.chain_axis
-        plan = self.base.plans[axis]
-        shift = int((self.count * _GOLDEN) % 1.0 * plan.window)
-        self.count += 1
-        if shift not in self._tilings:
-            tiling = shifted_tiling(plan.length, plan.window, shift, circular=plan.circular)
-            self._tilings[shift] = self.base.with_plan(axis, tiling)
-        return self._tilings[shift].compose(predict, model_in, t)[0], None
+    def __call__(self, predict, model_in, t, i: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        window_out = None
+        if self.spot:
+            axis = self.base.chain_axis
+            plan = self.base.plans[axis]
+            shift = int((self.count * _GOLDEN) % 1.0 * plan.window)
+            self.count += 1
+            if shift not in self._tilings:
+                tiling = shifted_tiling(plan.length, plan.window, shift, circular=plan.circular)
+                self._tilings[shift] = self.base.with_plan(axis, tiling)
+            out = self._tilings[shift].compose(predict, model_in, t)[0]
+        else:
+            out, window_out = self.base.compose(predict, model_in, t)
+        c = self.config
+        weight = global_view_weight(i, self.scheduler.num_steps, c.global_view_weight, c.global_view_end)
+        if weight > 0:
+            out = apply_global_view(predict, out, model_in, i, self.scheduler, self.base, weight)
+        return out, window_out
 
 
 def _prune(predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups):
@@ -475,7 +501,7 @@ def guided_search(
             f"`generator` is a list of {len(generator)}; pass one generator or one per candidate row "
             f"({latents.shape[0]})."
         )
-    if config.method == "sequential":
+    if config.effective_composition == "sequential":
         return sequential_generation(
             predict, latents, scheduler, compositor, config, generator, anchors, step_callback, progress_bar, guidance
         )
@@ -486,7 +512,7 @@ def guided_search(
         x = anchors.inpaint(x, 0, scheduler, generator)
     history: list[StepRecord] | None = [] if config.return_history else None
     progress = progress_bar or _default_progress
-    compose = _Composer(compositor, config.composition)
+    compose = _Composer(compositor, scheduler, config)
 
     with progress(n) as bar:
         for i in range(n):
@@ -496,7 +522,7 @@ def guided_search(
             resample = config.resample_at(i, n)
             for u in range(resample):
                 model_in = scheduler.model_input(x, i)
-                out, window_out = compose(predict, model_in, t)
+                out, window_out = compose(predict, model_in, t, i)
                 if u < resample - 1:
                     x_next = scheduler.step(out, i, x, generator)
                     if anchors is not None:
@@ -575,7 +601,9 @@ def sequential_generation(
     batch = latents.shape[0]
     rows_all = compositor.rows(batch, latents.device)
     m_total = compositor.num_windows
-    noise_windows = compositor.split(latents)  # (batch * M, *window)
+    noise = latents
+    cumulative = torch.zeros(batch, dtype=torch.float64, device=latents.device)
+    prunes = config.method == "cdgs" and config.num_elites < b
     finished = torch.zeros(1, *latents.shape[1:], dtype=torch.bool, device=latents.device)
     clean = torch.zeros_like(latents)
     if anchors is not None:
@@ -590,7 +618,7 @@ def sequential_generation(
             held = compositor.split(finished.expand(batch, *finished.shape[1:]))[select]
             held_values = compositor.split(clean)[select]
             window_anchor = Anchors(mask=held, values=held_values)
-            x = window_anchor.inpaint(noise_windows[select], 0, scheduler, generator)
+            x = window_anchor.inpaint(compositor.split(noise)[select], 0, scheduler, generator)
             scheduler.reset_history()
             for i in range(n):
                 t = scheduler.timesteps[i]
@@ -609,11 +637,43 @@ def sequential_generation(
                 bar.update()
             clean = _write_window(compositor, clean, torch.where(held, held_values.to(x), x), m)
             finished = _write_window(compositor, finished, torch.ones_like(held[:1]), m)
+            if prunes and m < m_total - 1 and m % config.prune_every == 0:
+                # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
+                # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
+                window_clean = compositor.split(clean)[select]
+                cumulative = cumulative + _window_curvature_rows(
+                    predict, window_clean, rows, scheduler, compositor, config
+                )
+                scores = cumulative.reshape(groups, b)
+                index = refill_index(distinct_elites(scores, clean, config.num_elites), b)
+                counts = torch.tensor(refill_counts(b, config.num_elites), device=latents.device)
+                first_copy = torch.zeros(b, dtype=torch.bool, device=latents.device)
+                first_copy[torch.cumsum(counts, 0) - counts] = True
+                copies = (~first_copy).repeat(groups).reshape(-1, *([1] * (latents.ndim - 1)))
+                fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+                clean, cumulative = clean[index], cumulative[index]
+                noise = torch.where(copies, fresh * scheduler.init_noise_scale, noise[index])
+                if history is not None:
+                    history[-1].pruned = True
+                    history[-1].scores, history[-1].survivors = scores.tolist(), index.tolist()
             if step_callback is not None:
                 changed = step_callback(m, scheduler.timesteps[-1], clean)
                 if changed is not None:
                     clean = changed
     return _finish(predict, clean, scheduler, compositor, config, groups, history)
+
+
+def _window_curvature_rows(predict, windows, rows, scheduler, compositor, config) -> torch.Tensor:
+    """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), counted as pruning."""
+    n = scheduler.num_steps
+    levels = list(range(n - 1, n - 1 - config.num_inversion_steps(n), -1))
+
+    def evaluate(w, t, r):
+        return compositor.evaluate(predict, w, t, r, phase="prune")
+
+    abars = [scheduler.abar(k) for k in levels]
+    timesteps = [scheduler.timesteps[k] for k in levels]
+    return inversion_curvature(evaluate, windows, rows, abars, timesteps, scheduler.prediction_type).double()
 
 
 def _write_window(compositor: WindowCompositor, full: torch.Tensor, window: torch.Tensor, m: int) -> torch.Tensor:
