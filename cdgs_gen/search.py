@@ -64,19 +64,28 @@ _GOLDEN = 0.6180339887498949
 
 @dataclass
 class CDGSConfig:
-    """Everything that shapes the search; defaults are the paper's panorama settings (appendix table).
+    """Everything that shapes the search, validated in one place.
+
+    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.length_bench``, README): ``cdgs``
+    generates the windows in sequence, each continuing the finished ones, with a population of B = 4, the K = 2
+    best kept after every window by the curvature of a 3-step inversion, and no resampling -- coherent on every seed
+    at 1x, 2x and 4x length for about 4.5x multidiffusion's evaluations. :meth:`paper_panorama` and
+    :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
 
     Attributes:
-        method: ``"multidiffusion"``, ``"resample"`` or ``"cdgs"``.
+        method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
+            tiles) or ``"sequential"`` (windows in sequence, no pruning).
         num_candidates: population size B per prompt.
         elite_fraction: K = max(1, round(elite_fraction * B)) elites survive each pruning step; in (0, 1].
-        max_resample: U_T, the most resampling iterations per step (``resample`` and ``cdgs``).
+        max_resample: U_T, the most resampling iterations per step; None: 10 (the paper's) for ``resample`` and for
+            ``cdgs`` on a parallel composition, else 1.
         resample_schedule: ``"paper"`` (U grows as ceil((T-t+1)/T * U_T)), ``"constant"`` or
             ``callable(step_index, num_steps) -> int``.
         exploration_end: k_e, progress fraction in [0, 1] where pruning starts.
         pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
         inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
-        inversion_steps: P as a count; overrides ``inversion_fraction`` when set.
+        inversion_steps: P as a count (default 3: the least noisy steps, from the clean end); overrides
+            ``inversion_fraction`` unless None.
         score_aggregation: ``"sum"`` (paper), ``"mean"`` or ``"max"`` over a candidate's windows.
         final_scoring: score the finished population and return the best first: ``"auto"`` when B exceeds
             ``num_outputs``, ``"always"`` (also gives scores for a single candidate) or ``"never"``.
@@ -91,7 +100,8 @@ class CDGSConfig:
             window) or ``"disagreement"`` (how much neighbouring windows' Tweedie estimates disagree on their overlaps:
             read from the step's own model outputs, no extra model call).
         prune_every: prune on every k-th step inside [exploration_end, pruning_end).
-        composition: ``"overlap"`` (average overlapping windows, MultiDiffusion), ``"spot"`` (non-overlapping
+        composition: None (``"sequential"`` for ``cdgs``, ``"overlap"`` for the others), ``"overlap"`` (average
+            overlapping windows, MultiDiffusion), ``"spot"`` (non-overlapping
             tiles on a grid shifted at every model evaluation, SpotDiffusion) or ``"sequential"`` (one window after
             another, each continuing the finished ones as anchors; with ``method="cdgs"`` the population is pruned
             after every ``prune_every``-th window by the summed curvature of its finished windows).
@@ -102,14 +112,14 @@ class CDGSConfig:
     """
 
     method: str = "cdgs"
-    num_candidates: int = 10
+    num_candidates: int = 4
     elite_fraction: float = 0.4
-    max_resample: int = 10
+    max_resample: int | None = None
     resample_schedule: ResampleSchedule = "paper"
     exploration_end: float = 0.2
     pruning_end: float = 0.5
     inversion_fraction: float = 0.5
-    inversion_steps: int | None = None
+    inversion_steps: int | None = 3
     score_aggregation: str = "sum"
     final_scoring: str = "auto"
     num_outputs: int = 1
@@ -118,7 +128,7 @@ class CDGSConfig:
     selection: str = "candidate"
     prune_score: str = "curvature"
     prune_every: int = 1
-    composition: str = "overlap"
+    composition: str | None = None
     global_view_end: float = 0.0
     global_view_weight: float = 1.0
 
@@ -193,7 +203,8 @@ class CDGSConfig:
         if self.method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {self.method!r}.")
         positive_int("num_candidates", self.num_candidates)
-        positive_int("max_resample", self.max_resample)
+        if self.max_resample is not None:
+            positive_int("max_resample", self.max_resample)
         positive_int("num_outputs", self.num_outputs)
         fraction("elite_fraction", self.elite_fraction, low_open=True)
         fraction("exploration_end", self.exploration_end)
@@ -227,11 +238,9 @@ class CDGSConfig:
             )
         if not isinstance(self.eta, (int, float)) or self.eta < 0:
             raise ValueError(f"`eta` must be a float >= 0, got {self.eta!r}.")
-        for name, allowed in (
-            ("selection", SELECTIONS),
-            ("prune_score", PRUNE_SCORES),
-            ("composition", COMPOSITIONS),
-        ):
+        if self.composition is not None and self.composition not in COMPOSITIONS:
+            raise ValueError(f"`composition` must be None or one of {COMPOSITIONS}, got {self.composition!r}.")
+        for name, allowed in (("selection", SELECTIONS), ("prune_score", PRUNE_SCORES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         positive_int("prune_every", self.prune_every)
@@ -243,7 +252,21 @@ class CDGSConfig:
     def effective_composition(self) -> str:
         """``method="spotdiffusion"`` composes with shifted tiles and ``method="sequential"`` window by window,
         whatever ``composition`` says; the other methods use ``composition``."""
-        return {"spotdiffusion": "spot", "sequential": "sequential"}.get(self.method, self.composition)
+        forced = {"spotdiffusion": "spot", "sequential": "sequential"}
+        if self.method in forced:
+            return forced[self.method]
+        if self.composition is not None:
+            return self.composition
+        return "sequential" if self.method == "cdgs" else "overlap"
+
+    @property
+    def effective_max_resample(self) -> int:
+        """U_T: ``max_resample``, or when None the method's default: 10 (the paper's) for ``resample`` and for
+        ``cdgs`` on a parallel composition, 1 (no resampling) for the sequential composition and the others."""
+        if self.max_resample is not None:
+            return self.max_resample
+        parallel = self.effective_composition in ("overlap", "spot")
+        return 10 if self.method == "resample" or (self.method == "cdgs" and parallel) else 1
 
     @property
     def num_elites(self) -> int:
@@ -256,7 +279,7 @@ class CDGSConfig:
     def resample_at(self, step_index: int, num_steps: int) -> int:
         if self.method in ("multidiffusion", "spotdiffusion"):
             return 1
-        return resample_count(self.resample_schedule, step_index, num_steps, self.max_resample)
+        return resample_count(self.resample_schedule, step_index, num_steps, self.effective_max_resample)
 
     def prunes_at(self, step_index: int, num_steps: int) -> bool:
         """Whether step ``step_index`` prunes. Never the last step: no noise follows it, so refilled copies could
@@ -277,9 +300,12 @@ class CDGSConfig:
         )
 
     def as_dict(self) -> dict:
-        return {
+        """Every field (a callable schedule as ``"custom"``), with ``composition`` and ``max_resample`` resolved."""
+        out = {
             f.name: (getattr(self, f.name) if not callable(getattr(self, f.name)) else "custom") for f in fields(self)
         }
+        out.update(composition=self.effective_composition, max_resample=self.effective_max_resample)
+        return out
 
 
 @dataclass
@@ -340,6 +366,19 @@ def _default_progress(total: int):
     return tqdm(total=total, desc="CDGS", leave=False)
 
 
+def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig) -> list[int]:
+    """The P sampling levels the inversion visits, from the clean end towards noise. A zero-SNR level (``abar = 0``,
+    CogVideoX's first) has no finite DDIM inversion and is never included, so P is capped below it."""
+    n = scheduler.num_steps
+    levels = [k for k in range(n - 1, n - 1 - config.num_inversion_steps(n), -1) if scheduler.abar(k) > 0]
+    if len(levels) < 2:
+        raise ValueError(
+            f"the curvature score needs 2 inversion levels with noise level abar > 0; this schedule of {n} steps has "
+            f"{len(levels)} among the last {config.num_inversion_steps(n)}: use more `num_inference_steps`."
+        )
+    return levels
+
+
 def window_curvature(
     predict: WindowPredictor,
     clean: torch.Tensor,
@@ -349,9 +388,7 @@ def window_curvature(
     phase: str = "prune",
 ) -> torch.Tensor:
     """`(N, *S)` clean samples -> `(N, M)` inversion curvature of every window (Eq. 4), all windows in batches."""
-    n = scheduler.num_steps
-    p = config.num_inversion_steps(n)
-    levels = list(range(n - 1, n - 1 - p, -1))  # from the clean end towards noise, the sampler's own levels
+    levels = inversion_levels(scheduler, config)
     abars = [scheduler.abar(k) for k in levels]
     timesteps = [scheduler.timesteps[k] for k in levels]
     rows = compositor.rows(clean.shape[0], clean.device)
@@ -665,8 +702,7 @@ def sequential_generation(
 
 def _window_curvature_rows(predict, windows, rows, scheduler, compositor, config) -> torch.Tensor:
     """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), counted as pruning."""
-    n = scheduler.num_steps
-    levels = list(range(n - 1, n - 1 - config.num_inversion_steps(n), -1))
+    levels = inversion_levels(scheduler, config)
 
     def evaluate(w, t, r):
         return compositor.evaluate(predict, w, t, r, phase="prune")

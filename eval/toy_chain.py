@@ -21,13 +21,16 @@ from tqdm.auto import tqdm
 from cdgs_gen import CDGSConfig, ResamplingScheduler, guided_search
 from cdgs_gen.toy import ToyChain
 
-# name -> config overrides. "cdgs" is the paper's panorama table (k_e=0.2, k_p=0.5, U_T=10, P=T/2); "cdgs-end" the
-# toy appendix's setting: prune until the end with U_T=30, and invert only the first 10% of the schedule (P=5).
+# name -> config. "cdgs (paper)" is the paper's panorama table (k_e=0.2, k_p=0.5, U_T=10, P=T/2); "cdgs-end" the toy
+# appendix's setting: prune until the end with U_T=30, and invert only the first 10% of the schedule (P=5); "cdgs" the
+# package default (windows in sequence, B=4, K=2, P=3).
 METHODS: dict[str, dict] = {
     "multidiffusion": {"method": "multidiffusion", "num_candidates": 1},
     "resample": {"method": "resample", "num_candidates": 1},
-    "cdgs": {"method": "cdgs"},
-    "cdgs-end": {"method": "cdgs", "pruning_end": 1.0, "max_resample": 30, "inversion_steps": 5},
+    "sequential": {"method": "sequential", "num_candidates": 1},
+    "cdgs (paper)": {"preset": "paper_panorama"},
+    "cdgs-end": {"preset": "paper_panorama", "pruning_end": 1.0, "max_resample": 30, "inversion_steps": 5},
+    "cdgs": {"preset": "panorama"},
 }
 
 
@@ -40,7 +43,8 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
     scheduler = DDIMScheduler(beta_schedule="squaredcos_cap_v2", clip_sample=False)
     scheduler.set_timesteps(steps)
     chain = ToyChain(horizon)
-    config = CDGSConfig(**overrides).validated()
+    overrides = dict(overrides)
+    config = CDGSConfig.preset(overrides.pop("preset", "panorama"), **overrides)
     compositor = chain.compositor()
     generator = torch.Generator().manual_seed(seed)
     noise = torch.randn(trials * config.num_candidates, horizon, generator=generator, dtype=torch.float64)

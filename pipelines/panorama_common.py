@@ -47,6 +47,12 @@ class CDGSPanoramaPipelineOutput(BaseOutput):
     window_evaluations: dict[str, int]
 
 
+def default_stride(window: int) -> int:
+    """Two-fold overlap (stride = window / 2, merge weight 0.5), the paper's composition: at 512x4608 with 64-px
+    latent windows that is 17 windows, against MultiDiffusion's 65 at stride 8 (see the README's geometry table)."""
+    return max(1, window // 2)
+
+
 def default_window_size(unet) -> int:
     size = unet.config.sample_size
     return size if isinstance(size, int) else int(size[-1])

@@ -212,15 +212,18 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             latents: `(batch * num_candidates, F_latent, C, H / 8, W / 8)` initial noise.
             window_frames: window length in latent frames (default the native clip: 13 for 49-frame models).
             stride: latent frames between windows (default ceil(window / 2), e.g. 7 for 13).
-            method: ``"multidiffusion"`` (= GSC / Gen-L-Video), ``"resample"`` or ``"cdgs"``.
-            num_candidates, elite_fraction, max_resample, exploration_end, pruning_end, inversion_fraction: the
-                paper's video defaults (B = 10, K = 0.4 B, U_T = 10, k_e = 0.3, k_p = 0.6, P = T / 2).
+            method: ``"cdgs"`` (default), ``"multidiffusion"`` (= GSC / Gen-L-Video), ``"resample"``,
+                ``"spotdiffusion"`` or ``"sequential"``; default ``search.method`` when ``search`` is given.
+            num_candidates, elite_fraction, max_resample, exploration_end, pruning_end, inversion_fraction: flat CDGS
+                knobs; None keeps ``search``'s value (or ``CDGSConfig.video()``'s). ``CDGSConfig.paper_video()`` is
+                the paper's setting (B = 10, K = 0.4 B, U_T = 10, k_e = 0.3, k_p = 0.6, P = T / 2).
             max_batch_windows: most windows per transformer call (each a CFG pair); None = all, halving on OOM.
             return_history: keep the per-step search records.
             prompt_layout: ``"batch"`` or ``"time"`` (a prompt schedule: the list is placed along the video and each
                 window uses the embedding at its centre, interpolated between neighbours).
             first_latent_weight: merge weight of the first latent of windows that start mid-video (see module doc).
             vae_tiling_decode: decode with the VAE's spatial tiling (for 720p and up on small GPUs).
+            search: a :class:`~cdgs_gen.CDGSConfig` with every search setting; the flat knobs, when set, override it.
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames, scores)`` when ``return_dict=False``.

@@ -21,6 +21,7 @@ from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
     check_panorama_args,
+    default_stride,
     default_window_size,
     generate_panorama,
 )
@@ -53,7 +54,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         ip_adapter_image_embeds=None,
         callback_on_step_end_tensor_inputs=None,
         window_size: int | None = None,
-        stride: int = 8,
+        stride: int | None = None,
         method: str = "cdgs",
         num_candidates: int = 10,
         num_images_per_prompt: int = 1,
@@ -84,7 +85,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             height=height,
             width=width,
             window_size=window_size if window_size is not None else default_window_size(self.unet),
-            stride=stride,
+            stride=stride if stride is not None else default_stride(window_size or default_window_size(self.unet)),
             method=method,
             num_candidates=num_candidates,
             num_images_per_prompt=num_images_per_prompt,
@@ -121,7 +122,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         callback_on_step_end=None,
         callback_on_step_end_tensor_inputs: list[str] | None = None,
         window_size: int | None = None,
-        stride: int = 8,
+        stride: int | None = None,
         circular_padding: bool = False,
         method: str | None = None,
         num_candidates: int | None = None,
@@ -151,13 +152,16 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             num_images_per_prompt: how many of the population to return per prompt, best first (<= num_candidates).
             latents: `(batch * num_candidates, 4, H / 8, W / 8)` initial noise.
             window_size: window side in latent px (default: the UNet's sample size, 64 for SD 2 base).
-            stride: latent px between windows (default 8 as MultiDiffusion: 65 windows at 512x4608; 16 / 32 give
-                33 / 17 windows, i.e. 2x / 4x fewer UNet evaluations per step, with less overlap to hide seams).
+            stride: latent px between windows (default window / 2: two-fold overlap, the paper's composition, 17
+                windows at 512x4608; MultiDiffusion's stride 8 gives 65 windows, about 4x the UNet evaluations).
             circular_padding: 360-degree panorama: windows wrap around the width and the decode wraps the seam.
-            method: ``"multidiffusion"``, ``"resample"``, ``"cdgs"`` or ``"syncdiffusion"``.
-            num_candidates: population size B per prompt (default 10 for cdgs, num_images_per_prompt otherwise).
-            elite_fraction, max_resample, exploration_end, pruning_end, inversion_fraction: the CDGS knobs with the
-                paper's panorama defaults (K = 0.4 B, U_T = 10, k_e = 0.2, k_p = 0.5, P = T / 2).
+            method: ``"cdgs"`` (default), ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"``, ``"sequential"``
+                or ``"syncdiffusion"``; default ``search.method`` when ``search`` is given.
+            num_candidates: population size B per prompt (default: the cdgs preset's for cdgs, num_images_per_prompt
+                otherwise).
+            elite_fraction, max_resample, exploration_end, pruning_end, inversion_fraction: flat CDGS knobs; None
+                keeps ``search``'s value (or ``CDGSConfig.panorama()``'s). ``CDGSConfig.paper_panorama()`` is the
+                paper's setting.
             max_batch_windows: most windows per UNet call (each window is a CFG pair); None = all, halving on OOM.
             return_history: keep the per-step search records in the output.
             prompt_layout: ``"batch"`` (a list of prompts is a batch, as in diffusers) or ``"width"`` (a list of
@@ -168,6 +172,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
                 (README-recommended 20, 0.95, 10; SyncDiffusion also recommends stride 16).
             sync_lpips: the LPIPS network SyncDiffusion uses (a module or a zero-argument factory); default
                 LPIPS-VGG with published weights.
+            search: a :class:`~cdgs_gen.CDGSConfig` with every search setting (selection, scores, composition,
+                global view, ...); the flat knobs above, when set, override its fields.
 
         Returns:
             :class:`CDGSPanoramaPipelineOutput`, or ``(images, scores)`` when ``return_dict=False``.
@@ -177,6 +183,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
         method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)
+        stride = stride if stride is not None else default_stride(window)
         self.check_inputs(
             prompt,
             height,

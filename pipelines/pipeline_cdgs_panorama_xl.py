@@ -21,6 +21,7 @@ from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
     check_panorama_args,
+    default_stride,
     default_window_size,
     generate_panorama,
 )
@@ -56,7 +57,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         ip_adapter_image_embeds=None,
         callback_on_step_end_tensor_inputs=None,
         window_size: int | None = None,
-        stride: int = 16,
+        stride: int | None = None,
         method: str = "cdgs",
         num_candidates: int = 10,
         num_images_per_prompt: int = 1,
@@ -97,7 +98,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
             height=height,
             width=width,
             window_size=window_size if window_size is not None else default_window_size(self.unet),
-            stride=stride,
+            stride=stride if stride is not None else default_stride(window_size or default_window_size(self.unet)),
             method=method,
             num_candidates=num_candidates,
             num_images_per_prompt=num_images_per_prompt,
@@ -141,7 +142,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         callback_on_step_end=None,
         callback_on_step_end_tensor_inputs: list[str] | None = None,
         window_size: int | None = None,
-        stride: int = 16,
+        stride: int | None = None,
         circular_padding: bool = False,
         method: str | None = None,
         num_candidates: int | None = None,
@@ -176,6 +177,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
         method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)
+        stride = stride if stride is not None else default_stride(window)
         self.check_inputs(
             prompt,
             prompt_2,

@@ -5,6 +5,7 @@ import pytest
 import torch
 from diffusers import PNDMScheduler
 
+from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.tiny_components import tiny_sd_components
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 
@@ -365,7 +366,7 @@ def test_history_records_pruning_steps(pipe):
         width=384,
         num_inference_steps=10,
         output_type="latent",
-        method="cdgs",
+        search=CDGSConfig.paper_panorama(),
         num_candidates=3,
         max_resample=2,
         generator=_gen(),
@@ -374,3 +375,23 @@ def test_history_records_pruning_steps(pipe):
     assert [r.step for r in out.history if r.pruned] == [2, 3, 4]
     assert all(len(r.scores[0]) == 3 for r in out.history if r.pruned)
     assert out.window_evaluations["prune"] == 3 * 3 * 5 * 5  # 3 steps x 3 candidates x 5 windows x P=5
+
+
+def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
+    """The default search: windows in sequence (stride = window / 2: 5 windows over 48 latent columns), B=4, K=2,
+    pruned after each of the first four windows by 3-step inversions of the finished window."""
+    out = pipe(
+        "a bay",
+        height=64,
+        width=384,
+        num_inference_steps=6,
+        output_type="latent",
+        generator=_gen(),
+        return_history=True,
+    )
+    assert out.images.shape == (1, 4, 8, 48)
+    pruned = [r for r in out.history if r.pruned]
+    assert len(pruned) == 4 and all(len(r.scores[0]) == 4 for r in pruned)
+    assert out.window_evaluations["sample"] == 4 * 5 * 6  # B x windows x steps, no resampling
+    assert out.window_evaluations["prune"] == 4 * 4 * 3  # 4 prunes x B x P=3
+    assert out.window_evaluations["final"] == 4 * 5 * 3

@@ -211,8 +211,7 @@ def test_anchors_hold_their_clean_values_at_the_end(quiet):
 def test_history_records_pruning_in_the_configured_window_and_outputs_best_first(quiet):
     chain = ToyChain(6)
     x = torch.randn(2 * 5, 6, dtype=torch.float64)
-    cfg = CDGSConfig(
-        method="cdgs",
+    cfg = CDGSConfig.paper_panorama(
         num_candidates=5,
         elite_fraction=0.4,
         max_resample=2,
@@ -244,8 +243,8 @@ def test_history_records_pruning_in_the_configured_window_and_outputs_best_first
 def test_nfe_matches_the_closed_form_count(quiet):
     chain = ToyChain(6)
     steps, b, m = 10, 4, 5
-    cfg = CDGSConfig(
-        method="cdgs", num_candidates=b, max_resample=3, exploration_end=0.2, pruning_end=0.5, inversion_steps=3
+    cfg = CDGSConfig.paper_panorama(
+        num_candidates=b, max_resample=3, exploration_end=0.2, pruning_end=0.5, inversion_steps=3
     )
     res, comp = _search(
         lambda s: chain.denoiser(s.alphas_cumprod),

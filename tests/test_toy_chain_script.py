@@ -15,6 +15,7 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
             "--methods",
             "multidiffusion",
             "cdgs",
+            "cdgs (paper)",
             "--json",
             str(out_json),
             "--plot",
@@ -29,6 +30,9 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
         for h in ("4", "8"):
             r = saved["results"][method][h]
             assert 0.0 <= r["success_rate"] <= 1.0 and r["seconds_per_plan"] > 0
-    # cdgs costs more model evaluations than composition alone, by its population and its pruning
-    assert saved["results"]["cdgs"]["8"]["nfe_per_plan"] > 10 * saved["results"]["multidiffusion"]["8"]["nfe_per_plan"]
+    # the paper's cdgs costs >10x composition alone (population x resampling x pruning); the default's B=4 without
+    # resampling, 3-step inversions after every window costs between B and 2B times as much
+    md = saved["results"]["multidiffusion"]["8"]["nfe_per_plan"]
+    assert saved["results"]["cdgs (paper)"]["8"]["nfe_per_plan"] > 10 * md
+    assert 4 * md < saved["results"]["cdgs"]["8"]["nfe_per_plan"] < 8 * md
     assert out_png.stat().st_size > 10_000 and out_png.read_bytes()[:4] == b"\x89PNG"

@@ -1,0 +1,366 @@
+"""Coherence against length and cost on the synthetic worlds: every method at 1x, 2x and 4x the default length.
+
+    python -m cdgs_gen.eval.length_bench [--seeds 20] [--paper-seeds 8] [--out runs/length] [--quick]
+
+Worlds and lengths (the demo models and checkers of :mod:`cdgs_gen.synthetic`, unchanged; multimodal prompts):
+
+* panorama: 64 x 512 / 1024 / 2048 px (7 / 15 / 31 windows of 128 px at stride 64), T = 50;
+* video: 49 / 97 / 193 frames (6 / 12 / 24 windows of 4 latent frames at stride 2), T = 30.
+
+The main table, per world and length, all measured in one run:
+
+* ``multidiffusion``, ``spotdiffusion``, ``sequential`` (one candidate each, no resampling);
+* ``cdgs (paper)``: :meth:`CDGSConfig.paper_panorama` / :meth:`~CDGSConfig.paper_video` (``--paper-seeds`` seeds:
+  it is the slow one);
+* ``cdgs``: the package default, ``CDGSConfig.panorama()`` / ``CDGSConfig.video()``;
+* at cdgs's NFE: ``best-of-N multidiffusion`` and ``best-of-N sequential`` (N candidates ranked by the same final
+  curvature score; N from the *measured* cost of one candidate, so the window count comes from the plan), and
+  ``sequential, resampled`` (one candidate, the budget spent on U = NFE ratio resampling iterations at every step).
+
+The ablation tables switch each idea on and off at 2x length (``--ablation-seeds``): on the paper's parallel search
+(selection by window, the free disagreement score, short inversion, SpotDiffusion tiles, the global view, all of them)
+and on the default (no pruning, no resampling, long inversion, more candidates). The geometry table compares two-,
+four- and eight-fold overlap. Coherence is the checker's: one style throughout and every window in distribution.
+
+Writes results.json, results.md and one Pareto figure per world (coherence against NFE, log axis). NFE counts window
+evaluations per sample (a CFG pair once), every phase included (sampling, pruning, final ranking, global view).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from cdgs_gen import CDGSConfig
+from cdgs_gen.synthetic import (
+    PanoramaWorld,
+    VideoWorld,
+    check_coherence,
+    load_demo_panorama,
+    load_demo_video,
+    nll_threshold,
+)
+
+WORLDS = {
+    "panorama": {"prompt": "a wide landscape panorama", "steps": 50, "window": 16, "stride": 8, "axis": 2},
+    "video": {"prompt": "a subject moving", "steps": 30, "window": 4, "stride": 2, "axis": 0},
+}
+
+
+def size_of(world: str, mult: int) -> dict:
+    """Pipeline size arguments for ``mult`` times the default length."""
+    return {"height": 64, "width": 512 * mult} if world == "panorama" else {"num_frames": 48 * mult + 1}
+
+
+def length_label(world: str, mult: int) -> str:
+    return f"64x{512 * mult}" if world == "panorama" else f"{48 * mult + 1} frames"
+
+
+class Runner:
+    """Loads each world's demo pipeline once and judges samples with the world's exact likelihood."""
+
+    def __init__(self, margin: float = 0.5):
+        self.cache: dict = {}
+        self.margin = margin
+
+    def world(self, name: str):
+        if name not in self.cache:
+            pipe = load_demo_panorama() if name == "panorama" else load_demo_video()
+            pipe.set_progress_bar_config(disable=True)
+            world = PanoramaWorld() if name == "panorama" else VideoWorld()
+            threshold = nll_threshold(world, WORLDS[name]["window"]) + self.margin
+            self.cache[name] = (pipe, world, threshold)
+        return self.cache[name]
+
+    def run(
+        self, world_name: str, mult: int, config: CDGSConfig, seeds: int, stride: int | None = None, seed0: int = 0
+    ) -> dict:
+        """One batched pipeline call for all seeds; coherence, switches, NFE and seconds per sample."""
+        pipe, world, threshold = self.world(world_name)
+        spec = WORLDS[world_name]
+        b = config.num_candidates
+        generators = [torch.Generator().manual_seed(100_000 * (seed0 + s) + k) for s in range(seeds) for k in range(b)]
+        kwargs = dict(
+            num_inference_steps=spec["steps"],
+            guidance_scale=1.0,
+            output_type="latent",
+            generator=generators,
+            search=config,
+            stride=stride,
+            **size_of(world_name, mult),
+        )
+        if world_name == "video":
+            kwargs["max_sequence_length"] = 32
+        start = time.perf_counter()
+        out = pipe([spec["prompt"]] * seeds, **kwargs)
+        seconds = (time.perf_counter() - start) / seeds
+        samples = out.images if world_name == "panorama" else out.frames
+        window_stride = stride or spec["stride"]
+        reports = [
+            check_coherence(world, s.double().cpu(), spec["axis"], spec["window"], window_stride, threshold)
+            for s in samples
+        ]
+        return {
+            "coherence": float(np.mean([r.coherent for r in reports])),
+            "switches": float(np.mean([r.switches for r in reports])),
+            "worst_nll": float(np.mean([r.worst_nll for r in reports])),
+            "nfe": sum(out.window_evaluations.values()) / seeds,
+            "nfe_by_phase": {k: v / seeds for k, v in out.window_evaluations.items()},
+            "seconds": seconds,
+            "seeds": seeds,
+            "config": config.as_dict(),
+        }
+
+
+def default_config(world: str, **overrides) -> CDGSConfig:
+    return (CDGSConfig.panorama if world == "panorama" else CDGSConfig.video)(**overrides)
+
+
+def paper_config(world: str, **overrides) -> CDGSConfig:
+    return (CDGSConfig.paper_panorama if world == "panorama" else CDGSConfig.paper_video)(**overrides)
+
+
+def single(method: str, **overrides) -> CDGSConfig:
+    return CDGSConfig(method=method, num_candidates=1, max_resample=1, **overrides)
+
+
+def main_table(runner: Runner, world: str, mult: int, args) -> dict:
+    rows: dict = {}
+    seeds = args.seeds
+    for name in ("multidiffusion", "spotdiffusion", "sequential"):
+        rows[name] = runner.run(world, mult, single(name), seeds)
+    rows["cdgs (paper)"] = runner.run(world, mult, paper_config(world), args.paper_seeds)
+    cdgs = default_config(world)
+    rows["cdgs"] = runner.run(world, mult, cdgs, seeds)
+    budget = rows["cdgs"]["nfe"]
+    steps = WORLDS[world]["steps"]
+    ranked = cdgs.num_inversion_steps(steps)  # the final curvature ranking inverts every window this many steps
+    for name, method in (("best-of-N multidiffusion", "multidiffusion"), ("best-of-N sequential", "sequential")):
+        one = rows[method]["nfe"] * (1 + ranked / steps)  # one ranked candidate: sampling + its final score
+        n = max(2, round(budget / one))
+        config = CDGSConfig(
+            method=method,
+            num_candidates=n,
+            max_resample=1,
+            inversion_steps=cdgs.inversion_steps,
+            final_scoring="always",
+        )
+        rows[name] = runner.run(world, mult, config, seeds) | {"candidates": n}
+    u = max(1, round(budget / rows["sequential"]["nfe"]))
+    config = single("sequential").replace(max_resample=u, resample_schedule="constant")
+    rows["sequential, resampled"] = runner.run(world, mult, config, seeds) | {"max_resample": u}
+    base = rows["multidiffusion"]
+    for r in rows.values():
+        r["nfe_ratio"] = r["nfe"] / base["nfe"]
+        r["seconds_ratio"] = r["seconds"] / base["seconds"]
+    return rows
+
+
+def ablation_table(runner: Runner, world: str, mult: int, seeds: int) -> dict:
+    """Each idea on its own and together, on the paper's parallel search and on the default."""
+    paper = paper_config(world)
+    parallel = {
+        "paper (candidate selection, curvature P=T/2, U_T=10)": paper,
+        "+ selection by window": paper.replace(selection="window"),
+        "+ free disagreement score": paper.replace(prune_score="disagreement"),
+        "+ short inversion (P=3)": paper.replace(inversion_steps=3),
+        "+ SpotDiffusion tiles": paper.replace(composition="spot"),
+        "+ global view (to 0.5)": paper.replace(global_view_end=0.5),
+        "+ all of the above": paper.replace(
+            selection="window", prune_score="disagreement", inversion_steps=3, composition="spot", global_view_end=0.5
+        ),
+        "window + disagreement, B=8, U=2, pruning from the start": paper.replace(
+            selection="window",
+            prune_score="disagreement",
+            inversion_steps=3,
+            num_candidates=8,
+            max_resample=2,
+            resample_schedule="constant",
+            exploration_end=0.0,
+        ),
+    }
+    default = default_config(world)
+    sequential = {
+        "default": default,
+        "- pruning (best-of-B sequential)": default.replace(method="sequential", final_scoring="always"),
+        "- pruning, one candidate": default.replace(method="sequential", num_candidates=1, num_outputs=1),
+        "+ resampling (U=2 at every step)": default.replace(max_resample=2, resample_schedule="constant"),
+        "long inversion (P=T/2)": default.replace(inversion_steps=None, inversion_fraction=0.5),
+        "2x candidates": default.replace(num_candidates=2 * default.num_candidates),
+    }
+    out: dict = {"parallel": {}, "sequential": {}}
+    for name, config in tqdm(parallel.items(), desc=f"{world} ablation (parallel)", leave=False):
+        out["parallel"][name] = runner.run(world, mult, config, seeds)
+    for name, config in tqdm(sequential.items(), desc=f"{world} ablation (sequential)", leave=False):
+        out["sequential"][name] = runner.run(world, mult, config, seeds)
+    md = runner.run(world, mult, single("multidiffusion"), seeds)
+    for block in out.values():
+        for r in block.values():
+            r["nfe_ratio"] = r["nfe"] / md["nfe"]
+    return out
+
+
+def geometry_table(runner: Runner, mult: int, seeds: int) -> dict:
+    """Panorama overlap: two-fold (stride = window / 2), four-fold and eight-fold (MultiDiffusion's stride 8 of 64)."""
+    out = {}
+    window = WORLDS["panorama"]["window"]
+    for fold in (2, 4, 8):
+        stride = window // fold
+        md = runner.run("panorama", mult, single("multidiffusion"), seeds, stride=stride)
+        cdgs = runner.run("panorama", mult, default_config("panorama"), seeds, stride=stride)
+        out[f"{fold}-fold (stride {stride} of {window})"] = {"multidiffusion": md, "cdgs": cdgs}
+    return out
+
+
+def _fmt_row(name: str, r: dict) -> str:
+    return (
+        f"| {name} | {r['coherence']:.2f} | {r['switches']:.2f} | {r['nfe']:.0f} | {r['nfe_ratio']:.1f} | "
+        f"{r['seconds']:.3f} | {r.get('seconds_ratio', float('nan')):.1f} | {r['seeds']} |"
+    )
+
+
+HEADER = [
+    "| method | coherent | switches | NFE / sample | x MD | s / sample | x MD | seeds |",
+    "|---|---|---|---|---|---|---|---|",
+]
+
+
+def to_markdown(results: dict) -> str:
+    lines = [f"Command: `{results['command']}`", ""]
+    for world, per_length in results["main"].items():
+        for mult, rows in per_length.items():
+            lines += [f"### {world} {length_label(world, int(mult))} ({mult}x)", "", *HEADER]
+            for name, r in rows.items():
+                label = name
+                if "candidates" in r:
+                    label += f" (N={r['candidates']})"
+                if "max_resample" in r:
+                    label += f" (U={r['max_resample']})"
+                lines.append(_fmt_row(label, r))
+            lines.append("")
+    for world, tables in results.get("ablation", {}).items():
+        for kind, rows in tables.items():
+            lines += [
+                f"### ablation: {world} at {results['settings']['ablation_length']}x, {kind} search",
+                "",
+                "| setting | coherent | switches | NFE / sample | x MD | s / sample | seeds |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            for name, r in rows.items():
+                lines.append(
+                    f"| {name} | {r['coherence']:.2f} | {r['switches']:.2f} | {r['nfe']:.0f} | "
+                    f"{r['nfe_ratio']:.1f} | {r['seconds']:.3f} | {r['seeds']} |"
+                )
+            lines.append("")
+    if results.get("geometry"):
+        lines += [
+            f"### geometry: panorama at {results['settings']['ablation_length']}x",
+            "",
+            "| overlap | MD coherent | MD NFE | cdgs coherent | cdgs switches | cdgs NFE |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, r in results["geometry"].items():
+            md, cd = r["multidiffusion"], r["cdgs"]
+            lines.append(
+                f"| {name} | {md['coherence']:.2f} | {md['nfe']:.0f} | {cd['coherence']:.2f} | {cd['switches']:.2f} | "
+                f"{cd['nfe']:.0f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def pareto_figures(results: dict, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    markers = {"1": "o", "2": "s", "4": "^"}
+    for world, per_length in results["main"].items():
+        fig, ax = plt.subplots(figsize=(7.5, 4.8))
+        names = list(next(iter(per_length.values())))
+        colours = {name: plt.cm.tab10(k % 10) for k, name in enumerate(names)}
+        for mult, rows in per_length.items():
+            for name, r in rows.items():
+                ax.scatter(r["nfe_ratio"], r["coherence"], color=colours[name], marker=markers.get(mult, "x"), s=40)
+        for name in names:
+            ax.scatter([], [], color=colours[name], label=name)
+        for mult, marker in markers.items():
+            if mult in per_length:
+                ax.scatter([], [], color="grey", marker=marker, label=f"{mult}x length")
+        ax.set_xscale("log")
+        ax.set(
+            xlabel="window evaluations per sample / multidiffusion's (log)",
+            ylabel="coherence rate",
+            ylim=(-0.05, 1.05),
+            title=f"{world}: coherence against cost at 1x, 2x, 4x length",
+        )
+        ax.axvline(20, color="grey", lw=0.6, ls="--")
+        ax.axhline(0.9, color="grey", lw=0.6, ls="--")
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+        fig.tight_layout()
+        path = out / f"pareto_{world}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(str(path))
+    return written
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--paper-seeds", type=int, default=8, help="seeds for the paper's (slow) settings")
+    parser.add_argument("--ablation-seeds", type=int, default=8)
+    parser.add_argument("--ablation-length", type=int, default=2, choices=[1, 2, 4])
+    parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
+    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
+    parser.add_argument("--no-ablation", action="store_true")
+    parser.add_argument("--out", type=Path, default=Path("runs/length"))
+    parser.add_argument("--quick", action="store_true", help="2 seeds, 1x and 2x, no ablation (a smoke run)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds = args.paper_seeds = args.ablation_seeds = 2
+        args.lengths, args.no_ablation = [1, 2], True
+    for name in ("seeds", "paper_seeds", "ablation_seeds"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    runner = Runner()
+    given = argv if argv is not None else sys.argv[1:]
+    command = "python -m cdgs_gen.eval.length_bench " + " ".join(given)
+    results: dict = {"command": command.strip(), "settings": vars(args) | {"out": str(args.out)}, "main": {}}
+    for world in args.worlds:
+        results["main"][world] = {}
+        for mult in tqdm(args.lengths, desc=world):
+            results["main"][world][str(mult)] = main_table(runner, world, mult, args)
+            _checkpoint(args.out, results)
+    if not args.no_ablation:
+        results["ablation"] = {}
+        for world in args.worlds:
+            results["ablation"][world] = ablation_table(runner, world, args.ablation_length, args.ablation_seeds)
+            _checkpoint(args.out, results)
+        if "panorama" in args.worlds:
+            results["geometry"] = geometry_table(runner, args.ablation_length, args.ablation_seeds)
+    results["figures"] = pareto_figures(results, args.out)
+    table = to_markdown(results)
+    (args.out / "results.md").write_text(table)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    print(table)
+    print("wrote:", ", ".join([str(args.out / "results.json"), str(args.out / "results.md"), *results["figures"]]))
+    return results
+
+
+def _checkpoint(out: Path, results: dict) -> None:
+    (out / "results.partial.json").write_text(json.dumps(results, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
