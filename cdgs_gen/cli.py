@@ -30,8 +30,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-PANORAMA_METHODS = ("multidiffusion", "resample", "cdgs", "syncdiffusion")
-VIDEO_METHODS = ("multidiffusion", "resample", "cdgs")
+PANORAMA_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample", "syncdiffusion")
+VIDEO_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample")
 # per-line overrides a .jsonl prompt file may carry, and their types
 OVERRIDES = {
     "panorama": {
@@ -57,6 +57,13 @@ OVERRIDES = {
     },
 }
 MANIFEST = "manifest.jsonl"
+
+
+def _default_candidates(method: str) -> int:
+    """The population of the default search for cdgs (``CDGSConfig.panorama()``), one candidate for the baselines."""
+    from cdgs_gen.search import CDGSConfig
+
+    return CDGSConfig.panorama().num_candidates if method == "cdgs" else 1
 
 
 class CLIError(Exception):
@@ -411,7 +418,7 @@ def _defaults(kind: str, args, demo: bool) -> dict:
         raise CLIError(f"--method must be one of {allowed}, got {method!r}.")
     base = {
         "method": method,
-        "num_candidates": args.num_candidates if args.num_candidates is not None else (10 if method == "cdgs" else 1),
+        "num_candidates": args.num_candidates if args.num_candidates is not None else _default_candidates(method),
         "num_inference_steps": args.steps if args.steps is not None else (50 if kind == "panorama" else 30),
         "guidance_scale": args.guidance_scale
         if args.guidance_scale is not None

@@ -3,6 +3,7 @@
     python -m cdgs_gen.eval.panorama_bench                      # tiny random-weight SD on CPU (seconds)
     python -m cdgs_gen.eval.panorama_bench --architecture sd2-base --device cuda --dtype float16 \\
         --height 512 --width 4608 --steps 50 --candidates 10   # SD 2 base architecture, random weights, on a GPU
+    python -m cdgs_gen.eval.panorama_bench --count-only        # window evaluations at 512x4608 with SD 2 base windows
 
 Random weights: the numbers measure the search's cost structure (model evaluations, time per evaluation, where the
 time goes, memory), not image quality. A window evaluation is one window through the UNet with both CFG branches.
@@ -23,10 +24,9 @@ from pathlib import Path
 
 import torch
 
-METHODS = ("multidiffusion", "syncdiffusion", "resample", "cdgs", "cdgs-budget")
-# A cost-cut CDGS: 4 candidates, U_T = 2, stride 16, inversion over the first 10% of the schedule (the toy chain's
-# best setting inverted 10%). Whether it keeps the coherence of the paper's setting is for the synthetic benchmark.
-BUDGET = {"num_candidates": 4, "max_resample": 2, "stride": 16, "inversion_fraction": 0.1}
+from cdgs_gen import CDGSConfig
+
+METHODS = ("multidiffusion", "spotdiffusion", "sequential", "syncdiffusion", "resample", "cdgs", "cdgs-paper")
 
 
 def sd2_base_components(folder: Path) -> dict:
@@ -120,18 +120,18 @@ def measure(method: str, args) -> dict:
         return out
 
     pipe.unet.forward = timed
-    kwargs = {
-        "method": method,
-        "num_candidates": args.candidates,
-        "max_resample": args.max_resample,
-        "stride": args.stride,
-    }
-    if method in ("multidiffusion", "syncdiffusion"):
+    kwargs = {"method": method, "stride": args.stride}
+    if method in ("multidiffusion", "syncdiffusion", "spotdiffusion", "sequential"):
         kwargs["num_candidates"] = 1
+    if method == "resample":
+        kwargs.update(num_candidates=1, max_resample=args.max_resample)
     if method == "syncdiffusion":
         kwargs.update(sync_lpips=lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False), stride=args.sync_stride)
-    if method == "cdgs-budget":
-        kwargs.update(BUDGET, method="cdgs")
+    if method == "cdgs-paper":
+        kwargs.update(
+            method="cdgs",
+            search=CDGSConfig.paper_panorama(num_candidates=args.candidates, max_resample=args.max_resample),
+        )
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if cuda:
         torch.cuda.reset_peak_memory_stats()
@@ -159,6 +159,67 @@ def measure(method: str, args) -> dict:
     }
 
 
+def count_window_evaluations(config, latent_height: int, latent_width: int, window: int, stride: int, steps: int):
+    """UNet window-evaluations of one panorama per phase, counted by the real search loop on the real window plan with
+    a free stand-in model (the count depends on the plan, the schedule and the search settings, not on the UNet)."""
+    from diffusers import DDIMScheduler
+    from tqdm.auto import tqdm
+
+    from cdgs_gen import ResamplingScheduler, guided_search
+    from cdgs_gen.pipelines.panorama_common import panorama_compositor
+
+    scheduler = DDIMScheduler(
+        beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False, set_alpha_to_one=False
+    )
+    scheduler.set_timesteps(steps)
+    compositor = panorama_compositor(latent_height, latent_width, window, stride, False, None)
+    latents = torch.randn(
+        config.num_candidates, 4, latent_height, latent_width, generator=torch.Generator().manual_seed(0)
+    )
+
+    def free_model(windows, t, rows):
+        return 0.1 * windows
+
+    guided_search(
+        free_model,
+        latents,
+        ResamplingScheduler(scheduler),
+        compositor,
+        config,
+        generator=torch.Generator().manual_seed(1),
+        progress_bar=lambda total: tqdm(total=total, disable=True),
+    )
+    return compositor.num_windows, dict(compositor.stats.by_phase)
+
+
+def count_only(args) -> dict:
+    """The table at the real size: 512x4608 px (latent 64 x 576), SD 2 base's 64-px latent windows, T = 50."""
+    height, width, window, steps = args.height // 8, args.width // 8, 64, args.steps
+    rows = {
+        "multidiffusion, stride 8 (diffusers')": (CDGSConfig(method="multidiffusion", num_candidates=1), 8),
+        "multidiffusion, stride 32": (CDGSConfig(method="multidiffusion", num_candidates=1), 32),
+        "spotdiffusion (64-px tiles)": (CDGSConfig(method="spotdiffusion", num_candidates=1), 32),
+        "sequential, stride 32": (CDGSConfig(method="sequential", num_candidates=1), 32),
+        "cdgs (default), stride 32": (CDGSConfig.panorama(), 32),
+        "cdgs (paper), stride 8": (CDGSConfig.paper_panorama(), 8),
+        "cdgs (paper), stride 32": (CDGSConfig.paper_panorama(), 32),
+    }
+    counted = {}
+    for name, (config, stride) in rows.items():
+        counted[name] = count_window_evaluations(config, height, width, window, stride, steps)
+    base8 = sum(counted["multidiffusion, stride 8 (diffusers')"][1].values())
+    base32 = sum(counted["multidiffusion, stride 32"][1].values())
+    print(
+        f"\nUNet window-evaluations per panorama, {args.height}x{args.width} px, SD 2 base windows (64 latent px), "
+        f"T={steps}"
+    )
+    print(f"{'method':<40}{'windows':>8}{'evals':>10}{'x MD s8':>9}{'x MD s32':>10}  by phase")
+    for name, (windows, phases) in counted.items():
+        total = sum(phases.values())
+        print(f"{name:<40}{windows:>8}{total:>10}{total / base8:>9.2f}{total / base32:>10.2f}  {phases}")
+    return counted
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--architecture", choices=["tiny", "sd2-base"], default="tiny")
@@ -169,12 +230,17 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--candidates", type=int, default=4)
     parser.add_argument("--max-resample", type=int, default=4)
-    parser.add_argument("--stride", type=int, default=8)
+    parser.add_argument("--stride", type=int, default=None, help="latent px between windows (default window / 2)")
     parser.add_argument("--sync-stride", type=int, default=16, help="SyncDiffusion's recommended stride")
     parser.add_argument("--max-batch-windows", type=int, default=None)
     parser.add_argument("--output-type", default="latent", choices=["latent", "pil"])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--count-only", action="store_true", help="count window evaluations at the real size only")
     args = parser.parse_args(argv)
+    if args.count_only:
+        if argv is None or "--width" not in argv:
+            args.height, args.width, args.steps = 512, 4608, 50
+        return count_only(args)
     rows = {}
     for method in args.methods:
         if args.device == "cpu":  # a fresh process per method, so its peak RSS is its own
@@ -200,8 +266,8 @@ def main(argv=None):
         )
     print(
         f"ratios (x) are to {args.methods[0]}; 'in UNet' is the share of wall time inside UNet forward calls "
-        "(syncdiffusion's backward through UNet and VAE is outside it); cdgs-budget = cdgs with",
-        BUDGET,
+        "(syncdiffusion's backward through UNet and VAE is outside it); cdgs is the default search, cdgs-paper "
+        "the paper's (B and U_T from --candidates / --max-resample)",
     )
     return rows
 

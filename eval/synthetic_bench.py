@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from cdgs_gen import CDGSConfig
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -85,6 +86,11 @@ def _generate(
     )
     if method == "syncdiffusion":
         common.update(sync_lpips=lpips_net, eta=0.0)
+    if method == "cdgs":  # this benchmark measures the paper's settings; eval.length_bench measures the default
+        paper = CDGSConfig.paper_panorama if world_name == "panorama" else CDGSConfig.paper_video
+        common["search"] = paper(num_candidates=b, max_resample=max_resample)
+    elif method == "best-of-n":
+        common["search"] = CDGSConfig.paper_panorama(method="multidiffusion", num_candidates=b)
     start = time.perf_counter()
     if world_name == "panorama":
         out = pipe([prompt] * seeds, height=64, width=512, **common)
@@ -127,10 +133,12 @@ def run(args) -> dict:
             rows = {}
             for method in tqdm(methods, desc=f"{world_name} / {prompt_kind}", leave=False):
                 candidates = args.candidates
-                if method == "best-of-n":  # as many evaluations as cdgs spent: N (T + P) windows-steps per window
-                    p = max(2, round(0.5 * steps))
-                    windows = 7 if world_name == "panorama" else 5
-                    candidates = max(2, round(rows["cdgs"]["nfe"] / (windows * (steps + p))))
+                if method == "best-of-n":
+                    # as many evaluations as cdgs spent: one ranked candidate costs multidiffusion's measured NFE
+                    # (T steps x the plan's windows) plus its final P-step inversion of every window
+                    p = CDGSConfig.paper_panorama().num_inversion_steps(steps)
+                    one = rows["multidiffusion"]["nfe"] * (1 + p / steps)
+                    candidates = max(2, round(rows["cdgs"]["nfe"] / one))
                 seeds = min(args.seeds, args.sync_seeds) if method == "syncdiffusion" else args.seeds
                 samples, nfe, seconds = _generate(
                     pipe, world_name, prompt, method, seeds, steps, candidates, args.max_resample, lpips_net

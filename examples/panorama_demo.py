@@ -1,4 +1,4 @@
-"""A panorama with CDGS through the Python API, on the bundled demo model (offline, ~30 s on 2 CPU cores).
+"""A panorama with CDGS through the Python API, on the bundled demo model (offline, a few seconds on 2 CPU cores).
 
 With a real checkpoint the same code is
 ``CDGSPanoramaPipeline.from_pretrained("stabilityai/stable-diffusion-2-base", torch_dtype=torch.float16).to("cuda")``
@@ -11,7 +11,7 @@ from cdgs_gen.synthetic import load_demo_panorama
 
 pipe = load_demo_panorama()
 prompt = "a wide landscape panorama"  # names no style: every style is possible, the case naive composition mixes
-for method, candidates in (("multidiffusion", 1), ("cdgs", 10)):
+for method, candidates in (("multidiffusion", 1), ("cdgs", None)):  # None: the default search's population (4)
     out = pipe(
         prompt,
         height=64,

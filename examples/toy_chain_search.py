@@ -6,7 +6,14 @@ from diffusers import DDIMScheduler
 from cdgs_gen import CDGSConfig, ResamplingScheduler, guided_search
 from cdgs_gen.toy import ToyChain
 
-for method, candidates in (("multidiffusion", 1), ("resample", 1), ("cdgs", 10)):
+CONFIGS = {
+    "multidiffusion": CDGSConfig(method="multidiffusion", num_candidates=1),
+    "resample": CDGSConfig(method="resample", num_candidates=1),
+    "cdgs (paper)": CDGSConfig.paper_panorama(),  # parallel windows, U_T=10, B=10, P=T/2
+    "cdgs": CDGSConfig(),  # the default: windows in sequence, B=4, pruned after every window
+}
+for method, config in CONFIGS.items():
+    candidates = config.num_candidates
     scheduler = DDIMScheduler(beta_schedule="squaredcos_cap_v2", clip_sample=False)
     scheduler.set_timesteps(50)
     chain = ToyChain(horizon=10)
@@ -17,7 +24,7 @@ for method, candidates in (("multidiffusion", 1), ("resample", 1), ("cdgs", 10))
         noise,
         ResamplingScheduler(scheduler, eta=1.0),
         chain.compositor(),
-        CDGSConfig(method=method, num_candidates=candidates),
+        config,
         generator=generator,
         anchors=chain.anchors(),
     )
