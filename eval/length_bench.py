@@ -7,12 +7,14 @@ Worlds and lengths (the demo models and checkers of :mod:`cdgs_gen.synthetic`, u
 * panorama: 64 x 512 / 1024 / 2048 px (7 / 15 / 31 windows of 128 px at stride 64), T = 50;
 * video: 49 / 97 / 193 frames (6 / 12 / 24 windows of 4 latent frames at stride 2), T = 30.
 
-The main table, per world and length, all measured in one run:
+The main table, per world and length, all measured in one run (DDIM eta = 0, the pipelines' default; ``--paper-eta``
+adds the paper's settings at eta = 1, as the synthetic benchmark runs them):
 
 * ``multidiffusion``, ``spotdiffusion``, ``sequential`` (one candidate each, no resampling);
 * ``cdgs (paper)``: :meth:`CDGSConfig.paper_panorama` / :meth:`~CDGSConfig.paper_video` (``--paper-seeds`` seeds:
   it is the slow one);
 * ``cdgs``: the package default, ``CDGSConfig.panorama()`` / ``CDGSConfig.video()``;
+* ``cdgs (parallel)``: the best search found that keeps every window in every model call (:func:`parallel_config`);
 * at cdgs's NFE: ``best-of-N multidiffusion`` and ``best-of-N sequential`` (N candidates ranked by the same final
   curvature score; N from the *measured* cost of one candidate, so the window count comes from the plan), and
   ``sequential, resampled`` (one candidate, the budget spent on U = NFE ratio resampling iterations at every step).
@@ -80,7 +82,14 @@ class Runner:
         return self.cache[name]
 
     def run(
-        self, world_name: str, mult: int, config: CDGSConfig, seeds: int, stride: int | None = None, seed0: int = 0
+        self,
+        world_name: str,
+        mult: int,
+        config: CDGSConfig,
+        seeds: int,
+        stride: int | None = None,
+        seed0: int = 0,
+        eta: float = 0.0,
     ) -> dict:
         """One batched pipeline call for all seeds; coherence, switches, NFE and seconds per sample."""
         pipe, world, threshold = self.world(world_name)
@@ -94,6 +103,7 @@ class Runner:
             generator=generators,
             search=config,
             stride=stride,
+            eta=eta,
             **size_of(world_name, mult),
         )
         if world_name == "video":
@@ -115,6 +125,7 @@ class Runner:
             "nfe_by_phase": {k: v / seeds for k, v in out.window_evaluations.items()},
             "seconds": seconds,
             "seeds": seeds,
+            "eta": eta,
             "config": config.as_dict(),
         }
 
@@ -127,6 +138,23 @@ def paper_config(world: str, **overrides) -> CDGSConfig:
     return (CDGSConfig.paper_panorama if world == "panorama" else CDGSConfig.paper_video)(**overrides)
 
 
+def parallel_config(**overrides) -> CDGSConfig:
+    """The best parallel search found (all windows in every model call): selection by window on the free
+    disagreement score from the first step, the global view to half the schedule, U = 2, B = 4."""
+    return CDGSConfig(
+        method="cdgs",
+        composition="overlap",
+        num_candidates=4,
+        max_resample=2,
+        resample_schedule="constant",
+        selection="window",
+        prune_score="disagreement",
+        exploration_end=0.0,
+        global_view_end=0.5,
+        **overrides,
+    )
+
+
 def single(method: str, **overrides) -> CDGSConfig:
     return CDGSConfig(method=method, num_candidates=1, max_resample=1, **overrides)
 
@@ -137,8 +165,11 @@ def main_table(runner: Runner, world: str, mult: int, args) -> dict:
     for name in ("multidiffusion", "spotdiffusion", "sequential"):
         rows[name] = runner.run(world, mult, single(name), seeds)
     rows["cdgs (paper)"] = runner.run(world, mult, paper_config(world), args.paper_seeds)
+    if args.paper_eta:  # the synthetic benchmark ran the paper's settings with stochastic DDIM steps
+        rows["cdgs (paper, eta=1)"] = runner.run(world, mult, paper_config(world), args.paper_seeds, eta=1.0)
     cdgs = default_config(world)
     rows["cdgs"] = runner.run(world, mult, cdgs, seeds)
+    rows["cdgs (parallel)"] = runner.run(world, mult, parallel_config(), seeds)
     budget = rows["cdgs"]["nfe"]
     steps = WORLDS[world]["steps"]
     ranked = cdgs.num_inversion_steps(steps)  # the final curvature ranking inverts every window this many steps
@@ -277,35 +308,39 @@ def to_markdown(results: dict) -> str:
 
 
 def pareto_figures(results: dict, out: Path) -> list[str]:
+    """One PNG per world: a panel per length, coherence against NFE ratio (log), every method labelled."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     written = []
-    markers = {"1": "o", "2": "s", "4": "^"}
     for world, per_length in results["main"].items():
-        fig, ax = plt.subplots(figsize=(7.5, 4.8))
-        names = list(next(iter(per_length.values())))
+        names = list(dict.fromkeys(name for rows in per_length.values() for name in rows))
         colours = {name: plt.cm.tab10(k % 10) for k, name in enumerate(names)}
-        for mult, rows in per_length.items():
-            for name, r in rows.items():
-                ax.scatter(r["nfe_ratio"], r["coherence"], color=colours[name], marker=markers.get(mult, "x"), s=40)
-        for name in names:
-            ax.scatter([], [], color=colours[name], label=name)
-        for mult, marker in markers.items():
-            if mult in per_length:
-                ax.scatter([], [], color="grey", marker=marker, label=f"{mult}x length")
-        ax.set_xscale("log")
-        ax.set(
-            xlabel="window evaluations per sample / multidiffusion's (log)",
-            ylabel="coherence rate",
-            ylim=(-0.05, 1.05),
-            title=f"{world}: coherence against cost at 1x, 2x, 4x length",
-        )
-        ax.axvline(20, color="grey", lw=0.6, ls="--")
-        ax.axhline(0.9, color="grey", lw=0.6, ls="--")
-        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+        fig, axes = plt.subplots(1, len(per_length), figsize=(4.6 * len(per_length), 4.4), sharey=True, squeeze=False)
+        for ax, (mult, rows) in zip(axes[0], per_length.items()):
+            for k, (name, r) in enumerate(rows.items()):
+                ax.scatter(r["nfe_ratio"], r["coherence"], color=colours[name], s=45, zorder=3)
+                ax.annotate(
+                    name,
+                    (r["nfe_ratio"], r["coherence"]),
+                    fontsize=6.5,
+                    xytext=(4, -9 + 5 * (k % 4)),
+                    textcoords="offset points",
+                    color=colours[name],
+                )
+            ax.set_xscale("log")
+            ax.axvline(20, color="grey", lw=0.6, ls="--")
+            ax.axhline(0.9, color="grey", lw=0.6, ls="--")
+            ax.set(
+                xlabel="NFE / multidiffusion's (log)",
+                title=f"{world} {length_label(world, int(mult))} ({mult}x)",
+                ylim=(-0.05, 1.08),
+                xlim=(0.3, 400),
+            )
+        axes[0][0].set_ylabel("coherence rate (checker)")
+        fig.suptitle(f"{world}: coherence against cost; dashed: the goal (>= 0.9 at <= 20x)", fontsize=9)
         fig.tight_layout()
         path = out / f"pareto_{world}.png"
         fig.savefig(path, dpi=110)
@@ -323,6 +358,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
     parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
     parser.add_argument("--no-ablation", action="store_true")
+    parser.add_argument("--paper-eta", action="store_true", help="add the paper's settings with DDIM eta=1 (slow)")
     parser.add_argument("--out", type=Path, default=Path("runs/length"))
     parser.add_argument("--quick", action="store_true", help="2 seeds, 1x and 2x, no ablation (a smoke run)")
     args = parser.parse_args(argv)
