@@ -183,6 +183,9 @@ class CDGSConfig:
             raise ValueError(f"`preset` must be one of {tuple(presets)}, got {name!r}.")
         return presets[name](**overrides)
 
+    def __post_init__(self):
+        self.validated()  # a bad field is refused where the config is made, naming the field
+
     def replace(self, **changes) -> CDGSConfig:
         return replace(self, **changes).validated()
 

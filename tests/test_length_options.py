@@ -265,3 +265,38 @@ def test_sequential_windows_continue_their_finished_neighbours(quiet):
     assert result.stats.window_evals == plan.num_windows * sum(
         CDGSConfig(max_resample=2).resample_at(i, 10) for i in range(10)
     )
+
+
+def test_method_defaults_resolve_composition_and_resampling():
+    assert CDGSConfig().effective_composition == "sequential" and CDGSConfig().effective_max_resample == 1
+    assert CDGSConfig(method="resample").effective_max_resample == 10
+    assert CDGSConfig(composition="overlap").effective_max_resample == 10  # parallel cdgs keeps the paper's U_T
+    assert CDGSConfig(method="multidiffusion").effective_composition == "overlap"
+    assert CDGSConfig(method="spotdiffusion", composition="overlap").effective_composition == "spot"
+    paper = CDGSConfig.paper_panorama()
+    assert (paper.effective_composition, paper.effective_max_resample, paper.num_inversion_steps(50)) == (
+        "overlap",
+        10,
+        25,
+    )
+    with pytest.raises(ValueError, match="composition"):
+        CDGSConfig(composition="zigzag")
+
+
+def test_inversion_never_visits_a_zero_snr_level(quiet):
+    """CogVideoX's schedule ends its noise side at abar = 0; inverting every level must not divide by zero."""
+    from diffusers import CogVideoXDDIMScheduler
+
+    scheduler = make_scheduler(
+        CogVideoXDDIMScheduler, steps=6, rescale_betas_zero_snr=True, timestep_spacing="trailing"
+    )
+    wrapped = ResamplingScheduler(scheduler)
+    assert wrapped.abar(0) == 0.0
+    model = gaussian_denoiser(scheduler, 8)
+    comp = WindowCompositor({1: plan_windows(8, 8, 4)})
+    config = CDGSConfig(method="multidiffusion", num_candidates=2, inversion_steps=None, inversion_fraction=1.0)
+    from cdgs_gen.search import score_candidates
+
+    scores = score_candidates(lambda w, t, rows: model(w, t), torch.randn(2, 8), wrapped, comp, config)
+    assert torch.isfinite(scores).all()
+    assert comp.stats.window_evals == 2 * 5  # 5 of the 6 levels: the zero-SNR one is left out
