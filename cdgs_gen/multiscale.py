@@ -30,28 +30,31 @@ from .compositor import WindowCompositor, WindowPredictor, WindowRows
 from .resampling import ResamplingScheduler, convert_model_output
 
 
-def pool_to_window(x: torch.Tensor, compositor: WindowCompositor) -> torch.Tensor:
-    """`(B, *S)` -> `(B, *window_shape)`: average pooling of every windowed axis down to the window size."""
+def _resize_axes(x: torch.Tensor, compositor: WindowCompositor, to_window: bool) -> torch.Tensor:
+    """Resizes every windowed axis of ``x``: down to the window by average pooling, or back up by linear
+    interpolation."""
     for dim, plan in compositor.plans.items():
         if plan.length == plan.window:
             continue
         moved = x.movedim(dim, -1)
         shape = moved.shape
-        pooled = F.adaptive_avg_pool1d(moved.reshape(-1, 1, shape[-1]).float(), plan.window)
-        x = pooled.to(x.dtype).reshape(*shape[:-1], plan.window).movedim(-1, dim)
+        flat = moved.reshape(-1, 1, shape[-1]).float()
+        if to_window:
+            size, resized = plan.window, F.adaptive_avg_pool1d(flat, plan.window)
+        else:
+            size, resized = plan.length, F.interpolate(flat, size=plan.length, mode="linear")
+        x = resized.to(x.dtype).reshape(*shape[:-1], size).movedim(-1, dim)
     return x
+
+
+def pool_to_window(x: torch.Tensor, compositor: WindowCompositor) -> torch.Tensor:
+    """`(B, *S)` -> `(B, *window_shape)`: average pooling of every windowed axis down to the window size."""
+    return _resize_axes(x, compositor, to_window=True)
 
 
 def upsample_to_latent(x: torch.Tensor, compositor: WindowCompositor) -> torch.Tensor:
     """`(B, *window_shape)` -> `(B, *S)`: linear interpolation of every windowed axis back to the latent's length."""
-    for dim, plan in compositor.plans.items():
-        if plan.length == plan.window:
-            continue
-        moved = x.movedim(dim, -1)
-        shape = moved.shape
-        up = F.interpolate(moved.reshape(-1, 1, shape[-1]).float(), size=plan.length, mode="linear")
-        x = up.to(x.dtype).reshape(*shape[:-1], plan.length).movedim(-1, dim)
-    return x
+    return _resize_axes(x, compositor, to_window=False)
 
 
 def pooling_factor(compositor: WindowCompositor) -> float:

@@ -102,6 +102,15 @@ def refill_counts(population: int, num_elites: int) -> list[int]:
     return [base + (1 if k < extra else 0) for k in range(num_elites)]
 
 
+def refill_copies(population: int, num_elites: int, groups: int, device=None) -> torch.BoolTensor:
+    """`(G * B,)` True for every refilled row that is not the first copy of its elite (the rows that must diverge),
+    in the order :func:`refill_index` builds the population."""
+    counts = torch.tensor(refill_counts(population, num_elites), device=device)
+    first = torch.zeros(population, dtype=torch.bool, device=device)
+    first[torch.cumsum(counts, 0) - counts] = True
+    return (~first).repeat(groups)
+
+
 def refill_index(elites: torch.LongTensor, population: int) -> torch.LongTensor:
     """`(G, K)` elite indices -> `(G * B,)` flat source index that rebuilds every group's population.
 

@@ -41,6 +41,7 @@ from .pruning import (
     inversion_curvature,
     overlap_costs,
     own_disagreement,
+    refill_copies,
     refill_counts,
     refill_index,
     select_paths,
@@ -469,9 +470,7 @@ def _prune(predict, x, out, window_out, model_in, i, t, scheduler, compositor, c
         unary = g.reshape(groups, b, -1)
     k = config.num_elites if config.selection == "candidate" or config.num_elites < b else b
     counts = torch.tensor(refill_counts(b, k), device=x.device)
-    first_copy = torch.zeros(b, dtype=torch.bool, device=x.device)
-    first_copy[torch.cumsum(counts, 0) - counts] = True
-    copies = (~first_copy).repeat(groups)
+    copies = refill_copies(b, k, groups, x.device)
     if config.selection == "candidate":
         if unary is not None:
             scores = aggregate_scores(unary.reshape(groups * b, -1), config.score_aggregation).reshape(groups, b)
@@ -686,10 +685,8 @@ def sequential_generation(
                 )
                 scores = cumulative.reshape(groups, b)
                 index = refill_index(distinct_elites(scores, clean, config.num_elites), b)
-                counts = torch.tensor(refill_counts(b, config.num_elites), device=latents.device)
-                first_copy = torch.zeros(b, dtype=torch.bool, device=latents.device)
-                first_copy[torch.cumsum(counts, 0) - counts] = True
-                copies = (~first_copy).repeat(groups).reshape(-1, *([1] * (latents.ndim - 1)))
+                copies = refill_copies(b, config.num_elites, groups, latents.device)
+                copies = copies.reshape(-1, *([1] * (latents.ndim - 1)))
                 fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
                 clean, cumulative = clean[index], cumulative[index]
                 noise = torch.where(copies, fresh * scheduler.init_noise_scale, noise[index])
