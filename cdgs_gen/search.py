@@ -1,20 +1,26 @@
-"""The guided-search denoising loop (paper Algorithms 1 and 2) and its one config.
+"""The guided-search denoising loop (paper Algorithms 1 and 2), the sequential composition, and their one config.
 
 ``method`` switches parts of the same loop on:
 
 * ``"multidiffusion"`` -- composition only (MultiDiffusion / GSC / Gen-L-Video): average window outputs, one
   scheduler step on the full latent. With ``num_candidates > 1`` it is best-of-N by the final score.
+* ``"spotdiffusion"`` -- multidiffusion on non-overlapping tiles whose grid shifts at every evaluation.
 * ``"resample"`` -- composition + iterative resampling U(t) times per step ("CDGS w/o PR").
-* ``"cdgs"`` -- composition + resampling + inversion-curvature pruning of the population between
-  ``exploration_end`` and ``pruning_end`` (fractions of the schedule's progress).
+* ``"sequential"`` -- the windows one after another, each continuing the finished ones held as anchors.
+* ``"cdgs"`` -- composition + resampling + pruning of the population. By default (chosen on the synthetic worlds)
+  the composition is sequential and the population is pruned after every window; with ``composition="overlap"``
+  or ``"spot"`` it is the paper's parallel search, pruning between ``exploration_end`` and ``pruning_end``
+  (fractions of the schedule's progress), by whole candidates or by window splices.
 
-One step ``i`` (level ``t_i``), for the whole population at once (Algorithm 2, then Algorithm 1 lines 4-9)::
+One parallel step ``i`` (level ``t_i``), for the whole population at once (Algorithm 2, then Algorithm 1 lines
+4-9)::
 
     for u in 1..U(i):
-        out = composed model output at x_i                       (Eq. 3, averaged over windows)
+        out = composed model output at x_i                       (Eq. 3, averaged over windows; + global view)
         if u < U(i):
             x_{i+1} = step(out, x_i); inpaint anchors at level i+1; x_i ~ q(x_i | x_{i+1})
-    if pruning now: x0 = Tweedie(out, x_i); rank by curvature J(x0); keep the best K; refill to B
+    if pruning now: x0 = Tweedie(out, x_i); rank by curvature J(x0) (Eq. 4) or overlap disagreement; keep the best
+        K candidates or splices; refill to B (copies take an ancestral step so they diverge)
     x_{i+1} = step(out, x_i); inpaint anchors at level i+1
 
 Randomness comes only from the caller's generator(s), drawn at full-latent shape, so the same seed gives the same
@@ -510,7 +516,8 @@ def guided_search(
     progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
     guidance: LatentGuidance | None = None,
 ) -> SearchResult:
-    """Denoises a population of composed latents with resampling and pruning.
+    """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
+    the sequential composition to :func:`sequential_generation`.
 
     Args:
         predict: the window denoiser ``predict(windows, t, rows) -> model_output`` (guidance already applied).
