@@ -250,6 +250,29 @@ def geometry_table(runner: Runner, mult: int, seeds: int) -> dict:
     return out
 
 
+def timing_table(runner: Runner, mult: int, seeds: int, worlds) -> dict:
+    """Wall time of the default, the parallel search and the resampled sequential baseline (U=4, about the default's
+    NFE) against multidiffusion's, in one quiet run (after a warm-up call)."""
+    out: dict = {}
+    for world in worlds:
+        rows = {
+            "multidiffusion": single("multidiffusion"),
+            "cdgs": default_config(world),
+            "cdgs (parallel)": parallel_config(),
+            "sequential, resampled (U=4)": single("sequential").replace(max_resample=4, resample_schedule="constant"),
+        }
+        runner.run(world, mult, single("multidiffusion"), 2)  # warm-up
+        out[world] = {name: runner.run(world, mult, config, seeds) for name, config in rows.items()}
+        base = out[world]["multidiffusion"]["seconds"]
+        print(f"\n{world} {length_label(world, mult)}: wall time per sample ({seeds} seeds in one batched call)")
+        for name, r in out[world].items():
+            print(
+                f"  {name:<30} coherent {r['coherence']:.2f}  NFE {r['nfe']:>7.0f}  {r['seconds']:.3f} s  "
+                f"x{r['seconds'] / base:.1f}"
+            )
+    return out
+
+
 def _fmt_row(name: str, r: dict) -> str:
     return (
         f"| {name} | {r['coherence']:.2f} | {r['switches']:.2f} | {r['nfe']:.0f} | {r['nfe_ratio']:.1f} | "
@@ -361,7 +384,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--paper-eta", action="store_true", help="add the paper's settings with DDIM eta=1 (slow)")
     parser.add_argument("--out", type=Path, default=Path("runs/length"))
     parser.add_argument("--quick", action="store_true", help="2 seeds, 1x and 2x, no ablation (a smoke run)")
+    parser.add_argument("--timing", action="store_true", help="only the wall-time table at 4x length (8 seeds)")
     args = parser.parse_args(argv)
+    if args.timing:
+        return timing_table(Runner(), 4, 8, args.worlds)
     if args.quick:
         args.seeds = args.paper_seeds = args.ablation_seeds = 2
         args.lengths, args.no_ablation = [1, 2], True
