@@ -300,3 +300,45 @@ def test_inversion_never_visits_a_zero_snr_level(quiet):
     scores = score_candidates(lambda w, t, rows: model(w, t), torch.randn(2, 8), wrapped, comp, config)
     assert torch.isfinite(scores).all()
     assert comp.stats.window_evals == 2 * 5  # 5 of the 6 levels: the zero-SNR one is left out
+
+
+def _sequential_snapshots(plans, shape, quiet):
+    scheduler = make_scheduler(DDIMScheduler, steps=8)
+    comp = WindowCompositor(plans)
+    window_numel = 1
+    for size in comp.window_shape(shape):
+        window_numel *= size
+    model = gaussian_denoiser(scheduler, window_numel)
+    snapshots = []
+    gen = torch.Generator().manual_seed(0)
+    result = guided_search(
+        lambda w, t, rows: model(w.reshape(w.shape[0], -1), t).reshape(w.shape),
+        torch.randn(*shape, generator=gen),
+        ResamplingScheduler(scheduler),
+        comp,
+        CDGSConfig(method="sequential", num_candidates=1),
+        generator=gen,
+        step_callback=lambda m, t, clean: snapshots.append(clean.clone()),
+        progress_bar=quiet,
+    )
+    return comp, snapshots, result
+
+
+def test_sequential_closes_a_circular_chain_on_its_first_window(quiet):
+    plans = {2: plan_windows(32, 16, 8, circular=True)}  # window 3 covers 24..31 and wraps onto 0..7
+    comp, snaps, result = _sequential_snapshots(plans, (1, 2, 32), quiet)
+    assert comp.num_windows == 4
+    for later in snaps[1:]:
+        assert torch.equal(later[..., :16], snaps[0][..., :16])  # what window 0 made is held by the wrapping window
+    assert torch.isfinite(result.latents).all() and result.latents.abs().sum(dim=1).min() > 0
+
+
+def test_sequential_runs_a_grid_of_windows_in_raster_order(quiet):
+    plans = {2: plan_windows(12, 8, 4), 3: plan_windows(16, 8, 4)}  # 2 x 3 windows over a tall panorama
+    comp, snaps, result = _sequential_snapshots(plans, (1, 2, 12, 16), quiet)
+    assert len(snaps) == comp.num_windows == 6
+    filled = [(s != 0).float().mean().item() for s in snaps]
+    assert filled == sorted(filled) and filled[-1] == 1.0  # every window adds positions, and all are covered
+    # after the first row of windows (rows 0..7, all columns) the second row holds them: they never change again
+    assert torch.equal(snaps[2][..., :8, :], snaps[-1][..., :8, :])
+    assert not torch.equal(snaps[2][..., 8:, :], snaps[-1][..., 8:, :])  # the rows below were still to come
