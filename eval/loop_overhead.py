@@ -43,8 +43,14 @@ def measure(method: str, args) -> dict:
     scheduler.set_timesteps(args.steps)
     length = args.window + (args.windows - 1) * args.stride
     compositor = WindowCompositor({2: plan_windows(length, args.window, args.stride)})
-    b = 1 if method == "multidiffusion" else args.candidates
-    config = CDGSConfig(method=method, num_candidates=b, max_resample=args.max_resample)
+    if method == "cdgs":  # the default search: windows in sequence, its own B
+        config = CDGSConfig()
+    elif method == "cdgs (paper)":
+        config = CDGSConfig.paper_panorama(num_candidates=args.candidates, max_resample=args.max_resample)
+    else:
+        b = 1 if method == "multidiffusion" else args.candidates
+        config = CDGSConfig(method=method, num_candidates=b, max_resample=args.max_resample)
+    b = config.num_candidates
     model = TimedMLP(args.window, args.channels)
     gen = torch.Generator().manual_seed(0)
     latents = torch.randn(b, args.channels, length, generator=gen)
@@ -79,10 +85,10 @@ def main(argv=None):
     parser.add_argument("--candidates", type=int, default=10)
     parser.add_argument("--max-resample", type=int, default=10)
     args = parser.parse_args(argv)
-    rows = {m: measure(m, args) for m in ("multidiffusion", "resample", "cdgs")}
+    rows = {m: measure(m, args) for m in ("multidiffusion", "resample", "cdgs (paper)", "cdgs")}
     base = rows["multidiffusion"]
     print(
-        f"\n{args.windows}-window chain, T={args.steps}, U_T={args.max_resample}, B={args.candidates} (cdgs, resample)"
+        f"\n{args.windows}-window chain, T={args.steps}, U_T={args.max_resample}, B={args.candidates} (resample, cdgs (paper)); cdgs is the default search"
     )
     print(f"{'method':<16}{'NFE':>10}{'x MD':>8}{'calls':>8}{'seconds':>10}{'x MD':>8}{'overhead':>10}{'ms/call':>9}")
     for m, r in rows.items():
