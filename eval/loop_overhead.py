@@ -88,7 +88,8 @@ def main(argv=None):
     rows = {m: measure(m, args) for m in ("multidiffusion", "resample", "cdgs (paper)", "cdgs")}
     base = rows["multidiffusion"]
     print(
-        f"\n{args.windows}-window chain, T={args.steps}, U_T={args.max_resample}, B={args.candidates} (resample, cdgs (paper)); cdgs is the default search"
+        f"\n{args.windows}-window chain, T={args.steps}, U_T={args.max_resample}, B={args.candidates} "
+        "(resample, cdgs (paper)); cdgs is the default search"
     )
     print(f"{'method':<16}{'NFE':>10}{'x MD':>8}{'calls':>8}{'seconds':>10}{'x MD':>8}{'overhead':>10}{'ms/call':>9}")
     for m, r in rows.items():
