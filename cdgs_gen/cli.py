@@ -57,6 +57,8 @@ OVERRIDES = {
     },
 }
 MANIFEST = "manifest.jsonl"
+# --scheduler choices (pipelines.conditioning.SCHEDULER_CHOICES names the classes; kept here so --help needs no import)
+SCHEDULER_NAMES = ("ddim", "ddpm", "euler", "euler-ancestral", "dpm++", "cogvideox-ddim", "cogvideox-dpm")
 
 
 def _default_candidates(method: str) -> int:
@@ -253,6 +255,17 @@ def load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None
     return pipe, model, _resolved_revision(pipe, revision)
 
 
+def choose_scheduler(pipe, kind: str, name: str | None) -> None:
+    """``--scheduler NAME`` builds that scheduler from the loaded one's config; without it a scheduler the search
+    cannot use (the PNDM of SD 1.x / 2.x checkpoints) is converted, as the pipelines themselves do."""
+    from cdgs_gen.pipelines.conditioning import ensure_supported_scheduler, scheduler_from_config
+
+    if name is not None:
+        pipe.scheduler = scheduler_from_config(name, pipe.scheduler.config)
+    else:
+        ensure_supported_scheduler(pipe, "ddim" if kind == "panorama" else "cogvideox-ddim")
+
+
 def _resolved_revision(pipe, revision):
     path = str(getattr(pipe.config, "_name_or_path", "") or "")
     parts = Path(path).parts
@@ -360,6 +373,7 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
         "arguments": {**item.args, **{k: v for k, v in kw.items()}},
         "model": model_id,
         "revision": revision,
+        "scheduler": type(pipe.scheduler).__name__,
         "versions": {
             "cdgs_gen": cdgs_gen.__version__,
             "torch": torch.__version__,
@@ -390,7 +404,14 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--seeds", default="0", help="e.g. 0-9, 3 or 1,4,7 (default 0)")
         p.add_argument("--out", type=Path, required=True)
-        p.add_argument("--num-candidates", type=int, default=None, help="population B (default 10 for cdgs, else 1)")
+        p.add_argument("--num-candidates", type=int, default=None, help="population B (default 4 for cdgs, else 1)")
+        p.add_argument(
+            "--scheduler",
+            default=None,
+            choices=list(SCHEDULER_NAMES),
+            help="build this scheduler from the checkpoint's scheduler config (default: the checkpoint's own when the "
+            "search supports it, else DDIM for SD / CogVideoX-DDIM for CogVideoX, with one logged line)",
+        )
         p.add_argument("--steps", type=int, default=None, help="denoising steps (default 50 panorama, 30 video)")
         p.add_argument("--guidance-scale", type=float, default=None)
         p.add_argument("--negative-prompt", default=None)
@@ -464,6 +485,7 @@ def run(argv: list[str] | None = None) -> int:
             raise CLIError(f"item {item.id}: method must be one of {allowed}, got {method!r}.")
     _check_out(args.out)
     pipe, model_id, revision = load_pipeline(kind, args.model, args.dtype, args.revision)
+    choose_scheduler(pipe, kind, args.scheduler)
     validate(pipe, kind, items, args)
 
     device = args.device or str(state.device)

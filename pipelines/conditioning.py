@@ -6,12 +6,26 @@ which prompt it belongs to, and its window position says which placed prompt(s) 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 import torch
 from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
 
-from cdgs_gen import CDGSConfig, WindowRows
+from cdgs_gen import CDGSConfig, WindowRows, check_scheduler_supported
+
+logger = logging.getLogger(__name__)
+
+# The schedulers the CLI's --scheduler names, and how each is built from a loaded scheduler's config.
+SCHEDULER_CHOICES = {
+    "ddim": "DDIMScheduler",
+    "ddpm": "DDPMScheduler",
+    "euler": "EulerDiscreteScheduler",
+    "euler-ancestral": "EulerAncestralDiscreteScheduler",
+    "dpm++": "DPMSolverMultistepScheduler",
+    "cogvideox-ddim": "CogVideoXDDIMScheduler",
+    "cogvideox-dpm": "CogVideoXDPMScheduler",
+}
 
 
 def placed_prompt_weights(window_starts: torch.Tensor, window: int, length: int, num_prompts: int) -> torch.Tensor:
@@ -132,3 +146,41 @@ def search_config(method: str, search: CDGSConfig | None = None, preset: str = "
     base = search if search is not None else CDGSConfig.preset(preset)
     knobs = {k: v for k, v in knobs.items() if v is not None}
     return base.replace(method="multidiffusion" if method == "syncdiffusion" else method, **knobs)
+
+
+def scheduler_from_config(name: str, config) -> object:
+    """A supported scheduler built from another scheduler's config (noise schedule, prediction type, timestep spacing
+    and offset kept). ``name`` is a key of :data:`SCHEDULER_CHOICES`. DDIM is built with ``clip_sample=False`` unless
+    the config says otherwise: the schedulers it replaces (PNDM) never clip, and latents are not in [-1, 1]."""
+    import diffusers
+
+    if name not in SCHEDULER_CHOICES:
+        raise ValueError(f"`scheduler` must be one of {tuple(SCHEDULER_CHOICES)}, got {name!r}.")
+    cls = getattr(diffusers, SCHEDULER_CHOICES[name])
+    overrides = {}
+    if name == "ddim" and "clip_sample" not in dict(config):
+        overrides["clip_sample"] = False
+    if name == "dpm++":
+        overrides["algorithm_type"] = "dpmsolver++"
+    return cls.from_config(config, **overrides)
+
+
+def ensure_supported_scheduler(pipe, fallback: str) -> None:
+    """Real checkpoints ship schedulers the core cannot resample with (Stable Diffusion 1.x / 2.x ship PNDM): replace
+    the pipeline's scheduler by ``fallback`` built from its config, and say so in one logged line. A supported
+    scheduler is left as it is."""
+    try:
+        check_scheduler_supported(pipe.scheduler)
+        return
+    except ValueError:
+        pass
+    before = type(pipe.scheduler).__name__
+    pipe.scheduler = scheduler_from_config(fallback, pipe.scheduler.config)
+    logger.warning(
+        "%s is not supported by CDGS resampling: using %s built from its config (same noise schedule, prediction "
+        "type, spacing and offset). Choose another with `pipe.scheduler = EulerDiscreteScheduler.from_config("
+        "pipe.scheduler.config)` or `cdgs-gen --scheduler {%s}`.",
+        before,
+        type(pipe.scheduler).__name__,
+        "|".join(SCHEDULER_CHOICES),
+    )

@@ -28,6 +28,7 @@ from diffusers.utils import BaseOutput
 from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
 from cdgs_gen.pipelines.conditioning import (
     RowConditioning,
+    ensure_supported_scheduler,
     make_cfg_predictor,
     prompt_batch_size,
     resolve_method,
@@ -234,6 +235,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         cfg = self.transformer.config
         height = height or cfg.sample_height * self.vae_scale_factor_spatial
         width = width or cfg.sample_width * self.vae_scale_factor_spatial
+        ensure_supported_scheduler(self, "cogvideox-ddim")  # a scheduler the core cannot resample with
         method, num_candidates = resolve_method(method, num_candidates, num_videos_per_prompt, search, "video")
         window = window_frames if window_frames is not None else self.native_latent_frames()
         stride = stride if stride is not None else -(-window // 2)

@@ -16,7 +16,13 @@ from diffusers import StableDiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size, resolve_method, search_config
+from cdgs_gen.pipelines.conditioning import (
+    RowConditioning,
+    ensure_supported_scheduler,
+    prompt_batch_size,
+    resolve_method,
+    search_config,
+)
 from cdgs_gen.pipelines.panorama_common import (
     SYNC_DEFAULTS,
     CDGSPanoramaPipelineOutput,
@@ -181,6 +187,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
         callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
+        ensure_supported_scheduler(self, "ddim")  # e.g. the PNDM that SD 1.x / 2.x checkpoints ship
         method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)
         stride = stride if stride is not None else default_stride(window)

@@ -221,3 +221,48 @@ def test_two_accelerate_processes_make_each_item_once(tmp_path):
     a = np.asarray(Image.open(out / "p0001-s2.png"))
     b = np.asarray(Image.open(single / "p0001-s2.png"))
     assert np.array_equal(a, b)
+
+
+def test_scheduler_choice_builds_it_from_the_checkpoint_config_and_is_recorded(tmp_path):
+    """--scheduler euler on the demo panorama model: the item is generated with Euler built from the shipped config,
+    and the manifest line says which scheduler ran."""
+    import json
+
+    from cdgs_gen.cli import main
+
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a panorama at sunset\n")
+    out = tmp_path / "out"
+    code = main(
+        [
+            "panorama",
+            "--prompts",
+            str(prompts),
+            "--out",
+            str(out),
+            "--device",
+            "cpu",
+            "--steps",
+            "4",
+            "--method",
+            "multidiffusion",
+            "--scheduler",
+            "euler",
+        ]
+    )
+    assert code == 0
+    row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
+    assert row["scheduler"] == "EulerDiscreteScheduler"
+
+
+def test_unknown_scheduler_choice_is_one_line_exit_2(tmp_path, capsys):
+    import pytest
+
+    from cdgs_gen.cli import main
+
+    prompts = tmp_path / "p.txt"
+    prompts.write_text("a panorama\n")
+    with pytest.raises(SystemExit) as info:
+        main(["panorama", "--prompts", str(prompts), "--out", str(tmp_path / "o"), "--scheduler", "pndm"])
+    assert info.value.code == 2
+    assert "--scheduler" in capsys.readouterr().err

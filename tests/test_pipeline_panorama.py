@@ -192,12 +192,37 @@ def test_bad_inputs_raise_clear_errors(pipe, kwargs, match):
         pipe("a sea", **args)
 
 
-def test_unsupported_scheduler_is_refused(components):
+def test_a_shipped_pndm_scheduler_is_replaced_by_ddim_from_its_config(components, caplog):
+    """SD 1.x / 2.x checkpoints ship PNDM (here SD 1.5's scheduler_config.json): the call converts it to DDIM with
+    the same schedule, says so once, and gives what a DDIM built by hand from that config gives."""
+    import json
+    from pathlib import Path
+
+    from diffusers import DDIMScheduler
+
+    shipped = json.loads((Path(__file__).parent / "fixtures" / "sd15_scheduler_config.json").read_text())
     comps = dict(components)
-    comps["scheduler"] = PNDMScheduler.from_config(components["scheduler"].config)
+    comps["scheduler"] = PNDMScheduler.from_config(shipped)
     pipe = CDGSPanoramaPipeline(**comps)
-    with pytest.raises(ValueError, match="DDIMScheduler"):
-        pipe("a sea", **FAST)
+    pipe.set_progress_bar_config(disable=True)
+    with caplog.at_level("WARNING"):
+        got = pipe("a sea", **FAST, method="multidiffusion", num_candidates=1, generator=_gen()).images
+    assert isinstance(pipe.scheduler, DDIMScheduler)
+    assert sum("PNDMScheduler is not supported" in r.getMessage() for r in caplog.records) == 1
+    cfg = pipe.scheduler.config
+    assert (cfg.beta_schedule, cfg.beta_start, cfg.beta_end, cfg.steps_offset) == ("scaled_linear", 0.00085, 0.012, 1)
+    assert (cfg.set_alpha_to_one, cfg.clip_sample, cfg.prediction_type) == (False, False, "epsilon")
+    assert torch.equal(pipe.scheduler.alphas_cumprod, PNDMScheduler.from_config(shipped).alphas_cumprod)
+    by_hand = dict(components)
+    by_hand["scheduler"] = DDIMScheduler.from_config(shipped, clip_sample=False)
+    ref = CDGSPanoramaPipeline(**by_hand)
+    ref.set_progress_bar_config(disable=True)
+    want = ref("a sea", **FAST, method="multidiffusion", num_candidates=1, generator=_gen()).images
+    assert torch.equal(got, want)
+    with caplog.at_level("WARNING"):
+        caplog.clear()
+        pipe("a sea", **FAST, method="multidiffusion", num_candidates=1, generator=_gen())
+    assert not any("not supported" in r.getMessage() for r in caplog.records)  # converted once, for good
 
 
 def test_save_load_round_trip(pipe, tmp_path):
