@@ -18,7 +18,26 @@ from .windows import WindowPlan, plan_windows
 
 __version__ = "0.1.0"
 
+# The pipelines import diffusers' model code; they load on first use so that importing the core stays light.
+_PIPELINES = {
+    "CDGSPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama",
+    "CDGSPanoramaXLPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama_xl",
+    "CDGSLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_long_video",
+}
+
+
+def __getattr__(name: str):
+    if name in _PIPELINES:
+        import importlib
+
+        return getattr(importlib.import_module(_PIPELINES[name]), name)
+    raise AttributeError(f"module 'cdgs_gen' has no attribute {name!r}")
+
+
 __all__ = [
+    "CDGSLongVideoPipeline",
+    "CDGSPanoramaPipeline",
+    "CDGSPanoramaXLPipeline",
     "METHODS",
     "Anchors",
     "CDGSConfig",

@@ -515,6 +515,7 @@ def guided_search(
     step_callback: StepCallback | None = None,
     progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
     guidance: LatentGuidance | None = None,
+    interrupt: Callable[[], bool] | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to :func:`sequential_generation`.
@@ -532,6 +533,8 @@ def guided_search(
         progress_bar: ``progress_bar(total)`` returning a tqdm-like context (default: tqdm).
         guidance: ``guidance(i, t, latents) -> latents`` applied at the start of every step, before the model is
             asked (e.g. SyncDiffusion's perceptual gradient step); None for none.
+        interrupt: ``interrupt() -> bool`` asked before every step (diffusers' ``pipe._interrupt``): once True, no
+            further model call is made and the latents as they are come back, unranked (``scores`` None).
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
@@ -549,7 +552,17 @@ def guided_search(
         )
     if config.effective_composition == "sequential":
         return sequential_generation(
-            predict, latents, scheduler, compositor, config, generator, anchors, step_callback, progress_bar, guidance
+            predict,
+            latents,
+            scheduler,
+            compositor,
+            config,
+            generator,
+            anchors,
+            step_callback,
+            progress_bar,
+            guidance,
+            interrupt,
         )
     groups = latents.shape[0] // b
     n = scheduler.num_steps
@@ -560,8 +573,12 @@ def guided_search(
     progress = progress_bar or _default_progress
     compose = _Composer(compositor, scheduler, config)
 
+    interrupted = False
     with progress(n) as bar:
         for i in range(n):
+            if interrupt is not None and interrupt():
+                interrupted = True
+                break
             t = scheduler.timesteps[i]
             if guidance is not None:
                 x = guidance(i, t, x)
@@ -602,16 +619,16 @@ def guided_search(
                 history.append(record)
             bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
             bar.update()
-    return _finish(predict, x, scheduler, compositor, config, groups, history)
+    return _finish(predict, x, scheduler, compositor, config, groups, history, interrupted)
 
 
-def _finish(predict, x, scheduler, compositor, config, groups, history) -> SearchResult:
-    """Final ranking: the best ``num_outputs`` distinct candidates per group first."""
+def _finish(predict, x, scheduler, compositor, config, groups, history, interrupted=False) -> SearchResult:
+    """Final ranking: the best ``num_outputs`` distinct candidates per group first (none after an interrupt)."""
     b = config.num_candidates
     scores = None
     k = config.num_outputs
     order = torch.arange(k, device=x.device).expand(groups, k)
-    if config.scores_final():
+    if config.scores_final() and not interrupted:
         all_scores = score_candidates(predict, x, scheduler, compositor, config, phase="final").reshape(groups, b)
         order = distinct_elites(all_scores, x, k)
         scores = torch.gather(all_scores, 1, order)
@@ -632,6 +649,7 @@ def sequential_generation(
     step_callback: StepCallback | None = None,
     progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
     guidance: LatentGuidance | None = None,
+    interrupt: Callable[[], bool] | None = None,
 ) -> SearchResult:
     """The sequential baseline (``method="sequential"``): windows one after another (left to right, first frame to
     last), each denoised on its own while the positions earlier windows finished are held as anchors, inpainted with
@@ -639,7 +657,8 @@ def sequential_generation(
     neighbour. Every window starts from the caller's noise at its positions. Costs M * sum_t U(t) window evaluations
     per candidate, i.e. MultiDiffusion's count at U = 1; B > 1 candidates are ranked at the end as usual.
     ``step_callback`` is called after each window's last step with the window index as ``i``; ``guidance`` at every
-    step of every window, with that window's latents.
+    step of every window, with that window's latents. After an ``interrupt`` the finished windows come back (the
+    positions no window finished are zero), unranked.
     """
     b = config.num_candidates
     groups = latents.shape[0] // b
@@ -667,6 +686,8 @@ def sequential_generation(
             x = window_anchor.inpaint(compositor.split(noise)[select], 0, scheduler, generator)
             scheduler.reset_history()
             for i in range(n):
+                if interrupt is not None and interrupt():
+                    return _finish(predict, clean, scheduler, compositor, config, groups, history, interrupted=True)
                 t = scheduler.timesteps[i]
                 if guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
                     x = guidance(i, t, x)

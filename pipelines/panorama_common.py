@@ -326,6 +326,7 @@ def generate_panorama(
         step_callback=step_callback,
         progress_bar=progress,
         guidance=guidance,
+        interrupt=lambda: bool(getattr(pipe, "_interrupt", False)),
     )
     final = result.latents
     has_nsfw = None
@@ -343,8 +344,8 @@ def generate_panorama(
         do_denormalize = [True] * image.shape[0] if has_nsfw is None else [not n for n in has_nsfw]
         image = pipe.image_processor.postprocess(image, output_type=output_type, do_denormalize=do_denormalize)
     pipe.maybe_free_model_hooks()
-    if not return_dict:
-        return image, result.scores
+    if not return_dict:  # as the parents: (images, nsfw_content_detected); the scores stay on the output object
+        return image, has_nsfw
     return CDGSPanoramaPipelineOutput(
         images=image,
         scores=result.scores,

@@ -227,7 +227,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             search: a :class:`~cdgs_gen.CDGSConfig` with every search setting; the flat knobs, when set, override it.
 
         Returns:
-            :class:`CDGSLongVideoPipelineOutput`, or ``(frames, scores)`` when ``return_dict=False``.
+            :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
         """
         if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
@@ -367,6 +367,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             step_callback=step_callback,
             progress_bar=lambda n: self.progress_bar(total=n),
             guidance=set_guidance,
+            interrupt=lambda: bool(self._interrupt),
         )
         self._current_timestep = None
         final = result.latents.to(cond.dtype)
@@ -386,8 +387,8 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             else:
                 frames = torch.cat(videos)
         self.maybe_free_model_hooks()
-        if not return_dict:
-            return frames, result.scores
+        if not return_dict:  # as CogVideoXPipeline: a one-element tuple; the scores stay on the output object
+            return (frames,)
         return CDGSLongVideoPipelineOutput(
             frames=frames,
             scores=result.scores,

@@ -182,7 +182,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
                 global view, ...); the flat knobs above, when set, override its fields.
 
         Returns:
-            :class:`CDGSPanoramaPipelineOutput`, or ``(images, scores)`` when ``return_dict=False``.
+            :class:`CDGSPanoramaPipelineOutput`, or ``(images, nsfw_content_detected)`` when ``return_dict=False``
+            (as the parent; the scores stay on the output object).
         """
         if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
@@ -191,6 +192,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)
         stride = stride if stride is not None else default_stride(window)
+        height = height if height is not None else window * self.vae_scale_factor  # the model's own image size
+        width = width if width is not None else 4 * window * self.vae_scale_factor
         self.check_inputs(
             prompt,
             height,

@@ -176,7 +176,8 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         and ``crops_coords_top_left`` to (0, 0): every window is conditioned as a whole, uncropped SDXL image.
 
         Returns:
-            :class:`~cdgs_gen.pipelines.panorama_common.CDGSPanoramaPipelineOutput`, or ``(images, scores)``.
+            :class:`~cdgs_gen.pipelines.panorama_common.CDGSPanoramaPipelineOutput`, or
+            ``(images, nsfw_content_detected)`` when ``return_dict=False`` (as the parent).
         """
         if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
@@ -185,6 +186,8 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)
         stride = stride if stride is not None else default_stride(window)
+        height = height if height is not None else window * self.vae_scale_factor  # the model's own image size
+        width = width if width is not None else 4 * window * self.vae_scale_factor
         self.check_inputs(
             prompt,
             prompt_2,

@@ -202,3 +202,19 @@ def test_unsupported_scheduler_is_refused():
     pipe = _pipe(scheduler=EulerDiscreteScheduler)
     with pytest.raises(ValueError, match="CogVideoXDDIMScheduler"):
         pipe("a sea", num_frames=17, **FAST)
+
+
+def test_interrupt_and_return_dict_follow_the_cogvideox_parent(pipe):
+    calls = []
+
+    def stop_at_once(p, i, t, tensors):
+        calls.append(i)
+        p._interrupt = True
+        return tensors
+
+    kwargs = dict(prompt="a fox", num_frames=33, **FAST, method="multidiffusion", generator=_gen())
+    full = pipe(**kwargs).window_evaluations["sample"]
+    cut = pipe(**kwargs, callback_on_step_end=stop_at_once).window_evaluations["sample"]
+    assert calls == [0] and cut * 3 == full  # one of three steps ran
+    out = pipe(**kwargs, return_dict=False)
+    assert isinstance(out, tuple) and len(out) == 1 and out[0].shape[0] == 1

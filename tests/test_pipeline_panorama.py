@@ -420,3 +420,42 @@ def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
     assert out.window_evaluations["sample"] == 4 * 5 * 6  # B x windows x steps, no resampling
     assert out.window_evaluations["prune"] == 4 * 4 * 3  # 4 prunes x B x P=3
     assert out.window_evaluations["final"] == 4 * 5 * 3
+
+
+@pytest.mark.parametrize("method", ["multidiffusion", "cdgs"])
+def test_interrupt_from_a_callback_stops_the_loop(pipe, method):
+    """As in diffusers' parents: a callback that sets ``pipe._interrupt`` stops all further model calls."""
+    seen = []
+
+    def stop_after_two(p, i, t, tensors):
+        seen.append(i)
+        if len(seen) == 2:
+            p._interrupt = True
+        return tensors
+
+    kwargs = dict(FAST, num_inference_steps=6, method=method, generator=_gen())
+    full = pipe("a bay", **kwargs).window_evaluations
+    out = pipe("a bay", **kwargs, callback_on_step_end=stop_after_two)
+    assert len(seen) == 2
+    assert sum(out.window_evaluations.values()) < sum(full.values())
+    if method == "multidiffusion":  # 2 of 6 steps, 5 windows each
+        assert out.window_evaluations == {"sample": 2 * 5}
+
+
+def test_height_and_width_none_fall_back_to_the_model_size(pipe):
+    out = pipe("a bay", height=None, width=None, num_inference_steps=2, output_type="latent", method="multidiffusion")
+    window = pipe.unet.config.sample_size  # 16 latent px
+    assert out.images.shape[-2:] == (window, 4 * window)
+
+
+def test_return_dict_false_returns_what_the_parent_returns(pipe):
+    images, nsfw = pipe("a bay", **FAST, method="multidiffusion", generator=_gen(), return_dict=False)
+    assert images.shape[0] == 1 and nsfw is None  # no safety checker in the tiny pipeline
+
+
+def test_pipelines_import_lazily_from_the_package():
+    import cdgs_gen
+
+    assert cdgs_gen.CDGSPanoramaPipeline is CDGSPanoramaPipeline
+    with pytest.raises(AttributeError):
+        cdgs_gen.NoSuchPipeline  # noqa: B018
