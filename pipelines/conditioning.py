@@ -78,6 +78,40 @@ class RowConditioning:
         return cond, uncond
 
 
+def callback_tensors(conditioning: RowConditioning, names: dict[str, str]) -> dict:
+    """The tensors a ``callback_on_step_end`` sees, in the parents' layout: ``names`` maps a callback name to a
+    conditioning key; names starting with ``negative_`` are the unconditional tensor alone, the others are
+    ``cat([negative, positive])`` while classifier-free guidance runs (diffusers' loop variables), else positive."""
+    out = {}
+    for name, key in names.items():
+        negative = None if conditioning.negative is None else conditioning.negative[key]
+        if name.startswith("negative_"):
+            out[name] = negative
+        else:
+            positive = conditioning.tensors[key]
+            out[name] = positive if negative is None else torch.cat([negative, positive])
+    return out
+
+
+def read_back_callback(conditioning: RowConditioning, names: dict[str, str], outputs: dict) -> None:
+    """Puts what a callback returned back into the conditioning: a tensor with twice the rows is split into
+    (negative, positive) as the parents' layout has it, one with the positive rows replaces the positive (e.g.
+    diffusers' CFG-cutoff callbacks keep ``[-1:]`` and set the guidance scale to 0)."""
+    for name, key in names.items():
+        if name not in outputs or outputs[name] is None:
+            continue
+        value = outputs[name]
+        if name.startswith("negative_"):
+            if conditioning.negative is not None:
+                conditioning.negative[key] = value
+            continue
+        rows = conditioning.tensors[key].shape[0]
+        if conditioning.negative is not None and value.shape[0] == 2 * rows:
+            conditioning.negative[key], conditioning.tensors[key] = value[:rows], value[rows:]
+        else:
+            conditioning.tensors[key] = value
+
+
 def make_cfg_predictor(pipe, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None):
     """The window denoiser for the core: the model on both CFG branches of every row, paired explicitly.
 

@@ -17,7 +17,12 @@ import torch
 from diffusers.utils import BaseOutput
 
 from cdgs_gen import ResamplingScheduler, WindowCompositor, check_scheduler_supported, guided_search, plan_windows
-from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
+from cdgs_gen.pipelines.conditioning import (
+    RowConditioning,
+    callback_tensors,
+    make_cfg_predictor,
+    read_back_callback,
+)
 
 PANORAMA_METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential", "syncdiffusion")
 PROMPT_LAYOUTS = ("batch", "width")
@@ -260,7 +265,7 @@ def generate_panorama(
     method: str,
     sync: dict,
     callback_on_step_end,
-    callback_tensors: dict,
+    callback_names: dict[str, str],
     callback_tensor_inputs: list[str],
     decode_mode: str,
     output_type: str,
@@ -307,8 +312,9 @@ def generate_panorama(
     def step_callback(i, t, current):
         if callback_on_step_end is None:
             return None
-        local = {"latents": current, **callback_tensors}
+        local = {"latents": current, **callback_tensors(conditioning, callback_names)}
         outputs = callback_on_step_end(pipe, i, t, {k: local[k] for k in callback_tensor_inputs}) or {}
+        read_back_callback(conditioning, callback_names, outputs)
         return outputs.get("latents")
 
     def progress(total):

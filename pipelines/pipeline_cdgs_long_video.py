@@ -28,9 +28,11 @@ from diffusers.utils import BaseOutput
 from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
 from cdgs_gen.pipelines.conditioning import (
     RowConditioning,
+    callback_tensors,
     ensure_supported_scheduler,
     make_cfg_predictor,
     prompt_batch_size,
+    read_back_callback,
     resolve_method,
     search_config,
 )
@@ -353,8 +355,10 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         def step_callback(i, t, current):
             if callback_on_step_end is None:
                 return None
-            local = {"latents": current, "prompt_embeds": cond, "negative_prompt_embeds": uncond}
+            names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
+            local = {"latents": current, **callback_tensors(conditioning, names)}
             outputs = callback_on_step_end(self, i, t, {k: local[k] for k in callback_on_step_end_tensor_inputs}) or {}
+            read_back_callback(conditioning, names, outputs)
             return outputs.get("latents")
 
         result = guided_search(

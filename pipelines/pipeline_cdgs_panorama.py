@@ -286,7 +286,10 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
                 "sync_lpips": sync_lpips,
             },
             callback_on_step_end=callback_on_step_end,
-            callback_tensors={"prompt_embeds": cond, "negative_prompt_embeds": uncond},
+            callback_names={
+                "prompt_embeds": "encoder_hidden_states",
+                "negative_prompt_embeds": "encoder_hidden_states",
+            },
             callback_tensor_inputs=callback_on_step_end_tensor_inputs,
             decode_mode=decode_mode,
             output_type=output_type,

@@ -325,7 +325,12 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
                     "sync_lpips": sync_lpips,
                 },
                 callback_on_step_end=callback_on_step_end,
-                callback_tensors={"prompt_embeds": cond, "negative_prompt_embeds": uncond, "add_text_embeds": pooled},
+                callback_names={
+                    "prompt_embeds": "prompt_embeds",
+                    "negative_prompt_embeds": "prompt_embeds",
+                    "add_text_embeds": "text_embeds",
+                    "add_time_ids": "time_ids",
+                },
                 callback_tensor_inputs=callback_on_step_end_tensor_inputs,
                 decode_mode=decode_mode,
                 output_type=output_type,

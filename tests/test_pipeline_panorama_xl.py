@@ -105,3 +105,60 @@ def test_sdxl_loads_as_a_custom_pipeline(pipe, tmp_path):
     file = Path(__file__).resolve().parents[1] / "pipelines" / "pipeline_cdgs_panorama_xl.py"
     loaded = DiffusionPipeline.from_pretrained(tmp_path / "saved", custom_pipeline=str(file), trust_remote_code=True)
     assert type(loaded).__name__ == "CDGSPanoramaXLPipeline"
+
+
+def _record_unet_batches(pipe):
+    sizes = []
+    forward = pipe.unet.forward
+
+    def recording(sample, *args, **kwargs):
+        sizes.append(sample.shape[0])
+        return forward(sample, *args, **kwargs)
+
+    pipe.unet.forward = recording
+    return sizes
+
+
+def test_diffusers_cfg_cutoff_callback_gets_every_tensor_and_turns_guidance_off(pipe):
+    """diffusers' own SDXLCFGCutoffCallback reads prompt_embeds / add_text_embeds / add_time_ids (CFG-concatenated),
+    keeps the conditional rows and sets the guidance scale to 0: from its step on, the UNet sees no unconditional
+    branch."""
+    from diffusers.callbacks import SDXLCFGCutoffCallback
+
+    sizes = _record_unet_batches(pipe)
+    kwargs = dict(height=128, width=256, num_inference_steps=4, guidance_scale=5.0, output_type="latent")
+    out = pipe(
+        "a harbour",
+        **kwargs,
+        method="multidiffusion",
+        num_candidates=1,
+        generator=_gen(),
+        callback_on_step_end=SDXLCFGCutoffCallback(cutoff_step_ratio=None, cutoff_step_index=1),
+    )
+    windows = 3  # 256 px = 32 latent px, windows of 16 at stride 8
+    assert sizes == [2 * windows, 2 * windows, windows, windows]  # steps 0-1 guided (the cutoff acts after step 1)
+    plain = pipe("a harbour", **kwargs, method="multidiffusion", num_candidates=1, generator=_gen()).images
+    assert not torch.allclose(out.images, plain)
+
+
+def test_callback_tensors_are_read_back(pipe):
+    """A callback that zeroes the pooled text embeddings changes what the UNet is given afterwards."""
+    seen = {}
+
+    def zero_pooled(p, i, t, tensors):
+        seen[i] = sorted(tensors)
+        return {"add_text_embeds": torch.zeros_like(tensors["add_text_embeds"])}
+
+    kwargs = dict(height=128, width=256, num_inference_steps=3, guidance_scale=5.0, output_type="latent")
+    changed = pipe(
+        "a harbour",
+        **kwargs,
+        method="multidiffusion",
+        num_candidates=1,
+        generator=_gen(),
+        callback_on_step_end=zero_pooled,
+        callback_on_step_end_tensor_inputs=["latents", "add_text_embeds"],
+    )
+    plain = pipe("a harbour", **kwargs, method="multidiffusion", num_candidates=1, generator=_gen())
+    assert seen[0] == ["add_text_embeds", "latents"]
+    assert not torch.allclose(changed.images, plain.images)
