@@ -132,6 +132,21 @@ def check_panorama_args(
     check_scheduler_supported(scheduler)
 
 
+def refuse_ip_adapter(unet, ip_adapter_image, ip_adapter_image_embeds) -> None:
+    """IP-Adapter is not offered per window yet: an image (or its embeds) passed, or an adapter loaded into the UNet,
+    is a clear error instead of a crash inside the UNet."""
+    if ip_adapter_image is not None or ip_adapter_image_embeds is not None:
+        raise ValueError(
+            "`ip_adapter_image` / `ip_adapter_image_embeds` are not supported by the CDGS panorama pipelines (each "
+            "window would need its own image conditioning); pass None."
+        )
+    if getattr(unet.config, "encoder_hid_dim_type", None) == "ip_image_proj":
+        raise ValueError(
+            "an IP-Adapter is loaded into the UNet, which the CDGS panorama pipelines do not support; call "
+            "`pipe.unload_ip_adapter()` first."
+        )
+
+
 def panorama_compositor(
     latent_height: int, latent_width: int, window: int, stride: int, circular: bool, max_batch: int | None
 ) -> WindowCompositor:

@@ -106,6 +106,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         max_batch_windows: int | None = None,
         prompt_layout: str = "batch",
         first_latent_weight: float = 0.1,
+        eta: float = 0.0,
     ):
         """The parent's checks, plus the long video's: 4k+1 frames, windows that fit, knobs, scheduler."""
         super().check_inputs(
@@ -157,6 +158,11 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             )
         if not isinstance(first_latent_weight, (int, float)) or not 0 < first_latent_weight <= 1:
             raise ValueError(f"`first_latent_weight` must be in (0, 1], got {first_latent_weight!r}.")
+        if isinstance(self.scheduler, CogVideoXDDIMScheduler) and eta != 0:
+            raise ValueError(
+                f"`eta` {eta!r} has no effect with CogVideoXDDIMScheduler (its step adds no noise): pass eta=0, or "
+                "use CogVideoXDPMScheduler (stochastic steps) or DDIMScheduler for eta > 0."
+            )
         if not isinstance(self.scheduler, VIDEO_SCHEDULERS):
             raise ValueError(
                 f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
@@ -258,6 +264,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             max_batch_windows=max_batch_windows,
             prompt_layout=prompt_layout,
             first_latent_weight=first_latent_weight,
+            eta=eta,
         )
         config = search_config(
             method,

@@ -30,6 +30,7 @@ from cdgs_gen.pipelines.panorama_common import (
     default_stride,
     default_window_size,
     generate_panorama,
+    refuse_ip_adapter,
 )
 
 __all__ = ["CDGSPanoramaPipeline", "CDGSPanoramaPipelineOutput"]
@@ -145,6 +146,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         sync_decay: float = SYNC_DEFAULTS["sync_decay"],
         sync_steps: int = SYNC_DEFAULTS["sync_steps"],
         sync_lpips: torch.nn.Module | None = None,
+        ip_adapter_image=None,
+        ip_adapter_image_embeds=None,
         search: CDGSConfig | None = None,
     ):
         r"""Generates panoramas.
@@ -180,6 +183,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
                 LPIPS-VGG with published weights.
             search: a :class:`~cdgs_gen.CDGSConfig` with every search setting (selection, scores, composition,
                 global view, ...); the flat knobs above, when set, override its fields.
+            ip_adapter_image, ip_adapter_image_embeds: not supported (a ``ValueError``, as is a loaded IP-Adapter).
 
         Returns:
             :class:`CDGSPanoramaPipelineOutput`, or ``(images, nsfw_content_detected)`` when ``return_dict=False``
@@ -188,6 +192,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
         callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
+        refuse_ip_adapter(self.unet, ip_adapter_image, ip_adapter_image_embeds)
         ensure_supported_scheduler(self, "ddim")  # e.g. the PNDM that SD 1.x / 2.x checkpoints ship
         method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
         window = window_size if window_size is not None else default_window_size(self.unet)

@@ -218,3 +218,11 @@ def test_interrupt_and_return_dict_follow_the_cogvideox_parent(pipe):
     assert calls == [0] and cut * 3 == full  # one of three steps ran
     out = pipe(**kwargs, return_dict=False)
     assert isinstance(out, tuple) and len(out) == 1 and out[0].shape[0] == 1
+
+
+def test_eta_on_the_noise_free_cogvideox_ddim_step_is_refused(pipe):
+    from diffusers import CogVideoXDDIMScheduler
+
+    assert isinstance(pipe.scheduler, CogVideoXDDIMScheduler)
+    with pytest.raises(ValueError, match="eta"):
+        pipe(prompt="a fox", num_frames=33, **FAST, eta=0.5)

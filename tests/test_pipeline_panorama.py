@@ -459,3 +459,17 @@ def test_pipelines_import_lazily_from_the_package():
     assert cdgs_gen.CDGSPanoramaPipeline is CDGSPanoramaPipeline
     with pytest.raises(AttributeError):
         cdgs_gen.NoSuchPipeline  # noqa: B018
+
+
+def test_ip_adapter_inputs_and_loaded_adapters_are_refused_clearly(pipe):
+    import PIL.Image
+
+    with pytest.raises(ValueError, match="ip_adapter_image"):
+        pipe("a bay", **FAST, ip_adapter_image=PIL.Image.new("RGB", (64, 64)))
+    before = pipe.unet.config.encoder_hid_dim_type
+    pipe.unet.register_to_config(encoder_hid_dim_type="ip_image_proj")  # what load_ip_adapter leaves behind
+    try:
+        with pytest.raises(ValueError, match="unload_ip_adapter"):
+            pipe("a bay", **FAST)
+    finally:
+        pipe.unet.register_to_config(encoder_hid_dim_type=before)
