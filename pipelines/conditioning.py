@@ -218,3 +218,28 @@ def ensure_supported_scheduler(pipe, fallback: str) -> None:
         type(pipe.scheduler).__name__,
         "|".join(SCHEDULER_CHOICES),
     )
+
+
+def candidate_generators(generator, batch_size: int, num_outputs: int, num_candidates: int):
+    """Accepts diffusers' meaning of a generator list, one per output image (``batch_size * num_outputs``), as well as
+    one per candidate (``batch_size * num_candidates``) or a single generator, and returns what the core takes (one,
+    or one per candidate). Each output's generator seeds its share of the candidates from its own stream, so the same
+    list gives the same result and different lists give independent populations."""
+    if not isinstance(generator, list):
+        return generator
+    rows, outputs = batch_size * num_candidates, batch_size * num_outputs
+    if len(generator) in (1, rows):
+        return generator
+    if len(generator) != outputs:
+        raise ValueError(
+            f"`generator` is a list of {len(generator)}; pass one generator, one per output image ({outputs} = batch "
+            f"{batch_size} x {num_outputs}) or one per candidate ({rows} = batch {batch_size} x {num_candidates})."
+        )
+    derived = []
+    for group in range(batch_size):
+        sources = generator[group * num_outputs : (group + 1) * num_outputs]
+        for k in range(num_candidates):
+            source = sources[k % num_outputs]
+            seed = int(torch.randint(0, 2**62, (1,), generator=source, device=source.device).item())
+            derived.append(torch.Generator(device=source.device).manual_seed(seed))
+    return derived

@@ -29,6 +29,7 @@ from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_s
 from cdgs_gen.pipelines.conditioning import (
     RowConditioning,
     callback_tensors,
+    candidate_generators,
     ensure_supported_scheduler,
     make_cfg_predictor,
     prompt_batch_size,
@@ -287,6 +288,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
 
         time_layout = prompt_layout == "time"
         batch_size = prompt_batch_size(prompt, prompt_embeds, time_layout)
+        generator = candidate_generators(generator, batch_size, num_videos_per_prompt, num_candidates)
         device = self._execution_device
         do_cfg = guidance_scale > 1.0
         cond, uncond = self.encode_prompt(

@@ -18,6 +18,7 @@ from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from cdgs_gen import CDGSConfig
 from cdgs_gen.pipelines.conditioning import (
     RowConditioning,
+    candidate_generators,
     ensure_supported_scheduler,
     prompt_batch_size,
     resolve_method,
@@ -245,6 +246,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
 
         width_layout = prompt_layout == "width"
         batch_size = prompt_batch_size(prompt, prompt_embeds, width_layout)
+        generator = candidate_generators(generator, batch_size, num_images_per_prompt, num_candidates)
         lora_scale = cross_attention_kwargs.get("scale", None) if cross_attention_kwargs is not None else None
         # One embedding per prompt (or per placed prompt); candidates share it, rows look it up.
         cond, uncond = self.encode_prompt(

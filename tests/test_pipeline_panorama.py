@@ -473,3 +473,16 @@ def test_ip_adapter_inputs_and_loaded_adapters_are_refused_clearly(pipe):
             pipe("a bay", **FAST)
     finally:
         pipe.unet.register_to_config(encoder_hid_dim_type=before)
+
+
+def test_one_generator_per_output_image_as_in_diffusers(pipe):
+    """Two prompts, one image each, the default search (4 candidates): a list of 2 generators seeds each prompt's
+    population from its own generator, so changing the second leaves the first panorama bit-identical."""
+    kwargs = dict(FAST, num_inference_steps=3)
+    a = pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(2)]).images
+    again = pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(2)]).images
+    b = pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(9)]).images
+    assert torch.equal(a, again)
+    assert torch.equal(a[0], b[0]) and not torch.equal(a[1], b[1])
+    with pytest.raises(ValueError, match="generator"):
+        pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(2), _gen(3)])
