@@ -222,13 +222,16 @@ def ensure_supported_scheduler(pipe, fallback: str) -> None:
 
 def candidate_generators(generator, batch_size: int, num_outputs: int, num_candidates: int):
     """Accepts diffusers' meaning of a generator list, one per output image (``batch_size * num_outputs``), as well as
-    one per candidate (``batch_size * num_candidates``) or a single generator, and returns what the core takes (one,
-    or one per candidate). Each output's generator seeds its share of the candidates from its own stream, so the same
-    list gives the same result and different lists give independent populations."""
+    one per candidate (``batch_size * num_candidates``) or a single generator shared by a batch, and returns what the
+    core takes (one, or one per candidate). Each output's generator seeds its share of the candidates from its own
+    stream, so the same list gives the same result, and a prompt in a batch gets what it gets alone with its
+    generator (a single generator for a single output counts as that output's)."""
+    rows, outputs = batch_size * num_candidates, batch_size * num_outputs
+    if isinstance(generator, torch.Generator) and outputs == 1:
+        generator = [generator]  # the generator of the only output: a batch of one gives what a batch of many does
     if not isinstance(generator, list):
         return generator
-    rows, outputs = batch_size * num_candidates, batch_size * num_outputs
-    if len(generator) in (1, rows):
+    if len(generator) == rows:
         return generator
     if len(generator) != outputs:
         raise ValueError(

@@ -486,3 +486,12 @@ def test_one_generator_per_output_image_as_in_diffusers(pipe):
     assert torch.equal(a[0], b[0]) and not torch.equal(a[1], b[1])
     with pytest.raises(ValueError, match="generator"):
         pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(2), _gen(3)])
+
+
+def test_a_prompt_in_a_batch_gets_what_it_gets_alone_under_cdgs(pipe):
+    """diffusers' batch-single-identical check, with the default search: the batch's first panorama equals the single
+    call with that prompt's generator."""
+    kwargs = dict(FAST, num_inference_steps=3)
+    batch = pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(2)]).images
+    single = pipe("a bay", **kwargs, generator=_gen(1)).images
+    assert torch.allclose(batch[:1], single, atol=1e-5)
