@@ -2,6 +2,7 @@
 
 import shutil
 import subprocess
+import sys
 import venv
 from pathlib import Path
 
@@ -31,8 +32,20 @@ def _copy_source(dst: Path) -> Path:
 def test_install_maps_pipelines_and_eval_into_the_package(tmp_path, editable):
     src = _copy_source(tmp_path / "src")
     env_dir = tmp_path / "venv"
-    venv.EnvBuilder(system_site_packages=True, with_pip=False).create(env_dir)
+    venv.EnvBuilder(system_site_packages=False, with_pip=False).create(env_dir)
     python = env_dir / "bin" / "python"
+    # The dependencies (and pip, setuptools, wheel) come from the environment running the tests, whatever it is: a
+    # plain path entry makes its packages importable without running its .pth files, so its own cdgs_gen install
+    # stays out of sight. (system_site_packages=True would give the *base* interpreter's packages, which a fresh
+    # virtual environment's python does not have.)
+    child_site = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    parent = [p for p in sys.path if p.endswith(("site-packages", "dist-packages")) and Path(p).is_dir()]
+    (Path(child_site) / "_test_parent_environment.pth").write_text("\n".join(parent) + "\n")
     cmd = [str(python), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index", "-q"]
     cmd += ["-e", str(src)] if editable else [str(src)]
     subprocess.run(cmd, check=True, cwd=tmp_path)
