@@ -30,6 +30,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cdgs_gen.resampling import SCHEDULER_CHOICES
+
 PANORAMA_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample", "syncdiffusion")
 VIDEO_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample")
 # per-line overrides a .jsonl prompt file may carry, and their types
@@ -57,8 +59,6 @@ OVERRIDES = {
     },
 }
 MANIFEST = "manifest.jsonl"
-# --scheduler choices (pipelines.conditioning.SCHEDULER_CHOICES names the classes; kept here so --help needs no import)
-SCHEDULER_NAMES = ("ddim", "ddpm", "euler", "euler-ancestral", "dpm++", "cogvideox-ddim", "cogvideox-dpm")
 
 
 def _default_candidates(method: str) -> int:
@@ -408,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--scheduler",
             default=None,
-            choices=list(SCHEDULER_NAMES),
+            choices=list(SCHEDULER_CHOICES),
             help="build this scheduler from the checkpoint's scheduler config (default: the checkpoint's own when the "
             "search supports it, else DDIM for SD / CogVideoX-DDIM for CogVideoX, with one logged line)",
         )

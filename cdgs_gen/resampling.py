@@ -209,6 +209,18 @@ SUPPORTED_SCHEDULERS: dict[type, type[_Adapter]] = {
 }
 
 
+# Short names for building a supported scheduler from any scheduler's config (``cdgs-gen --scheduler``), -> class.
+SCHEDULER_CHOICES = {
+    "ddim": "DDIMScheduler",
+    "ddpm": "DDPMScheduler",
+    "euler": "EulerDiscreteScheduler",
+    "euler-ancestral": "EulerAncestralDiscreteScheduler",
+    "dpm++": "DPMSolverMultistepScheduler",
+    "cogvideox-ddim": "CogVideoXDDIMScheduler",
+    "cogvideox-dpm": "CogVideoXDPMScheduler",
+}
+
+
 def supported_scheduler_names() -> list[str]:
     return [cls.__name__ for cls in SUPPORTED_SCHEDULERS]
 

@@ -389,6 +389,18 @@ def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig) -> list
     return levels
 
 
+def _curvature(predict, windows, rows, scheduler, compositor, config, phase: str) -> torch.Tensor:
+    """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), all in batches."""
+    levels = inversion_levels(scheduler, config)
+    abars = [scheduler.abar(k) for k in levels]
+    timesteps = [scheduler.timesteps[k] for k in levels]
+
+    def evaluate(w, t, r):
+        return compositor.evaluate(predict, w, t, r, phase=phase)
+
+    return inversion_curvature(evaluate, windows, rows, abars, timesteps, scheduler.prediction_type)
+
+
 def window_curvature(
     predict: WindowPredictor,
     clean: torch.Tensor,
@@ -398,15 +410,8 @@ def window_curvature(
     phase: str = "prune",
 ) -> torch.Tensor:
     """`(N, *S)` clean samples -> `(N, M)` inversion curvature of every window (Eq. 4), all windows in batches."""
-    levels = inversion_levels(scheduler, config)
-    abars = [scheduler.abar(k) for k in levels]
-    timesteps = [scheduler.timesteps[k] for k in levels]
     rows = compositor.rows(clean.shape[0], clean.device)
-
-    def evaluate(windows, t, r):
-        return compositor.evaluate(predict, windows, t, r, phase=phase)
-
-    g = inversion_curvature(evaluate, compositor.split(clean), rows, abars, timesteps, scheduler.prediction_type)
+    g = _curvature(predict, compositor.split(clean), rows, scheduler, compositor, config, phase)
     return g.reshape(clean.shape[0], compositor.num_windows)
 
 
@@ -678,12 +683,12 @@ def sequential_generation(
     history: list[StepRecord] | None = [] if config.return_history else None
     with progress(m_total * n) as bar:
         for m in range(m_total):
-            select = torch.arange(batch, device=latents.device) * m_total + m
-            rows = rows_all.select(select)
-            held = compositor.split(finished.expand(batch, *finished.shape[1:]))[select]
-            held_values = compositor.split(clean)[select]
+            rows = rows_all.select(torch.arange(batch, device=latents.device) * m_total + m)
+            where = _window_index(compositor, m, latents.device)
+            held = finished[where].expand(batch, *compositor.window_shape(latents.shape))
+            held_values = clean[where]
             window_anchor = Anchors(mask=held, values=held_values)
-            x = window_anchor.inpaint(compositor.split(noise)[select], 0, scheduler, generator)
+            x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
             scheduler.reset_history()
             for i in range(n):
                 if interrupt is not None and interrupt():
@@ -702,15 +707,13 @@ def sequential_generation(
                 if history is not None:
                     history.append(StepRecord(step=m * n + i, timestep=float(t), resample=resample, pruned=False))
                 bar.update()
-            clean = _write_window(compositor, clean, torch.where(held, held_values.to(x), x), m)
-            finished = _write_window(compositor, finished, torch.ones_like(held[:1]), m)
+            clean = _write_window(clean, torch.where(held, held_values.to(x), x), where)
+            finished = _write_window(finished, torch.ones_like(held[:1]), where)
             if prunes and m < m_total - 1 and m % config.prune_every == 0:
                 # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
                 # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
-                window_clean = compositor.split(clean)[select]
-                cumulative = cumulative + _window_curvature_rows(
-                    predict, window_clean, rows, scheduler, compositor, config
-                )
+                g = _curvature(predict, clean[where], rows, scheduler, compositor, config, phase="prune")
+                cumulative = cumulative + g.double()
                 scores = cumulative.reshape(groups, b)
                 index = refill_index(distinct_elites(scores, clean, config.num_elites), b)
                 copies = refill_copies(b, config.num_elites, groups, latents.device)
@@ -728,35 +731,26 @@ def sequential_generation(
     return _finish(predict, clean, scheduler, compositor, config, groups, history)
 
 
-def _window_curvature_rows(predict, windows, rows, scheduler, compositor, config) -> torch.Tensor:
-    """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), counted as pruning."""
-    levels = inversion_levels(scheduler, config)
-
-    def evaluate(w, t, r):
-        return compositor.evaluate(predict, w, t, r, phase="prune")
-
-    abars = [scheduler.abar(k) for k in levels]
-    timesteps = [scheduler.timesteps[k] for k in levels]
-    return inversion_curvature(evaluate, windows, rows, abars, timesteps, scheduler.prediction_type).double()
-
-
-def _write_window(compositor: WindowCompositor, full: torch.Tensor, window: torch.Tensor, m: int) -> torch.Tensor:
-    """Writes window ``m``'s values `(B, *window)` into ``full`` `(B, *S)` (a copy) at that window's positions."""
+def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:
+    """An index tuple that picks window ``m``'s positions out of a full latent `(B, *S)`, giving `(B, *window)` (the
+    windowed axes stay in place: there is one of them, or they are adjacent, as a panorama's H and W)."""
     counts = [p.num_windows for p in compositor.plans.values()]
-    flat = m
     per_axis = []
-    for c in reversed(counts):  # window index is row-major over the plans, the last plan fastest
-        per_axis.append(flat % c)
-        flat //= c
+    for c in reversed(counts):  # the window index is row-major over the plans, the last plan fastest
+        per_axis.append(m % c)
+        m //= c
     per_axis.reverse()
-    out = full.clone()
-    index: list = [slice(None)] * full.ndim
-    dims = list(compositor.plans)
+    last = max(compositor.plans)
+    index: list = [slice(None)] * (last + 1)
     for k, (dim, plan) in enumerate(compositor.plans.items()):
-        shape = [1] * len(dims)
+        shape = [1] * len(counts)
         shape[k] = plan.window
-        index[dim] = plan.index[per_axis[k]].to(full.device).reshape(shape)
-    # advanced indices on several axes broadcast together; the window axes stay in place when they are adjacent
-    # or when there is one of them (the panorama grid: H and W are adjacent; video: one axis)
-    out[tuple(index)] = window.to(out.dtype)
+        index[dim] = plan.index[per_axis[k]].to(device).reshape(shape)
+    return tuple(index)
+
+
+def _write_window(full: torch.Tensor, window: torch.Tensor, index: tuple) -> torch.Tensor:
+    """Writes window values `(B, *window)` into a copy of ``full`` `(B, *S)` at ``index``."""
+    out = full.clone()
+    out[index] = window.to(out.dtype)
     return out

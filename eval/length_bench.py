@@ -41,6 +41,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.synthetic_bench import WORLDS as SYNTHETIC_WORLDS
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -50,9 +51,18 @@ from cdgs_gen.synthetic import (
     nll_threshold,
 )
 
+# The synthetic benchmark's worlds (steps, window, stride) on their multimodal prompt, and the composed axis of one
+# sample for the checker.
+CHECKER_AXIS = {"panorama": 2, "video": 0}
 WORLDS = {
-    "panorama": {"prompt": "a wide landscape panorama", "steps": 50, "window": 16, "stride": 8, "axis": 2},
-    "video": {"prompt": "a subject moving", "steps": 30, "window": 4, "stride": 2, "axis": 0},
+    name: {
+        "prompt": spec["prompts"]["multimodal"],
+        "steps": spec["steps"],
+        "window": spec["window"],
+        "stride": spec["stride"],
+        "axis": CHECKER_AXIS[name],
+    }
+    for name, spec in SYNTHETIC_WORLDS.items()
 }
 
 

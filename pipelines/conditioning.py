@@ -13,19 +13,9 @@ import torch
 from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
 
 from cdgs_gen import CDGSConfig, WindowRows, check_scheduler_supported
+from cdgs_gen.resampling import SCHEDULER_CHOICES
 
 logger = logging.getLogger(__name__)
-
-# The schedulers the CLI's --scheduler names, and how each is built from a loaded scheduler's config.
-SCHEDULER_CHOICES = {
-    "ddim": "DDIMScheduler",
-    "ddpm": "DDPMScheduler",
-    "euler": "EulerDiscreteScheduler",
-    "euler-ancestral": "EulerAncestralDiscreteScheduler",
-    "dpm++": "DPMSolverMultistepScheduler",
-    "cogvideox-ddim": "CogVideoXDDIMScheduler",
-    "cogvideox-dpm": "CogVideoXDPMScheduler",
-}
 
 
 def placed_prompt_weights(window_starts: torch.Tensor, window: int, length: int, num_prompts: int) -> torch.Tensor:
