@@ -8,6 +8,7 @@ from .compositor import EvaluationStats, WindowCompositor, WindowRows
 from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
 from .resampling import (
     ResamplingScheduler,
+    check_eta_supported,
     check_scheduler_supported,
     convert_model_output,
     resample_count,
@@ -49,6 +50,7 @@ __all__ = [
     "WindowPlan",
     "WindowRows",
     "aggregate_scores",
+    "check_eta_supported",
     "check_scheduler_supported",
     "convert_model_output",
     "guided_search",

@@ -258,7 +258,7 @@ def load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None
 def choose_scheduler(pipe, kind: str, name: str | None) -> None:
     """``--scheduler NAME`` builds that scheduler from the loaded one's config; without it a scheduler the search
     cannot use (the PNDM of SD 1.x / 2.x checkpoints) is converted, as the pipelines themselves do."""
-    from cdgs_gen.pipelines.conditioning import ensure_supported_scheduler, scheduler_from_config
+    from cdgs_gen.pipelines.common import ensure_supported_scheduler, scheduler_from_config
 
     if name is not None:
         pipe.scheduler = scheduler_from_config(name, pipe.scheduler.config)
@@ -306,33 +306,8 @@ def validate(pipe, kind: str, items: list[Item], args) -> None:
         if key in seen:
             continue
         seen.add(key)
-        checks = {k: kw[k] for k in ("method", "num_candidates", "max_batch_windows", "stride") if k in kw}
         try:
-            if kind == "panorama":
-                from cdgs_gen.pipelines.panorama_common import default_window_size
-
-                if "XL" in type(pipe).__name__:
-                    checks["prompt_2"] = None
-                pipe.check_inputs(
-                    prompt=item.prompt,
-                    height=kw["height"],
-                    width=kw["width"],
-                    callback_steps=None,
-                    window_size=default_window_size(pipe.unet),
-                    **checks,
-                )
-            else:
-                h = pipe.transformer.config.sample_height * pipe.vae_scale_factor_spatial
-                w = pipe.transformer.config.sample_width * pipe.vae_scale_factor_spatial
-                pipe.check_inputs(
-                    prompt=item.prompt,
-                    height=h,
-                    width=w,
-                    negative_prompt=None,
-                    callback_on_step_end_tensor_inputs=None,
-                    num_frames=kw["num_frames"],
-                    **checks,
-                )
+            pipe.validate_call(prompt=item.prompt, **kw)
         except ValueError as error:
             raise CLIError(f"item {item.id}: {error}") from None
 

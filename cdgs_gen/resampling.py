@@ -68,9 +68,11 @@ def resample_count(schedule: ResampleSchedule, step_index: int, num_steps: int, 
 class _Adapter:
     """One scheduler family: noise levels and how to take one step. Subclasses fill the per-level tables."""
 
-    def __init__(self, scheduler, eta: float):
+    # whether the family's step reads ``eta`` (DDIM-style stochasticity); the others refuse eta > 0
+    takes_eta = False
+
+    def __init__(self, scheduler):
         self.scheduler = scheduler
-        self.eta = eta
         self.timesteps = scheduler.timesteps
         self.num_steps = len(self.timesteps)
         self.abar_at, self.abar_to, self.scale_at, self.scale_to = self._levels()
@@ -79,7 +81,9 @@ class _Adapter:
     def _levels(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         raise NotImplementedError
 
-    def step(self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator) -> torch.Tensor:
+    def step(
+        self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator, eta: float
+    ) -> torch.Tensor:
         raise NotImplementedError
 
     def model_input(self, sample: torch.Tensor, i: int) -> torch.Tensor:
@@ -94,6 +98,8 @@ class _Adapter:
 
 class _DiscreteVPAdapter(_Adapter):
     """DDIM, CogVideoXDDIM, CogVideoXDPM, DDPM: VP samples, ``alphas_cumprod`` indexed by integer timesteps."""
+
+    takes_eta = True
 
     def _prev_timestep(self, t: int) -> int:
         s = self.scheduler
@@ -113,31 +119,39 @@ class _DiscreteVPAdapter(_Adapter):
         ones = torch.ones(self.num_steps, dtype=torch.float64)
         return torch.stack(at), torch.stack(to), ones, ones.clone()
 
-    def step(self, model_output, i, sample, generator):
+    def step(self, model_output, i, sample, generator, eta):
         return self.scheduler.step(
-            model_output, self.timesteps[i], sample, eta=self.eta, generator=generator, return_dict=False
+            model_output, self.timesteps[i], sample, eta=eta, generator=generator, return_dict=False
         )[0]
 
 
+class _CogVideoXDDIMAdapter(_DiscreteVPAdapter):
+    """CogVideoXDDIM's step takes ``eta`` but adds no noise: eta > 0 is refused rather than silently ignored."""
+
+    takes_eta = False
+
+
 class _DDPMAdapter(_DiscreteVPAdapter):
+    takes_eta = False  # always the stochastic DDPM posterior
+
     def _prev_timestep(self, t: int) -> int:
         return int(self.scheduler.previous_timestep(t))
 
     def _final_abar(self) -> torch.Tensor:
         return self.scheduler.one
 
-    def step(self, model_output, i, sample, generator):
+    def step(self, model_output, i, sample, generator, eta):
         return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator, return_dict=False)[0]
 
 
 class _CogVideoXDPMAdapter(_DiscreteVPAdapter):
     """CogVideoXDPM keeps its history (the previous x0 estimate) outside the scheduler; it lives here."""
 
-    def __init__(self, scheduler, eta):
-        super().__init__(scheduler, eta)
+    def __init__(self, scheduler):
+        super().__init__(scheduler)
         self.old_x0: torch.Tensor | None = None
 
-    def step(self, model_output, i, sample, generator):
+    def step(self, model_output, i, sample, generator, eta):
         t_back = self.timesteps[i - 1] if i > 0 and self.old_x0 is not None else None
         prev, self.old_x0 = self.scheduler.step(
             model_output,
@@ -145,7 +159,7 @@ class _CogVideoXDPMAdapter(_DiscreteVPAdapter):
             self.timesteps[i],
             t_back,
             sample,
-            eta=self.eta,
+            eta=eta,
             generator=generator,
             return_dict=False,
         )
@@ -179,7 +193,7 @@ class _SigmaAdapter(_Adapter):
         self._set_index(i)
         return self.scheduler.scale_model_input(sample, self.timesteps[i])
 
-    def step(self, model_output, i, sample, generator):
+    def step(self, model_output, i, sample, generator, eta):
         self._set_index(i)
         return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator, return_dict=False)[0]
 
@@ -200,7 +214,7 @@ class _DPMSolverMultistepAdapter(_SigmaAdapter):
 # Order matters only for subclasses; the families are matched by isinstance.
 SUPPORTED_SCHEDULERS: dict[type, type[_Adapter]] = {
     DDIMScheduler: _DiscreteVPAdapter,
-    CogVideoXDDIMScheduler: _DiscreteVPAdapter,
+    CogVideoXDDIMScheduler: _CogVideoXDDIMAdapter,
     CogVideoXDPMScheduler: _CogVideoXDPMAdapter,
     DDPMScheduler: _DDPMAdapter,
     EulerDiscreteScheduler: _SigmaAdapter,
@@ -223,6 +237,22 @@ SCHEDULER_CHOICES = {
 
 def supported_scheduler_names() -> list[str]:
     return [cls.__name__ for cls in SUPPORTED_SCHEDULERS]
+
+
+def check_eta_supported(scheduler, eta: float) -> None:
+    """Raises a ValueError if ``eta`` is not a number >= 0, or is > 0 on a scheduler whose step has no eta noise term
+    (CogVideoXDDIM takes ``eta`` and ignores it; DDPM and Euler-ancestral are always stochastic; Euler and DPM++ are
+    deterministic here). Stochastic eta-steps: DDIMScheduler and CogVideoXDPMScheduler."""
+    if not isinstance(eta, (int, float)) or isinstance(eta, bool) or eta < 0:
+        raise ValueError(f"`eta` must be a float >= 0, got {eta!r}.")
+    check_scheduler_supported(scheduler)
+    adapter = next(a for cls, a in SUPPORTED_SCHEDULERS.items() if isinstance(scheduler, cls))
+    if eta > 0 and not adapter.takes_eta:
+        takes = [cls.__name__ for cls, a in SUPPORTED_SCHEDULERS.items() if a.takes_eta]
+        raise ValueError(
+            f"`eta` {eta!r} has no effect with {type(scheduler).__name__} (its step has no eta noise term): pass "
+            f"eta=0, or use a scheduler whose step takes eta: {', '.join(takes)}."
+        )
 
 
 def check_scheduler_supported(scheduler) -> None:
@@ -249,19 +279,19 @@ class ResamplingScheduler:
 
     Args:
         scheduler: one of :data:`SUPPORTED_SCHEDULERS`, with ``set_timesteps`` already called.
-        eta: DDIM-family stochasticity (0 = deterministic DDIM); ignored by schedulers that have no ``eta``.
+
+    The sampling stochasticity ``eta`` is not a setting of the wrapper: it is :attr:`CDGSConfig.eta
+    <cdgs_gen.CDGSConfig.eta>`, handed to every :meth:`step` by the search loop (one source of truth).
 
     Raises:
         ValueError: for an unsupported scheduler (the message lists the supported ones), an unknown
-            ``prediction_type``, a negative ``eta``, or a scheduler whose timesteps are not set.
+            ``prediction_type``, or a scheduler whose timesteps are not set.
     """
 
-    def __init__(self, scheduler, eta: float = 0.0):
+    def __init__(self, scheduler):
         check_scheduler_supported(scheduler)
         if getattr(scheduler, "timesteps", None) is None or getattr(scheduler, "num_inference_steps", None) is None:
             raise ValueError("call `scheduler.set_timesteps(num_inference_steps)` before wrapping it.")
-        if not isinstance(eta, (int, float)) or eta < 0:
-            raise ValueError(f"`eta` must be a float >= 0, got {eta!r}.")
         self.prediction_type = scheduler.config.prediction_type
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(
@@ -269,7 +299,7 @@ class ResamplingScheduler:
             )
         self.scheduler = scheduler
         adapter_cls = next(a for cls, a in SUPPORTED_SCHEDULERS.items() if isinstance(scheduler, cls))
-        self.adapter = adapter_cls(scheduler, float(eta))
+        self.adapter = adapter_cls(scheduler)
 
     @property
     def timesteps(self) -> torch.Tensor:
@@ -292,9 +322,16 @@ class ResamplingScheduler:
         """The scheduler's ``scale_model_input`` at level ``i``: the VP sample the model takes."""
         return self.adapter.model_input(sample, i)
 
-    def step(self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator = None):
-        """One scheduler step from level ``i`` on the full latent (randomness only from ``generator``)."""
-        return self.adapter.step(model_output, i, sample, generator)
+    def check_eta(self, eta: float) -> None:
+        """Refuses an ``eta`` the wrapped scheduler's step would not honour (instead of ignoring it silently)."""
+        check_eta_supported(self.scheduler, eta)
+
+    def step(
+        self, model_output: torch.Tensor, i: int, sample: torch.Tensor, generator: Generator = None, eta: float = 0.0
+    ):
+        """One scheduler step from level ``i`` on the full latent (randomness only from ``generator``); ``eta`` is
+        the DDIM-family stochasticity, read by DDIM and CogVideoXDPM (see :func:`check_eta_supported`)."""
+        return self.adapter.step(model_output, i, sample, generator, eta)
 
     def renoise(self, sample: torch.Tensor, i: int, generator: Generator = None) -> torch.Tensor:
         """Draws ``x_i ~ q(x_i | x_{i+1})``: back from where step ``i`` landed to level ``i``, in one draw."""

@@ -97,7 +97,8 @@ class CDGSConfig:
         final_scoring: score the finished population and return the best first: ``"auto"`` when B exceeds
             ``num_outputs``, ``"always"`` (also gives scores for a single candidate) or ``"never"``.
         num_outputs: how many candidates per prompt to return (best first); at most B.
-        eta: DDIM-family stochasticity of the sampling step.
+        eta: DDIM-family stochasticity of the sampling step (the one setting of it: the search loop hands it to
+            every scheduler step); > 0 is refused on schedulers whose step has no eta term (e.g. CogVideoXDDIM).
         return_history: keep per-step records (resample counts, candidate scores, survivors).
         selection: how a prune builds the next population: ``"candidate"`` (the paper: the K best whole
             candidates) or ``"window"`` (splice: a dynamic programme along the chain of windows picks, per window, the
@@ -460,7 +461,7 @@ class _Composer:
         return out, window_out
 
 
-def _prune(predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups):
+def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups):
     """One prune: rank (whole candidates or window splices), rebuild the population. Returns the new latents, model
     outputs, a `(G * B,)` bool mask of refilled copies (they take a diverging step), the record's scores and the
     survivors (source row of every new candidate; None for splices)."""
@@ -477,7 +478,7 @@ def _prune(predict, x, out, window_out, model_in, i, t, scheduler, compositor, c
     unary = None
     if config.prune_score == "curvature":
         x0 = scheduler.predict_x0(out, model_in, abar)
-        g = window_curvature(predict, x0, scheduler, compositor, config)  # (G*B, M)
+        g = window_curvature(score_predict, x0, scheduler, compositor, config)  # (G*B, M)
         unary = g.reshape(groups, b, -1)
     k = config.num_elites if config.selection == "candidate" or config.num_elites < b else b
     counts = torch.tensor(refill_counts(b, k), device=x.device)
@@ -521,6 +522,7 @@ def guided_search(
     progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
     guidance: LatentGuidance | None = None,
     interrupt: Callable[[], bool] | None = None,
+    score_predict: WindowPredictor | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to :func:`sequential_generation`.
@@ -540,11 +542,15 @@ def guided_search(
             asked (e.g. SyncDiffusion's perceptual gradient step); None for none.
         interrupt: ``interrupt() -> bool`` asked before every step (diffusers' ``pipe._interrupt``): once True, no
             further model call is made and the latents as they are come back, unranked (``scores`` None).
+        score_predict: the denoiser the curvature scores ask (prunes and the final ranking); default ``predict``.
+            The pipelines pass one at a fixed guidance scale, so that under a dynamic CFG schedule every score of a
+            call is measured in the same field.
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
     """
     config.validated()
+    scheduler.check_eta(config.eta)
     b = config.num_candidates
     if latents.shape[0] % b:
         raise ValueError(
@@ -568,7 +574,9 @@ def guided_search(
             progress_bar,
             guidance,
             interrupt,
+            score_predict,
         )
+    score_predict = score_predict or predict
     groups = latents.shape[0] // b
     n = scheduler.num_steps
     x = latents
@@ -592,7 +600,7 @@ def guided_search(
                 model_in = scheduler.model_input(x, i)
                 out, window_out = compose(predict, model_in, t, i)
                 if u < resample - 1:
-                    x_next = scheduler.step(out, i, x, generator)
+                    x_next = scheduler.step(out, i, x, generator, eta=config.eta)
                     if anchors is not None:
                         x_next = anchors.inpaint(x_next, i + 1, scheduler, generator)
                     x = scheduler.renoise(x_next, i, generator)
@@ -601,12 +609,12 @@ def guided_search(
             copies = None
             if config.prunes_at(i, n):
                 x, out, copies, scores, survivors = _prune(
-                    predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups
+                    predict, score_predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups
                 )
                 record.pruned = True
                 if history is not None:
                     record.scores, record.survivors = scores.tolist(), survivors
-            x_next = scheduler.step(out, i, x, generator)
+            x_next = scheduler.step(out, i, x, generator, eta=config.eta)
             if copies is not None and copies.any():
                 # refilled copies of one elite would stay bit-identical under a noise-free step: they take the
                 # ancestral (eta = 1) step instead, which keeps the marginals and makes them diverge
@@ -624,7 +632,7 @@ def guided_search(
                 history.append(record)
             bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
             bar.update()
-    return _finish(predict, x, scheduler, compositor, config, groups, history, interrupted)
+    return _finish(score_predict, x, scheduler, compositor, config, groups, history, interrupted)
 
 
 def _finish(predict, x, scheduler, compositor, config, groups, history, interrupted=False) -> SearchResult:
@@ -655,6 +663,7 @@ def sequential_generation(
     progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
     guidance: LatentGuidance | None = None,
     interrupt: Callable[[], bool] | None = None,
+    score_predict: WindowPredictor | None = None,
 ) -> SearchResult:
     """The sequential baseline (``method="sequential"``): windows one after another (left to right, first frame to
     last), each denoised on its own while the positions earlier windows finished are held as anchors, inpainted with
@@ -665,6 +674,7 @@ def sequential_generation(
     step of every window, with that window's latents. After an ``interrupt`` the finished windows come back (the
     positions no window finished are zero), unranked.
     """
+    score_predict = score_predict or predict
     b = config.num_candidates
     groups = latents.shape[0] // b
     n = scheduler.num_steps
@@ -692,14 +702,18 @@ def sequential_generation(
             scheduler.reset_history()
             for i in range(n):
                 if interrupt is not None and interrupt():
-                    return _finish(predict, clean, scheduler, compositor, config, groups, history, interrupted=True)
+                    return _finish(
+                        score_predict, clean, scheduler, compositor, config, groups, history, interrupted=True
+                    )
                 t = scheduler.timesteps[i]
                 if guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
                     x = guidance(i, t, x)
                 resample = config.resample_at(i, n)
                 for u in range(resample):
                     out = compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
-                    x_next = window_anchor.inpaint(scheduler.step(out, i, x, generator), i + 1, scheduler, generator)
+                    x_next = window_anchor.inpaint(
+                        scheduler.step(out, i, x, generator, eta=config.eta), i + 1, scheduler, generator
+                    )
                     if u < resample - 1:
                         x = scheduler.renoise(x_next, i, generator)
                         scheduler.reset_history()
@@ -712,7 +726,7 @@ def sequential_generation(
             if prunes and m < m_total - 1 and m % config.prune_every == 0:
                 # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
                 # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
-                g = _curvature(predict, clean[where], rows, scheduler, compositor, config, phase="prune")
+                g = _curvature(score_predict, clean[where], rows, scheduler, compositor, config, phase="prune")
                 cumulative = cumulative + g.double()
                 scores = cumulative.reshape(groups, b)
                 index = refill_index(distinct_elites(scores, clean, config.num_elites), b)
@@ -728,7 +742,7 @@ def sequential_generation(
                 changed = step_callback(m, scheduler.timesteps[-1], clean)
                 if changed is not None:
                     clean = changed
-    return _finish(predict, clean, scheduler, compositor, config, groups, history)
+    return _finish(score_predict, clean, scheduler, compositor, config, groups, history)
 
 
 def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:

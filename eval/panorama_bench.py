@@ -166,7 +166,7 @@ def count_window_evaluations(config, latent_height: int, latent_width: int, wind
     from tqdm.auto import tqdm
 
     from cdgs_gen import ResamplingScheduler, guided_search
-    from cdgs_gen.pipelines.panorama_common import panorama_compositor
+    from cdgs_gen.pipelines.common import panorama_compositor
 
     scheduler = DDIMScheduler(
         beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False, set_alpha_to_one=False

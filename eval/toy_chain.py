@@ -52,9 +52,9 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
     result = guided_search(
         chain.denoiser(scheduler.alphas_cumprod),
         noise,
-        ResamplingScheduler(scheduler, eta=1.0),
+        ResamplingScheduler(scheduler),
         compositor,
-        config,
+        config.replace(eta=1.0),
         generator=generator,
         anchors=chain.anchors(),
         progress_bar=_quiet,

@@ -22,9 +22,9 @@ for method, config in CONFIGS.items():
     result = guided_search(
         chain.denoiser(scheduler.alphas_cumprod),
         noise,
-        ResamplingScheduler(scheduler, eta=1.0),
+        ResamplingScheduler(scheduler),
         chain.compositor(),
-        config,
+        config.replace(eta=1.0),
         generator=generator,
         anchors=chain.anchors(),
     )

@@ -21,27 +21,17 @@ from typing import Any
 import numpy as np
 import PIL.Image
 import torch
-from diffusers import CogVideoXDDIMScheduler, CogVideoXDPMScheduler, CogVideoXPipeline, DDIMScheduler
-from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+from diffusers import CogVideoXPipeline
 from diffusers.utils import BaseOutput
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
-from cdgs_gen.pipelines.conditioning import (
+from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
+from cdgs_gen.pipelines.common import (
+    CDGSVideoMixin,
     RowConditioning,
-    callback_tensors,
     candidate_generators,
-    ensure_supported_scheduler,
-    make_cfg_predictor,
     prompt_batch_size,
-    read_back_callback,
-    resolve_method,
-    search_config,
+    vae_tiling,
 )
-from cdgs_gen.pipelines.panorama_common import vae_tiling
-
-VIDEO_METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential")
-VIDEO_SCHEDULERS = (CogVideoXDDIMScheduler, CogVideoXDPMScheduler, DDIMScheduler)
-VIDEO_PROMPT_LAYOUTS = ("batch", "time")
 
 __all__ = ["CDGSLongVideoPipeline", "CDGSLongVideoPipelineOutput"]
 
@@ -71,7 +61,7 @@ def dynamic_guidance_scale(guidance_scale: float, step_index: int, num_steps: in
     return 1 + guidance_scale * (1 - math.cos(math.pi * progress**5.0)) / 2
 
 
-class CDGSLongVideoPipeline(CogVideoXPipeline):
+class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
     r"""Videos many times longer than CogVideoX's native clip, by Compositional Diffusion with Guided Search.
 
     Example:
@@ -82,13 +72,6 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         ```
     """
 
-    def native_latent_frames(self) -> int:
-        """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
-        cfg = self.transformer.config
-        frames = (cfg.sample_frames - 1) // self.vae_scale_factor_temporal + 1
-        p_t = cfg.patch_size_t
-        return frames if not p_t else -(-frames // p_t) * p_t
-
     def check_inputs(
         self,
         prompt,
@@ -98,18 +81,10 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         callback_on_step_end_tensor_inputs,
         prompt_embeds=None,
         negative_prompt_embeds=None,
-        num_frames: int = 49,
-        window_frames: int | None = None,
-        stride: int | None = None,
-        method: str = "cdgs",
-        num_candidates: int = 10,
-        num_videos_per_prompt: int = 1,
-        max_batch_windows: int | None = None,
-        prompt_layout: str = "batch",
-        first_latent_weight: float = 0.1,
-        eta: float = 0.0,
+        cdgs=None,
     ):
-        """The parent's checks, plus the long video's: 4k+1 frames, windows that fit, knobs, scheduler."""
+        """The parent's checks, plus (given ``cdgs``, a call's arguments) the long video's: 4k+1 frames, windows
+        that fit, layout, first-latent weight, scheduler."""
         super().check_inputs(
             prompt,
             height,
@@ -119,56 +94,8 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             prompt_embeds,
             negative_prompt_embeds,
         )
-        temporal = self.vae_scale_factor_temporal
-        if not isinstance(num_frames, int) or num_frames < 1 or (num_frames - 1) % temporal:
-            raise ValueError(f"`num_frames` must be of the form {temporal}k+1 (e.g. 49, 97, 349), got {num_frames!r}.")
-        latent_frames = (num_frames - 1) // temporal + 1
-        window = window_frames if window_frames is not None else self.native_latent_frames()
-        if not isinstance(window, int) or window < 1 or window > latent_frames:
-            raise ValueError(
-                f"`window_frames` must be an int in [1, {latent_frames}] latent frames (num_frames={num_frames} "
-                f"gives {latent_frames}), got {window!r}."
-            )
-        p_t = self.transformer.config.patch_size_t
-        if p_t and window % p_t:
-            raise ValueError(
-                f"`window_frames` must be a multiple of the transformer's patch_size_t={p_t}, got {window}."
-            )
-        step = stride if stride is not None else -(-window // 2)
-        if not isinstance(step, int) or not 1 <= step <= window:
-            raise ValueError(f"`stride` must be an int in [1, window_frames={window}] latent frames, got {stride!r}.")
-        if method not in VIDEO_METHODS:
-            raise ValueError(f"`method` must be one of {VIDEO_METHODS}, got {method!r}.")
-        if not isinstance(num_candidates, int) or num_candidates < 1:
-            raise ValueError(f"`num_candidates` must be a positive int, got {num_candidates!r}.")
-        if not isinstance(num_videos_per_prompt, int) or not 1 <= num_videos_per_prompt <= num_candidates:
-            raise ValueError(
-                f"`num_videos_per_prompt` must be in [1, num_candidates={num_candidates}] (the best of the "
-                f"population are returned), got {num_videos_per_prompt!r}."
-            )
-        if max_batch_windows is not None and (not isinstance(max_batch_windows, int) or max_batch_windows < 1):
-            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {max_batch_windows!r}.")
-        if prompt_layout not in VIDEO_PROMPT_LAYOUTS:
-            raise ValueError(f"`prompt_layout` must be one of {VIDEO_PROMPT_LAYOUTS}, got {prompt_layout!r}.")
-        if prompt_layout == "time" and not (
-            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
-        ):
-            raise ValueError(
-                "`prompt_layout='time'` is a prompt schedule along one video; `prompt` must be a non-empty list of "
-                f"str, got {prompt!r}."
-            )
-        if not isinstance(first_latent_weight, (int, float)) or not 0 < first_latent_weight <= 1:
-            raise ValueError(f"`first_latent_weight` must be in (0, 1], got {first_latent_weight!r}.")
-        if isinstance(self.scheduler, CogVideoXDDIMScheduler) and eta != 0:
-            raise ValueError(
-                f"`eta` {eta!r} has no effect with CogVideoXDDIMScheduler (its step adds no noise): pass eta=0, or "
-                "use CogVideoXDPMScheduler (stochastic steps) or DDIMScheduler for eta > 0."
-            )
-        if not isinstance(self.scheduler, VIDEO_SCHEDULERS):
-            raise ValueError(
-                f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
-                f"{', '.join(c.__name__ for c in VIDEO_SCHEDULERS)}."
-            )
+        if cdgs is not None:
+            self._check_cdgs(cdgs)
 
     @torch.no_grad()
     def __call__(
@@ -208,6 +135,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
         first_latent_weight: float = 0.1,
         vae_tiling_decode: bool = False,
         search: CDGSConfig | None = None,
+        inversion_guidance_scale: float | str | None = None,
     ):
         r"""Generates long videos.
 
@@ -216,7 +144,7 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             generator, prompt_embeds, negative_prompt_embeds, output_type, return_dict, attention_kwargs,
             callback_on_step_end, callback_on_step_end_tensor_inputs, max_sequence_length:
                 as in ``CogVideoXPipeline``; dynamic CFG is computed from the step index. ``generator`` is one
-                generator or one per candidate (batch x num_candidates).
+                generator, one per output video or one per candidate (batch x num_candidates).
             num_frames: pixel frames, of the form 4k+1 (349 = 88 latent frames, the paper's length).
             num_videos_per_prompt: how many of the population to return per prompt, best first.
             latents: `(batch * num_candidates, F_latent, C, H / 8, W / 8)` initial noise.
@@ -234,53 +162,17 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
             first_latent_weight: merge weight of the first latent of windows that start mid-video (see module doc).
             vae_tiling_decode: decode with the VAE's spatial tiling (for 720p and up on small GPUs).
             search: a :class:`~cdgs_gen.CDGSConfig` with every search setting; the flat knobs, when set, override it.
+            inversion_guidance_scale: the guidance scale the curvature scores (prunes, final ranking) are measured at:
+                None (default) the call's ``guidance_scale`` for the whole call, whatever the dynamic CFG schedule
+                gives the sampler at that step; a number; or ``"sampling"`` (the sampler's scale of the moment).
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
         """
-        if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
-            callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
-        callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
+        args, config = self._begin_call(locals())
+        height, width, window, stride = args.height, args.width, args.window_frames, args.stride
+        num_candidates = args.num_candidates
         cfg = self.transformer.config
-        height = height or cfg.sample_height * self.vae_scale_factor_spatial
-        width = width or cfg.sample_width * self.vae_scale_factor_spatial
-        ensure_supported_scheduler(self, "cogvideox-ddim")  # a scheduler the core cannot resample with
-        method, num_candidates = resolve_method(method, num_candidates, num_videos_per_prompt, search, "video")
-        window = window_frames if window_frames is not None else self.native_latent_frames()
-        stride = stride if stride is not None else -(-window // 2)
-        self.check_inputs(
-            prompt,
-            height,
-            width,
-            negative_prompt,
-            callback_on_step_end_tensor_inputs,
-            prompt_embeds,
-            negative_prompt_embeds,
-            num_frames=num_frames,
-            window_frames=window,
-            stride=stride,
-            method=method,
-            num_candidates=num_candidates,
-            num_videos_per_prompt=num_videos_per_prompt,
-            max_batch_windows=max_batch_windows,
-            prompt_layout=prompt_layout,
-            first_latent_weight=first_latent_weight,
-            eta=eta,
-        )
-        config = search_config(
-            method,
-            search=search,
-            preset="video",
-            num_candidates=num_candidates,
-            elite_fraction=elite_fraction,
-            max_resample=max_resample,
-            exploration_end=exploration_end,
-            pruning_end=pruning_end,
-            inversion_fraction=inversion_fraction,
-            num_outputs=num_videos_per_prompt,
-            eta=eta,
-            return_history=return_history,
-        )
         self._guidance_scale = guidance_scale
         self._attention_kwargs = attention_kwargs
         self._current_timestep = None
@@ -352,7 +244,6 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
                 return_dict=False,
             )[0].float()
 
-        predict = make_cfg_predictor(self, conditioning, transformer_call, use_cfg=do_cfg)
         num_steps = self._num_timesteps
 
         def set_guidance(i, t, current):
@@ -361,26 +252,16 @@ class CDGSLongVideoPipeline(CogVideoXPipeline):
                 self._guidance_scale = dynamic_guidance_scale(guidance_scale, i, num_steps)
             return current
 
-        def step_callback(i, t, current):
-            if callback_on_step_end is None:
-                return None
-            names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
-            local = {"latents": current, **callback_tensors(conditioning, names)}
-            outputs = callback_on_step_end(self, i, t, {k: local[k] for k in callback_on_step_end_tensor_inputs}) or {}
-            read_back_callback(conditioning, names, outputs)
-            return outputs.get("latents")
-
-        result = guided_search(
-            predict,
-            latents,
-            ResamplingScheduler(self.scheduler, eta=eta),
-            compositor,
+        result = self._run_search(
+            args,
             config,
-            generator=generator,
-            step_callback=step_callback,
-            progress_bar=lambda n: self.progress_bar(total=n),
+            self._predictors(args, conditioning, transformer_call, use_cfg=do_cfg),
+            latents,
+            compositor,
+            conditioning,
+            {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"},
+            generator,
             guidance=set_guidance,
-            interrupt=lambda: bool(self._interrupt),
         )
         self._current_timestep = None
         final = result.latents.to(cond.dtype)

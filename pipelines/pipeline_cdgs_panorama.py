@@ -2,9 +2,9 @@
 
 Subclasses the living ``StableDiffusionPipeline`` and inherits its prompt encoding, latent preparation, VAE,
 safety checker, LoRA / textual-inversion loaders, CPU offload and VAE slicing / tiling; only ``check_inputs`` and
-``__call__`` are overridden. The denoising is the domain-agnostic core (:func:`cdgs_gen.guided_search`) and the
-panorama plumbing shared with the SDXL sibling lives in :mod:`cdgs_gen.pipelines.panorama_common`. Absolute imports
-only, so the file also loads as a diffusers ``custom_pipeline``.
+``__call__`` are overridden. The panorama body shared with the SDXL sibling is
+:class:`~cdgs_gen.pipelines.common.CDGSPanoramaMixin`, and the denoising is the domain-agnostic core
+(:func:`cdgs_gen.guided_search`). Absolute imports only, so the file also loads as a diffusers ``custom_pipeline``.
 """
 
 from __future__ import annotations
@@ -13,31 +13,14 @@ from typing import Any
 
 import torch
 from diffusers import StableDiffusionPipeline
-from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.pipelines.conditioning import (
-    RowConditioning,
-    candidate_generators,
-    ensure_supported_scheduler,
-    prompt_batch_size,
-    resolve_method,
-    search_config,
-)
-from cdgs_gen.pipelines.panorama_common import (
-    SYNC_DEFAULTS,
-    CDGSPanoramaPipelineOutput,
-    check_panorama_args,
-    default_stride,
-    default_window_size,
-    generate_panorama,
-    refuse_ip_adapter,
-)
+from cdgs_gen.pipelines.common import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput, RowConditioning
 
 __all__ = ["CDGSPanoramaPipeline", "CDGSPanoramaPipelineOutput"]
 
 
-class CDGSPanoramaPipeline(StableDiffusionPipeline):
+class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
     r"""Panoramas of any width from a Stable Diffusion checkpoint, by Compositional Diffusion with Guided Search.
 
     Example:
@@ -61,20 +44,10 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         ip_adapter_image=None,
         ip_adapter_image_embeds=None,
         callback_on_step_end_tensor_inputs=None,
-        window_size: int | None = None,
-        stride: int | None = None,
-        method: str = "cdgs",
-        num_candidates: int = 10,
-        num_images_per_prompt: int = 1,
-        max_batch_windows: int | None = None,
-        guidance_rescale: float = 0.0,
-        prompt_layout: str = "batch",
-        decode_mode: str = "auto",
-        sync_weight: float = SYNC_DEFAULTS["sync_weight"],
-        sync_decay: float = SYNC_DEFAULTS["sync_decay"],
-        sync_steps: int = SYNC_DEFAULTS["sync_steps"],
+        cdgs=None,
     ):
-        """The parent's checks, plus the panorama's: sizes on the latent grid, windows that fit, CDGS knobs."""
+        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's: sizes on the latent grid,
+        windows that fit, layout, decode and SyncDiffusion settings."""
         super().check_inputs(
             prompt,
             height,
@@ -87,25 +60,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             ip_adapter_image_embeds,
             callback_on_step_end_tensor_inputs,
         )
-        check_panorama_args(
-            vae_scale_factor=self.vae_scale_factor,
-            scheduler=self.scheduler,
-            height=height,
-            width=width,
-            window_size=window_size if window_size is not None else default_window_size(self.unet),
-            stride=stride if stride is not None else default_stride(window_size or default_window_size(self.unet)),
-            method=method,
-            num_candidates=num_candidates,
-            num_images_per_prompt=num_images_per_prompt,
-            max_batch_windows=max_batch_windows,
-            guidance_rescale=guidance_rescale,
-            prompt=prompt,
-            prompt_layout=prompt_layout,
-            decode_mode=decode_mode,
-            sync_weight=sync_weight,
-            sync_decay=sync_decay,
-            sync_steps=sync_steps,
-        )
+        if cdgs is not None:
+            self._check_cdgs(cdgs)
 
     @torch.no_grad()
     def __call__(
@@ -150,6 +106,7 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         ip_adapter_image=None,
         ip_adapter_image_embeds=None,
         search: CDGSConfig | None = None,
+        inversion_guidance_scale: float | str | None = None,
     ):
         r"""Generates panoramas.
 
@@ -158,7 +115,8 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
             prompt_embeds, negative_prompt_embeds, output_type, return_dict, cross_attention_kwargs,
             guidance_rescale, clip_skip, callback_on_step_end, callback_on_step_end_tensor_inputs:
                 as in ``StableDiffusionPipeline``. ``width`` may be any multiple of the VAE scale factor at least one
-                window wide. ``generator`` is one generator or one per candidate (batch x num_candidates).
+                window wide. ``generator`` is one generator, one per output image (batch x num_images_per_prompt) or
+                one per candidate (batch x num_candidates).
             num_images_per_prompt: how many of the population to return per prompt, best first (<= num_candidates).
             latents: `(batch * num_candidates, 4, H / 8, W / 8)` initial noise.
             window_size: window side in latent px (default: the UNet's sample size, 64 for SD 2 base).
@@ -184,69 +142,17 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
                 LPIPS-VGG with published weights.
             search: a :class:`~cdgs_gen.CDGSConfig` with every search setting (selection, scores, composition,
                 global view, ...); the flat knobs above, when set, override its fields.
+            inversion_guidance_scale: the guidance scale the curvature scores (prunes, final ranking) are measured at:
+                None (default) the call's ``guidance_scale`` for the whole call, a number, or ``"sampling"`` (whatever
+                scale the sampler has at that moment, e.g. after a CFG-cutoff callback).
             ip_adapter_image, ip_adapter_image_embeds: not supported (a ``ValueError``, as is a loaded IP-Adapter).
 
         Returns:
             :class:`CDGSPanoramaPipelineOutput`, or ``(images, nsfw_content_detected)`` when ``return_dict=False``
             (as the parent; the scores stay on the output object).
         """
-        if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
-            callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
-        callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
-        refuse_ip_adapter(self.unet, ip_adapter_image, ip_adapter_image_embeds)
-        ensure_supported_scheduler(self, "ddim")  # e.g. the PNDM that SD 1.x / 2.x checkpoints ship
-        method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
-        window = window_size if window_size is not None else default_window_size(self.unet)
-        stride = stride if stride is not None else default_stride(window)
-        height = height if height is not None else window * self.vae_scale_factor  # the model's own image size
-        width = width if width is not None else 4 * window * self.vae_scale_factor
-        self.check_inputs(
-            prompt,
-            height,
-            width,
-            None,
-            negative_prompt,
-            prompt_embeds,
-            negative_prompt_embeds,
-            None,
-            None,
-            callback_on_step_end_tensor_inputs,
-            window_size=window,
-            stride=stride,
-            method=method,
-            num_candidates=num_candidates,
-            num_images_per_prompt=num_images_per_prompt,
-            max_batch_windows=max_batch_windows,
-            guidance_rescale=guidance_rescale,
-            prompt_layout=prompt_layout,
-            decode_mode=decode_mode,
-            sync_weight=sync_weight,
-            sync_decay=sync_decay,
-            sync_steps=sync_steps,
-        )
-        config = search_config(
-            method,
-            search=search,
-            preset="panorama",
-            num_candidates=num_candidates,
-            elite_fraction=elite_fraction,
-            max_resample=max_resample,
-            exploration_end=exploration_end,
-            pruning_end=pruning_end,
-            inversion_fraction=inversion_fraction,
-            num_outputs=num_images_per_prompt,
-            eta=eta,
-            return_history=return_history,
-        )
-        self._guidance_scale = guidance_scale
-        self._guidance_rescale = guidance_rescale
-        self._clip_skip = clip_skip
-        self._cross_attention_kwargs = cross_attention_kwargs
-        self._interrupt = False
-
-        width_layout = prompt_layout == "width"
-        batch_size = prompt_batch_size(prompt, prompt_embeds, width_layout)
-        generator = candidate_generators(generator, batch_size, num_images_per_prompt, num_candidates)
+        args, config = self._begin_call(locals())
+        batch_size = self._start_panorama(args)
         lora_scale = cross_attention_kwargs.get("scale", None) if cross_attention_kwargs is not None else None
         # One embedding per prompt (or per placed prompt); candidates share it, rows look it up.
         cond, uncond = self.encode_prompt(
@@ -263,42 +169,20 @@ class CDGSPanoramaPipeline(StableDiffusionPipeline):
         conditioning = RowConditioning(
             {"encoder_hidden_states": cond},
             {"encoder_hidden_states": uncond} if self.do_classifier_free_guidance else None,
-            num_candidates,
-            placement=(window, width // self.vae_scale_factor) if width_layout else None,
+            args.num_candidates,
+            placement=self._placement(args),
         )
         scaling = self.vae.config.scaling_factor
-        return generate_panorama(
-            self,
-            conditioning=conditioning,
+        return self._generate_panorama(
+            args,
+            config,
+            batch_size,
+            conditioning,
             unet_kwargs=lambda kw: kw,
             decode=lambda z: self.vae.decode(z.to(self.vae.dtype) / scaling, return_dict=False)[0],
-            batch_size=batch_size,
             latent_dtype=cond.dtype,
-            config=config,
-            height=height,
-            width=width,
-            num_inference_steps=num_inference_steps,
-            window=window,
-            stride=stride,
-            circular_padding=circular_padding,
-            max_batch_windows=max_batch_windows,
-            eta=eta,
-            generator=generator,
-            latents=latents,
-            method=method,
-            sync={
-                "sync_weight": sync_weight,
-                "sync_decay": sync_decay,
-                "sync_steps": sync_steps,
-                "sync_lpips": sync_lpips,
-            },
-            callback_on_step_end=callback_on_step_end,
             callback_names={
                 "prompt_embeds": "encoder_hidden_states",
                 "negative_prompt_embeds": "encoder_hidden_states",
             },
-            callback_tensor_inputs=callback_on_step_end_tensor_inputs,
-            decode_mode=decode_mode,
-            output_type=output_type,
-            return_dict=return_dict,
         )

@@ -1,10 +1,10 @@
 """CDGSPanoramaXLPipeline: coherent wide panoramas from SDXL checkpoints by guided compositional search.
 
 Subclasses the living ``StableDiffusionXLPipeline`` (two text encoders, pooled embeddings, LoRA loaders, CPU
-offload, VAE upcasting); only ``check_inputs`` and ``__call__`` are overridden and the panorama plumbing is shared
-with :class:`~cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline` through
-:mod:`cdgs_gen.pipelines.panorama_common`. Each window gets SDXL's added conditioning (pooled text embeds and
-size / crop time ids) for its own size: a window is a whole 1024-px image to the model. Absolute imports only.
+offload, VAE upcasting); only ``check_inputs`` and ``__call__`` are overridden and the panorama body is shared with
+:class:`~cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline` through
+:class:`~cdgs_gen.pipelines.common.CDGSPanoramaMixin`. Each window gets SDXL's added conditioning (pooled text embeds
+and size / crop time ids) for its own size: a window is a whole 1024-px image to the model. Absolute imports only.
 """
 
 from __future__ import annotations
@@ -13,31 +13,14 @@ from typing import Any
 
 import torch
 from diffusers import StableDiffusionXLPipeline
-from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.pipelines.conditioning import (
-    RowConditioning,
-    candidate_generators,
-    ensure_supported_scheduler,
-    prompt_batch_size,
-    resolve_method,
-    search_config,
-)
-from cdgs_gen.pipelines.panorama_common import (
-    SYNC_DEFAULTS,
-    CDGSPanoramaPipelineOutput,
-    check_panorama_args,
-    default_stride,
-    default_window_size,
-    generate_panorama,
-    refuse_ip_adapter,
-)
+from cdgs_gen.pipelines.common import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput, RowConditioning
 
 __all__ = ["CDGSPanoramaXLPipeline", "CDGSPanoramaPipelineOutput"]
 
 
-class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
+class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
     r"""Panoramas of any width from an SDXL checkpoint, by Compositional Diffusion with Guided Search.
 
     Example:
@@ -64,20 +47,10 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         ip_adapter_image=None,
         ip_adapter_image_embeds=None,
         callback_on_step_end_tensor_inputs=None,
-        window_size: int | None = None,
-        stride: int | None = None,
-        method: str = "cdgs",
-        num_candidates: int = 10,
-        num_images_per_prompt: int = 1,
-        max_batch_windows: int | None = None,
-        guidance_rescale: float = 0.0,
-        prompt_layout: str = "batch",
-        decode_mode: str = "auto",
-        sync_weight: float = SYNC_DEFAULTS["sync_weight"],
-        sync_decay: float = SYNC_DEFAULTS["sync_decay"],
-        sync_steps: int = SYNC_DEFAULTS["sync_steps"],
+        cdgs=None,
     ):
-        """The parent's checks, plus the panorama's (shared with the SD pipeline)."""
+        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's, shared with the SD
+        pipeline, and ``prompt_2``'s placement."""
         super().check_inputs(
             prompt,
             prompt_2,
@@ -94,31 +67,15 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
             ip_adapter_image_embeds,
             callback_on_step_end_tensor_inputs,
         )
+        if cdgs is None:
+            return
         if (
-            prompt_layout == "width"
+            cdgs.prompt_layout == "width"
             and prompt_2 is not None
             and not (isinstance(prompt_2, list) and isinstance(prompt, list) and len(prompt_2) == len(prompt))
         ):
             raise ValueError("with `prompt_layout='width'`, `prompt_2` must be None or a list as long as `prompt`.")
-        check_panorama_args(
-            vae_scale_factor=self.vae_scale_factor,
-            scheduler=self.scheduler,
-            height=height,
-            width=width,
-            window_size=window_size if window_size is not None else default_window_size(self.unet),
-            stride=stride if stride is not None else default_stride(window_size or default_window_size(self.unet)),
-            method=method,
-            num_candidates=num_candidates,
-            num_images_per_prompt=num_images_per_prompt,
-            max_batch_windows=max_batch_windows,
-            guidance_rescale=guidance_rescale,
-            prompt=prompt,
-            prompt_layout=prompt_layout,
-            decode_mode=decode_mode,
-            sync_weight=sync_weight,
-            sync_decay=sync_decay,
-            sync_steps=sync_steps,
-        )
+        self._check_cdgs(cdgs)
 
     @torch.no_grad()
     def __call__(
@@ -170,6 +127,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         ip_adapter_image=None,
         ip_adapter_image_embeds=None,
         search: CDGSConfig | None = None,
+        inversion_guidance_scale: float | str | None = None,
     ):
         r"""Generates SDXL panoramas.
 
@@ -180,71 +138,11 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         and ``crops_coords_top_left`` to (0, 0): every window is conditioned as a whole, uncropped SDXL image.
 
         Returns:
-            :class:`~cdgs_gen.pipelines.panorama_common.CDGSPanoramaPipelineOutput`, or
+            :class:`~cdgs_gen.pipelines.common.CDGSPanoramaPipelineOutput`, or
             ``(images, nsfw_content_detected)`` when ``return_dict=False`` (as the parent).
         """
-        if isinstance(callback_on_step_end, (PipelineCallback, MultiPipelineCallbacks)):
-            callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
-        callback_on_step_end_tensor_inputs = callback_on_step_end_tensor_inputs or ["latents"]
-        refuse_ip_adapter(self.unet, ip_adapter_image, ip_adapter_image_embeds)
-        ensure_supported_scheduler(self, "ddim")  # e.g. the PNDM that SD 1.x / 2.x checkpoints ship
-        method, num_candidates = resolve_method(method, num_candidates, num_images_per_prompt, search, "panorama")
-        window = window_size if window_size is not None else default_window_size(self.unet)
-        stride = stride if stride is not None else default_stride(window)
-        height = height if height is not None else window * self.vae_scale_factor  # the model's own image size
-        width = width if width is not None else 4 * window * self.vae_scale_factor
-        self.check_inputs(
-            prompt,
-            prompt_2,
-            height,
-            width,
-            None,
-            negative_prompt,
-            negative_prompt_2,
-            prompt_embeds,
-            negative_prompt_embeds,
-            pooled_prompt_embeds,
-            negative_pooled_prompt_embeds,
-            None,
-            None,
-            callback_on_step_end_tensor_inputs,
-            window_size=window,
-            stride=stride,
-            method=method,
-            num_candidates=num_candidates,
-            num_images_per_prompt=num_images_per_prompt,
-            max_batch_windows=max_batch_windows,
-            guidance_rescale=guidance_rescale,
-            prompt_layout=prompt_layout,
-            decode_mode=decode_mode,
-            sync_weight=sync_weight,
-            sync_decay=sync_decay,
-            sync_steps=sync_steps,
-        )
-        config = search_config(
-            method,
-            search=search,
-            preset="panorama",
-            num_candidates=num_candidates,
-            elite_fraction=elite_fraction,
-            max_resample=max_resample,
-            exploration_end=exploration_end,
-            pruning_end=pruning_end,
-            inversion_fraction=inversion_fraction,
-            num_outputs=num_images_per_prompt,
-            eta=eta,
-            return_history=return_history,
-        )
-        self._guidance_scale = guidance_scale
-        self._guidance_rescale = guidance_rescale
-        self._clip_skip = clip_skip
-        self._cross_attention_kwargs = cross_attention_kwargs
-        self._denoising_end = None
-        self._interrupt = False
-
-        width_layout = prompt_layout == "width"
-        batch_size = prompt_batch_size(prompt, prompt_embeds, width_layout)
-        generator = candidate_generators(generator, batch_size, num_images_per_prompt, num_candidates)
+        args, config = self._begin_call(locals())
+        batch_size = self._start_panorama(args)
         lora_scale = cross_attention_kwargs.get("scale", None) if cross_attention_kwargs is not None else None
         cond, uncond, pooled, uncond_pooled = self.encode_prompt(
             prompt=prompt,
@@ -261,8 +159,8 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
             lora_scale=lora_scale,
             clip_skip=self.clip_skip,
         )
-        window_px = window * self.vae_scale_factor
-        window_h_px = min(height, window_px)
+        window_px = args.window_size * self.vae_scale_factor
+        window_h_px = min(args.height, window_px)
         time_ids = self._get_add_time_ids(
             tuple(original_size or (window_h_px, window_px)),
             tuple(crops_coords_top_left),
@@ -275,12 +173,7 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         negative = None
         if self.do_classifier_free_guidance:
             negative = {"prompt_embeds": uncond, "text_embeds": uncond_pooled, "time_ids": time_ids}
-        conditioning = RowConditioning(
-            positive,
-            negative,
-            num_candidates,
-            placement=(window, width // self.vae_scale_factor) if width_layout else None,
-        )
+        conditioning = RowConditioning(positive, negative, args.num_candidates, placement=self._placement(args))
 
         def unet_kwargs(kw):
             added = {"text_embeds": kw["text_embeds"], "time_ids": kw["time_ids"]}
@@ -305,42 +198,20 @@ class CDGSPanoramaXLPipeline(StableDiffusionXLPipeline):
         if needs_upcasting:
             self.vae.to(dtype=torch.float32)
         try:
-            return generate_panorama(
-                self,
-                conditioning=conditioning,
+            return self._generate_panorama(
+                args,
+                config,
+                batch_size,
+                conditioning,
                 unet_kwargs=unet_kwargs,
                 decode=decode,
-                batch_size=batch_size,
                 latent_dtype=cond.dtype,
-                config=config,
-                height=height,
-                width=width,
-                num_inference_steps=num_inference_steps,
-                window=window,
-                stride=stride,
-                circular_padding=circular_padding,
-                max_batch_windows=max_batch_windows,
-                eta=eta,
-                generator=generator,
-                latents=latents,
-                method=method,
-                sync={
-                    "sync_weight": sync_weight,
-                    "sync_decay": sync_decay,
-                    "sync_steps": sync_steps,
-                    "sync_lpips": sync_lpips,
-                },
-                callback_on_step_end=callback_on_step_end,
                 callback_names={
                     "prompt_embeds": "prompt_embeds",
                     "negative_prompt_embeds": "prompt_embeds",
                     "add_text_embeds": "text_embeds",
                     "add_time_ids": "time_ids",
                 },
-                callback_tensor_inputs=callback_on_step_end_tensor_inputs,
-                decode_mode=decode_mode,
-                output_type=output_type,
-                return_dict=return_dict,
             )
         finally:
             if needs_upcasting:

@@ -144,9 +144,9 @@ def _toy_search(config, eta, seed=0, horizon=8, steps=20, quiet=None):
     return guided_search(
         chain.denoiser(scheduler.alphas_cumprod),
         noise,
-        ResamplingScheduler(scheduler, eta=eta),
+        ResamplingScheduler(scheduler),
         chain.compositor(),
-        config,
+        config.replace(eta=eta),
         generator=gen,
         anchors=chain.anchors(),
         progress_bar=quiet,

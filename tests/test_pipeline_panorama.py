@@ -283,7 +283,7 @@ def test_width_prompts_change_only_their_region(pipe):
 
 
 def test_width_prompt_weights_interpolate_between_neighbours():
-    from cdgs_gen.pipelines.conditioning import placed_prompt_weights
+    from cdgs_gen.pipelines.common import placed_prompt_weights
 
     w = placed_prompt_weights(torch.tensor([0, 16, 40, 80]), 16, 96, 2)  # centres 8, 24, 48, 88; prompts at 24, 72
     assert torch.allclose(w, torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0]], dtype=torch.float64))
@@ -322,8 +322,8 @@ def test_syncdiffusion_moves_the_latents_only_while_syncing(pipe, random_lpips):
 def test_syncdiffusion_gradient_descends_the_lpips_to_the_anchor(pipe, random_lpips):
     """One sync step with a small weight lowers the summed LPIPS of the views to the anchor view."""
     from cdgs_gen import ResamplingScheduler
-    from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
-    from cdgs_gen.pipelines.panorama_common import panorama_compositor, syncdiffusion_guidance
+    from cdgs_gen.pipelines.common import RowConditioning, make_cfg_predictor, panorama_compositor
+    from cdgs_gen.pipelines.syncdiffusion import sync_guidance
 
     pipe._guidance_scale, pipe._guidance_rescale, pipe._cross_attention_kwargs = 1.0, 0.0, None
     cond, _ = pipe.encode_prompt("a canyon", "cpu", 1, False)
@@ -343,7 +343,7 @@ def test_syncdiffusion_gradient_descends_the_lpips_to_the_anchor(pipe, random_lp
             images = decode(rs.predict_x0(out, windows, rs.abar(1)))
             return random_lpips(images, images[2:3].expand_as(images)).sum().item()
 
-    moved = syncdiffusion_guidance(predict, comp, rs, decode, random_lpips, 1e-3, 1.0, 5)(1, t, x)
+    moved = sync_guidance(predict, comp, rs, decode, random_lpips, 1e-3, 1.0, 5)(1, t, x)
     assert not torch.equal(moved, x)
     assert total_lpips(moved) < total_lpips(x)
 
@@ -351,14 +351,14 @@ def test_syncdiffusion_gradient_descends_the_lpips_to_the_anchor(pipe, random_lp
 def test_missing_lpips_weights_give_a_helpful_error(monkeypatch):
     import lpips
 
-    from cdgs_gen.pipelines import panorama_common
+    from cdgs_gen.pipelines import syncdiffusion
 
     def offline(*args, **kwargs):
         raise OSError("could not download vgg16")
 
     monkeypatch.setattr(lpips, "LPIPS", offline)
     with pytest.raises(RuntimeError, match="vgg16-397923af.pth"):
-        panorama_common.default_lpips()
+        syncdiffusion.default_lpips()
 
 
 def test_tiled_decode_is_used_for_wide_panoramas_and_restored(pipe):

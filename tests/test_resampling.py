@@ -3,9 +3,13 @@ import math
 import pytest
 import torch
 from diffusers import (
+    CogVideoXDDIMScheduler,
+    CogVideoXDPMScheduler,
     DDIMScheduler,
+    DDPMScheduler,
     DPMSolverMultistepScheduler,
     DPMSolverSinglestepScheduler,
+    EulerAncestralDiscreteScheduler,
     EulerDiscreteScheduler,
     FlowMatchEulerDiscreteScheduler,
     HeunDiscreteScheduler,
@@ -42,7 +46,57 @@ def test_scheduler_without_timesteps_and_negative_eta_are_refused():
     with pytest.raises(ValueError, match="set_timesteps"):
         ResamplingScheduler(DDIMScheduler())
     with pytest.raises(ValueError, match="eta"):
-        ResamplingScheduler(make_scheduler(DDIMScheduler), eta=-0.5)
+        ResamplingScheduler(make_scheduler(DDIMScheduler)).check_eta(-0.5)
+
+
+@pytest.mark.parametrize(
+    "cls,honours",
+    [
+        (DDIMScheduler, True),
+        (CogVideoXDPMScheduler, True),
+        (CogVideoXDDIMScheduler, False),
+        (DDPMScheduler, False),
+        (EulerDiscreteScheduler, False),
+        (EulerAncestralDiscreteScheduler, False),
+        (DPMSolverMultistepScheduler, False),
+    ],
+)
+def test_eta_is_refused_where_the_step_would_ignore_it(cls, honours):
+    wrapped = ResamplingScheduler(make_scheduler(cls))
+    wrapped.check_eta(0.0)  # always allowed
+    if honours:
+        wrapped.check_eta(0.5)
+    else:
+        with pytest.raises(ValueError, match=f"`eta` 0.5 has no effect with {cls.__name__}"):
+            wrapped.check_eta(0.5)
+
+
+def test_config_eta_is_the_eta_the_step_uses(quiet):
+    """One source of truth: CDGSConfig.eta reaches the scheduler step (eta=1 on DDIM differs from eta=0, and equals
+    diffusers' own eta=1 DDIM loop with the same generator)."""
+    from cdgs_gen import CDGSConfig, WindowCompositor, guided_search, plan_windows
+
+    def run(eta):
+        scheduler = make_scheduler(DDIMScheduler, steps=6)
+        x = torch.ones(1, 4) * scheduler.init_noise_sigma
+        config = CDGSConfig(method="multidiffusion", num_candidates=1, eta=eta)
+        denoiser = lambda w, t, rows: 0.5 * w  # noqa: E731
+        return guided_search(
+            denoiser,
+            x,
+            ResamplingScheduler(scheduler),
+            WindowCompositor({1: plan_windows(4, 4, 4)}),
+            config,
+            generator=torch.Generator().manual_seed(3),
+            progress_bar=quiet,
+        ).latents
+
+    plain = make_scheduler(DDIMScheduler, steps=6)
+    gen, x = torch.Generator().manual_seed(3), torch.ones(1, 4) * plain.init_noise_sigma
+    for t in plain.timesteps:
+        x = plain.step(0.5 * x, t, x, eta=1.0, generator=gen).prev_sample
+    assert torch.equal(run(1.0), x)
+    assert not torch.allclose(run(0.0), x)
 
 
 def test_paper_resample_schedule_grows_to_u_t():

@@ -1,6 +1,11 @@
 import pytest
 import torch
-from diffusers import DDIMScheduler, DPMSolverMultistepScheduler, EulerAncestralDiscreteScheduler
+from diffusers import (
+    CogVideoXDPMScheduler,
+    DDIMScheduler,
+    DPMSolverMultistepScheduler,
+    EulerAncestralDiscreteScheduler,
+)
 from helpers import ALL_SUPPORTED, gaussian_denoiser, make_scheduler
 
 from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows, score_candidates
@@ -27,9 +32,9 @@ def _search(
     result = guided_search(
         model(scheduler),
         latents.clone(),
-        ResamplingScheduler(scheduler, eta=eta),
+        ResamplingScheduler(scheduler),
         comp,
-        config,
+        config.replace(eta=eta),
         generator=gen,
         anchors=anchors,
         progress_bar=quiet,
@@ -62,9 +67,9 @@ def test_one_window_covering_everything_equals_plain_sampling(cls, eta, quiet):
     result = guided_search(
         gaussian_denoiser(scheduler2, 8),
         x.clone(),
-        ResamplingScheduler(scheduler2, eta=eta),
+        ResamplingScheduler(scheduler2),
         comp,
-        CDGSConfig(method="multidiffusion", num_candidates=3, num_outputs=3, final_scoring="never"),
+        CDGSConfig(method="multidiffusion", num_candidates=3, num_outputs=3, final_scoring="never", eta=eta),
         generator=gen2,
         progress_bar=quiet,
     )
@@ -158,7 +163,7 @@ def test_every_supported_scheduler_finds_coherent_chains(cls, quiet):
         cfg,
         0,
         {1: plan_windows(6, 2, 1)},
-        eta=1.0,
+        eta=1.0 if cls in (DDIMScheduler, CogVideoXDPMScheduler) else 0.0,  # the schedulers whose step reads eta
         quiet=quiet,
         anchors=chain.anchors(),
     )
@@ -223,8 +228,10 @@ def test_history_records_pruning_in_the_configured_window_and_outputs_best_first
     scheduler = make_scheduler(DDIMScheduler, steps=10)
     comp = WindowCompositor({1: plan_windows(6, 2, 1)})
     model = chain.denoiser(scheduler.alphas_cumprod)
-    rs = ResamplingScheduler(scheduler, eta=1.0)
-    res = guided_search(model, x, rs, comp, cfg, generator=torch.Generator().manual_seed(0), progress_bar=quiet)
+    rs = ResamplingScheduler(scheduler)
+    res = guided_search(
+        model, x, rs, comp, cfg.replace(eta=1.0), generator=torch.Generator().manual_seed(0), progress_bar=quiet
+    )
     pruned = [r.step for r in res.history if r.pruned]
     assert pruned == [2, 3, 4]  # 0.2 <= i / 10 < 0.5
     first = next(r for r in res.history if r.pruned)

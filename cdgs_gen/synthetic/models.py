@@ -3,8 +3,8 @@
 
 * :class:`DemoPanoramaUNet` / :class:`DemoVideoTransformer` — the exact noise (or v) prediction of a mixture of
   full-covariance Gaussians over windows, one Gaussian per style, fitted in closed form to encoded training crops
-  (``python -m cdgs_gen.synthetic.fit``). The prompt selects the style through the text encoder's output; a prompt
-  that names no style leaves every style possible (the multimodal case).
+  (``python -m cdgs_gen.eval.fit_demo_models``). The prompt selects the style through the text encoder's output; a
+  prompt that names no style leaves every style possible (the multimodal case).
 * :class:`DemoTextEncoder` — marks, per token position, which style word starts there (no learned weights).
 * :class:`DemoAutoencoder` / :class:`DemoVideoAutoencoder` — latent = the image at 1/8 resolution (RGB in [-1, 1]);
   decoding upsamples (bilinear), and for video is causal as CogVideoX's VAE: latent frame 0 is one pixel frame,

@@ -1,11 +1,14 @@
 """Fits the bundled demo models to the synthetic worlds and saves them as diffusers pipelines.
 
-    python -m cdgs_gen.synthetic.fit [--out cdgs_gen/synthetic/demo_models] [--crops 8000] [--seed 0]
+    python -m cdgs_gen.eval.fit_demo_models [--out cdgs_gen/synthetic/demo_models] [--crops 8000] [--seed 0]
 
 Closed form over training crops: for every style, ``--crops`` windows are cut at random places from long samples
 of the world (each a plausible crop of one scene of one style); the window model of that style is the Gaussian
 with their empirical mean and covariance (plus 1e-5 on the diagonal). The prompt side is a character-level
 tokenizer and a text encoder that marks the style words. Seeded: the same command writes the same weights.
+
+It lives in the eval package, not in ``cdgs_gen.synthetic``: it builds pipelines, and the core never imports its
+consumers.
 """
 
 from __future__ import annotations
@@ -15,11 +18,12 @@ from pathlib import Path
 
 import torch
 
-from .worlds import PanoramaWorld, VideoWorld
+import cdgs_gen.synthetic
+from cdgs_gen.synthetic.worlds import PanoramaWorld, VideoWorld
 
 PANORAMA_WINDOW = 16  # latent columns = 128 px
 VIDEO_WINDOW_FRAMES = 4  # latent frames = 13 pixel frames
-DEFAULT_OUT = Path(__file__).parent / "demo_models"
+DEFAULT_OUT = Path(cdgs_gen.synthetic.__file__).parent / "demo_models"
 
 
 def empirical_moments(crops: torch.Tensor, ridge: float = 1e-5):
@@ -51,8 +55,7 @@ def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
 
     from cdgs_gen.eval.tiny_components import build_clip_tokenizer
     from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
-
-    from .models import DemoAutoencoder, DemoPanoramaUNet, DemoTextEncoder
+    from cdgs_gen.synthetic.models import DemoAutoencoder, DemoPanoramaUNet, DemoTextEncoder
 
     world = PanoramaWorld()
     generator = torch.Generator().manual_seed(seed)
@@ -98,8 +101,7 @@ def build_video_pipeline(crops: int = 8000, seed: int = 0):
 
     from cdgs_gen.eval.tiny_components import build_t5_tokenizer
     from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
-
-    from .models import DemoTextEncoder, DemoVideoAutoencoder, DemoVideoTransformer
+    from cdgs_gen.synthetic.models import DemoTextEncoder, DemoVideoAutoencoder, DemoVideoTransformer
 
     world = VideoWorld()
     generator = torch.Generator().manual_seed(seed + 1)

@@ -1,0 +1,739 @@
+"""Everything the three CDGS pipelines share, in one module: per-row text conditioning, the classifier-free-guidance
+window predictor, scheduler replacement, generator handling, and the mixins that turn a call's arguments into one
+validated :class:`~cdgs_gen.CDGSConfig`, run the core's search with diffusers' callback / progress / interrupt
+conventions, and (for the two panorama pipelines) denoise and decode a panorama.
+
+A latent goes from a pipeline's ``__call__`` through this file into the core (:func:`cdgs_gen.guided_search`, which
+hands windows to :class:`cdgs_gen.WindowCompositor`) and back here to the predictor that calls the UNet or
+transformer. The core hands the predictor a batch of windows with their :class:`~cdgs_gen.WindowRows`; a row's
+candidate says which prompt it belongs to, and its window position says which placed prompt(s) it sees. Absolute
+imports only (the pipeline files load as diffusers custom pipelines).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+import PIL.Image
+import torch
+from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import rescale_noise_cfg
+from diffusers.utils import BaseOutput
+
+from cdgs_gen import (
+    CDGSConfig,
+    ResamplingScheduler,
+    SearchResult,
+    WindowCompositor,
+    WindowRows,
+    check_eta_supported,
+    check_scheduler_supported,
+    guided_search,
+    plan_windows,
+)
+from cdgs_gen.resampling import SCHEDULER_CHOICES
+
+logger = logging.getLogger(__name__)
+
+
+def placed_prompt_weights(window_starts: torch.Tensor, window: int, length: int, num_prompts: int) -> torch.Tensor:
+    """`(N,)` window starts along an axis -> `(N, K)` weights of K prompts placed along it (left to right, or in time).
+
+    Prompt k sits at the centre of the k-th of K equal segments; a window takes the prompt(s) at its centre,
+    interpolated linearly between neighbouring prompts (and the end prompts' own beyond the outermost centres).
+    """
+    centre = window_starts.double() + window / 2
+    pos = (centre / length * num_prompts - 0.5).clamp(0, num_prompts - 1)
+    lo = pos.floor().long()
+    hi = (lo + 1).clamp(max=num_prompts - 1)
+    frac = pos - lo
+    weights = torch.zeros(len(window_starts), num_prompts, dtype=torch.float64, device=window_starts.device)
+    weights.scatter_add_(1, lo[:, None], (1 - frac)[:, None])
+    weights.scatter_add_(1, hi[:, None], frac[:, None])
+    return weights
+
+
+class RowConditioning:
+    """Per-row text conditioning: one embedding set per prompt group, or prompts placed along the windowed axis.
+
+    Args:
+        tensors: name -> `(G or K, ...)` conditional tensors (e.g. prompt embeds, pooled embeds, time ids).
+        negative: the same names for the unconditional branch (or None without CFG).
+        num_candidates: B, so a row's prompt group is ``sample_index // B``.
+        placement: when set, ``(window, length)`` of the last windowed axis: rows interpolate the K entries by their
+            window's centre on that axis (prompts along a panorama's width, or a prompt schedule along time).
+    """
+
+    def __init__(self, tensors: dict, negative: dict | None, num_candidates: int, placement=None):
+        self.tensors, self.negative = tensors, negative
+        self.num_candidates = num_candidates
+        self.placement = placement
+
+    def _select(self, tensors: dict, rows: WindowRows) -> dict:
+        if self.placement is None:
+            group = rows.sample_index // self.num_candidates
+            return {k: v[group.to(v.device)] for k, v in tensors.items()}
+        window, length = self.placement
+        out = {}
+        for k, v in tensors.items():
+            w = placed_prompt_weights(rows.starts[:, -1], window, length, v.shape[0]).to(v.device, v.dtype)
+            out[k] = torch.einsum("nk,k...->n...", w, v)
+        return out
+
+    def __call__(self, rows: WindowRows) -> tuple[dict, dict | None]:
+        cond = self._select(self.tensors, rows)
+        uncond = None if self.negative is None else self._select(self.negative, rows)
+        return cond, uncond
+
+
+def callback_tensors(conditioning: RowConditioning, names: dict[str, str]) -> dict:
+    """The tensors a ``callback_on_step_end`` sees, in the parents' layout: ``names`` maps a callback name to a
+    conditioning key; names starting with ``negative_`` are the unconditional tensor alone, the others are
+    ``cat([negative, positive])`` while classifier-free guidance runs (diffusers' loop variables), else positive."""
+    out = {}
+    for name, key in names.items():
+        negative = None if conditioning.negative is None else conditioning.negative[key]
+        if name.startswith("negative_"):
+            out[name] = negative
+        else:
+            positive = conditioning.tensors[key]
+            out[name] = positive if negative is None else torch.cat([negative, positive])
+    return out
+
+
+def read_back_callback(conditioning: RowConditioning, names: dict[str, str], outputs: dict) -> None:
+    """Puts what a callback returned back into the conditioning: a tensor with twice the rows is split into
+    (negative, positive) as the parents' layout has it, one with the positive rows replaces the positive (e.g.
+    diffusers' CFG-cutoff callbacks keep ``[-1:]`` and set the guidance scale to 0)."""
+    for name, key in names.items():
+        if name not in outputs or outputs[name] is None:
+            continue
+        value = outputs[name]
+        if name.startswith("negative_"):
+            if conditioning.negative is not None:
+                conditioning.negative[key] = value
+            continue
+        rows = conditioning.tensors[key].shape[0]
+        if conditioning.negative is not None and value.shape[0] == 2 * rows:
+            conditioning.negative[key], conditioning.tensors[key] = value[:rows], value[rows:]
+        else:
+            conditioning.tensors[key] = value
+
+
+def make_cfg_predictor(
+    pipe,
+    conditioning: RowConditioning,
+    model_call: Callable,
+    use_cfg: bool | None = None,
+    guidance_scale: float | None = None,
+):
+    """The window denoiser for the core: the model on both CFG branches of every row, paired explicitly.
+
+    ``model_call(model_input, t, per_row_tensors) -> output`` runs the denoiser (UNet or transformer). With
+    ``guidance_scale=None`` the scale (and ``guidance_rescale`` where the pipeline has it) is read from the pipeline at
+    every call, so a step-end callback or a dynamic schedule may change it; a number fixes it (the scoring predictor,
+    see ``inversion_guidance_scale``). ``use_cfg`` fixes whether both branches run; by default the pipeline's
+    ``do_classifier_free_guidance`` decides at every call (with a fixed scale: scale > 1 and a negative branch).
+    """
+
+    def cfg_on() -> bool:
+        if use_cfg is not None:
+            return use_cfg
+        if guidance_scale is not None:
+            return guidance_scale > 1 and conditioning.negative is not None
+        return pipe.do_classifier_free_guidance
+
+    def predict(windows: torch.Tensor, t: torch.Tensor, rows: WindowRows) -> torch.Tensor:
+        cond, uncond = conditioning(rows)
+        on = cfg_on()
+        if on:
+            both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}
+            out = model_call(torch.cat([windows, windows]), t, both)
+        else:
+            return model_call(windows, t, cond)
+        out_uncond, out_text = out.chunk(2)
+        scale = pipe.guidance_scale if guidance_scale is None else guidance_scale
+        guided = out_uncond + scale * (out_text - out_uncond)
+        if getattr(pipe, "guidance_rescale", 0.0) > 0.0:
+            guided = rescale_noise_cfg(guided, out_text, guidance_rescale=pipe.guidance_rescale)
+        return guided
+
+    return predict
+
+
+def prompt_batch_size(prompt, prompt_embeds, placed: bool) -> int:
+    """How many outputs-per-candidate groups a call makes: 1 for a placed prompt list or a single prompt."""
+    if placed or isinstance(prompt, str):
+        return 1
+    if prompt is not None:
+        return len(prompt)
+    return prompt_embeds.shape[0]
+
+
+def scheduler_from_config(name: str, config) -> object:
+    """A supported scheduler built from another scheduler's config (noise schedule, prediction type, timestep spacing
+    and offset kept). ``name`` is a key of :data:`SCHEDULER_CHOICES`. DDIM is built with ``clip_sample=False`` unless
+    the config says otherwise: the schedulers it replaces (PNDM) never clip, and latents are not in [-1, 1]."""
+    import diffusers
+
+    if name not in SCHEDULER_CHOICES:
+        raise ValueError(f"`scheduler` must be one of {tuple(SCHEDULER_CHOICES)}, got {name!r}.")
+    cls = getattr(diffusers, SCHEDULER_CHOICES[name])
+    overrides = {}
+    if name == "ddim" and "clip_sample" not in dict(config):
+        overrides["clip_sample"] = False
+    if name == "dpm++":
+        overrides["algorithm_type"] = "dpmsolver++"
+    return cls.from_config(config, **overrides)
+
+
+def ensure_supported_scheduler(pipe, fallback: str) -> None:
+    """Real checkpoints ship schedulers the core cannot resample with (Stable Diffusion 1.x / 2.x ship PNDM): replace
+    the pipeline's scheduler by ``fallback`` built from its config, and say so in one logged line. A supported
+    scheduler is left as it is."""
+    try:
+        check_scheduler_supported(pipe.scheduler)
+        return
+    except ValueError:
+        pass
+    before = type(pipe.scheduler).__name__
+    pipe.scheduler = scheduler_from_config(fallback, pipe.scheduler.config)
+    logger.warning(
+        "%s is not supported by CDGS resampling: using %s built from its config (same noise schedule, prediction "
+        "type, spacing and offset). Choose another with `pipe.scheduler = EulerDiscreteScheduler.from_config("
+        "pipe.scheduler.config)` or `cdgs-gen --scheduler {%s}`.",
+        before,
+        type(pipe.scheduler).__name__,
+        "|".join(SCHEDULER_CHOICES),
+    )
+
+
+def candidate_generators(generator, batch_size: int, num_outputs: int, num_candidates: int):
+    """Accepts diffusers' meaning of a generator list, one per output image (``batch_size * num_outputs``), as well as
+    one per candidate (``batch_size * num_candidates``) or a single generator shared by a batch, and returns what the
+    core takes (one, or one per candidate). Each output's generator seeds its share of the candidates from its own
+    stream, so the same list gives the same result, and a prompt in a batch gets what it gets alone with its
+    generator (a single generator for a single output counts as that output's)."""
+    rows, outputs = batch_size * num_candidates, batch_size * num_outputs
+    if isinstance(generator, torch.Generator) and outputs == 1:
+        generator = [generator]  # the generator of the only output: a batch of one gives what a batch of many does
+    if not isinstance(generator, list):
+        return generator
+    if len(generator) == rows:
+        return generator
+    if len(generator) != outputs:
+        raise ValueError(
+            f"`generator` is a list of {len(generator)}; pass one generator, one per output image ({outputs} = batch "
+            f"{batch_size} x {num_outputs}) or one per candidate ({rows} = batch {batch_size} x {num_candidates})."
+        )
+    derived = []
+    for group in range(batch_size):
+        sources = generator[group * num_outputs : (group + 1) * num_outputs]
+        for k in range(num_candidates):
+            source = sources[k % num_outputs]
+            seed = int(torch.randint(0, 2**62, (1,), generator=source, device=source.device).item())
+            derived.append(torch.Generator(device=source.device).manual_seed(seed))
+    return derived
+
+
+# -- one call: its arguments, its search config, the search run ------------------------------------------------------
+
+# The search knobs every pipeline takes flat (diffusers style): None keeps ``search``'s value (or the preset's).
+SEARCH_KNOBS = ("elite_fraction", "max_resample", "exploration_end", "pruning_end", "inversion_fraction")
+INVERSION_GUIDANCE_CHOICES = "None (the call's guidance_scale), 'sampling', or a number >= 0"
+
+
+def call_arguments(frame_locals: dict) -> SimpleNamespace:
+    """A call's own arguments by the names of its signature (``locals()`` at the top of ``__call__``), so that the
+    shared code reads every knob where the user set it and none is forwarded by hand."""
+    return SimpleNamespace(**{k: v for k, v in frame_locals.items() if k not in ("self", "__class__")})
+
+
+class CDGSPipelineMixin:
+    """What every CDGS pipeline adds to its diffusers parent.
+
+    A subclass sets ``_cdgs_methods`` (the ``method`` values it offers), ``_cdgs_preset`` (the
+    :meth:`CDGSConfig.preset` its defaults come from), ``_cdgs_scheduler`` (the scheduler built when the loaded one
+    cannot be resampled with) and ``_cdgs_outputs`` (the name of its outputs-per-prompt argument), and implements
+    ``_cdgs_defaults(args)`` (fills the geometry a call left None) and ``_check_cdgs(args)`` (its own checks, called
+    from its ``check_inputs``).
+    """
+
+    _cdgs_methods: tuple[str, ...] = ()
+    _cdgs_preset: str = "panorama"
+    _cdgs_scheduler: str = "ddim"
+    _cdgs_outputs: str = "num_images_per_prompt"
+
+    # -- arguments -----------------------------------------------------------------------------------------------
+    def _begin_call(self, frame_locals: dict) -> tuple[SimpleNamespace, CDGSConfig]:
+        """Everything a call does before it encodes its prompts: defaults, the scheduler swap, the search config
+        (validated once, in :class:`CDGSConfig`) and every input check (``check_inputs``, the parent's included)."""
+        args = call_arguments(frame_locals)
+        callback = args.callback_on_step_end
+        if isinstance(callback, (PipelineCallback, MultiPipelineCallbacks)):
+            args.callback_on_step_end_tensor_inputs = callback.tensor_inputs
+        args.callback_on_step_end_tensor_inputs = args.callback_on_step_end_tensor_inputs or ["latents"]
+        ensure_supported_scheduler(self, self._cdgs_scheduler)
+        config = self._search_config(args)
+        self._cdgs_defaults(args)
+        names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
+        self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
+        return args, config
+
+    def validate_call(self, **kwargs) -> CDGSConfig:
+        """Runs every check a call with these keyword arguments would run, without encoding or generating anything
+        (the CLI checks a whole prompt file before its first item). Returns the call's search config."""
+        bound = inspect.signature(self.__call__).bind(**kwargs)
+        bound.apply_defaults()
+        return self._begin_call(dict(bound.arguments))[1]
+
+    def _search_config(self, args: SimpleNamespace) -> CDGSConfig:
+        """``args.search`` (or the preset) with the call's flat knobs on top. ``args.method`` and
+        ``args.num_candidates`` are resolved in place: None takes ``search``'s value, else ``"cdgs"`` and the
+        preset's population for cdgs, one candidate per output for the baselines."""
+        search = args.search
+        if search is not None and not isinstance(search, CDGSConfig):
+            raise ValueError(f"`search` must be a cdgs_gen.CDGSConfig or None, got {type(search).__name__}.")
+        if args.method is None:
+            args.method = search.method if search is not None else "cdgs"
+        if args.method not in self._cdgs_methods:
+            raise ValueError(f"`method` must be one of {self._cdgs_methods}, got {args.method!r}.")
+        num_outputs = getattr(args, self._cdgs_outputs)
+        if not isinstance(num_outputs, int) or isinstance(num_outputs, bool) or num_outputs < 1:
+            raise ValueError(f"`{self._cdgs_outputs}` must be a positive int, got {num_outputs!r}.")
+        base = search if search is not None else CDGSConfig.preset(self._cdgs_preset)
+        if args.num_candidates is None:
+            if search is not None:
+                args.num_candidates = search.num_candidates
+            elif args.method == "cdgs":  # the preset's population, grown to hold every requested output
+                args.num_candidates = max(base.num_candidates, num_outputs)
+            else:
+                args.num_candidates = num_outputs
+        if not isinstance(args.num_candidates, int) or isinstance(args.num_candidates, bool):
+            raise ValueError(f"`num_candidates` must be a positive int, got {args.num_candidates!r}.")
+        if num_outputs > args.num_candidates:
+            raise ValueError(
+                f"`{self._cdgs_outputs}` ({num_outputs}) must be at most `num_candidates` ({args.num_candidates}): "
+                "the outputs are the best of the population."
+            )
+        g = args.inversion_guidance_scale
+        if not (g is None or g == "sampling" or (isinstance(g, (int, float)) and not isinstance(g, bool) and g >= 0)):
+            raise ValueError(f"`inversion_guidance_scale` must be {INVERSION_GUIDANCE_CHOICES}, got {g!r}.")
+        knobs = {k: getattr(args, k) for k in SEARCH_KNOBS if getattr(args, k) is not None}
+        config = base.replace(
+            method="multidiffusion" if args.method == "syncdiffusion" else args.method,
+            num_candidates=args.num_candidates,
+            num_outputs=num_outputs,
+            eta=args.eta,
+            return_history=args.return_history,
+            **knobs,
+        )
+        check_eta_supported(self.scheduler, config.eta)
+        return config
+
+    # -- the search ----------------------------------------------------------------------------------------------
+    def _predictors(self, args, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None):
+        """The sampling predictor and the scoring one. Scores (prunes and the final ranking) are measured at one
+        guidance scale for the whole call: ``inversion_guidance_scale`` (default the call's ``guidance_scale``), so a
+        dynamic CFG schedule or a step-end callback that changes the sampling scale does not change the field the
+        candidates are ranked in; ``"sampling"`` scores with whatever scale the sampler has at that moment."""
+        predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg)
+        g = args.inversion_guidance_scale
+        if g == "sampling":
+            return predict, predict
+        scale = float(args.guidance_scale if g is None else g)
+        score_use_cfg = None if use_cfg is None else (use_cfg and scale > 1)
+        return predict, make_cfg_predictor(self, conditioning, model_call, use_cfg=score_use_cfg, guidance_scale=scale)
+
+    def _run_search(
+        self,
+        args,
+        config: CDGSConfig,
+        predictors: tuple,
+        latents: torch.Tensor,
+        compositor: WindowCompositor,
+        conditioning: RowConditioning,
+        callback_names: dict[str, str],
+        generator,
+        guidance=None,
+    ) -> SearchResult:
+        """The core's search with diffusers' conventions: ``callback_on_step_end`` sees the parent's tensors (and
+        what it returns is read back), the pipeline's progress bar, ``pipe._interrupt`` stops the loop."""
+        callback = args.callback_on_step_end
+        tensor_inputs = args.callback_on_step_end_tensor_inputs
+
+        def step_callback(i, t, current):
+            if callback is None:
+                return None
+            local = {"latents": current, **callback_tensors(conditioning, callback_names)}
+            outputs = callback(self, i, t, {k: local[k] for k in tensor_inputs}) or {}
+            read_back_callback(conditioning, callback_names, outputs)
+            return outputs.get("latents")
+
+        def progress(total):
+            bar = self.progress_bar(total=total)
+            bar.set_description(f"CDGS {args.method}")
+            return bar
+
+        predict, score_predict = predictors
+        return guided_search(
+            predict,
+            latents,
+            ResamplingScheduler(self.scheduler),
+            compositor,
+            config,
+            generator=generator,
+            step_callback=step_callback,
+            progress_bar=progress,
+            guidance=guidance,
+            interrupt=lambda: bool(getattr(self, "_interrupt", False)),
+            score_predict=score_predict,
+        )
+
+
+# -- panoramas --------------------------------------------------------------------------------------------------------
+
+PANORAMA_METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential", "syncdiffusion")
+PROMPT_LAYOUTS = ("batch", "width")
+DECODE_MODES = ("auto", "full", "tiled")
+# SyncDiffusion's README-recommended settings (REFERENCES.md): w0 = 20, decay 0.95, 10 sync steps, stride 16.
+SYNC_DEFAULTS = {"sync_weight": 20.0, "sync_decay": 0.95, "sync_steps": 10}
+
+
+@dataclass
+class CDGSPanoramaPipelineOutput(BaseOutput):
+    """Output of the CDGS panorama pipelines.
+
+    Attributes:
+        images: `batch_size * num_images_per_prompt` panoramas (PIL images, numpy `(N, H, W, 3)` in [0, 1], a
+            `(N, 3, H, W)` tensor in [0, 1], or latents), per prompt the best candidate first.
+        scores: `(batch_size, num_images_per_prompt)` final curvature scores (lower is better), or None when the
+            population was not ranked (one candidate per output).
+        nsfw_content_detected: per image, as in ``StableDiffusionPipelineOutput`` (None without a safety checker).
+        history: per-step search records (resample count, candidate scores, survivors) when requested.
+        window_evaluations: UNet window-evaluations per phase (sample / prune / final / sync); a CFG pair counts once.
+    """
+
+    images: list[PIL.Image.Image] | np.ndarray | torch.Tensor
+    scores: torch.Tensor | None
+    nsfw_content_detected: list[bool] | None
+    history: list | None
+    window_evaluations: dict[str, int]
+
+
+def default_stride(window: int) -> int:
+    """Two-fold overlap (stride = window / 2, merge weight 0.5), the paper's composition: at 512x4608 with 64-px
+    latent windows that is 17 windows, against MultiDiffusion's 65 at stride 8 (see the README's geometry table)."""
+    return max(1, window // 2)
+
+
+def default_window_size(unet) -> int:
+    size = unet.config.sample_size
+    return size if isinstance(size, int) else int(size[-1])
+
+
+def panorama_compositor(
+    latent_height: int, latent_width: int, window: int, stride: int, circular: bool, max_batch: int | None
+) -> WindowCompositor:
+    """Windows along the width (wrapped when circular); tall panoramas also get windows down the height."""
+    plans = {3: plan_windows(latent_width, window, stride, circular=circular)}
+    if latent_height > window:
+        plans[2] = plan_windows(latent_height, window, stride)
+    return WindowCompositor(plans, max_batch=max_batch)
+
+
+@contextlib.contextmanager
+def vae_tiling(vae, enabled: bool):
+    """Temporarily switches the VAE's tiled decoding on (restoring the caller's setting afterwards)."""
+    before = getattr(vae, "use_tiling", False)
+    if enabled and not before:
+        vae.enable_tiling()
+    try:
+        yield
+    finally:
+        if enabled and not before:
+            vae.disable_tiling()
+
+
+def decode_panorama(
+    decode: Callable, vae, latents: torch.Tensor, circular: bool, window: int, decode_mode: str, vae_scale_factor: int
+) -> torch.Tensor:
+    """Decodes a wide latent without running out of memory; with circular padding the seam is wrapped.
+
+    ``decode_mode="tiled"`` (or ``"auto"`` for latents wider than two windows) uses the VAE's own tiled decode,
+    whose tiles are blended over their overlaps. For 360-degree panoramas the latent is padded with its own far
+    columns before decoding and the padding cropped after, so the decoder sees the wrap-around neighbourhood.
+    """
+    tiled = decode_mode == "tiled" or (decode_mode == "auto" and latents.shape[-1] > 2 * window)
+    pad = min(max(window // 4, 1), latents.shape[-1]) if circular else 0
+    if pad:
+        latents = torch.cat([latents[..., -pad:], latents, latents[..., :pad]], dim=-1)
+    with vae_tiling(vae, tiled):
+        image = decode(latents)
+    if pad:
+        crop = pad * vae_scale_factor
+        image = image[..., crop:-crop]
+    return image
+
+
+class CDGSPanoramaMixin(CDGSPipelineMixin):
+    """The panorama body both panorama pipelines run: their ``__call__`` encodes the prompts (each its own way) and
+    hands the per-row conditioning, the UNet's extra keywords and the VAE decode to :meth:`_generate_panorama`."""
+
+    _cdgs_methods = PANORAMA_METHODS
+    _cdgs_preset = "panorama"
+    _cdgs_scheduler = "ddim"  # e.g. for the PNDM that SD 1.x / 2.x checkpoints ship
+    _cdgs_outputs = "num_images_per_prompt"
+
+    def _cdgs_defaults(self, args) -> None:
+        """The window is the UNet's sample size, the stride half of it; height and width default to one window high
+        and four wide (the model's own image size, and a panorama of it)."""
+        refuse_ip_adapter(self.unet, args.ip_adapter_image, args.ip_adapter_image_embeds)
+        if args.window_size is None:
+            args.window_size = default_window_size(self.unet)
+        if args.stride is None and isinstance(args.window_size, int):
+            args.stride = default_stride(args.window_size)
+        if args.height is None and isinstance(args.window_size, int):
+            args.height = args.window_size * self.vae_scale_factor
+        if args.width is None and isinstance(args.window_size, int):
+            args.width = 4 * args.window_size * self.vae_scale_factor
+
+    def _check_cdgs(self, args) -> None:
+        """The checks both panorama pipelines add to their parent's; each error names the argument and what is
+        allowed (the search knobs are checked once, by :class:`CDGSConfig`)."""
+        for name in ("height", "width"):
+            value = getattr(args, name)
+            if not isinstance(value, int) or value <= 0 or value % self.vae_scale_factor:
+                raise ValueError(
+                    f"`{name}` must be a positive multiple of the VAE scale factor {self.vae_scale_factor}, got "
+                    f"{value!r}."
+                )
+        window, stride = args.window_size, args.stride
+        if not isinstance(window, int) or window < 1:
+            raise ValueError(f"`window_size` must be a positive int (latent pixels), got {window!r}.")
+        latent_width = args.width // self.vae_scale_factor
+        if window > latent_width:
+            raise ValueError(
+                f"`window_size` {window} latent px is wider than the panorama ({latent_width} latent px = "
+                f"width {args.width} / {self.vae_scale_factor}); pass a smaller window_size or a larger width."
+            )
+        if not isinstance(stride, int) or not 1 <= stride <= window:
+            raise ValueError(f"`stride` must be an int in [1, window_size={window}] latent px, got {stride!r}.")
+        mbw = args.max_batch_windows
+        if mbw is not None and (not isinstance(mbw, int) or mbw < 1):
+            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
+        if not isinstance(args.guidance_rescale, (int, float)) or not 0 <= args.guidance_rescale <= 1:
+            raise ValueError(f"`guidance_rescale` must be in [0, 1], got {args.guidance_rescale!r}.")
+        if args.prompt_layout not in PROMPT_LAYOUTS:
+            raise ValueError(f"`prompt_layout` must be one of {PROMPT_LAYOUTS}, got {args.prompt_layout!r}.")
+        prompt = args.prompt
+        if args.prompt_layout == "width" and not (
+            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
+        ):
+            raise ValueError(
+                "`prompt_layout='width'` places a list of prompts left to right along one panorama; `prompt` must be "
+                f"a non-empty list of str, got {prompt!r}."
+            )
+        if args.decode_mode not in DECODE_MODES:
+            raise ValueError(f"`decode_mode` must be one of {DECODE_MODES}, got {args.decode_mode!r}.")
+        if not isinstance(args.sync_weight, (int, float)) or args.sync_weight < 0:
+            raise ValueError(f"`sync_weight` must be a number >= 0, got {args.sync_weight!r}.")
+        if not isinstance(args.sync_decay, (int, float)) or not 0 < args.sync_decay <= 1:
+            raise ValueError(f"`sync_decay` must be in (0, 1], got {args.sync_decay!r}.")
+        if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
+            raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
+        check_scheduler_supported(self.scheduler)
+
+    def _start_panorama(self, args) -> int:
+        """The parent's call state (guidance, rescale, clip skip, attention kwargs) and the prompt batch size."""
+        self._guidance_scale = args.guidance_scale
+        self._guidance_rescale = args.guidance_rescale
+        self._clip_skip = args.clip_skip
+        self._cross_attention_kwargs = args.cross_attention_kwargs
+        self._denoising_end = None  # SDXL's; not offered (every window denoises to the end)
+        self._interrupt = False
+        return prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
+
+    def _placement(self, args):
+        """Where placed prompts sit for ``prompt_layout="width"`` (None for a batch of prompts)."""
+        return (args.window_size, args.width // self.vae_scale_factor) if args.prompt_layout == "width" else None
+
+    def _generate_panorama(
+        self,
+        args,
+        config: CDGSConfig,
+        batch_size: int,
+        conditioning: RowConditioning,
+        unet_kwargs: Callable[[dict], dict],
+        decode: Callable[[torch.Tensor], torch.Tensor],
+        latent_dtype: torch.dtype,
+        callback_names: dict[str, str],
+    ):
+        """Denoise (the core's search over the panorama's windows) and decode, once the prompts are encoded."""
+        device = self._execution_device
+        self.scheduler.set_timesteps(args.num_inference_steps, device=device)
+        self._num_timesteps = len(self.scheduler.timesteps)
+        generator = candidate_generators(args.generator, batch_size, args.num_images_per_prompt, args.num_candidates)
+        latents = self.prepare_latents(
+            batch_size * args.num_candidates,
+            self.unet.config.in_channels,
+            args.height,
+            args.width,
+            latent_dtype,
+            device,
+            generator,
+            args.latents,
+        )
+        window = args.window_size
+        compositor = panorama_compositor(
+            latents.shape[-2], latents.shape[-1], window, args.stride, args.circular_padding, args.max_batch_windows
+        )
+
+        def unet_call(model_in, t, kwargs):
+            return self.unet(
+                model_in,
+                t,
+                cross_attention_kwargs=self.cross_attention_kwargs,
+                return_dict=False,
+                **unet_kwargs(kwargs),
+            )[0]
+
+        predictors = self._predictors(args, conditioning, unet_call)
+        guidance = None
+        if args.method == "syncdiffusion":
+            from cdgs_gen.pipelines.syncdiffusion import syncdiffusion_guidance
+
+            guidance = syncdiffusion_guidance(self, args, predictors[0], compositor, decode)
+        result = self._run_search(
+            args, config, predictors, latents, compositor, conditioning, callback_names, generator, guidance
+        )
+        has_nsfw = None
+        if args.output_type == "latent":
+            image = result.latents
+        else:
+            with torch.no_grad():
+                image = decode_panorama(
+                    decode,
+                    self.vae,
+                    result.latents,
+                    args.circular_padding,
+                    window,
+                    args.decode_mode,
+                    self.vae_scale_factor,
+                )
+            if getattr(self, "safety_checker", None) is not None:
+                image, has_nsfw = self.run_safety_checker(image, device, latent_dtype)
+            if getattr(self, "watermark", None) is not None:  # SDXL's invisible watermark, when installed
+                image = self.watermark.apply_watermark(image)
+            do_denormalize = [True] * image.shape[0] if has_nsfw is None else [not n for n in has_nsfw]
+            image = self.image_processor.postprocess(
+                image, output_type=args.output_type, do_denormalize=do_denormalize
+            )
+        self.maybe_free_model_hooks()
+        if not args.return_dict:  # as the parents: (images, nsfw_content_detected); scores stay on the output object
+            return image, has_nsfw
+        return CDGSPanoramaPipelineOutput(
+            images=image,
+            scores=result.scores,
+            nsfw_content_detected=has_nsfw,
+            history=result.history,
+            window_evaluations=dict(result.stats.by_phase),
+        )
+
+
+def refuse_ip_adapter(unet, ip_adapter_image, ip_adapter_image_embeds) -> None:
+    """IP-Adapter is not offered per window yet: an image (or its embeds) passed, or an adapter loaded into the UNet,
+    is a clear error instead of a crash inside the UNet."""
+    if ip_adapter_image is not None or ip_adapter_image_embeds is not None:
+        raise ValueError(
+            "`ip_adapter_image` / `ip_adapter_image_embeds` are not supported by the CDGS panorama pipelines (each "
+            "window would need its own image conditioning); pass None."
+        )
+    if getattr(unet.config, "encoder_hid_dim_type", None) == "ip_image_proj":
+        raise ValueError(
+            "an IP-Adapter is loaded into the UNet, which the CDGS panorama pipelines do not support; call "
+            "`pipe.unload_ip_adapter()` first."
+        )
+
+
+# -- long videos ------------------------------------------------------------------------------------------------------
+
+VIDEO_METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential")
+VIDEO_PROMPT_LAYOUTS = ("batch", "time")
+VIDEO_SCHEDULERS = ("CogVideoXDDIMScheduler", "CogVideoXDPMScheduler", "DDIMScheduler")
+
+
+class CDGSVideoMixin(CDGSPipelineMixin):
+    """The long-video pipeline's defaults and checks (its body is its ``__call__``)."""
+
+    _cdgs_methods = VIDEO_METHODS
+    _cdgs_preset = "video"
+    _cdgs_scheduler = "cogvideox-ddim"
+    _cdgs_outputs = "num_videos_per_prompt"
+
+    def native_latent_frames(self) -> int:
+        """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
+        cfg = self.transformer.config
+        frames = (cfg.sample_frames - 1) // self.vae_scale_factor_temporal + 1
+        p_t = cfg.patch_size_t
+        return frames if not p_t else -(-frames // p_t) * p_t
+
+    def _cdgs_defaults(self, args) -> None:
+        """The window is the native clip, the stride half of it (rounded up); height and width the model's."""
+        cfg = self.transformer.config
+        args.height = args.height or cfg.sample_height * self.vae_scale_factor_spatial
+        args.width = args.width or cfg.sample_width * self.vae_scale_factor_spatial
+        if args.window_frames is None:
+            args.window_frames = self.native_latent_frames()
+        if args.stride is None and isinstance(args.window_frames, int):
+            args.stride = -(-args.window_frames // 2)
+
+    def _check_cdgs(self, args) -> None:
+        """4k+1 frames, windows that fit the video and the transformer's temporal patches, layout and weights."""
+        temporal = self.vae_scale_factor_temporal
+        num_frames = args.num_frames
+        if not isinstance(num_frames, int) or num_frames < 1 or (num_frames - 1) % temporal:
+            raise ValueError(f"`num_frames` must be of the form {temporal}k+1 (e.g. 49, 97, 349), got {num_frames!r}.")
+        latent_frames = (num_frames - 1) // temporal + 1
+        window = args.window_frames
+        if not isinstance(window, int) or window < 1 or window > latent_frames:
+            raise ValueError(
+                f"`window_frames` must be an int in [1, {latent_frames}] latent frames (num_frames={num_frames} "
+                f"gives {latent_frames}), got {window!r}."
+            )
+        p_t = self.transformer.config.patch_size_t
+        if p_t and window % p_t:
+            raise ValueError(
+                f"`window_frames` must be a multiple of the transformer's patch_size_t={p_t}, got {window}."
+            )
+        if not isinstance(args.stride, int) or not 1 <= args.stride <= window:
+            raise ValueError(
+                f"`stride` must be an int in [1, window_frames={window}] latent frames, got {args.stride!r}."
+            )
+        mbw = args.max_batch_windows
+        if mbw is not None and (not isinstance(mbw, int) or mbw < 1):
+            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
+        if args.prompt_layout not in VIDEO_PROMPT_LAYOUTS:
+            raise ValueError(f"`prompt_layout` must be one of {VIDEO_PROMPT_LAYOUTS}, got {args.prompt_layout!r}.")
+        prompt = args.prompt
+        if args.prompt_layout == "time" and not (
+            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
+        ):
+            raise ValueError(
+                "`prompt_layout='time'` is a prompt schedule along one video; `prompt` must be a non-empty list of "
+                f"str, got {prompt!r}."
+            )
+        w = args.first_latent_weight
+        if not isinstance(w, (int, float)) or not 0 < w <= 1:
+            raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")
+        if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
+            raise ValueError(
+                f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
+                f"{', '.join(VIDEO_SCHEDULERS)}."
+            )
