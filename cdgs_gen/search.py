@@ -525,7 +525,7 @@ def guided_search(
     score_predict: WindowPredictor | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
-    the sequential composition to :func:`sequential_generation`.
+    the sequential composition to the window-by-window loop (``composition="sequential"``).
 
     Args:
         predict: the window denoiser ``predict(windows, t, rows) -> model_output`` (guidance already applied).
@@ -561,29 +561,17 @@ def guided_search(
             f"`generator` is a list of {len(generator)}; pass one generator or one per candidate row "
             f"({latents.shape[0]})."
         )
+    hooks = _Hooks(step_callback, progress_bar or _default_progress, guidance, interrupt, score_predict or predict)
     if config.effective_composition == "sequential":
-        return sequential_generation(
-            predict,
-            latents,
-            scheduler,
-            compositor,
-            config,
-            generator,
-            anchors,
-            step_callback,
-            progress_bar,
-            guidance,
-            interrupt,
-            score_predict,
-        )
-    score_predict = score_predict or predict
+        return _sequential_generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks)
+    score_predict = hooks.score_predict
     groups = latents.shape[0] // b
     n = scheduler.num_steps
     x = latents
     if anchors is not None:
         x = anchors.inpaint(x, 0, scheduler, generator)
     history: list[StepRecord] | None = [] if config.return_history else None
-    progress = progress_bar or _default_progress
+    progress = hooks.progress_bar
     compose = _Composer(compositor, scheduler, config)
 
     interrupted = False
@@ -651,20 +639,7 @@ def _finish(predict, x, scheduler, compositor, config, groups, history, interrup
     )
 
 
-def sequential_generation(
-    predict: WindowPredictor,
-    latents: torch.Tensor,
-    scheduler: ResamplingScheduler,
-    compositor: WindowCompositor,
-    config: CDGSConfig,
-    generator: Generator = None,
-    anchors: Anchors | None = None,
-    step_callback: StepCallback | None = None,
-    progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
-    guidance: LatentGuidance | None = None,
-    interrupt: Callable[[], bool] | None = None,
-    score_predict: WindowPredictor | None = None,
-) -> SearchResult:
+def _sequential_generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks) -> SearchResult:
     """The sequential baseline (``method="sequential"``): windows one after another (left to right, first frame to
     last), each denoised on its own while the positions earlier windows finished are held as anchors, inpainted with
     matched noise at every level and resampled U(t) times (RePaint), so each window continues its finished
@@ -674,7 +649,12 @@ def sequential_generation(
     step of every window, with that window's latents. After an ``interrupt`` the finished windows come back (the
     positions no window finished are zero), unranked.
     """
-    score_predict = score_predict or predict
+    step_callback, guidance, interrupt, score_predict = (
+        hooks.step_callback,
+        hooks.guidance,
+        hooks.interrupt,
+        hooks.score_predict,
+    )
     b = config.num_candidates
     groups = latents.shape[0] // b
     n = scheduler.num_steps
@@ -689,7 +669,7 @@ def sequential_generation(
     if anchors is not None:
         finished = finished | anchors.mask.to(latents.device).expand_as(finished)
         clean = torch.where(finished, anchors.values.to(latents).expand_as(latents), clean)
-    progress = progress_bar or _default_progress
+    progress = hooks.progress_bar
     history: list[StepRecord] | None = [] if config.return_history else None
     with progress(m_total * n) as bar:
         for m in range(m_total):
@@ -743,6 +723,17 @@ def sequential_generation(
                 if changed is not None:
                     clean = changed
     return _finish(score_predict, clean, scheduler, compositor, config, groups, history)
+
+
+@dataclass(frozen=True)
+class _Hooks:
+    """The caller's hooks into one search run (see :func:`guided_search`), defaults filled in."""
+
+    step_callback: StepCallback | None
+    progress_bar: Callable[[int], contextlib.AbstractContextManager]
+    guidance: LatentGuidance | None
+    interrupt: Callable[[], bool] | None
+    score_predict: WindowPredictor
 
 
 def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:

@@ -337,6 +337,23 @@ class CDGSPipelineMixin:
         check_eta_supported(self.scheduler, config.eta)
         return config
 
+    def _check_batching_and_layout(self, args, layouts: tuple[str, str], placed_meaning: str) -> None:
+        """``max_batch_windows``, and ``prompt_layout`` among ``layouts`` (a batch, or placed prompts: then
+        ``prompt`` must be a non-empty list of str)."""
+        mbw = args.max_batch_windows
+        if mbw is not None and (not isinstance(mbw, int) or isinstance(mbw, bool) or mbw < 1):
+            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
+        if args.prompt_layout not in layouts:
+            raise ValueError(f"`prompt_layout` must be one of {layouts}, got {args.prompt_layout!r}.")
+        prompt = args.prompt
+        if args.prompt_layout != layouts[0] and not (
+            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
+        ):
+            raise ValueError(
+                f"`prompt_layout={args.prompt_layout!r}` {placed_meaning}; `prompt` must be a non-empty list of str, "
+                f"got {prompt!r}."
+            )
+
     # -- the search ----------------------------------------------------------------------------------------------
     def _predictors(self, args, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None):
         """The sampling predictor and the scoring one. Scores (prunes and the final ranking) are measured at one
@@ -525,21 +542,11 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             )
         if not isinstance(stride, int) or not 1 <= stride <= window:
             raise ValueError(f"`stride` must be an int in [1, window_size={window}] latent px, got {stride!r}.")
-        mbw = args.max_batch_windows
-        if mbw is not None and (not isinstance(mbw, int) or mbw < 1):
-            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
+        self._check_batching_and_layout(
+            args, PROMPT_LAYOUTS, "places a list of prompts left to right along one panorama"
+        )
         if not isinstance(args.guidance_rescale, (int, float)) or not 0 <= args.guidance_rescale <= 1:
             raise ValueError(f"`guidance_rescale` must be in [0, 1], got {args.guidance_rescale!r}.")
-        if args.prompt_layout not in PROMPT_LAYOUTS:
-            raise ValueError(f"`prompt_layout` must be one of {PROMPT_LAYOUTS}, got {args.prompt_layout!r}.")
-        prompt = args.prompt
-        if args.prompt_layout == "width" and not (
-            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
-        ):
-            raise ValueError(
-                "`prompt_layout='width'` places a list of prompts left to right along one panorama; `prompt` must be "
-                f"a non-empty list of str, got {prompt!r}."
-            )
         if args.decode_mode not in DECODE_MODES:
             raise ValueError(f"`decode_mode` must be one of {DECODE_MODES}, got {args.decode_mode!r}.")
         if not isinstance(args.sync_weight, (int, float)) or args.sync_weight < 0:
@@ -716,19 +723,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             raise ValueError(
                 f"`stride` must be an int in [1, window_frames={window}] latent frames, got {args.stride!r}."
             )
-        mbw = args.max_batch_windows
-        if mbw is not None and (not isinstance(mbw, int) or mbw < 1):
-            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
-        if args.prompt_layout not in VIDEO_PROMPT_LAYOUTS:
-            raise ValueError(f"`prompt_layout` must be one of {VIDEO_PROMPT_LAYOUTS}, got {args.prompt_layout!r}.")
-        prompt = args.prompt
-        if args.prompt_layout == "time" and not (
-            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
-        ):
-            raise ValueError(
-                "`prompt_layout='time'` is a prompt schedule along one video; `prompt` must be a non-empty list of "
-                f"str, got {prompt!r}."
-            )
+        self._check_batching_and_layout(args, VIDEO_PROMPT_LAYOUTS, "is a prompt schedule along one video")
         w = args.first_latent_weight
         if not isinstance(w, (int, float)) or not 0 < w <= 1:
             raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")

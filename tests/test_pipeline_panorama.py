@@ -495,3 +495,35 @@ def test_a_prompt_in_a_batch_gets_what_it_gets_alone_under_cdgs(pipe):
     batch = pipe(["a bay", "a dune"], **kwargs, generator=[_gen(1), _gen(2)]).images
     single = pipe("a bay", **kwargs, generator=_gen(1)).images
     assert torch.allclose(batch[:1], single, atol=1e-5)
+
+
+@pytest.mark.parametrize("setting,same", [(None, True), (3.0, True), ("sampling", False)])
+def test_scores_use_one_guidance_scale_whatever_the_sampler_has_at_the_end(pipe, setting, same):
+    """A callback that changes the sampling guidance after the last step leaves the latents alone; the final ranking
+    then scores at the call's scale (default) or a fixed one, and only ``"sampling"`` follows the changed scale."""
+
+    def jump(p, i, t, kwargs):
+        if i == p.num_timesteps - 1:
+            p._guidance_scale = 20.0
+        return kwargs
+
+    kwargs = dict(**FAST, method="multidiffusion", num_candidates=3, guidance_scale=3.0)
+    kwargs["inversion_guidance_scale"] = setting
+    plain = pipe("a canyon", generator=_gen(), **kwargs)
+    jumped = pipe("a canyon", generator=_gen(), callback_on_step_end=jump, **kwargs)
+    assert plain.scores is not None
+    assert torch.equal(plain.images, jumped.images)
+    assert torch.equal(plain.scores, jumped.scores) is same
+
+
+def test_a_fixed_scoring_scale_differs_from_no_guidance(pipe):
+    kwargs = dict(**FAST, method="multidiffusion", num_candidates=3, guidance_scale=3.0)
+    a = pipe("a canyon", generator=_gen(), inversion_guidance_scale=1.0, **kwargs).scores
+    b = pipe("a canyon", generator=_gen(), inversion_guidance_scale=9.0, **kwargs).scores
+    assert not torch.allclose(a, b)
+
+
+@pytest.mark.parametrize("bad", [-1.0, "dynamic", True])
+def test_bad_inversion_guidance_scale_is_refused(pipe, bad):
+    with pytest.raises(ValueError, match="inversion_guidance_scale"):
+        pipe("a canyon", **FAST, inversion_guidance_scale=bad)

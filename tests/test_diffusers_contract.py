@@ -1,0 +1,445 @@
+"""The project's own equivalents of diffusers' pipeline tester mixins (PipelineTesterMixin, PipelineLatentTesterMixin,
+PipelineFromPipeTesterMixin, SDFunctionTesterMixin), run on all three CDGS pipelines with tiny random components.
+
+Each check states the behaviour diffusers' mixin pins down and asserts it on our pipelines, under ``method="cdgs"``
+(the default) unless the check is about something else.
+"""
+
+import inspect
+import io
+
+import numpy as np
+import pytest
+import torch
+from diffusers import CogVideoXPipeline, StableDiffusionPipeline, StableDiffusionXLPipeline
+
+from cdgs_gen.eval.tiny_components import tiny_cogvideox_components, tiny_sd_components, tiny_sdxl_components
+from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+
+
+class Kind:
+    """How to build one pipeline kind and call it small: ``components(tmp)``, call arguments, its output field and
+    its outputs-per-prompt argument."""
+
+    def __init__(self, name, cls, parent, components, inputs, output, per_prompt, extra=None):
+        self.name, self.cls, self.parent = name, cls, parent
+        self._components, self._inputs = components, inputs
+        self.output, self.per_prompt = output, per_prompt
+        self.extra = extra or {}
+
+    def components(self, tmp_path):
+        return self._components(tmp_path)
+
+    def pipe(self, tmp_path, components=None):
+        p = self.cls(**(components or self.components(tmp_path)), **self.extra)
+        p.set_progress_bar_config(disable=True)
+        return p
+
+    def inputs(self, seed=0, **overrides):
+        kwargs = {**self._inputs, "generator": torch.Generator().manual_seed(seed)}
+        kwargs.update(overrides)
+        return kwargs
+
+    def images(self, out):
+        return getattr(out, self.output)
+
+
+def _sd(tmp):
+    return tiny_sd_components(tmp)
+
+
+def _sdxl(tmp):
+    return tiny_sdxl_components(tmp)
+
+
+def _video(tmp):
+    return tiny_cogvideox_components()
+
+
+KINDS = {
+    "sd": Kind(
+        "sd",
+        CDGSPanoramaPipeline,
+        StableDiffusionPipeline,
+        _sd,
+        dict(prompt="a canyon", height=64, width=256, num_inference_steps=4, output_type="np"),
+        "images",
+        "num_images_per_prompt",
+    ),
+    "sdxl": Kind(
+        "sdxl",
+        CDGSPanoramaXLPipeline,
+        StableDiffusionXLPipeline,
+        _sdxl,
+        dict(prompt="a canyon", height=128, width=256, num_inference_steps=3, output_type="np"),
+        "images",
+        "num_images_per_prompt",
+        extra={"add_watermarker": False},
+    ),
+    "video": Kind(
+        "video",
+        CDGSLongVideoPipeline,
+        CogVideoXPipeline,
+        _video,
+        dict(
+            prompt="a fox",
+            height=64,
+            width=64,
+            num_frames=17,
+            num_inference_steps=3,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
+    ),
+}
+PANORAMA = ("sd", "sdxl")
+
+
+@pytest.fixture(params=list(KINDS))
+def kind(request):
+    return KINDS[request.param]
+
+
+@pytest.fixture
+def pipe(kind, tmp_path):
+    return kind.pipe(tmp_path)
+
+
+def _as_array(x):
+    return np.asarray(x.detach().cpu() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
+
+
+def _max_diff(a, b):
+    return float(np.abs(_as_array(a) - _as_array(b)).max())
+
+
+# -- PipelineTesterMixin ----------------------------------------------------------------------------------------------
+
+
+def test_call_signature_has_the_parameters_diffusers_requires(kind):
+    """diffusers' params / batch_params / required_optional_params are keywords of ``__call__``."""
+    names = set(inspect.signature(kind.cls.__call__).parameters)
+    required = {
+        "prompt",
+        "negative_prompt",
+        "height",
+        "width",
+        "num_inference_steps",
+        "guidance_scale",
+        "generator",
+        "latents",
+        "prompt_embeds",
+        "negative_prompt_embeds",
+        "output_type",
+        "return_dict",
+        "callback_on_step_end",
+        "callback_on_step_end_tensor_inputs",
+        kind.per_prompt,
+    }
+    assert required <= names, required - names
+
+
+def test_components_function(kind, tmp_path):
+    """``pipe.components`` gives back every component the pipeline was built with (and nothing else)."""
+    comps = kind.components(tmp_path)
+    pipe = kind.pipe(tmp_path, comps)
+    init = {k for k, v in comps.items() if not isinstance(v, (bool, str, int, float))}
+    assert set(pipe.components) == init
+    for name in init:
+        assert pipe.components[name] is comps[name]
+
+
+def test_save_load_local(kind, pipe, tmp_path):
+    """save_pretrained -> from_pretrained gives the same output."""
+    expected = kind.images(pipe(**kind.inputs()))
+    pipe.save_pretrained(tmp_path / "saved")
+    loaded = kind.cls.from_pretrained(tmp_path / "saved", **kind.extra)
+    loaded.set_progress_bar_config(disable=True)
+    got = kind.images(loaded(**kind.inputs()))
+    assert _max_diff(got, expected) < 1e-4
+
+
+def test_save_load_optional_components(kind, pipe, tmp_path):
+    """Optional components set to None stay None through save / load, and the output is the same (SDXL's optional
+    first text encoder is kept: the call encodes a prompt)."""
+    optional = [
+        name
+        for name in pipe._optional_components
+        if getattr(pipe, name, None) is not None and not name.startswith(("text_encoder", "tokenizer"))
+    ]
+    for name in optional:
+        setattr(pipe, name, None)
+    expected = kind.images(pipe(**kind.inputs()))
+    pipe.save_pretrained(tmp_path / "saved")
+    loaded = kind.cls.from_pretrained(tmp_path / "saved", **kind.extra)
+    loaded.set_progress_bar_config(disable=True)
+    for name in pipe._optional_components:
+        if getattr(pipe, name, None) is None:
+            assert getattr(loaded, name, None) is None, name
+    assert _max_diff(kind.images(loaded(**kind.inputs())), expected) < 1e-4
+
+
+def test_dict_tuple_outputs_equivalent(kind, pipe):
+    """``return_dict=False`` gives the parent's tuple; its first element equals the output object's images."""
+    out = pipe(**kind.inputs())
+    tup = pipe(**kind.inputs(), return_dict=False)
+    assert isinstance(tup, tuple)
+    assert len(tup) == (2 if kind.name in PANORAMA else 1)
+    assert _max_diff(tup[0], kind.images(out)) == 0
+
+
+def test_inference_batch_single_identical(kind, pipe):
+    """Under cdgs, a batch of prompts with one generator per output gives each prompt what it gets alone."""
+    prompts = ["a canyon", "a snowy forest", "a harbour at dusk"]
+    base = kind.inputs()
+    base.pop("prompt")
+    batch = pipe(prompt=prompts, **{**base, "generator": [torch.Generator().manual_seed(s) for s in (0, 1, 2)]})
+    for k, prompt in enumerate(prompts):
+        alone = pipe(prompt=prompt, **{**base, "generator": torch.Generator().manual_seed(k)})
+        assert _max_diff(kind.images(batch)[k], kind.images(alone)[0]) < 1e-4, prompt
+
+
+@pytest.mark.parametrize("batch_size", [1, 2, 3])
+def test_inference_batch_consistent(kind, pipe, batch_size):
+    """Batches of every size give batch x per-prompt outputs, every one finite; prompts of different lengths mix."""
+    prompts = ["a canyon", "a very long prompt about a snowy forest under a pale sky", "x"][:batch_size]
+    base = kind.inputs(num_inference_steps=3)
+    base.pop("prompt")
+    out = kind.images(pipe(prompt=prompts, **base, **{kind.per_prompt: 2}))
+    assert len(out) == 2 * batch_size
+    assert np.isfinite(_as_array(out)).all()
+
+
+@pytest.mark.parametrize("batch_size,per_prompt", [(1, 1), (1, 2), (2, 1), (2, 2)])
+def test_num_images_per_prompt(kind, pipe, batch_size, per_prompt):
+    base = kind.inputs(num_inference_steps=3)
+    base["prompt"] = [base["prompt"]] * batch_size
+    out = kind.images(pipe(**base, **{kind.per_prompt: per_prompt}))
+    assert len(out) == batch_size * per_prompt
+
+
+def test_callback_inputs(kind, pipe):
+    """Every advertised tensor input is given to the callback when asked for, and only those asked for; a name the
+    pipeline does not advertise is refused by ``check_inputs``."""
+    names = list(pipe._callback_tensor_inputs)
+    seen = []
+
+    def callback(p, i, t, kwargs):
+        seen.append(set(kwargs))
+        for name in names:
+            assert kwargs[name] is not None, name
+        return kwargs
+
+    pipe(**kind.inputs(num_inference_steps=3), callback_on_step_end=callback, callback_on_step_end_tensor_inputs=names)
+    assert seen and all(s == set(names) for s in seen)
+    with pytest.raises(ValueError, match="callback_on_step_end_tensor_inputs"):
+        pipe(**kind.inputs(), callback_on_step_end=callback, callback_on_step_end_tensor_inputs=["not_a_tensor"])
+
+
+def test_callback_can_zero_the_latents_on_the_last_step(kind, pipe):
+    """diffusers' ``test_callback_inputs``: latents the callback returns replace the pipeline's."""
+    calls = []
+
+    def callback(p, i, t, kwargs):
+        calls.append(i)
+        if i == p.num_timesteps - 1:
+            kwargs["latents"] = torch.zeros_like(kwargs["latents"])
+        return kwargs
+
+    out = pipe(
+        **kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1), callback_on_step_end=callback
+    )
+    assert calls
+    assert float(kind.images(out).abs().sum()) == 0.0
+
+
+def test_callback_cfg_changes_the_guidance(kind, pipe):
+    """A callback that raises the guidance scale mid-run changes the result (the predictor reads it every call)."""
+
+    def raise_guidance(p, i, t, kwargs):
+        p._guidance_scale = 12.0
+        return kwargs
+
+    plain = pipe(**kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1, guidance_scale=3.0))
+    changed = pipe(
+        **kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1, guidance_scale=3.0),
+        callback_on_step_end=raise_guidance,
+    )
+    assert _max_diff(kind.images(plain), kind.images(changed)) > 1e-5
+
+
+def test_cfg_runs_both_branches(kind, pipe):
+    """guidance_scale > 1 runs the unconditional branch (the output changes with the scale); 1 does not."""
+    one = pipe(**kind.inputs(output_type="latent", guidance_scale=1.0))
+    six = pipe(**kind.inputs(output_type="latent", guidance_scale=6.0))
+    assert _max_diff(kind.images(one), kind.images(six)) > 1e-5
+
+
+def test_progress_bar_reaches_its_total(kind, pipe):
+    """The pipeline's own tqdm bar: configured with ``set_progress_bar_config`` and run to its total."""
+    stderr = io.StringIO()
+    pipe.set_progress_bar_config(file=stderr, disable=False, ncols=120)
+    pipe(**kind.inputs(num_inference_steps=3, method="multidiffusion", num_candidates=1))
+    text = stderr.getvalue()
+    assert "CDGS multidiffusion" in text
+    assert "3/3" in text
+    pipe.set_progress_bar_config(disable=True)
+    stderr2 = io.StringIO()
+    pipe.set_progress_bar_config(file=stderr2, disable=True)
+    pipe(**kind.inputs(num_inference_steps=3))
+    assert stderr2.getvalue() == ""
+
+
+def test_to_dtype_and_device(kind, pipe):
+    """``pipe.to`` moves every model component (as DiffusionPipeline.to does for the parents)."""
+    models = [c for c in pipe.components.values() if isinstance(c, torch.nn.Module)]
+    assert all(m.dtype == torch.float32 for m in models)
+    pipe.to(torch.float16)
+    assert all(m.dtype == torch.float16 for m in models)
+    pipe.to("cpu")
+    assert all(m.device.type == "cpu" for m in models)
+
+
+def test_interrupt_stops_at_the_step_it_is_set(kind, pipe):
+    steps = []
+
+    def stop_after_first(p, i, t, kwargs):
+        steps.append(i)
+        p._interrupt = True
+        return kwargs
+
+    pipe(
+        **kind.inputs(num_inference_steps=4, method="multidiffusion", num_candidates=1),
+        callback_on_step_end=stop_after_first,
+    )
+    assert steps == [0]
+
+
+def test_attention_slicing_and_sdpa_give_the_same_output(kind, pipe):
+    if kind.name == "video":
+        pytest.skip("the CogVideoX transformer has no sliceable attention (nor does its parent offer slicing)")
+    expected = kind.images(pipe(**kind.inputs()))
+    pipe.enable_attention_slicing(slice_size=1)
+    sliced = kind.images(pipe(**kind.inputs()))
+    pipe.disable_attention_slicing()
+    assert _max_diff(sliced, expected) < 1e-3
+
+
+# -- PipelineLatentTesterMixin ----------------------------------------------------------------------------------------
+
+
+def test_output_types_are_one_result(kind, pipe):
+    """``pt``, ``np`` and ``pil`` are the same images; ``latent`` decodes to them."""
+    np_out = _as_array(kind.images(pipe(**kind.inputs(output_type="np"))))
+    pt_out = kind.images(pipe(**kind.inputs(output_type="pt")))
+    pil_out = kind.images(pipe(**kind.inputs(output_type="pil")))
+    if kind.name == "video":
+        pt_np = _as_array(pt_out.permute(0, 1, 3, 4, 2))
+        pil_np = np.stack([np.stack([np.asarray(f) for f in video]) for video in pil_out]) / 255.0
+    else:
+        pt_np = _as_array(pt_out.permute(0, 2, 3, 1))
+        pil_np = np.stack([np.asarray(im) for im in pil_out]) / 255.0
+    assert _max_diff(pt_np, np_out) < 1e-5
+    assert _max_diff(pil_np, np_out) <= 1 / 255 + 1e-6
+    latents = kind.images(pipe(**kind.inputs(output_type="latent")))
+    assert latents.shape[0] == np_out.shape[0]
+    if kind.name == "sd":  # the decode of the returned latent is the returned image
+        with torch.no_grad():
+            image = pipe.vae.decode(latents / pipe.vae.config.scaling_factor, return_dict=False)[0]
+        image = pipe.image_processor.postprocess(image, output_type="np")
+        assert _max_diff(image, np_out) < 1e-4
+
+
+def test_latents_argument_is_the_starting_noise(kind, pipe):
+    """Passing the noise a generator would draw gives the generator's result (PipelineLatentTesterMixin)."""
+    seeded = kind.images(pipe(**kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1)))
+    g = torch.Generator().manual_seed(0)
+    if kind.name == "video":
+        shape = (1, 5, pipe.transformer.config.in_channels, 8, 8)
+        noise = torch.randn(shape, generator=g) * pipe.scheduler.init_noise_sigma
+    else:
+        h, w = kind._inputs["height"] // 8, kind._inputs["width"] // 8
+        noise = torch.randn((1, 4, h, w), generator=g) * pipe.scheduler.init_noise_sigma
+    given = kind.images(
+        pipe(**kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1), latents=noise)
+    )
+    assert _max_diff(given, seeded) < 1e-5
+
+
+# -- PipelineFromPipeTesterMixin --------------------------------------------------------------------------------------
+
+
+def test_from_pipe_shares_components_both_ways(kind, tmp_path):
+    """``Ours.from_pipe(parent)`` shares the parent's modules and gives what ours built directly gives; and the parent
+    built back from ours is the parent (same output as the original parent)."""
+    comps = kind.components(tmp_path)
+    parent = kind.parent(**comps, **kind.extra)
+    parent.set_progress_bar_config(disable=True)
+    ours = kind.cls.from_pipe(parent)
+    ours.set_progress_bar_config(disable=True)
+    assert type(ours) is kind.cls
+    for name, module in parent.components.items():
+        if isinstance(module, torch.nn.Module):
+            assert ours.components[name] is module, name
+    direct = kind.pipe(tmp_path, comps)
+    assert _max_diff(kind.images(ours(**kind.inputs())), kind.images(direct(**kind.inputs()))) == 0
+    back = kind.parent.from_pipe(ours)
+    assert type(back) is kind.parent
+    call = {k: v for k, v in kind.inputs(output_type="latent").items()}
+    if kind.name == "video":
+        call["num_frames"] = 9
+    else:
+        call["width"] = call["height"]
+    before = parent(**call)
+    after = back(**{**call, "generator": torch.Generator().manual_seed(0)})
+    key = "frames" if kind.name == "video" else "images"
+    assert _max_diff(getattr(after, key), getattr(before, key)) == 0
+
+
+# -- SDFunctionTesterMixin (the panorama pipelines) -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", PANORAMA)
+def test_vae_slicing_and_tiling_keep_the_output(name, tmp_path):
+    kind = KINDS[name]
+    pipe = kind.pipe(tmp_path)
+    inputs = kind.inputs(prompt=["a canyon", "a forest"], decode_mode="full")
+    expected = kind.images(pipe(**inputs))
+    pipe.vae.enable_slicing()
+    sliced = kind.images(pipe(**kind.inputs(prompt=["a canyon", "a forest"], decode_mode="full")))
+    pipe.vae.disable_slicing()
+    assert _max_diff(sliced, expected) < 1e-3
+    assert not pipe.vae.use_tiling
+    tiled = kind.images(pipe(**kind.inputs(prompt=["a canyon", "a forest"], decode_mode="tiled")))
+    assert not pipe.vae.use_tiling  # restored after the tiled decode
+    assert np.isfinite(_as_array(tiled)).all()
+
+
+@pytest.mark.parametrize("name", PANORAMA)
+def test_freeu_changes_the_output_and_disabling_restores_it(name, tmp_path):
+    kind = KINDS[name]
+    pipe = kind.pipe(tmp_path)
+    plain = kind.images(pipe(**kind.inputs(output_type="latent")))
+    pipe.enable_freeu(s1=0.9, s2=0.2, b1=1.2, b2=1.4)
+    freeu = kind.images(pipe(**kind.inputs(output_type="latent")))
+    pipe.disable_freeu()
+    restored = kind.images(pipe(**kind.inputs(output_type="latent")))
+    assert _max_diff(freeu, plain) > 1e-4
+    assert _max_diff(restored, plain) == 0
+
+
+@pytest.mark.parametrize("name", PANORAMA)
+def test_fused_qkv_projections_keep_the_output(name, tmp_path):
+    kind = KINDS[name]
+    pipe = kind.pipe(tmp_path)
+    plain = kind.images(pipe(**kind.inputs(output_type="latent")))
+    pipe.fuse_qkv_projections()
+    fused = kind.images(pipe(**kind.inputs(output_type="latent")))
+    pipe.unfuse_qkv_projections()
+    restored = kind.images(pipe(**kind.inputs(output_type="latent")))
+    assert _max_diff(fused, plain) < 1e-3
+    assert _max_diff(restored, plain) < 1e-5
