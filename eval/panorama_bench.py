@@ -4,6 +4,7 @@
     python -m cdgs_gen.eval.panorama_bench --architecture sd2-base --device cuda --dtype float16 \\
         --height 512 --width 4608 --steps 50 --candidates 10   # SD 2 base architecture, random weights, on a GPU
     python -m cdgs_gen.eval.panorama_bench --count-only        # window evaluations at 512x4608 with SD 2 base windows
+    python -m cdgs_gen.eval.panorama_bench --one-window        # one full-size SD 2 base window, timed; table priced
 
 Random weights: the numbers measure the search's cost structure (model evaluations, time per evaluation, where the
 time goes, memory), not image quality. A window evaluation is one window through the UNet with both CFG branches.
@@ -29,30 +30,30 @@ from cdgs_gen import CDGSConfig
 METHODS = ("multidiffusion", "spotdiffusion", "sequential", "syncdiffusion", "resample", "cdgs", "cdgs-paper")
 
 
+def load_checkpoint_config(name: str) -> dict:
+    """The shipped config.json values of a real checkpoint (``cdgs_gen/eval/checkpoints/<name>.json``): its scheduler,
+    UNet or transformer and VAE, as the hub has them."""
+    import json
+
+    path = Path(__file__).parent / "checkpoints" / f"{name}.json"
+    if not path.is_file():
+        names = sorted(p.stem for p in path.parent.glob("*.json"))
+        raise ValueError(f"`name` must be one of {names}, got {name!r}.")
+    return json.loads(path.read_text())
+
+
 def sd2_base_components(folder: Path) -> dict:
     """Stable Diffusion 2 base architecture (UNet, VAE, 23-layer 1024-wide text encoder) with random weights."""
-    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
     from cdgs_gen.eval.tiny_components import build_clip_tokenizer
 
     tokenizer = build_clip_tokenizer(folder / "tokenizer")
     tokenizer.model_max_length = 77
-    unet = UNet2DConditionModel(
-        sample_size=64,
-        cross_attention_dim=1024,
-        attention_head_dim=(5, 10, 20, 20),
-        use_linear_projection=True,
-        block_out_channels=(320, 640, 1280, 1280),
-    )
-    vae = AutoencoderKL(
-        block_out_channels=(128, 256, 512, 512),
-        latent_channels=4,
-        sample_size=768,
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
-        layers_per_block=2,
-    )
+    checkpoint = load_checkpoint_config("sd2_base")
+    unet = UNet2DConditionModel.from_config(checkpoint["unet"])
+    vae = AutoencoderKL.from_config(checkpoint["vae"])
     text_encoder = CLIPTextModel(
         CLIPTextConfig(
             hidden_size=1024,
@@ -68,14 +69,9 @@ def sd2_base_components(folder: Path) -> dict:
             pad_token_id=len(tokenizer) - 1,
         )
     )
-    scheduler = DDIMScheduler(
-        beta_start=0.00085,
-        beta_end=0.012,
-        beta_schedule="scaled_linear",
-        clip_sample=False,
-        set_alpha_to_one=False,
-        steps_offset=1,
-    )
+    from cdgs_gen.pipelines.common import scheduler_from_config
+
+    scheduler = scheduler_from_config("ddim", checkpoint["scheduler"])  # the shipped PNDM, as the pipeline swaps it
     return {
         "unet": unet.eval(),
         "vae": vae.eval(),
@@ -220,6 +216,40 @@ def count_only(args) -> dict:
     return counted
 
 
+def one_window(args) -> dict:
+    """One full-size window evaluation of SD 2 base (random weights, the shipped UNet config): a 64 x 64 latent window
+    with both CFG branches (UNet batch 2), timed over ``--repeats`` calls after one warm-up; with the count table's
+    evaluations it prices each method at 512x4608 on this device."""
+    from diffusers import UNet2DConditionModel
+
+    dtype = getattr(torch, args.dtype)
+    torch.manual_seed(0)
+    unet = UNet2DConditionModel.from_config(load_checkpoint_config("sd2_base")["unet"]).to(args.device, dtype).eval()
+    params = sum(p.numel() for p in unet.parameters())
+    window = torch.randn(2, 4, 64, 64, device=args.device, dtype=dtype)
+    text = torch.randn(2, 77, 1024, device=args.device, dtype=dtype)
+    t = torch.tensor(500, device=args.device)
+
+    def call():
+        with torch.no_grad():
+            unet(window, t, encoder_hidden_states=text, return_dict=False)
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    call()
+    times = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    per_eval = sorted(times)[len(times) // 2]
+    print(
+        f"\nSD 2 base UNet ({params / 1e6:.1f} M parameters, random weights), one 64x64 latent window with both CFG "
+        f"branches, {args.dtype} on {args.device}: {per_eval:.3f} s per window evaluation (median of {args.repeats})"
+    )
+    return {"parameters": params, "seconds_per_window_evaluation": per_eval, "device": args.device}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--architecture", choices=["tiny", "sd2-base"], default="tiny")
@@ -236,7 +266,21 @@ def main(argv=None):
     parser.add_argument("--output-type", default="latent", choices=["latent", "pil"])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--count-only", action="store_true", help="count window evaluations at the real size only")
+    parser.add_argument(
+        "--one-window",
+        action="store_true",
+        help="time one full-size SD 2 base window evaluation, then price the table",
+    )
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls for --one-window")
     args = parser.parse_args(argv)
+    if args.one_window:
+        timing = one_window(args)
+        args.height, args.width, args.steps = 512, 4608, 50
+        counted = count_only(args)
+        print(f"\nseconds per panorama at {timing['seconds_per_window_evaluation']:.3f} s per window evaluation:")
+        for name, (_, phases) in counted.items():
+            print(f"{name:<40}{sum(phases.values()) * timing['seconds_per_window_evaluation']:>10.0f} s")
+        return {"timing": timing, "counted": counted}
     if args.count_only:
         if argv is None or "--width" not in argv:
             args.height, args.width, args.steps = 512, 4608, 50
