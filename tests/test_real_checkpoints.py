@@ -11,8 +11,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
-import cdgs_gen.eval
 from diffusers import (
     AutoencoderKL,
     AutoencoderKLCogVideoX,
@@ -21,6 +19,7 @@ from diffusers import (
 )
 from diffusers import schedulers as diffusers_schedulers
 
+import cdgs_gen.eval
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
