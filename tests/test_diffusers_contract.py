@@ -319,9 +319,10 @@ def test_interrupt_stops_at_the_step_it_is_set(kind, pipe):
     assert steps == [0]
 
 
-def test_attention_slicing_and_sdpa_give_the_same_output(kind, pipe):
-    if kind.name == "video":
-        pytest.skip("the CogVideoX transformer has no sliceable attention (nor does its parent offer slicing)")
+@pytest.mark.parametrize("name", PANORAMA)  # CogVideoX's transformer has no sliceable attention (nor its parent)
+def test_attention_slicing_and_sdpa_give_the_same_output(name, tmp_path):
+    kind = KINDS[name]
+    pipe = kind.pipe(tmp_path)
     expected = kind.images(pipe(**kind.inputs()))
     pipe.enable_attention_slicing(slice_size=1)
     sliced = kind.images(pipe(**kind.inputs()))
