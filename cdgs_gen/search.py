@@ -67,6 +67,8 @@ _VIDEO_DEFAULTS: dict = {}
 # Weyl sequence step for SpotDiffusion shifts: equidistributed over [0, 1) and reproducible without drawing randomness
 # from the caller's generator (which would change every other method's noise stream).
 _GOLDEN = 0.6180339887498949
+# What the pipelines call ``num_outputs``, named in its errors so a pipeline user recognises the argument.
+_OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
 
 
 @dataclass
@@ -202,7 +204,8 @@ class CDGSConfig:
 
         def positive_int(name, value):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"`{name}` must be a positive int, got {value!r}.")
+                alias = f" ({_OUTPUTS_ALIAS})" if name == "num_outputs" else ""
+                raise ValueError(f"`{name}`{alias} must be a positive int, got {value!r}.")
 
         def fraction(name, value, low_open=False):
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -244,8 +247,8 @@ class CDGSConfig:
             raise ValueError(f"`final_scoring` must be one of {FINAL_SCORING}, got {self.final_scoring!r}.")
         if self.num_outputs > self.num_candidates:
             raise ValueError(
-                f"`num_outputs` ({self.num_outputs}) must be at most `num_candidates` ({self.num_candidates}): the "
-                "outputs are the best of the population."
+                f"`num_outputs` ({_OUTPUTS_ALIAS}) {self.num_outputs} must be at most `num_candidates` "
+                f"{self.num_candidates}: the outputs are the best of the population."
             )
         if not isinstance(self.eta, (int, float)) or self.eta < 0:
             raise ValueError(f"`eta` must be a float >= 0, got {self.eta!r}.")

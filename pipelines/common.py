@@ -304,24 +304,14 @@ class CDGSPipelineMixin:
             args.method = search.method if search is not None else "cdgs"
         if args.method not in self._cdgs_methods:
             raise ValueError(f"`method` must be one of {self._cdgs_methods}, got {args.method!r}.")
-        num_outputs = getattr(args, self._cdgs_outputs)
-        if not isinstance(num_outputs, int) or isinstance(num_outputs, bool) or num_outputs < 1:
-            raise ValueError(f"`{self._cdgs_outputs}` must be a positive int, got {num_outputs!r}.")
+        num_outputs = getattr(args, self._cdgs_outputs)  # validated with the rest, by CDGSConfig (num_outputs)
         base = search if search is not None else CDGSConfig.preset(self._cdgs_preset)
         if args.num_candidates is None:
             if search is not None:
                 args.num_candidates = search.num_candidates
-            elif args.method == "cdgs":  # the preset's population, grown to hold every requested output
-                args.num_candidates = max(base.num_candidates, num_outputs)
-            else:
-                args.num_candidates = num_outputs
-        if not isinstance(args.num_candidates, int) or isinstance(args.num_candidates, bool):
-            raise ValueError(f"`num_candidates` must be a positive int, got {args.num_candidates!r}.")
-        if num_outputs > args.num_candidates:
-            raise ValueError(
-                f"`{self._cdgs_outputs}` ({num_outputs}) must be at most `num_candidates` ({args.num_candidates}): "
-                "the outputs are the best of the population."
-            )
+            else:  # cdgs: the preset's population, grown to hold every output; the baselines: one per output
+                wanted = num_outputs if isinstance(num_outputs, int) and not isinstance(num_outputs, bool) else 1
+                args.num_candidates = max(base.num_candidates, wanted) if args.method == "cdgs" else wanted
         g = args.inversion_guidance_scale
         if not (g is None or g == "sampling" or (isinstance(g, (int, float)) and not isinstance(g, bool) and g >= 0)):
             raise ValueError(f"`inversion_guidance_scale` must be {INVERSION_GUIDANCE_CHOICES}, got {g!r}.")

@@ -444,3 +444,17 @@ def test_fused_qkv_projections_keep_the_output(name, tmp_path):
     restored = kind.images(pipe(**kind.inputs(output_type="latent")))
     assert _max_diff(fused, plain) < 1e-3
     assert _max_diff(restored, plain) < 1e-5
+
+
+@pytest.mark.parametrize("value", [0, 2.5, "2"])
+def test_bad_outputs_per_prompt_are_refused_naming_the_argument(kind, pipe, value):
+    with pytest.raises(ValueError, match=kind.per_prompt):
+        pipe(**kind.inputs(), **{kind.per_prompt: value})
+
+
+def test_more_outputs_than_candidates_is_refused_and_the_default_population_grows(kind, pipe):
+    with pytest.raises(ValueError, match=f"{kind.per_prompt}.* 3 must be at most `num_candidates` 2"):
+        pipe(**kind.inputs(), num_candidates=2, **{kind.per_prompt: 3})
+    # no num_candidates: cdgs's default population (4) grows to hold the 5 requested outputs
+    out = pipe(**kind.inputs(num_inference_steps=3, output_type="latent"), **{kind.per_prompt: 5})
+    assert len(kind.images(out)) == 5
