@@ -5,7 +5,8 @@
 The video pipeline with CogVideoX's dynamic CFG (the sampling scale rises from 1 to 1 + g over the schedule) on the
 styled prompt (``"a red subject moving"``: CFG sharpens the named subject; the negative prompt names none), the
 package's default cdgs (sequential windows, B = 4, K = 2, a prune after every window, a final ranking), at 1x and 2x
-the default length (49 / 97 frames). One run per ``inversion_guidance_scale`` setting, same seeds:
+the default length (49 / 97 frames), with the default 3-step inversion and with the paper's P = T/2. One run per
+``inversion_guidance_scale`` setting, same seeds:
 
 * ``"sampling"``: the scores use the sampler's scale of the moment (what the pipelines did before the option);
 * ``None`` (the default): the call's ``guidance_scale`` g for every score of the call;
@@ -33,10 +34,15 @@ SETTINGS = {"sampling": "sampling", "call's guidance_scale (default)": None, "1.
 PROMPT = "a red subject moving"
 
 
-def run(runner: Runner, mult: int, seeds: int, guidance: float, setting) -> tuple[torch.Tensor, dict]:
+# The default 3-step inversion sits at the clean end (abar >= 0.73 on T = 30), where the demo model's conditional and
+# unconditional predictions coincide; the paper's P = T/2 inversion reaches levels where guidance matters.
+INVERSIONS = {"3 steps (default)": {}, "P = T/2 (paper)": {"inversion_steps": None, "inversion_fraction": 0.5}}
+
+
+def run(runner: Runner, mult: int, seeds: int, guidance: float, setting, inversion: dict) -> tuple[torch.Tensor, dict]:
     pipe, world, threshold = runner.world("video")
     spec = WORLDS["video"]
-    config = CDGSConfig.video()
+    config = CDGSConfig.video(**inversion)
     b = config.num_candidates
     generators = [torch.Generator().manual_seed(100_000 * s + k) for s in range(seeds) for k in range(b)]
     out = pipe(
@@ -79,21 +85,25 @@ def main(argv=None) -> int:
     runner = Runner()
     results = {}
     print(f"video world, prompt {PROMPT!r}, dynamic CFG g = {args.guidance}, default cdgs, {args.seeds} seeds")
-    print("| length | scores' guidance | coherence | worst NLL | differs from 'sampling' | final score | NFE |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| length | inversion | scores' guidance | coherence | worst NLL | differs from sampling | final score | NFE |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for mult in args.lengths:
-        reference = None
-        for label, setting in SETTINGS.items():
-            frames, stats = run(runner, mult, args.seeds, args.guidance, setting)
-            if reference is None:
-                reference = frames
-            differs = [not torch.equal(a, b) for a, b in zip(frames, reference)]
-            stats["differs_from_sampling"] = float(np.mean(differs))
-            results[f"{mult}x / {label}"] = stats
-            print(
-                f"| {48 * mult + 1} frames | {label} | {stats['coherence']:.2f} | {stats['worst_nll']:.3f} | "
-                f"{stats['differs_from_sampling']:.2f} | {stats['mean_final_score']:.4g} | {stats['nfe']:.0f} |"
-            )
+        for inversion_label, inversion in INVERSIONS.items():
+            reference = None
+            for label, setting in SETTINGS.items():
+                frames, stats = run(runner, mult, args.seeds, args.guidance, setting, inversion)
+                if reference is None:
+                    reference = frames
+                differs = [not torch.equal(a, b) for a, b in zip(frames, reference)]
+                stats["differs_from_sampling"] = float(np.mean(differs))
+                results[f"{mult}x / {inversion_label} / {label}"] = stats
+                print(
+                    f"| {48 * mult + 1} frames | {inversion_label} | {label} | {stats['coherence']:.2f} | "
+                    f"{stats['worst_nll']:.3f} | {stats['differs_from_sampling']:.2f} | "
+                    f"{stats['mean_final_score']:.4g} | {stats['nfe']:.0f} |"
+                )
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {"seeds": args.seeds, "guidance": args.guidance, "prompt": PROMPT, "lengths": args.lengths}
     (args.out / "results.json").write_text(json.dumps({"settings": settings, "results": results}, indent=2))

@@ -315,15 +315,14 @@ class CDGSPipelineMixin:
         g = args.inversion_guidance_scale
         if not (g is None or g == "sampling" or (isinstance(g, (int, float)) and not isinstance(g, bool) and g >= 0)):
             raise ValueError(f"`inversion_guidance_scale` must be {INVERSION_GUIDANCE_CHOICES}, got {g!r}.")
-        knobs = {k: getattr(args, k) for k in SEARCH_KNOBS if getattr(args, k) is not None}
+        knobs = {k: getattr(args, k) for k in SEARCH_KNOBS + ("eta", "return_history") if getattr(args, k) is not None}
         config = base.replace(
             method="multidiffusion" if args.method == "syncdiffusion" else args.method,
             num_candidates=args.num_candidates,
             num_outputs=num_outputs,
-            eta=args.eta,
-            return_history=args.return_history,
             **knobs,
         )
+        args.eta = config.eta  # the one value, wherever it was set
         check_eta_supported(self.scheduler, config.eta)
         return config
 

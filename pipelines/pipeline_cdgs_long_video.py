@@ -109,7 +109,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         guidance_scale: float = 6.0,
         use_dynamic_cfg: bool = False,
         num_videos_per_prompt: int = 1,
-        eta: float = 0.0,
+        eta: float | None = None,
         generator: torch.Generator | list[torch.Generator] | None = None,
         latents: torch.Tensor | None = None,
         prompt_embeds: torch.Tensor | None = None,
@@ -130,7 +130,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         pruning_end: float | None = None,
         inversion_fraction: float | None = None,
         max_batch_windows: int | None = None,
-        return_history: bool = False,
+        return_history: bool | None = None,
         prompt_layout: str = "batch",
         first_latent_weight: float = 0.1,
         vae_tiling_decode: bool = False,
@@ -140,13 +140,16 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         r"""Generates long videos.
 
         Args:
-            prompt, negative_prompt, height, width, num_inference_steps, guidance_scale, use_dynamic_cfg, eta,
+            prompt, negative_prompt, height, width, num_inference_steps, guidance_scale, use_dynamic_cfg,
             generator, prompt_embeds, negative_prompt_embeds, output_type, return_dict, attention_kwargs,
             callback_on_step_end, callback_on_step_end_tensor_inputs, max_sequence_length:
                 as in ``CogVideoXPipeline``; dynamic CFG is computed from the step index. ``generator`` is one
                 generator, one per output video or one per candidate (batch x num_candidates).
             num_frames: pixel frames, of the form 4k+1 (349 = 88 latent frames, the paper's length).
             num_videos_per_prompt: how many of the population to return per prompt, best first.
+            eta, return_history: flat knobs (None keeps ``search``'s value, else 0.0 / False); ``eta > 0`` needs a
+                scheduler whose step takes it: CogVideoXDPMScheduler or DDIMScheduler (CogVideoXDDIM's step adds no
+                noise and is refused with eta > 0).
             latents: `(batch * num_candidates, F_latent, C, H / 8, W / 8)` initial noise.
             window_frames: window length in latent frames (default the native clip: 13 for 49-frame models).
             stride: latent frames between windows (default ceil(window / 2), e.g. 7 for 13).

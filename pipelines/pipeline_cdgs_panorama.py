@@ -73,7 +73,7 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         guidance_scale: float = 7.5,
         negative_prompt: str | list[str] | None = None,
         num_images_per_prompt: int = 1,
-        eta: float = 0.0,
+        eta: float | None = None,
         generator: torch.Generator | list[torch.Generator] | None = None,
         latents: torch.Tensor | None = None,
         prompt_embeds: torch.Tensor | None = None,
@@ -96,7 +96,7 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         pruning_end: float | None = None,
         inversion_fraction: float | None = None,
         max_batch_windows: int | None = None,
-        return_history: bool = False,
+        return_history: bool | None = None,
         prompt_layout: str = "batch",
         decode_mode: str = "auto",
         sync_weight: float = SYNC_DEFAULTS["sync_weight"],
@@ -111,13 +111,15 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         r"""Generates panoramas.
 
         Args:
-            prompt, height, width, num_inference_steps, guidance_scale, negative_prompt, eta, generator,
+            prompt, height, width, num_inference_steps, guidance_scale, negative_prompt, generator,
             prompt_embeds, negative_prompt_embeds, output_type, return_dict, cross_attention_kwargs,
             guidance_rescale, clip_skip, callback_on_step_end, callback_on_step_end_tensor_inputs:
                 as in ``StableDiffusionPipeline``. ``width`` may be any multiple of the VAE scale factor at least one
                 window wide. ``generator`` is one generator, one per output image (batch x num_images_per_prompt) or
                 one per candidate (batch x num_candidates).
             num_images_per_prompt: how many of the population to return per prompt, best first (<= num_candidates).
+            eta, return_history: flat knobs like the ones below (None keeps ``search``'s value, else 0.0 / False);
+                ``eta > 0`` needs a scheduler whose step takes it (DDIM).
             latents: `(batch * num_candidates, 4, H / 8, W / 8)` initial noise.
             window_size: window side in latent px (default: the UNet's sample size, 64 for SD 2 base).
             stride: latent px between windows (default window / 2: two-fold overlap, the paper's composition, 17

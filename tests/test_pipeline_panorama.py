@@ -527,3 +527,15 @@ def test_a_fixed_scoring_scale_differs_from_no_guidance(pipe):
 def test_bad_inversion_guidance_scale_is_refused(pipe, bad):
     with pytest.raises(ValueError, match="inversion_guidance_scale"):
         pipe("a canyon", **FAST, inversion_guidance_scale=bad)
+
+
+def test_search_config_eta_and_history_are_kept_when_the_flat_keywords_are_left_out(pipe):
+    """``eta`` and ``return_history`` are flat knobs like the others: None (the default) keeps ``search``'s value."""
+    search = CDGSConfig(method="multidiffusion", num_candidates=1, eta=1.0, return_history=True)
+    from_search = pipe("a canyon", generator=_gen(), search=search, **FAST)
+    flat = pipe("a canyon", generator=_gen(), search=search.replace(eta=0.0, return_history=False), eta=1.0, **FAST)
+    deterministic = pipe("a canyon", generator=_gen(), search=search, eta=0.0, **FAST)
+    assert torch.equal(from_search.images, flat.images)
+    assert not torch.allclose(from_search.images, deterministic.images)
+    assert from_search.history is not None and len(from_search.history) == FAST["num_inference_steps"]
+    assert flat.history is None
