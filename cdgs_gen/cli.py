@@ -20,16 +20,21 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import hashlib
 import json
+import math
 import os
 import platform
 import re
+import signal
+import socket
 import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cdgs_gen.manifest import MANIFEST, ManifestError, read_manifest
 from cdgs_gen.resampling import SCHEDULER_CHOICES
 
 PANORAMA_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample", "syncdiffusion")
@@ -58,7 +63,19 @@ OVERRIDES = {
         "stride": int,
     },
 }
-MANIFEST = "manifest.jsonl"
+# Seeds are 32-bit (what every RNG takes); a --seeds list is at most this long (it is built in memory).
+MAX_SEED = 2**32 - 1
+MAX_SEEDS = 100_000
+CLAIMS = ".claims"
+# Generation arguments that must be positive ints, and the float ones (finite, >= 0).
+POSITIVE_INTS = ("width", "height", "num_frames", "num_inference_steps", "num_candidates", "stride")
+NONNEGATIVE_FLOATS = ("guidance_scale",)
+
+
+def _crash_point(name: str) -> None:
+    """Test hook: ``CDGS_GEN_KILL_AT=<name>`` makes the process SIGKILL itself here (the kill -9 tests)."""
+    if os.environ.get("CDGS_GEN_KILL_AT") == name:
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _default_candidates(method: str) -> int:
@@ -94,13 +111,27 @@ def parse_prompt_file(path: Path, kind: str) -> list[PromptLine]:
         CLIError: naming the file and line of the first malformed line (nothing is evaluated as code).
     """
     path = Path(path)
+    if path.is_dir():
+        raise CLIError(f"prompt file {str(path)!r} is a directory, not a file.")
     if not path.is_file():
         raise CLIError(f"prompt file {str(path)!r} does not exist.")
     suffix = path.suffix.lower()
     if suffix not in (".txt", ".jsonl"):
         raise CLIError(f"prompt file {str(path)!r} must be .txt or .jsonl, got {suffix or 'no suffix'}.")
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise CLIError(f"prompt file {str(path)!r} cannot be read: {error.strerror or error}.") from None
+    if b"\x00" in data:
+        raise CLIError(f"prompt file {str(path)!r} is binary (a NUL byte at offset {data.index(0)}), not text.")
+    try:
+        text_all = data.decode("utf-8-sig")  # a UTF-8 byte-order mark is not part of the first line
+    except UnicodeDecodeError as error:
+        raise CLIError(
+            f"prompt file {str(path)!r} is not UTF-8 (byte {error.start}: {data[error.start : error.start + 1]!r})."
+        ) from None
     lines = []
-    for n, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    for n, raw in enumerate(text_all.splitlines(), 1):
         text = raw.strip()
         if not text or text.startswith("#"):
             continue
@@ -111,6 +142,8 @@ def parse_prompt_file(path: Path, kind: str) -> list[PromptLine]:
             row = json.loads(text)
         except json.JSONDecodeError as error:
             raise CLIError(f"{path}:{n}: not valid JSON ({error.msg}).") from None
+        except RecursionError:
+            raise CLIError(f"{path}:{n}: JSON nested too deeply.") from None
         if not isinstance(row, dict) or not isinstance(row.get("prompt"), str) or not row["prompt"].strip():
             raise CLIError(f"{path}:{n}: each line must be an object with a non-empty string 'prompt'.")
         overrides = {}
@@ -125,6 +158,10 @@ def parse_prompt_file(path: Path, kind: str) -> list[PromptLine]:
                 ok = isinstance(value, (int, float)) and not isinstance(value, bool)
             if not ok:
                 raise CLIError(f"{path}:{n}: {key!r} must be {expected.__name__}, got {value!r}.")
+            if expected is float and not math.isfinite(value):
+                raise CLIError(f"{path}:{n}: {key!r} must be a finite number, got {value!r}.")
+            if key == "seed" and not 0 <= value <= MAX_SEED:
+                raise CLIError(f"{path}:{n}: 'seed' must be in [0, {MAX_SEED}], got {value!r}.")
             overrides[key] = value
         lines.append(PromptLine(n, row["prompt"].strip(), overrides))
     if not lines:
@@ -134,14 +171,20 @@ def parse_prompt_file(path: Path, kind: str) -> list[PromptLine]:
 
 def parse_seeds(text: str) -> list[int]:
     """``"0-9"``, ``"3"`` or ``"1,4,7"`` (ranges inclusive, seeds >= 0) -> seeds."""
-    seeds = []
+    ranges, count = [], 0
     for part in text.split(","):
-        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        match = re.fullmatch(r"\s*(\d{1,20})\s*(?:-\s*(\d{1,20})\s*)?", part)
         if not match or (match.group(2) is not None and int(match.group(2)) < int(match.group(1))):
             raise CLIError(f"--seeds must look like 0-9, 3 or 1,4,7 (seeds >= 0); got {text!r}.")
         lo = int(match.group(1))
         hi = int(match.group(2)) if match.group(2) is not None else lo
-        seeds.extend(range(lo, hi + 1))
+        if hi > MAX_SEED:
+            raise CLIError(f"--seeds must be in [0, {MAX_SEED}]; got {text!r}.")
+        count += hi - lo + 1
+        if count > MAX_SEEDS:
+            raise CLIError(f"--seeds lists more than {MAX_SEEDS} seeds; got {text!r}.")
+        ranges.append((lo, hi))
+    seeds = [seed for lo, hi in ranges for seed in range(lo, hi + 1)]
     if len(set(seeds)) != len(seeds):
         raise CLIError(f"--seeds repeats a seed: {text!r}.")
     return seeds
@@ -166,19 +209,75 @@ def shard(items: list[Item], index: int, count: int) -> list[Item]:
 # --- files and manifest ---------------------------------------------------------------------------------------
 
 
+def finished_rows(out: Path) -> dict[str, dict]:
+    """Manifest rows by id whose file is there (a line without its file does not count; a torn line is skipped and
+    its item redone)."""
+    try:
+        rows = read_manifest(out)
+    except ManifestError as error:
+        raise CLIError(str(error)) from None
+    return {row["id"]: row for row in rows if "id" in row and (out / row["file"]).is_file()}
+
+
 def finished_ids(out: Path) -> set[str]:
-    """Ids whose manifest line exists and whose file is there (a line without its file does not count)."""
-    path = out / MANIFEST
-    done = set()
-    if path.is_file():
-        for raw in path.read_text().splitlines():
+    return set(finished_rows(out))
+
+
+def item_key(kind: str, item: Item, kw: dict, model_id: str, revision, scheduler: str) -> str:
+    """What makes an item's output: prompt, seed and every generation argument, model, revision and scheduler."""
+    what = {
+        "kind": kind,
+        "prompt": item.prompt,
+        "seed": item.seed,
+        "arguments": kw,
+        "model": model_id,
+        "revision": revision,
+        "scheduler": scheduler,
+    }
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def claim(out: Path, item_id: str) -> bool:
+    """Claims ``item_id`` for this process (an exclusive claim file); False when a live process holds it. A claim
+    left by a process that is gone (same host, no such pid) is taken over."""
+    folder = out / CLAIMS
+    folder.mkdir(exist_ok=True)
+    path = folder / f"{item_id}.claim"
+    me = json.dumps({"pid": os.getpid(), "host": socket.gethostname()})
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
             try:
-                row = json.loads(raw)
-            except json.JSONDecodeError:  # a torn last line from a crash mid-append: that item is redone
+                owner = json.loads(path.read_text() or "{}")
+            except (OSError, json.JSONDecodeError):
+                owner = {}  # torn by a kill -9 between create and write: nobody can be working on it
+            if owner.get("host", socket.gethostname()) == socket.gethostname() and not _alive(owner.get("pid")):
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
                 continue
-            if (out / row.get("file", "")).is_file():
-                done.add(row["id"])
-    return done
+            return False
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        return True
+    return False
+
+
+def _alive(pid) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def release(out: Path, item_id: str) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        (out / CLAIMS / f"{item_id}.claim").unlink()
 
 
 @contextlib.contextmanager
@@ -211,7 +310,7 @@ def append_manifest(out: Path, row: dict) -> None:
                 f.seek(f.tell() - 1)
                 if f.read(1) != "\n":
                     f.write("\n")
-            f.write(json.dumps(row) + "\n")
+            f.write(json.dumps(row, allow_nan=False) + "\n")
             f.flush()
             os.fsync(f.fileno())
         finally:
@@ -219,6 +318,7 @@ def append_manifest(out: Path, row: dict) -> None:
 
 
 def clean_partials(out: Path) -> None:
+    """Removes what a killed process leaves: partial outputs and writability probes (both named ``.*.partial.*``)."""
     for partial in out.glob(".*.partial.*"):
         with contextlib.suppress(OSError):
             partial.unlink()
@@ -228,6 +328,21 @@ def clean_partials(out: Path) -> None:
 
 
 def load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None):
+    """The pipeline, loaded quietly (no per-component progress bar, no type warnings for the demo's stand-ins):
+    what the command writes to stderr is its own one-line errors."""
+    from diffusers.utils import logging as diffusers_logging
+
+    before = diffusers_logging.get_verbosity()
+    diffusers_logging.set_verbosity_error()
+    diffusers_logging.disable_progress_bar()
+    try:
+        return _load_pipeline(kind, model, dtype, revision)
+    finally:
+        diffusers_logging.set_verbosity(before)
+        diffusers_logging.enable_progress_bar()
+
+
+def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None):
     import torch
 
     torch_dtype = getattr(torch, dtype)
@@ -312,19 +427,27 @@ def validate(pipe, kind: str, items: list[Item], args) -> None:
             raise CLIError(f"item {item.id}: {error}") from None
 
 
+def candidate_seed(seed: int, k: int) -> int:
+    """Candidate ``k``'s seed of an item: a 64-bit hash of (seed, k), so no two (seed, k) pairs share a stream
+    (``seed * 1000 + k`` collided once a population exceeded 1000)."""
+    digest = hashlib.sha256(f"cdgs-gen/{seed}/{k}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & (2**63 - 1)
+
+
 def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, model_id: str, revision) -> dict:
     import torch
 
     kw = _call_kwargs(kind, item, args)
     b = kw["num_candidates"]
     # one generator per candidate, seeded from the item seed: the same output whatever process runs it
-    generators = [torch.Generator("cpu").manual_seed(item.seed * 1000 + k) for k in range(b)]
+    generators = [torch.Generator("cpu").manual_seed(candidate_seed(item.seed, k)) for k in range(b)]
     start = time.perf_counter()
     if kind == "panorama":
         result = pipe(item.prompt, generator=generators, **kw)
         final = out / f"{item.id}.png"
         with atomic_path(final) as tmp:
             result.images[0].save(tmp, format="PNG")
+            _crash_point("partial-written")
     else:
         from diffusers.utils import export_to_video
 
@@ -338,8 +461,10 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
 
     import cdgs_gen
 
+    _crash_point("renamed")
     return {
         "id": item.id,
+        "key": item_key(kind, item, kw, model_id, revision, type(pipe.scheduler).__name__),
         "file": final.name,
         "kind": kind,
         "prompt": item.prompt,
@@ -364,10 +489,15 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
     }
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are one line (``cdgs-gen: error: ...``, exit 2), like every other refused input."""
+
+    def error(self, message):
+        self.exit(2, f"cdgs-gen: error: {self.prog}: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="cdgs-gen", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = _OneLineParser(prog="cdgs-gen", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="kind", required=True)
     for kind in ("panorama", "video"):
         p = sub.add_parser(kind, help=f"generate {kind}s from a prompt file")
@@ -408,46 +538,120 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _defaults(kind: str, args, demo: bool) -> dict:
+    """The generation arguments of the flags (None: the default; 0 is a value, and refused like any bad one)."""
     method = args.method
     allowed = PANORAMA_METHODS if kind == "panorama" else VIDEO_METHODS
     if method not in allowed:
         raise CLIError(f"--method must be one of {allowed}, got {method!r}.")
+
+    def given(value, default):
+        return default if value is None else value
+
     base = {
         "method": method,
-        "num_candidates": args.num_candidates if args.num_candidates is not None else _default_candidates(method),
-        "num_inference_steps": args.steps if args.steps is not None else (50 if kind == "panorama" else 30),
-        "guidance_scale": args.guidance_scale
-        if args.guidance_scale is not None
-        else (1.0 if demo else 7.5 if kind == "panorama" else 6.0),
+        "num_candidates": given(args.num_candidates, _default_candidates(method)),
+        "num_inference_steps": given(args.steps, 50 if kind == "panorama" else 30),
+        "guidance_scale": given(args.guidance_scale, 1.0 if demo else 7.5 if kind == "panorama" else 6.0),
         "negative_prompt": args.negative_prompt,
         "stride": args.stride,
     }
     if kind == "panorama":
-        base["height"] = args.height or (64 if demo else 512)
-        base["width"] = args.width or (512 if demo else 4608)
+        base["height"] = given(args.height, 64 if demo else 512)
+        base["width"] = given(args.width, 512 if demo else 4608)
     else:
-        base["num_frames"] = args.num_frames or (49 if demo else 349)
-    for name in ("num_candidates", "num_inference_steps"):
-        if base[name] < 1:
-            raise CLIError(f"--{name.replace('_', '-')} must be >= 1, got {base[name]}.")
+        base["num_frames"] = given(args.num_frames, 49 if demo else 349)
+    flags = {"num_inference_steps": "--steps"}
+    check_generation_args(base, lambda name: flags.get(name, "--" + name.replace("_", "-")))
+    for name in ("max_batch_windows", "fps"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            raise CLIError(f"--{name.replace('_', '-')} must be >= 1, got {value}.")
     return base
 
 
+def check_generation_args(values: dict, label) -> None:
+    """Positive ints and finite non-negative floats, each error naming ``label(name)`` (a flag or an item's key)."""
+    for name in POSITIVE_INTS:
+        value = values.get(name)
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+            raise CLIError(f"{label(name)} must be an int >= 1, got {value!r}.")
+    for name in NONNEGATIVE_FLOATS:
+        value = values.get(name)
+        if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise CLIError(f"{label(name)} must be a finite number >= 0, got {value!r}.")
+
+
+def check_device(device: str | None) -> None:
+    """A device the machine has, checked before the model loads."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise CLIError(f"--device must be a torch device such as cpu, cuda or cuda:1, got {device!r}.") from None
+    if parsed.type == "cpu":
+        return
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (parsed.index is not None and parsed.index >= count):
+            raise CLIError(f"--device {device!r} is not available here ({count} CUDA device(s)).")
+        return
+    backend = getattr(torch, parsed.type, None) or getattr(torch.backends, parsed.type, None)
+    if backend is None or not getattr(backend, "is_available", lambda: False)():
+        raise CLIError(f"--device {device!r} is not available here.")
+
+
 def _check_out(out: Path) -> None:
+    """The output folder can be made and written, checked without creating anything (nothing is left behind when a
+    later check refuses the command)."""
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"output folder {str(out)!r} exists and is not a folder.")
+    probe = out
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise CLIError(f"output folder {str(out)!r} is not writable: {str(probe)!r} is not a folder.")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise CLIError(f"output folder {str(out)!r} is not writable ({str(probe)!r} is read-only).")
+
+
+def _make_out(out: Path) -> None:
+    """Creates the output folder and proves it writable with a probe named like a partial (a kill -9 mid-probe
+    leaves a file the next run cleans)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
-            pass
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test.", suffix=".partial.probe"):
+            _crash_point("probe")
     except OSError as error:
         raise CLIError(f"output folder {str(out)!r} is not writable: {error.strerror or error}.") from None
+
+
+def _check_resume(kind, items, args, out, model_id, revision, scheduler) -> None:
+    """Items already in the folder must have been made with the same generation arguments: a rerun with another
+    --method (or any other argument) into the same --out is refused, naming the first such item (mixing two
+    settings in one folder would make its manifest lie)."""
+    done = finished_rows(out)
+    for item in items:
+        row = done.get(item.id)
+        if row is None:
+            continue
+        kw = _call_kwargs(kind, item, args)
+        key = item_key(kind, item, kw, model_id, revision, scheduler)
+        if row.get("key") != key:
+            before = row.get("arguments", {})
+            changed = sorted(k for k in set(before) | set(kw) if before.get(k) != kw.get(k))
+            what = ", ".join(f"{k} {before.get(k)!r} there, {kw.get(k)!r} now" for k in changed[:3]) or "model"
+            raise CLIError(
+                f"{out} already holds {item.id} made with other generation arguments ({what}); use another --out "
+                "or remove that folder's items."
+            )
 
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     kind = args.kind
-    from accelerate import PartialState
-
-    state = PartialState(cpu=args.device == "cpu")
     demo = args.model is None
     lines = parse_prompt_file(args.prompts, kind)
     seeds = parse_seeds(args.seeds)
@@ -458,10 +662,17 @@ def run(argv: list[str] | None = None) -> int:
         allowed = PANORAMA_METHODS if kind == "panorama" else VIDEO_METHODS
         if method not in allowed:
             raise CLIError(f"item {item.id}: method must be one of {allowed}, got {method!r}.")
+        check_generation_args(item.args, lambda name, item=item: f"item {item.id}: {name}")
     _check_out(args.out)
+    check_device(args.device)
+    from accelerate import PartialState
+
+    state = PartialState(cpu=args.device == "cpu")
     pipe, model_id, revision = load_pipeline(kind, args.model, args.dtype, args.revision)
     choose_scheduler(pipe, kind, args.scheduler)
     validate(pipe, kind, items, args)
+    if args.out.is_dir():
+        _check_resume(kind, items, args, args.out, model_id, revision, type(pipe.scheduler).__name__)
 
     device = args.device or str(state.device)
     if args.cpu_offload:
@@ -477,14 +688,15 @@ def run(argv: list[str] | None = None) -> int:
         setattr(pipe, name, torch.compile(getattr(pipe, name)))
 
     if state.is_main_process:
+        _make_out(args.out)
         clean_partials(args.out)
     state.wait_for_everyone()
-    done = finished_ids(args.out)
+    ids = {item.id for item in items}
+    done = finished_ids(args.out) & ids
     mine = [i for i in shard(items, state.process_index, state.num_processes) if i.id not in done]
     from tqdm.auto import tqdm
 
-    skipped = len(shard(items, state.process_index, state.num_processes)) - len(mine)
-    if skipped and state.is_main_process:
+    if done and state.is_main_process:
         print(f"cdgs-gen: resuming: {len(done)} of {len(items)} items already done.")
     for item in tqdm(
         mine,
@@ -492,17 +704,30 @@ def run(argv: list[str] | None = None) -> int:
         unit="item",
         disable=not state.is_local_main_process and state.num_processes > 1,
     ):
-        row = generate_item(pipe, kind, item, args, device, args.out, model_id, revision)
-        append_manifest(args.out, row)
+        # claimed before it is computed: any number of processes on one folder compute each item once
+        if item.id in finished_ids(args.out) or not claim(args.out, item.id):
+            continue
+        _crash_point("claimed")
+        try:
+            row = generate_item(pipe, kind, item, args, device, args.out, model_id, revision)
+            append_manifest(args.out, row)
+        except OSError as error:
+            raise CLIError(f"cannot write {item.id} into {args.out}: {error.strerror or error}.") from None
+        finally:
+            _crash_point("appended")
+            release(args.out, item.id)
     state.wait_for_everyone()
     if state.is_main_process:
-        print(f"cdgs-gen: {len(finished_ids(args.out))} of {len(items)} items in {args.out / MANIFEST}")
+        count = len(finished_ids(args.out) & ids)
+        print(f"cdgs-gen: {count} of {len(items)} items in {args.out / MANIFEST}")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
         return run(argv)
+    except SystemExit as exit_:  # argparse: --help (0) or a one-line usage error (2)
+        return int(exit_.code or 0)
     except CLIError as error:
         print(f"cdgs-gen: error: {error}", file=sys.stderr)
         return 2

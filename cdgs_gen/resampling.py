@@ -243,8 +243,8 @@ def check_eta_supported(scheduler, eta: float) -> None:
     """Raises a ValueError if ``eta`` is not a number >= 0, or is > 0 on a scheduler whose step has no eta noise term
     (CogVideoXDDIM takes ``eta`` and ignores it; DDPM and Euler-ancestral are always stochastic; Euler and DPM++ are
     deterministic here). Stochastic eta-steps: DDIMScheduler and CogVideoXDPMScheduler."""
-    if not isinstance(eta, (int, float)) or isinstance(eta, bool) or eta < 0:
-        raise ValueError(f"`eta` must be a float >= 0, got {eta!r}.")
+    if not isinstance(eta, (int, float)) or isinstance(eta, bool) or not (math.isfinite(eta) and eta >= 0):
+        raise ValueError(f"`eta` must be a finite float >= 0, got {eta!r}.")
     check_scheduler_supported(scheduler)
     adapter = next(a for cls, a in SUPPORTED_SCHEDULERS.items() if isinstance(scheduler, cls))
     if eta > 0 and not adapter.takes_eta:

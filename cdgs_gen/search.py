@@ -250,8 +250,10 @@ class CDGSConfig:
                 f"`num_outputs` ({_OUTPUTS_ALIAS}) {self.num_outputs} must be at most `num_candidates` "
                 f"{self.num_candidates}: the outputs are the best of the population."
             )
-        if not isinstance(self.eta, (int, float)) or self.eta < 0:
-            raise ValueError(f"`eta` must be a float >= 0, got {self.eta!r}.")
+        if not isinstance(self.eta, (int, float)) or isinstance(self.eta, bool) or not self.eta >= 0:
+            raise ValueError(f"`eta` must be a finite float >= 0, got {self.eta!r}.")
+        if not math.isfinite(self.eta):
+            raise ValueError(f"`eta` must be a finite float >= 0, got {self.eta!r}.")
         if self.composition is not None and self.composition not in COMPOSITIONS:
             raise ValueError(f"`composition` must be None or one of {COMPOSITIONS}, got {self.composition!r}.")
         for name, allowed in (("selection", SELECTIONS), ("prune_score", PRUNE_SCORES)):

@@ -31,6 +31,8 @@ import torch
 from PIL import Image
 from tqdm.auto import tqdm
 
+from cdgs_gen.manifest import MANIFEST, read_manifest
+
 from .backbones import MissingWeightsError
 from .image_metrics import STYLE_AGGREGATIONS, intra_lpips, intra_style_loss, panorama_clip_score
 from .video_metrics import aesthetic_quality, prompt_alignment, subject_consistency, temporal_flickering
@@ -69,17 +71,11 @@ def discover(root: Path) -> list[Item]:
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"`folder` {str(root)!r} is not a directory.")
-    manifest = root / "manifest.jsonl"
+    manifest = root / MANIFEST
     items = []
     if manifest.is_file():
-        for n, line in enumerate(manifest.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-                path = (root / row["file"]).resolve()
-            except (json.JSONDecodeError, KeyError, TypeError) as error:
-                raise ValueError(f"{manifest}:{n}: not a manifest line with a 'file' ({error}).") from error
+        for n, row in read_manifest(root, with_lines=True):  # torn lines skipped, an item listed twice once
+            path = (root / row["file"]).resolve()
             if root.resolve() not in path.parents or not path.is_file():
                 raise ValueError(f"{manifest}:{n}: file {row['file']!r} is not a file inside {root}.")
             items.append(Item(path, _kind(path), str(row.get("method", "default")), row.get("prompt")))
@@ -94,7 +90,18 @@ def discover(root: Path) -> list[Item]:
             items.append(Item(path, _kind(path), method, prompt))
     if not items:
         raise ValueError(f"no images or videos found under {root} (looked for {sorted(IMAGE_EXTS | VIDEO_EXTS)}).")
+    for item in items:  # a corrupt or truncated image is named before any backbone loads
+        if item.kind == "panorama":
+            _check_readable_image(item.path)
     return items
+
+
+def _check_readable_image(path: Path) -> None:
+    try:
+        with Image.open(path) as img:
+            img.load()
+    except (OSError, SyntaxError, ValueError) as error:
+        raise ValueError(f"{path}: not a readable image ({type(error).__name__}: {error}).") from None
 
 
 def _kind(path: Path) -> str:
@@ -107,16 +114,23 @@ def _kind(path: Path) -> str:
 
 
 def load_image(path: Path) -> torch.Tensor:
-    """`(3, H, W)` float in [0, 1]."""
-    with Image.open(path) as img:
-        return torch.from_numpy(np.asarray(img.convert("RGB")).copy()).permute(2, 0, 1).float() / 255
+    """`(3, H, W)` float in [0, 1]. A file PIL cannot read (corrupt, truncated, not an image) is a ValueError naming
+    it."""
+    try:
+        with Image.open(path) as img:
+            return torch.from_numpy(np.asarray(img.convert("RGB")).copy()).permute(2, 0, 1).float() / 255
+    except (OSError, SyntaxError, ValueError) as error:  # PIL raises these for unreadable / truncated files
+        raise ValueError(f"{path}: not a readable image ({type(error).__name__}: {error}).") from None
 
 
 def load_video(path: Path) -> torch.Tensor:
     """`(F, 3, H, W)` uint8 (imageio; MP4 through imageio-ffmpeg)."""
     import imageio.v3 as iio
 
-    frames = iio.imread(path)
+    try:
+        frames = iio.imread(path)
+    except Exception as error:  # imageio's plugins raise assorted types for unreadable files
+        raise ValueError(f"{path}: not a readable video ({type(error).__name__}: {error}).") from None
     if frames.ndim == 3:  # a single frame
         frames = frames[None]
     return torch.from_numpy(np.ascontiguousarray(frames[..., :3])).permute(0, 3, 1, 2)
@@ -366,8 +380,15 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
     return {"summary": summary, "written": [str(p) for p in written], "rows": rows}
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are one line (``cdgs-eval: error: ...``, exit 2)."""
+
+    def error(self, message):
+        self.exit(2, f"cdgs-eval: error: {message}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="cdgs-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("folder", type=Path)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -244,6 +245,7 @@ def candidate_generators(generator, batch_size: int, num_outputs: int, num_candi
 
 # -- one call: its arguments, its search config, the search run ------------------------------------------------------
 
+OUTPUT_TYPES = ("pil", "np", "pt", "latent")
 # The search knobs every pipeline takes flat (diffusers style): None keeps ``search``'s value (or the preset's).
 SEARCH_KNOBS = ("elite_fraction", "max_resample", "exploration_end", "pruning_end", "inversion_fraction")
 INVERSION_GUIDANCE_CHOICES = "None (the call's guidance_scale), 'sampling', or a number >= 0"
@@ -280,6 +282,7 @@ class CDGSPipelineMixin:
             args.callback_on_step_end_tensor_inputs = callback.tensor_inputs
         args.callback_on_step_end_tensor_inputs = args.callback_on_step_end_tensor_inputs or ["latents"]
         ensure_supported_scheduler(self, self._cdgs_scheduler)
+        self._check_call_numbers(args)
         config = self._search_config(args)
         self._cdgs_defaults(args)
         names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
@@ -325,6 +328,31 @@ class CDGSPipelineMixin:
         args.eta = config.eta  # the one value, wherever it was set
         check_eta_supported(self.scheduler, config.eta)
         return config
+
+    def _check_call_numbers(self, args) -> None:
+        """What every call takes: a positive step count, a finite guidance scale, a known output type."""
+        steps = args.num_inference_steps
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise ValueError(f"`num_inference_steps` must be an int >= 1, got {steps!r}.")
+        g = args.guidance_scale
+        if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g):
+            raise ValueError(f"`guidance_scale` must be a finite number, got {g!r}.")
+        if args.output_type not in OUTPUT_TYPES:
+            raise ValueError(f"`output_type` must be one of {OUTPUT_TYPES}, got {args.output_type!r}.")
+
+    def _check_latents(self, args, shape: tuple[int, ...]) -> None:
+        """Caller latents: a floating tensor of the population's shape, every value finite (checked before work)."""
+        latents = args.latents
+        if latents is None:
+            return
+        if not isinstance(latents, torch.Tensor) or not latents.is_floating_point():
+            raise ValueError(f"`latents` must be a floating-point tensor, got {type(latents).__name__}.")
+        if tuple(latents.shape) != tuple(shape):
+            raise ValueError(
+                f"`latents` must have shape {tuple(shape)} (batch x num_candidates first), got {tuple(latents.shape)}."
+            )
+        if not torch.isfinite(latents).all():
+            raise ValueError("`latents` has NaN or infinite values.")
 
     def _check_batching_and_layout(self, args, layouts: tuple[str, str], placed_meaning: str) -> None:
         """``max_batch_windows``, and ``prompt_layout`` among ``layouts`` (a batch, or placed prompts: then
@@ -538,13 +566,19 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             raise ValueError(f"`guidance_rescale` must be in [0, 1], got {args.guidance_rescale!r}.")
         if args.decode_mode not in DECODE_MODES:
             raise ValueError(f"`decode_mode` must be one of {DECODE_MODES}, got {args.decode_mode!r}.")
-        if not isinstance(args.sync_weight, (int, float)) or args.sync_weight < 0:
+        if not isinstance(args.sync_weight, (int, float)) or not (
+            math.isfinite(args.sync_weight) and args.sync_weight >= 0
+        ):
             raise ValueError(f"`sync_weight` must be a number >= 0, got {args.sync_weight!r}.")
         if not isinstance(args.sync_decay, (int, float)) or not 0 < args.sync_decay <= 1:
             raise ValueError(f"`sync_decay` must be in (0, 1], got {args.sync_decay!r}.")
         if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
             raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
         check_scheduler_supported(self.scheduler)
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
+        channels = self.unet.config.in_channels
+        f = self.vae_scale_factor
+        self._check_latents(args, (batch * args.num_candidates, channels, args.height // f, args.width // f))
 
     def _start_panorama(self, args) -> int:
         """The parent's call state (guidance, rescale, clip skip, attention kwargs) and the prompt batch size."""
@@ -716,6 +750,12 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         w = args.first_latent_weight
         if not isinstance(w, (int, float)) or not 0 < w <= 1:
             raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
+        cfg = self.transformer.config
+        f = self.vae_scale_factor_spatial
+        self._check_latents(
+            args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
+        )
         if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
             raise ValueError(
                 f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
