@@ -11,8 +11,14 @@ Items are (prompt line, seed) pairs. Every item has a deterministic seed (the li
 file is written to a temporary name and renamed; its line is appended to ``manifest.jsonl`` only after the rename,
 under a file lock, so killing the process at any moment (kill -9 included) loses at most the item in flight, never
 leaves a half-written output under its final name, and never a manifest line without its file. Rerunning the same
-command skips the items already in the manifest whose file exists. Under ``accelerate launch`` the items are dealt
-to processes by index (no duplicates, the same seeds however the work is split) and all append to one manifest.
+command skips the items already in the manifest whose file exists. Each manifest line carries a ``key``: a hash of
+everything that makes the item (prompt, seed, every generation argument, model, revision, scheduler); a rerun into
+the same folder with other arguments is refused before any work, naming the first differing item (one folder holds
+one setting, so its manifest never lies). Under ``accelerate launch`` the items are dealt to processes by index (no
+duplicates, the same seeds however the work is split) and all append to one manifest. Any number of independent
+processes may share one ``--out``: each item is claimed (an exclusive ``.claims/<id>.claim``) before it is computed,
+so it is computed once; a claim left by a killed process is taken over. Every bad input is one line on stderr and
+exit code 2 before the model loads or the output folder is made.
 """
 
 from __future__ import annotations
@@ -273,6 +279,18 @@ def _alive(pid) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def clean_stale_claims(out: Path) -> None:
+    """Removes claims whose process is gone (a kill -9 between claiming and releasing)."""
+    for path in (out / CLAIMS).glob("*.claim") if (out / CLAIMS).is_dir() else []:
+        try:
+            owner = json.loads(path.read_text() or "{}")
+        except (OSError, json.JSONDecodeError):
+            owner = {}
+        if owner.get("host", socket.gethostname()) == socket.gethostname() and not _alive(owner.get("pid")):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
 
 
 def release(out: Path, item_id: str) -> None:
@@ -690,6 +708,7 @@ def run(argv: list[str] | None = None) -> int:
     if state.is_main_process:
         _make_out(args.out)
         clean_partials(args.out)
+        clean_stale_claims(args.out)
     state.wait_for_everyone()
     ids = {item.id for item in items}
     done = finished_ids(args.out) & ids
@@ -704,8 +723,12 @@ def run(argv: list[str] | None = None) -> int:
         unit="item",
         disable=not state.is_local_main_process and state.num_processes > 1,
     ):
-        # claimed before it is computed: any number of processes on one folder compute each item once
-        if item.id in finished_ids(args.out) or not claim(args.out, item.id):
+        # claimed before it is computed, then checked again (another process may have finished it between our
+        # reading the manifest and claiming): any number of processes on one folder compute each item once
+        if not claim(args.out, item.id):
+            continue
+        if item.id in finished_ids(args.out):
+            release(args.out, item.id)
             continue
         _crash_point("claimed")
         try:

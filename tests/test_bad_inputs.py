@@ -337,3 +337,26 @@ def test_config_refuses_non_finite_and_out_of_range(field, value):
 def test_the_matrix_has_at_least_a_hundred_cases():
     total = len(CLI_CASES) + len(VIDEO_CLI_CASES) + 2 + len(EVAL_CASES) + len(SD_CASES) + 6 + len(VIDEO_CASES) + 2 + 5
     assert total >= 100, total
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_partial(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from PIL import Image
+
+    prompts = tmp_path / "p.txt"
+    prompts.write_text(TXT)
+    out = tmp_path / "out"
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Image.Image, "save", full)
+    code = cli.main(["panorama", "--prompts", str(prompts), "--out", str(out), "--device", "cpu", "--steps", "2"])
+    assert code == 2
+    err = capsys.readouterr().err  # the progress bars of the work under way, then one error line
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "cannot write p0001-s0" in errors[0] and "No space left on device" in errors[0]
+    assert "Traceback" not in err
+    assert [p.name for p in out.iterdir() if p.name != ".claims"] == []  # no partial file, no manifest line
+    assert list((out / ".claims").iterdir()) == []
