@@ -302,7 +302,7 @@ def release(out: Path, item_id: str) -> None:
 def atomic_path(final: Path):
     """Yields a temporary path beside ``final`` (same suffix); renames it to ``final`` only if the block succeeds."""
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".partial{final.suffix}", dir=final.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.{_owner()}.", suffix=f".partial{final.suffix}", dir=final.parent)
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -335,9 +335,24 @@ def append_manifest(out: Path, row: dict) -> None:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def _owner() -> str:
+    """This process in a temporary file's name (host hash and pid), so a cleaner can tell a live writer's file from a
+    killed one's."""
+    host = hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
+    return f"o{host}-{os.getpid()}"
+
+
+_OWNER = re.compile(r"\.o([0-9a-f]{8})-(\d+)\.")
+
+
 def clean_partials(out: Path) -> None:
-    """Removes what a killed process leaves: partial outputs and writability probes (both named ``.*.partial.*``)."""
+    """Removes what a killed process leaves: partial outputs and writability probes (both named ``.*.partial.*``).
+    A file whose writer is alive (another process on the same folder) is left alone."""
+    here = hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
     for partial in out.glob(".*.partial.*"):
+        owner = _OWNER.search(partial.name)
+        if owner and (owner.group(1) != here or _alive(int(owner.group(2)))):
+            continue
         with contextlib.suppress(OSError):
             partial.unlink()
 
@@ -640,7 +655,7 @@ def _make_out(out: Path) -> None:
     leaves a file the next run cleans)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test.", suffix=".partial.probe"):
+        with tempfile.NamedTemporaryFile(dir=out, prefix=f".write-test.{_owner()}.", suffix=".partial.probe"):
             _crash_point("probe")
     except OSError as error:
         raise CLIError(f"output folder {str(out)!r} is not writable: {error.strerror or error}.") from None

@@ -407,20 +407,6 @@ def _curvature(predict, windows, rows, scheduler, compositor, config, phase: str
     return inversion_curvature(evaluate, windows, rows, abars, timesteps, scheduler.prediction_type)
 
 
-def window_curvature(
-    predict: WindowPredictor,
-    clean: torch.Tensor,
-    scheduler: ResamplingScheduler,
-    compositor: WindowCompositor,
-    config: CDGSConfig,
-    phase: str = "prune",
-) -> torch.Tensor:
-    """`(N, *S)` clean samples -> `(N, M)` inversion curvature of every window (Eq. 4), all windows in batches."""
-    rows = compositor.rows(clean.shape[0], clean.device)
-    g = _curvature(predict, compositor.split(clean), rows, scheduler, compositor, config, phase)
-    return g.reshape(clean.shape[0], compositor.num_windows)
-
-
 def score_candidates(
     predict: WindowPredictor,
     clean: torch.Tensor,
@@ -428,10 +414,15 @@ def score_candidates(
     compositor: WindowCompositor,
     config: CDGSConfig,
     phase: str = "prune",
+    per_window: bool = False,
 ) -> torch.Tensor:
-    """`(N, *S)` clean samples -> `(N,)` curvature scores (lower is better), every window inverted in batches."""
-    g = window_curvature(predict, clean, scheduler, compositor, config, phase)
-    return aggregate_scores(g, config.score_aggregation)
+    """`(N, *S)` clean samples -> `(N,)` curvature scores (lower is better; Eq. 4 summed over windows as
+    ``config.score_aggregation`` says), every window inverted in batches; ``per_window=True`` gives the `(N, M)`
+    curvature of every window instead."""
+    rows = compositor.rows(clean.shape[0], clean.device)
+    g = _curvature(predict, compositor.split(clean), rows, scheduler, compositor, config, phase)
+    g = g.reshape(clean.shape[0], compositor.num_windows)
+    return g if per_window else aggregate_scores(g, config.score_aggregation)
 
 
 class _Composer:
@@ -483,7 +474,7 @@ def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler
     unary = None
     if config.prune_score == "curvature":
         x0 = scheduler.predict_x0(out, model_in, abar)
-        g = window_curvature(score_predict, x0, scheduler, compositor, config)  # (G*B, M)
+        g = score_candidates(score_predict, x0, scheduler, compositor, config, per_window=True)  # (G*B, M)
         unary = g.reshape(groups, b, -1)
     k = config.num_elites if config.selection == "candidate" or config.num_elites < b else b
     counts = torch.tensor(refill_counts(b, k), device=x.device)

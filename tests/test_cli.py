@@ -256,13 +256,12 @@ def test_scheduler_choice_builds_it_from_the_checkpoint_config_and_is_recorded(t
 
 
 def test_unknown_scheduler_choice_is_one_line_exit_2(tmp_path, capsys):
-    import pytest
 
     from cdgs_gen.cli import main
 
     prompts = tmp_path / "p.txt"
     prompts.write_text("a panorama\n")
-    with pytest.raises(SystemExit) as info:
-        main(["panorama", "--prompts", str(prompts), "--out", str(tmp_path / "o"), "--scheduler", "pndm"])
-    assert info.value.code == 2
-    assert "--scheduler" in capsys.readouterr().err
+    assert main(["panorama", "--prompts", str(prompts), "--out", str(tmp_path / "o"), "--scheduler", "pndm"]) == 2
+    err = capsys.readouterr().err
+    assert "--scheduler" in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
