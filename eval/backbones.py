@@ -174,6 +174,11 @@ class ClipBackbone:
         std = torch.tensor(self.std, device=x.device).view(1, 3, 1, 1)
         return self.model.encode_image((x - mean) / std)
 
+    def encode_normalized(self, pixels: torch.Tensor) -> torch.Tensor:
+        """`(N, 3, S, S)` pixels already resized and normalised (e.g. VBench's ``clip_transform``) -> `(N, D)`."""
+        device = next(self.model.parameters()).device
+        return self.model.encode_image(pixels.to(device))
+
     def encode_text(self, texts: list[str]) -> torch.Tensor:
         tokens = self.tokenizer(texts)
         device = next(self.model.parameters()).device
@@ -199,7 +204,9 @@ def load_clip(name: str = "ViT-B-16", path: str | None = None) -> ClipBackbone:
     filename = f"open_clip_{name}_openai.bin"
     try:
         weights = find_weight_file(filename, CLIP_SOURCES[name], f"CLIP {name}", path)
-        model, _, _ = open_clip.create_model_and_transforms(name, pretrained=str(weights))
+        # OpenAI's weights were trained with QuickGELU; open_clip builds plain GELU for a file path unless told (the
+        # 'openai' tag does it by itself). Every CLIP-based number moves without it (REFERENCES.md).
+        model, _, _ = open_clip.create_model_and_transforms(name, pretrained=str(weights), force_quick_gelu=True)
     except MissingWeightsError:
         try:  # the Hugging Face cache, offline
             model, _, _ = open_clip.create_model_and_transforms(name, pretrained="openai")

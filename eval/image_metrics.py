@@ -46,8 +46,15 @@ def view_crops(image: torch.Tensor, crop: int = 512, stride: int = 512) -> torch
     return torch.stack([image[:, h : h + crop, w : w + crop] for h in hs for w in ws])
 
 
-def intra_lpips(images: torch.Tensor, net, crop: int = 512, stride: int = 512) -> torch.Tensor:
-    """Mean LPIPS over all pairs of non-overlapping views of each panorama. `(N, 3, H, W)` in [-1, 1] -> `(N,)`."""
+def intra_lpips(
+    images: torch.Tensor, net, crop: int = 512, stride: int = 512, pair_batch: int | None = 4
+) -> torch.Tensor:
+    """Mean LPIPS over all pairs of non-overlapping views of each panorama. `(N, 3, H, W)` in [-1, 1] -> `(N,)`.
+
+    ``pair_batch`` pairs go through the network at a time (None: every pair at once, the old behaviour, about 10 GB
+    at 512x3072 on CPU); the mean is the same up to float rounding."""
+    if pair_batch is not None and (not isinstance(pair_batch, int) or pair_batch < 1):
+        raise ValueError(f"`pair_batch` must be None or a positive int, got {pair_batch!r}.")
     images = check_images(images, (-1.0, 1.0))
     scores = []
     for image in images:
@@ -58,9 +65,12 @@ def intra_lpips(images: torch.Tensor, net, crop: int = 512, stride: int = 512) -
                 f"a panorama of {tuple(image.shape[-2:])} px has one {crop}-px view: no pairs to compare."
             )
         i, j = (torch.tensor(p) for p in zip(*pairs))
+        step = len(pairs) if pair_batch is None else pair_batch
         with torch.no_grad():
-            d = net(views[i], views[j]).flatten()
-        scores.append(d.mean())
+            d = torch.cat(
+                [net(views[i[s : s + step]], views[j[s : s + step]]).flatten() for s in range(0, len(i), step)]
+            )
+        scores.append(d.double().mean().to(d.dtype))
     return torch.stack(scores)
 
 

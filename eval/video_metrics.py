@@ -17,6 +17,8 @@ from .image_metrics import _Metric, clip_score
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 def check_video(video: torch.Tensor, name: str = "video") -> torch.Tensor:
@@ -48,16 +50,35 @@ def consistency_from_features(features: torch.Tensor) -> torch.Tensor:
     return ((prev + first) / 2).mean()
 
 
+def _vbench_frames(video: torch.Tensor) -> torch.Tensor:
+    """The uint8 frames VBench reads from a video file (float [0, 1] frames are rounded to them)."""
+    frames = check_video(video)
+    return frames.round().clamp(0, 255).to(torch.uint8)
+
+
 def dino_preprocess(video: torch.Tensor, size: int = 224) -> torch.Tensor:
-    """0..255 frames -> shorter side ``size`` (bilinear, no antialias, no crop), ImageNet-normalised (VBench)."""
-    frames = check_video(video) / 255
-    h, w = frames.shape[-2:]
-    scale = size / min(h, w)
-    frames = F.interpolate(
-        frames, size=(round(h * scale), round(w * scale)), mode="bilinear", align_corners=False, antialias=False
-    )
+    """VBench's ``dino_transform``: torchvision ``Resize(size, antialias=False)`` (bilinear, shorter side ``size``, the
+    long side truncated as torchvision does) on uint8 frames, then /255 and ImageNet normalisation."""
+    from torchvision.transforms import InterpolationMode
+    from torchvision.transforms import functional as TF
+
+    frames = TF.resize(_vbench_frames(video), size, interpolation=InterpolationMode.BILINEAR, antialias=False)
+    frames = frames.float() / 255
     mean = torch.tensor(IMAGENET_MEAN, device=frames.device).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD, device=frames.device).view(1, 3, 1, 1)
+    return (frames - mean) / std
+
+
+def clip_preprocess(video: torch.Tensor, size: int = 224) -> torch.Tensor:
+    """VBench's ``clip_transform``: ``Resize(size, BICUBIC, antialias=False)`` on uint8 frames, ``CenterCrop(size)``,
+    /255 and CLIP's normalisation (not a squash of the whole frame to a square)."""
+    from torchvision.transforms import InterpolationMode
+    from torchvision.transforms import functional as TF
+
+    frames = TF.resize(_vbench_frames(video), size, interpolation=InterpolationMode.BICUBIC, antialias=False)
+    frames = TF.center_crop(frames, [size, size]).float() / 255
+    mean = torch.tensor(CLIP_MEAN, device=frames.device).view(1, 3, 1, 1)
+    std = torch.tensor(CLIP_STD, device=frames.device).view(1, 3, 1, 1)
     return (frames - mean) / std
 
 
@@ -69,10 +90,11 @@ def subject_consistency(video: torch.Tensor, dino) -> torch.Tensor:
 
 
 def aesthetic_quality(video: torch.Tensor, clip, head) -> torch.Tensor:
-    """LAION aesthetic V1 on L2-normalised CLIP ViT-L/14 image features, /10, mean over frames."""
-    frames = check_video(video) / 255
+    """LAION aesthetic V1 on L2-normalised CLIP ViT-L/14 image features of VBench-preprocessed frames, /10, mean over
+    frames."""
+    pixels = clip_preprocess(video, clip.image_size)  # VBench's preprocessing, not ClipBackbone's square resize
     with torch.no_grad():
-        features = F.normalize(clip.encode_image(frames).float(), dim=-1)
+        features = F.normalize(clip.encode_normalized(pixels).float(), dim=-1)
         return (head(features).squeeze(-1) / 10).mean()
 
 

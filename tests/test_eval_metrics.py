@@ -271,3 +271,64 @@ def test_lpips_vgg_loader_maps_torchvision_vgg16_weights(tmp_path):
     assert bb.is_pretrained(net)
     assert torch.equal(net.net.slice1[0].weight, reference.features[0].weight)
     assert torch.equal(getattr(net.net.slice5, "28").bias, reference.features[28].bias)
+
+
+def test_dino_preprocess_is_vbench_resize_with_torchvision_truncation():
+    """VBench resizes the shorter side to 224 with torchvision (bilinear, no antialias): 854x480 -> 398 px wide
+    (torchvision truncates 398.53; rounding gave 399)."""
+    from cdgs_gen.eval.video_metrics import dino_preprocess
+
+    video = torch.randint(0, 256, (2, 3, 480, 854), dtype=torch.uint8)
+    out = dino_preprocess(video)
+    assert out.shape == (2, 3, 224, 398)
+    # a flat frame stays flat: (v / 255 - mean) / std per channel
+    flat = torch.full((2, 3, 480, 854), 200, dtype=torch.uint8)
+    expected = (200 / 255 - torch.tensor([0.485, 0.456, 0.406])) / torch.tensor([0.229, 0.224, 0.225])
+    assert torch.allclose(dino_preprocess(flat)[0, :, 100, 100], expected, atol=1e-5)
+
+
+def test_clip_preprocess_centre_crops_instead_of_squashing():
+    """VBench's clip_transform: shorter side to 224 (480 x 720 -> 224 x 336), then the centre 224 x 224, i.e. original
+    columns 120..600. A frame white on columns 100..620 and black outside is all white after it (a squash of the whole
+    frame would keep the black edges)."""
+    from cdgs_gen.eval.video_metrics import CLIP_MEAN, CLIP_STD, clip_preprocess
+
+    video = torch.zeros(2, 3, 480, 720, dtype=torch.uint8)
+    video[..., 100:620] = 255
+    out = clip_preprocess(video)
+    assert out.shape == (2, 3, 224, 224)
+    white = (1 - torch.tensor(CLIP_MEAN)) / torch.tensor(CLIP_STD)
+    assert torch.allclose(out[0, :, :, 10:-10].mean(dim=(1, 2)), white, atol=1e-4)
+    squashed = torch.nn.functional.interpolate(video.float(), size=(224, 224), mode="bicubic") / 255
+    assert float(squashed[0, 0, :, :10].mean()) < 0.1  # the square resize keeps the black left edge
+
+
+def test_an_openai_layout_clip_file_builds_quickgelu(tmp_path, monkeypatch):
+    """OpenAI CLIP weights were trained with QuickGELU: a checkpoint loaded from a file must build it (open_clip builds
+    plain GELU for a file path unless forced)."""
+    import open_clip
+    from open_clip.transformer import QuickGELU
+
+    from cdgs_gen.eval.backbones import load_clip
+
+    model = open_clip.create_model("ViT-B-16", pretrained=None)
+    torch.save(model.state_dict(), tmp_path / "open_clip_ViT-B-16_openai.bin")
+    monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path))
+    clip = load_clip("ViT-B-16")
+    acts = [m for m in clip.model.modules() if isinstance(m, (QuickGELU, torch.nn.GELU))]
+    assert acts and all(isinstance(m, QuickGELU) for m in acts)
+    assert torch.equal(clip.model.visual.conv1.weight, model.visual.conv1.weight)  # the file's weights
+
+
+def test_intra_lpips_in_chunks_of_pairs_is_the_same_number():
+    import lpips
+
+    from cdgs_gen.eval.image_metrics import intra_lpips
+
+    net = lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False)
+    images = torch.rand(1, 3, 64, 320, generator=torch.Generator().manual_seed(0)) * 2 - 1  # 5 views, 10 pairs
+    full = intra_lpips(images, net, crop=64, stride=64, pair_batch=None)
+    for chunk in (1, 3, 4):
+        assert abs(float(intra_lpips(images, net, crop=64, stride=64, pair_batch=chunk) - full)) < 1e-6
+    with pytest.raises(ValueError, match="pair_batch"):
+        intra_lpips(images, net, crop=64, stride=64, pair_batch=0)

@@ -19,8 +19,12 @@ class MeanDistance(nn.Module):
 class HashClip:
     """Image embedding: mean RGB; text embedding: a fixed vector per prompt (deterministic)."""
 
+    image_size = 8
+
     def encode_image(self, images):
         return images.mean(dim=(2, 3))
+
+    encode_normalized = encode_image
 
     def encode_text(self, texts):
         return torch.stack([torch.tensor([1.0, 0.5, float(len(t) % 3)]) for t in texts])
