@@ -35,14 +35,14 @@ from cdgs_gen.manifest import MANIFEST, read_manifest
 
 from .backbones import MissingWeightsError
 from .image_metrics import STYLE_AGGREGATIONS, intra_lpips, intra_style_loss, panorama_clip_score
-from .video_metrics import aesthetic_quality, prompt_alignment, subject_consistency, temporal_flickering
+from .video_metrics import aesthetic_quality, frame_clip_score, subject_consistency, temporal_flickering
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".webp"}
 VIDEO_EXTS = {".mp4", ".gif", ".webm", ".mov", ".avi"}
 PANORAMA_METRICS = ("intra_lpips", "intra_style", "clip_score")
-VIDEO_METRICS = ("subject_consistency", "temporal_flickering", "aesthetic", "prompt_alignment")
+VIDEO_METRICS = ("subject_consistency", "temporal_flickering", "aesthetic", "frame_clip_score")
 ALL_METRICS = PANORAMA_METRICS + VIDEO_METRICS
-NEEDS_PROMPT = {"clip_score", "prompt_alignment"}
+NEEDS_PROMPT = {"clip_score", "frame_clip_score"}
 
 
 @dataclass
@@ -164,7 +164,7 @@ def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
             out["style"] = bb.StyleFeatures(vgg19().features).eval()
         else:
             out["style"] = bb.load_vgg19_style()
-    if wanted & {"clip_score", "prompt_alignment"}:
+    if wanted & {"clip_score", "frame_clip_score"}:
         out["clip"] = clip("ViT-B-16")
     if "aesthetic" in wanted:
         out["clip_l14"] = clip("ViT-L-14")
@@ -223,7 +223,7 @@ def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -
                 elif metric == "aesthetic":
                     value = aesthetic_quality(video, backbones["clip_l14"], backbones["aesthetic_head"])
                 else:
-                    value = prompt_alignment(video, item.prompt, backbones["clip"])
+                    value = frame_clip_score(video, item.prompt, backbones["clip"])
                 row[metric] = float(value)
         rows.append(row)
     return rows
@@ -257,7 +257,7 @@ METRIC_LABELS = {
     "subject_consistency": "Subject consistency (higher better)",
     "temporal_flickering": "Temporal flickering (higher better)",
     "aesthetic": "Aesthetic quality (higher better)",
-    "prompt_alignment": "Prompt alignment, CLIP x100 (higher better)",
+    "frame_clip_score": "Frame CLIP score x100, ViT-B/16 per frame (not VBench's ViCLIP; higher better)",
 }
 
 

@@ -1,10 +1,11 @@
 """VBench-style video metrics (formulas as in VBench; see REFERENCES.md): subject consistency, temporal flickering,
-aesthetic quality and prompt alignment. A functional form and a Metric class for each.
+aesthetic quality, and the frame CLIP score. A functional form and a Metric class for each.
 
 Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench works on 0..255 frames.
 Imaging quality (MUSIQ) is not offered yet: the maintained ``pyiqa`` package provides the architecture (and would
 need its weight file offline); wiring it in is left for a later version. ViCLIP alignment is not offered either;
-prompt alignment is the x100 CLIP score over frames, the scale the paper's "prompt alignment" numbers (~25) fit.
+``frame_clip_score`` is the x100 CLIP ViT-B/16 score over frames (the scale the paper's "prompt alignment" numbers,
+~25, fit). It is named for what it is: VBench's text-video dimensions use ViCLIP, which is not offered.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def aesthetic_quality(video: torch.Tensor, clip, head) -> torch.Tensor:
         return (head(features).squeeze(-1) / 10).mean()
 
 
-def prompt_alignment(video: torch.Tensor, prompt: str, clip) -> torch.Tensor:
+def frame_clip_score(video: torch.Tensor, prompt: str, clip) -> torch.Tensor:
     """x100 CLIP score of every frame against the prompt, mean over frames (clamped at 0 per frame)."""
     frames = check_video(video) / 255
     return clip_score(frames, [prompt] * frames.shape[0], clip).mean()
@@ -130,10 +131,10 @@ class AestheticQuality(_Metric):
         return self._add(aesthetic_quality(video, self.clip, self.head)[None])
 
 
-class PromptAlignment(_Metric):
+class FrameCLIPScore(_Metric):
     def __init__(self, clip=None, allow_random_weights: bool = False):
         super().__init__()
         self.clip = resolve_backbone(clip, load_clip, allow_random_weights, "CLIP")
 
     def update(self, video: torch.Tensor, prompt: str) -> torch.Tensor:
-        return self._add(prompt_alignment(video, prompt, self.clip)[None])
+        return self._add(frame_clip_score(video, prompt, self.clip)[None])

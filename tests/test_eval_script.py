@@ -85,7 +85,7 @@ def test_script_runs_end_to_end_and_writes_every_output(tmp_path):
             "subject_consistency",
             "temporal_flickering",
             "aesthetic",
-            "prompt_alignment",
+            "frame_clip_score",
         )
     } <= names
     payload = json.loads((out / "results.json").read_text())
