@@ -213,6 +213,7 @@ def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -
                 row[metric] = float(value[0])
         else:
             video = load_video(item.path).to(device)
+            row["frames"] = int(video.shape[0])
             for metric in settings.metrics:
                 if metric not in VIDEO_METRICS or (metric in NEEDS_PROMPT and not item.prompt):
                     continue
@@ -229,21 +230,32 @@ def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -
     return rows
 
 
+# VBench's subject consistency averages over every frame pair of every video (sim / cnt), so a longer video weighs
+# more; its other dimensions average the per-video values.
+FRAME_PAIR_WEIGHTED = {"subject_consistency"}
+
+
 def summarise(rows: list[dict], metrics) -> dict:
-    """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean."""
+    """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean. The mean of a frame-pair-weighted
+    metric weighs each video by its F - 1 frame pairs, as VBench does; std is over the per-file values."""
     by_method: dict = defaultdict(lambda: defaultdict(list))
+    weights: dict = defaultdict(lambda: defaultdict(list))
     by_prompt: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for row in rows:
         for metric in metrics:
             if metric in row:
                 by_method[row["method"]][metric].append(row[metric])
+                pairs = row.get("frames", 2) - 1 if metric in FRAME_PAIR_WEIGHTED else 1
+                weights[row["method"]][metric].append(pairs)
                 by_prompt[row["method"]][row["prompt"] or ""][metric].append(row[metric])
 
-    def stats(values):
+    def stats(values, w):
         t = torch.tensor(values, dtype=torch.float64)
-        return {"mean": t.mean().item(), "std": t.std().item() if len(values) > 1 else 0.0, "n": len(values)}
+        w = torch.tensor(w, dtype=torch.float64)
+        mean = float((t * w).sum() / w.sum())
+        return {"mean": mean, "std": t.std().item() if len(values) > 1 else 0.0, "n": len(values)}
 
-    methods = {m: {k: stats(v) for k, v in d.items()} for m, d in by_method.items()}
+    methods = {m: {k: stats(v, weights[m][k]) for k, v in d.items()} for m, d in by_method.items()}
     prompts = {
         m: {p: {k: float(np.mean(v)) for k, v in d.items()} for p, d in pd.items()} for m, pd in by_prompt.items()
     }

@@ -332,3 +332,17 @@ def test_intra_lpips_in_chunks_of_pairs_is_the_same_number():
         assert abs(float(intra_lpips(images, net, crop=64, stride=64, pair_batch=chunk) - full)) < 1e-6
     with pytest.raises(ValueError, match="pair_batch"):
         intra_lpips(images, net, crop=64, stride=64, pair_batch=0)
+
+
+def test_subject_consistency_summary_weighs_videos_by_frame_pairs_as_vbench():
+    """VBench's overall subject consistency is sim / cnt over every frame pair of every video: a 49-frame video at 0.9
+    and a 9-frame one at 0.5 give (48 * 0.9 + 8 * 0.5) / 56, not their plain mean; other metrics stay plain means."""
+    from cdgs_gen.eval.evaluate import summarise
+
+    rows = [
+        {"method": "cdgs", "prompt": "p", "frames": 49, "subject_consistency": 0.9, "temporal_flickering": 0.9},
+        {"method": "cdgs", "prompt": "p", "frames": 9, "subject_consistency": 0.5, "temporal_flickering": 0.5},
+    ]
+    stats = summarise(rows, ["subject_consistency", "temporal_flickering"])["by_method"]["cdgs"]
+    assert stats["subject_consistency"]["mean"] == pytest.approx((48 * 0.9 + 8 * 0.5) / 56)
+    assert stats["temporal_flickering"]["mean"] == pytest.approx(0.7)
