@@ -96,12 +96,19 @@ def intra_style_loss(
 
     ``aggregation="sum"`` is what SyncDiffusion's published code (and so the paper's table) reports: the SUM over
     pairs, which grows with the number of pairs; ``"mean"`` is the average over pairs, comparable across widths.
+    As SyncDiffusion's ``T.Resize(512)`` before cropping, a panorama whose shorter side is not the view size is first
+    resized so that it is (bilinear, antialiased as PIL's resize is); a 512-px-high panorama is left as it is.
     """
     if aggregation not in STYLE_AGGREGATIONS:
         raise ValueError(f"`aggregation` must be one of {STYLE_AGGREGATIONS}, got {aggregation!r}.")
     images = check_images(images, (-1.0, 1.0))
     scores = []
     for image in images:
+        if min(image.shape[-2:]) != crop:
+            from torchvision.transforms import InterpolationMode
+            from torchvision.transforms import functional as TF
+
+            image = TF.resize(image, crop, interpolation=InterpolationMode.BILINEAR, antialias=True)
         views = view_crops(image, crop, stride)
         pairs = list(itertools.combinations(range(len(views)), 2))
         if not pairs:

@@ -346,3 +346,23 @@ def test_subject_consistency_summary_weighs_videos_by_frame_pairs_as_vbench():
     stats = summarise(rows, ["subject_consistency", "temporal_flickering"])["by_method"]["cdgs"]
     assert stats["subject_consistency"]["mean"] == pytest.approx((48 * 0.9 + 8 * 0.5) / 56)
     assert stats["temporal_flickering"]["mean"] == pytest.approx(0.7)
+
+
+def test_intra_style_resizes_the_shorter_side_to_the_view_size_as_syncdiffusion():
+    """SyncDiffusion's eval applies T.Resize(512) before cropping 512-px views: a 256 x 1536 panorama is scored as its
+    512 x 3072 resize (15 pairs of 6 views), and a panorama already 512 high is untouched."""
+    from torchvision.transforms import InterpolationMode
+    from torchvision.transforms import functional as TF
+
+    from cdgs_gen.eval.image_metrics import intra_style_loss
+
+    def features(views):
+        pooled = torch.nn.functional.avg_pool2d(views, 16)
+        return [pooled, pooled**2]
+
+    small = torch.rand(1, 3, 256, 1536, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    resized = TF.resize(small[0], 512, interpolation=InterpolationMode.BILINEAR, antialias=True)[None]
+    assert resized.shape[-2:] == (512, 3072)
+    got = intra_style_loss(small, features, crop=512, stride=512)
+    assert torch.allclose(got, intra_style_loss(resized, features, crop=512, stride=512))
+    assert not torch.allclose(got, intra_style_loss(small, features, crop=256, stride=256))
