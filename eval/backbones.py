@@ -191,6 +191,7 @@ class ClipBackbone:
 
 CLIP_SOURCES = {
     "ViT-B-16": "hf-hub:timm/vit_base_patch16_clip_224.openai (open_clip 'openai' ViT-B-16)",
+    "ViT-B-32": "hf-hub:timm/vit_base_patch32_clip_224.openai (open_clip 'openai' ViT-B-32; VBench's background)",
     "ViT-L-14": "hf-hub:timm/vit_large_patch14_clip_224.openai (open_clip 'openai' ViT-L-14)",
 }
 

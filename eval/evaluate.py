@@ -35,12 +35,24 @@ from cdgs_gen.manifest import MANIFEST, read_manifest
 
 from .backbones import MissingWeightsError
 from .image_metrics import STYLE_AGGREGATIONS, intra_lpips, intra_style_loss, panorama_clip_score
-from .video_metrics import aesthetic_quality, frame_clip_score, subject_consistency, temporal_flickering
+from .video_metrics import (
+    aesthetic_quality,
+    background_consistency,
+    frame_clip_score,
+    subject_consistency,
+    temporal_flickering,
+)
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".webp"}
 VIDEO_EXTS = {".mp4", ".gif", ".webm", ".mov", ".avi"}
 PANORAMA_METRICS = ("intra_lpips", "intra_style", "clip_score")
-VIDEO_METRICS = ("subject_consistency", "temporal_flickering", "aesthetic", "frame_clip_score")
+VIDEO_METRICS = (
+    "subject_consistency",
+    "background_consistency",
+    "temporal_flickering",
+    "aesthetic",
+    "frame_clip_score",
+)
 ALL_METRICS = PANORAMA_METRICS + VIDEO_METRICS
 NEEDS_PROMPT = {"clip_score", "frame_clip_score"}
 
@@ -166,6 +178,8 @@ def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
             out["style"] = bb.load_vgg19_style()
     if wanted & {"clip_score", "frame_clip_score"}:
         out["clip"] = clip("ViT-B-16")
+    if "background_consistency" in wanted:
+        out["clip_b32"] = clip("ViT-B-32")
     if "aesthetic" in wanted:
         out["clip_l14"] = clip("ViT-L-14")
         out["aesthetic_head"] = torch.nn.Linear(768, 1).eval() if random_ok else bb.load_aesthetic_head()
@@ -221,6 +235,8 @@ def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -
                     value = temporal_flickering(video)
                 elif metric == "subject_consistency":
                     value = subject_consistency(video, backbones["dino"])
+                elif metric == "background_consistency":
+                    value = background_consistency(video, backbones["clip_b32"])
                 elif metric == "aesthetic":
                     value = aesthetic_quality(video, backbones["clip_l14"], backbones["aesthetic_head"])
                 else:
@@ -230,9 +246,9 @@ def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -
     return rows
 
 
-# VBench's subject consistency averages over every frame pair of every video (sim / cnt), so a longer video weighs
-# more; its other dimensions average the per-video values.
-FRAME_PAIR_WEIGHTED = {"subject_consistency"}
+# VBench's subject and background consistency average over every frame pair of every video (sim / cnt), so a
+# longer video weighs more; its other dimensions average the per-video values.
+FRAME_PAIR_WEIGHTED = {"subject_consistency", "background_consistency"}
 
 
 def summarise(rows: list[dict], metrics) -> dict:
@@ -267,6 +283,7 @@ METRIC_LABELS = {
     "intra_style": "Intra-Style-L (lower better)",
     "clip_score": "Mean-CLIP-S (higher better)",
     "subject_consistency": "Subject consistency (higher better)",
+    "background_consistency": "Background consistency, CLIP ViT-B/32 (higher better)",
     "temporal_flickering": "Temporal flickering (higher better)",
     "aesthetic": "Aesthetic quality (higher better)",
     "frame_clip_score": "Frame CLIP score x100, ViT-B/16 per frame (not VBench's ViCLIP; higher better)",

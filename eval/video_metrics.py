@@ -90,6 +90,15 @@ def subject_consistency(video: torch.Tensor, dino) -> torch.Tensor:
     return consistency_from_features(features)
 
 
+def background_consistency(video: torch.Tensor, clip) -> torch.Tensor:
+    """VBench's background consistency: CLIP ViT-B/32 (QuickGELU) image features of frames preprocessed by
+    ``clip_transform``, and the subject-consistency formula on them. `(F, 3, H, W)` -> scalar in [0, 1]."""
+    pixels = clip_preprocess(video, getattr(clip, "image_size", 224))
+    with torch.no_grad():
+        features = clip.encode_normalized(pixels)
+    return consistency_from_features(features)
+
+
 def aesthetic_quality(video: torch.Tensor, clip, head) -> torch.Tensor:
     """LAION aesthetic V1 on L2-normalised CLIP ViT-L/14 image features of VBench-preprocessed frames, /10, mean over
     frames."""

@@ -366,3 +366,23 @@ def test_intra_style_resizes_the_shorter_side_to_the_view_size_as_syncdiffusion(
     got = intra_style_loss(small, features, crop=512, stride=512)
     assert torch.allclose(got, intra_style_loss(resized, features, crop=512, stride=512))
     assert not torch.allclose(got, intra_style_loss(small, features, crop=256, stride=256))
+
+
+class _MeanColourClip:
+    """A CLIP stand-in for the consistency formula: the feature of a preprocessed frame is its mean colour."""
+
+    image_size = 224
+
+    def encode_normalized(self, pixels):
+        return pixels.mean(dim=(2, 3)) + 3.0  # shifted so the cosines are positive and informative
+
+
+def test_background_consistency_is_the_subject_formula_on_vbench_clip_features():
+    from cdgs_gen.eval.video_metrics import background_consistency, clip_preprocess, consistency_from_features
+
+    still = torch.full((4, 3, 48, 64), 120, dtype=torch.uint8)
+    assert float(background_consistency(still, _MeanColourClip())) == pytest.approx(1.0)
+    moving = torch.randint(0, 256, (5, 3, 48, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    expected = consistency_from_features(_MeanColourClip().encode_normalized(clip_preprocess(moving)))
+    got = background_consistency(moving, _MeanColourClip())
+    assert float(got) == pytest.approx(float(expected)) and float(got) < 1.0

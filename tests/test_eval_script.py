@@ -64,6 +64,7 @@ def _backbones():
         "style": bb.StyleFeatures(conv, layers=(0, 2)),
         "clip": HashClip(),
         "clip_l14": HashClip(),
+        "clip_b32": HashClip(),
         "aesthetic_head": nn.Linear(3, 1),
         "dino": MeanPool(),
     }
@@ -83,6 +84,7 @@ def test_script_runs_end_to_end_and_writes_every_output(tmp_path):
             "intra_style",
             "clip_score",
             "subject_consistency",
+            "background_consistency",
             "temporal_flickering",
             "aesthetic",
             "frame_clip_score",
