@@ -78,6 +78,23 @@ def find_weight_file(filename: str, url: str, what: str, path: str | os.PathLike
     )
 
 
+# --- RAFT (dynamic degree) ---------------------------------------------------------------------------------------
+
+RAFT_FILE = "raft_large_C_T_V1-22a6c225.pth"
+RAFT_URL = "https://download.pytorch.org/models/raft_large_C_T_V1-22a6c225.pth"
+
+
+def load_raft(path: str | None = None) -> nn.Module:
+    """torchvision's RAFT-large with its C_T_V1 weights (FlyingChairs + FlyingThings, the training of VBench's
+    ``raft-things.pth``), from a local file; the maintained implementation, not a copy of RAFT."""
+    from torchvision.models.optical_flow import raft_large
+
+    weights = find_weight_file(RAFT_FILE, RAFT_URL, "RAFT-large (torchvision, C_T_V1)", path)
+    model = raft_large(weights=None)
+    model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    return mark_pretrained(model.eval())
+
+
 # --- LPIPS-VGG -------------------------------------------------------------------------------------------------
 
 VGG16_FILE, VGG16_URL = "vgg16-397923af.pth", "https://download.pytorch.org/models/vgg16-397923af.pth"

@@ -38,6 +38,7 @@ from .image_metrics import STYLE_AGGREGATIONS, intra_lpips, intra_style_loss, pa
 from .video_metrics import (
     aesthetic_quality,
     background_consistency,
+    dynamic_degree,
     frame_clip_score,
     subject_consistency,
     temporal_flickering,
@@ -50,6 +51,7 @@ VIDEO_METRICS = (
     "subject_consistency",
     "background_consistency",
     "temporal_flickering",
+    "dynamic_degree",
     "aesthetic",
     "frame_clip_score",
 )
@@ -148,6 +150,17 @@ def load_video(path: Path) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(frames[..., :3])).permute(0, 3, 1, 2)
 
 
+def video_fps(path: Path) -> float:
+    """The frame rate a video file declares (8.0, CogVideoX's, when it declares none)."""
+    import imageio.v3 as iio
+
+    try:
+        fps = iio.immeta(path).get("fps")
+    except Exception:  # a format without metadata
+        fps = None
+    return float(fps) if isinstance(fps, (int, float)) and fps > 0 else 8.0
+
+
 def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
     """Real-weight backbones for the requested metrics, or same-architecture random ones when explicitly allowed."""
     from . import backbones as bb
@@ -178,6 +191,13 @@ def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
             out["style"] = bb.load_vgg19_style()
     if wanted & {"clip_score", "frame_clip_score"}:
         out["clip"] = clip("ViT-B-16")
+    if "dynamic_degree" in wanted:
+        if random_ok:
+            from torchvision.models.optical_flow import raft_large
+
+            out["raft"] = raft_large(weights=None).eval()
+        else:
+            out["raft"] = bb.load_raft()
     if "background_consistency" in wanted:
         out["clip_b32"] = clip("ViT-B-32")
     if "aesthetic" in wanted:
@@ -237,6 +257,8 @@ def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -
                     value = subject_consistency(video, backbones["dino"])
                 elif metric == "background_consistency":
                     value = background_consistency(video, backbones["clip_b32"])
+                elif metric == "dynamic_degree":
+                    value = dynamic_degree(video, backbones["raft"], video_fps(item.path))
                 elif metric == "aesthetic":
                     value = aesthetic_quality(video, backbones["clip_l14"], backbones["aesthetic_head"])
                 else:
@@ -285,6 +307,7 @@ METRIC_LABELS = {
     "subject_consistency": "Subject consistency (higher better)",
     "background_consistency": "Background consistency, CLIP ViT-B/32 (higher better)",
     "temporal_flickering": "Temporal flickering (higher better)",
+    "dynamic_degree": "Dynamic degree, share of moving videos (RAFT)",
     "aesthetic": "Aesthetic quality (higher better)",
     "frame_clip_score": "Frame CLIP score x100, ViT-B/16 per frame (not VBench's ViCLIP; higher better)",
 }

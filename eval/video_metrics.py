@@ -99,6 +99,42 @@ def background_consistency(video: torch.Tensor, clip) -> torch.Tensor:
     return consistency_from_features(features)
 
 
+def flow_magnitude_score(flow: torch.Tensor) -> float:
+    """VBench's per-pair motion score: the mean of the top 5 % optical-flow magnitudes of a `(1, 2, H, W)` flow."""
+    rad = flow[0].float().norm(dim=0).flatten()
+    cut = int(rad.numel() * 0.05)
+    return float(rad.sort(descending=True).values[:cut].mean())
+
+
+def dynamic_degree(video: torch.Tensor, raft, fps: float = 8.0) -> torch.Tensor:
+    """VBench's dynamic degree of one video: 1.0 if it moves, else 0.0.
+
+    Frames are taken every ``round(fps / 8)`` (about 8 fps); consecutive pairs, padded to a multiple of 8 (replicate,
+    split as RAFT's InputPadder), go through RAFT (20 flow updates) on [-1, 1] pixels; a pair moves when its top-5 %
+    flow magnitude exceeds ``max(1, 8 / fps) * 6 * min(H, W) / 256``, and the video moves when at least
+    ``round(4 * n / 16)`` of its n sampled frames' pairs do (VBench's ``check_move``).
+    """
+    if not (isinstance(fps, (int, float)) and fps > 0):
+        raise ValueError(f"`fps` must be a positive number, got {fps!r}.")
+    frames = check_video(video).round()[:: max(1, round(fps / 8))]
+    h, w = frames.shape[-2:]
+    thres = max(1.0, 8.0 / fps) * 6.0 * (min(h, w) / 256.0)
+    count_num = round(4 * (len(frames) / 16.0))
+    pad_h, pad_w = (-h) % 8, (-w) % 8
+    pad = (pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2)
+    device = next(raft.parameters()).device
+    moving = 0
+    with torch.no_grad():
+        for a, b in zip(frames[:-1], frames[1:]):
+            pair = F.pad(torch.stack([a, b]).to(device), pad, mode="replicate") / 255 * 2 - 1
+            flow = raft(pair[:1], pair[1:], num_flow_updates=20)[-1]
+            if flow_magnitude_score(flow) > thres:
+                moving += 1
+            if moving >= count_num:
+                return torch.tensor(1.0)
+    return torch.tensor(0.0)
+
+
 def aesthetic_quality(video: torch.Tensor, clip, head) -> torch.Tensor:
     """LAION aesthetic V1 on L2-normalised CLIP ViT-L/14 image features of VBench-preprocessed frames, /10, mean over
     frames."""

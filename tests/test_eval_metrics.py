@@ -386,3 +386,56 @@ def test_background_consistency_is_the_subject_formula_on_vbench_clip_features()
     expected = consistency_from_features(_MeanColourClip().encode_normalized(clip_preprocess(moving)))
     got = background_consistency(moving, _MeanColourClip())
     assert float(got) == pytest.approx(float(expected)) and float(got) < 1.0
+
+
+class _StubRaft(torch.nn.Module):
+    """Flow of a given magnitude per call (all pixels), recording the inputs it gets."""
+
+    def __init__(self, magnitudes):
+        super().__init__()
+        self.anchor = torch.nn.Parameter(torch.zeros(1))
+        self.magnitudes, self.calls = list(magnitudes), []
+
+    def forward(self, a, b, num_flow_updates=12):
+        self.calls.append((tuple(a.shape), float(a.min()), float(a.max()), num_flow_updates))
+        m = self.magnitudes[len(self.calls) - 1]
+        flow = torch.zeros(1, 2, *a.shape[-2:])
+        flow[:, 0] = m
+        return [flow * 0.5, flow]  # RAFT returns every update; the last is used
+
+
+def test_dynamic_degree_follows_vbench_thresholds_and_counts():
+    """64 x 60 frames at 8 fps: threshold 6 * 60 / 256 = 1.406; 16 frames need round(4 * 16 / 16) = 4 moving pairs.
+    Frames are padded to a multiple of 8 and scaled to [-1, 1]; RAFT runs 20 updates."""
+    from cdgs_gen.eval.video_metrics import dynamic_degree
+
+    video = torch.randint(0, 256, (16, 3, 60, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    assert float(dynamic_degree(video, _StubRaft([1.5] * 15))) == 1.0
+    assert float(dynamic_degree(video, _StubRaft([1.3] * 15))) == 0.0
+    assert float(dynamic_degree(video, _StubRaft([1.5] * 3 + [0.0] * 12))) == 0.0  # 3 < 4 moving pairs
+    raft = _StubRaft([1.5] * 4 + [0.0] * 11)
+    assert float(dynamic_degree(video, raft)) == 1.0
+    assert len(raft.calls) == 4  # VBench stops at the 4th moving pair
+    shape, low, high, updates = raft.calls[0]
+    assert shape == (1, 3, 64, 64) and low >= -1 and high <= 1 and updates == 20
+    # 24 fps: every 3rd frame (16 of 48), the same threshold (factor max(1, 8/24) = 1)
+    raft24 = _StubRaft([1.5] * 15)
+    assert float(dynamic_degree(video.repeat(3, 1, 1, 1), raft24, fps=24.0)) == 1.0 and len(raft24.calls) == 4
+    # 4 fps: the threshold doubles (factor 8 / 4)
+    assert float(dynamic_degree(video, _StubRaft([2.5] * 15), fps=4.0)) == 0.0
+    with pytest.raises(ValueError, match="fps"):
+        dynamic_degree(video, _StubRaft([1.0]), fps=0)
+
+
+def test_raft_loader_reads_torchvision_c_t_v1_file(tmp_path, monkeypatch):
+    from torchvision.models.optical_flow import raft_large
+
+    from cdgs_gen.eval.backbones import RAFT_FILE, is_pretrained, load_raft
+
+    reference = raft_large(weights=None)
+    torch.save(reference.state_dict(), tmp_path / RAFT_FILE)
+    monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path))
+    model = load_raft()
+    assert is_pretrained(model)
+    first = next(iter(reference.state_dict()))
+    assert torch.equal(model.state_dict()[first], reference.state_dict()[first])

@@ -30,6 +30,17 @@ class HashClip:
         return torch.stack([torch.tensor([1.0, 0.5, float(len(t) % 3)]) for t in texts])
 
 
+class StillRaft(nn.Module):
+    """Zero flow: every video is still (dynamic degree 0)."""
+
+    def __init__(self):
+        super().__init__()
+        self.anchor = nn.Parameter(torch.zeros(1))
+
+    def forward(self, a, b, num_flow_updates=12):
+        return [torch.zeros(a.shape[0], 2, *a.shape[-2:])]
+
+
 class MeanPool(nn.Module):
     def __init__(self):
         super().__init__()
@@ -65,6 +76,7 @@ def _backbones():
         "clip": HashClip(),
         "clip_l14": HashClip(),
         "clip_b32": HashClip(),
+        "raft": StillRaft(),
         "aesthetic_head": nn.Linear(3, 1),
         "dino": MeanPool(),
     }
@@ -86,6 +98,7 @@ def test_script_runs_end_to_end_and_writes_every_output(tmp_path):
             "subject_consistency",
             "background_consistency",
             "temporal_flickering",
+            "dynamic_degree",
             "aesthetic",
             "frame_clip_score",
         )
