@@ -254,11 +254,7 @@ def claim(out: Path, item_id: str) -> bool:
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            try:
-                owner = json.loads(path.read_text() or "{}")
-            except (OSError, json.JSONDecodeError):
-                owner = {}  # torn by a kill -9 between create and write: nobody can be working on it
-            if owner.get("host", socket.gethostname()) == socket.gethostname() and not _alive(owner.get("pid")):
+            if _claim_is_stale(path):
                 with contextlib.suppress(FileNotFoundError):
                     path.unlink()
                 continue
@@ -267,6 +263,16 @@ def claim(out: Path, item_id: str) -> bool:
             f.write(me)
         return True
     return False
+
+
+def _claim_is_stale(path: Path) -> bool:
+    """Whether a claim's process is gone (this host, no such pid), or the claim was torn by a kill -9 between its
+    creation and its write (then nobody can be working on it)."""
+    try:
+        owner = json.loads(path.read_text() or "{}")
+    except (OSError, json.JSONDecodeError):
+        owner = {}
+    return owner.get("host", socket.gethostname()) == socket.gethostname() and not _alive(owner.get("pid"))
 
 
 def _alive(pid) -> bool:
@@ -284,11 +290,7 @@ def _alive(pid) -> bool:
 def clean_stale_claims(out: Path) -> None:
     """Removes claims whose process is gone (a kill -9 between claiming and releasing)."""
     for path in (out / CLAIMS).glob("*.claim") if (out / CLAIMS).is_dir() else []:
-        try:
-            owner = json.loads(path.read_text() or "{}")
-        except (OSError, json.JSONDecodeError):
-            owner = {}
-        if owner.get("host", socket.gethostname()) == socket.gethostname() and not _alive(owner.get("pid")):
+        if _claim_is_stale(path):
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
 

@@ -104,18 +104,10 @@ def discover(root: Path) -> list[Item]:
             items.append(Item(path, _kind(path), method, prompt))
     if not items:
         raise ValueError(f"no images or videos found under {root} (looked for {sorted(IMAGE_EXTS | VIDEO_EXTS)}).")
-    for item in items:  # a corrupt or truncated image is named before any backbone loads
+    for item in items:  # a corrupt or truncated image is named (by load_image) before any backbone loads
         if item.kind == "panorama":
-            _check_readable_image(item.path)
+            load_image(item.path)
     return items
-
-
-def _check_readable_image(path: Path) -> None:
-    try:
-        with Image.open(path) as img:
-            img.load()
-    except (OSError, SyntaxError, ValueError) as error:
-        raise ValueError(f"{path}: not a readable image ({type(error).__name__}: {error}).") from None
 
 
 def _kind(path: Path) -> str:

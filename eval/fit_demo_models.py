@@ -51,9 +51,8 @@ def _style_token_ids(tokenizer, names) -> list[list[int]]:
 
 
 def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
-    from diffusers import DDIMScheduler
 
-    from cdgs_gen.eval.tiny_components import build_clip_tokenizer
+    from cdgs_gen.eval.tiny_components import build_clip_tokenizer, sd_ddim_scheduler
     from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
     from cdgs_gen.synthetic.models import DemoAutoencoder, DemoPanoramaUNet, DemoTextEncoder
 
@@ -61,14 +60,7 @@ def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
     generator = torch.Generator().manual_seed(seed)
     names = world.style_names()
     moments = [empirical_moments(panorama_crops(world, s, crops, generator)) for s in names]
-    scheduler = DDIMScheduler(
-        beta_start=0.00085,
-        beta_end=0.012,
-        beta_schedule="scaled_linear",
-        clip_sample=False,
-        set_alpha_to_one=False,
-        steps_offset=1,
-    )
+    scheduler = sd_ddim_scheduler()
     unet = DemoPanoramaUNet(
         num_styles=len(names), sample_size=PANORAMA_WINDOW, window_height=world.height, style_names=tuple(names)
     )
@@ -97,9 +89,8 @@ def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
 
 
 def build_video_pipeline(crops: int = 8000, seed: int = 0):
-    from diffusers import CogVideoXDDIMScheduler
 
-    from cdgs_gen.eval.tiny_components import build_t5_tokenizer
+    from cdgs_gen.eval.tiny_components import build_t5_tokenizer, cogvideox_2b_scheduler
     from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
     from cdgs_gen.synthetic.models import DemoTextEncoder, DemoVideoAutoencoder, DemoVideoTransformer
 
@@ -107,17 +98,7 @@ def build_video_pipeline(crops: int = 8000, seed: int = 0):
     generator = torch.Generator().manual_seed(seed + 1)
     names = world.style_names()
     moments = [empirical_moments(video_crops(world, s, crops, generator)) for s in names]
-    scheduler = CogVideoXDDIMScheduler(
-        prediction_type="v_prediction",
-        timestep_spacing="trailing",
-        rescale_betas_zero_snr=True,
-        snr_shift_scale=3.0,
-        clip_sample=False,
-        set_alpha_to_one=True,
-        beta_schedule="scaled_linear",
-        beta_start=0.00085,
-        beta_end=0.012,
-    )
+    scheduler = cogvideox_2b_scheduler()
     transformer = DemoVideoTransformer(
         num_styles=len(names),
         sample_frames=4 * (VIDEO_WINDOW_FRAMES - 1) + 1,

@@ -41,6 +41,19 @@ def build_clip_tokenizer(folder: Path) -> CLIPTokenizer:
     return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=16)
 
 
+def sd_ddim_scheduler():
+    """Stable Diffusion's noise schedule (scaled linear 0.00085..0.012, offset 1) on DDIM, as the pipelines build it
+    from the PNDM that SD checkpoints ship."""
+    return DDIMScheduler(
+        beta_start=0.00085,
+        beta_end=0.012,
+        beta_schedule="scaled_linear",
+        clip_sample=False,
+        set_alpha_to_one=False,
+        steps_offset=1,
+    )
+
+
 def tiny_sd_components(folder: Path, seed: int = 0) -> dict:
     tokenizer = build_clip_tokenizer(folder / "tokenizer")
     torch.manual_seed(seed)
@@ -80,14 +93,7 @@ def tiny_sd_components(folder: Path, seed: int = 0) -> dict:
             projection_dim=16,
         )
     )
-    scheduler = DDIMScheduler(
-        beta_start=0.00085,
-        beta_end=0.012,
-        beta_schedule="scaled_linear",
-        clip_sample=False,
-        set_alpha_to_one=False,
-        steps_offset=1,
-    )
+    scheduler = sd_ddim_scheduler()
     return {
         "unet": unet.eval(),
         "vae": vae.eval(),
@@ -146,15 +152,7 @@ def tiny_sdxl_components(folder: Path, seed: int = 0) -> dict:
         projection_dim=16,
         hidden_act="gelu",
     )
-    scheduler = DDIMScheduler(
-        beta_start=0.00085,
-        beta_end=0.012,
-        beta_schedule="scaled_linear",
-        clip_sample=False,
-        set_alpha_to_one=False,
-        steps_offset=1,
-        timestep_spacing="leading",
-    )
+    scheduler = sd_ddim_scheduler()  # SDXL ships the same schedule (leading spacing, DDIM's default)
     return {
         "unet": unet.eval(),
         "vae": vae.eval(),
@@ -192,12 +190,29 @@ def build_t5_tokenizer(max_length: int = 16):
     )
 
 
+def cogvideox_2b_scheduler():
+    """CogVideoX-2B's shipped scheduler (CogVideoXDDIM: v-prediction, zero terminal SNR, SNR shift 3, trailing)."""
+    from diffusers import CogVideoXDDIMScheduler
+
+    return CogVideoXDDIMScheduler(
+        prediction_type="v_prediction",
+        timestep_spacing="trailing",
+        rescale_betas_zero_snr=True,
+        snr_shift_scale=3.0,
+        clip_sample=False,
+        set_alpha_to_one=True,
+        beta_schedule="scaled_linear",
+        beta_start=0.00085,
+        beta_end=0.012,
+    )
+
+
 def tiny_cogvideox_components(seed: int = 0, style: str = "2b") -> dict:
     """Tiny CogVideoX: ``style="2b"`` (3-D sin-cos positions), ``"5b"`` (rotary) or ``"1.5"`` (rotary, patch_size_t=2).
 
     The native clip is ``sample_frames=9`` pixel frames = 3 latent frames (4 with patch_size_t=2 padding).
     """
-    from diffusers import AutoencoderKLCogVideoX, CogVideoXDDIMScheduler, CogVideoXTransformer3DModel
+    from diffusers import AutoencoderKLCogVideoX, CogVideoXTransformer3DModel
     from transformers import T5Config, T5EncoderModel
 
     if style not in ("2b", "5b", "1.5"):
@@ -248,17 +263,7 @@ def tiny_cogvideox_components(seed: int = 0, style: str = "2b") -> dict:
             eos_token_id=1,
         )
     )
-    scheduler = CogVideoXDDIMScheduler(
-        prediction_type="v_prediction",
-        timestep_spacing="trailing",
-        rescale_betas_zero_snr=True,
-        snr_shift_scale=3.0,
-        clip_sample=False,
-        set_alpha_to_one=True,
-        beta_schedule="scaled_linear",
-        beta_start=0.00085,
-        beta_end=0.012,
-    )
+    scheduler = cogvideox_2b_scheduler()
     return {
         "transformer": transformer.eval(),
         "vae": vae.eval(),

@@ -325,7 +325,6 @@ class CDGSPipelineMixin:
             num_outputs=num_outputs,
             **knobs,
         )
-        args.eta = config.eta  # the one value, wherever it was set
         check_eta_supported(self.scheduler, config.eta)
         return config
 
