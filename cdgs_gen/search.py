@@ -75,10 +75,10 @@ _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
 class CDGSConfig:
     """Everything that shapes the search, validated in one place.
 
-    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.length_bench``, README): ``cdgs``
-    generates the windows in sequence, each continuing the finished ones, with a population of B = 4, the K = 2
-    best kept after every window by the curvature of a 3-step inversion, and no resampling -- coherent on every seed
-    at 1x, 2x and 4x length for about 4.5x multidiffusion's evaluations. :meth:`paper_panorama` and
+    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench``, README):
+    ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a population of B = 4, the
+    K = 2 best kept after every window by the curvature of a 3-step inversion, and no resampling -- coherent on every
+    seed at 1x, 2x and 4x length for about 4.5x multidiffusion's evaluations. :meth:`paper_panorama` and
     :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
 
     Attributes:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import torch
 
-from cdgs_gen.eval.tiny_components import tiny_sdxl_components
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.testing.tiny_components import tiny_sdxl_components
 
 with tempfile.TemporaryDirectory() as tmp:
     pipe = CDGSPanoramaXLPipeline(**tiny_sdxl_components(Path(tmp)), add_watermarker=False)

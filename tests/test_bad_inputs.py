@@ -12,9 +12,9 @@ import torch
 
 from cdgs_gen import CDGSConfig, cli
 from cdgs_gen.eval import evaluate
-from cdgs_gen.eval.tiny_components import tiny_cogvideox_components, tiny_sd_components
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+from cdgs_gen.testing.tiny_components import tiny_cogvideox_components, tiny_sd_components
 
 # -- cdgs-gen --------------------------------------------------------------------------------------------------------
 

@@ -18,6 +18,8 @@ NOT_CORE = {
     "cli.py": "the application: it loads pipelines by design",
     "synthetic/models.py": "the demo models themselves (closed-form stand-ins for UNet, transformer, text encoder)",
     "synthetic/__init__.py": "the demo loaders: they load the demo pipelines lazily, by name",
+    "testing/tiny_components.py": "test fixtures: tiny UNet / transformer / text encoder built from configs",
+    "testing/fit_demo_models.py": "fits the demo models' weights: builds their text encoders and denoisers",
 }
 
 

@@ -13,10 +13,10 @@ import pytest
 import torch
 from diffusers import CogVideoXPipeline, StableDiffusionPipeline, StableDiffusionXLPipeline
 
-from cdgs_gen.eval.tiny_components import tiny_cogvideox_components, tiny_sd_components, tiny_sdxl_components
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.testing.tiny_components import tiny_cogvideox_components, tiny_sd_components, tiny_sdxl_components
 
 
 class Kind:

@@ -1,4 +1,5 @@
-"""The distribution installs cdgs_gen, cdgs_gen.pipelines and cdgs_gen.eval, both as a wheel and editable."""
+"""The distribution installs cdgs_gen (with cdgs_gen.testing and its checkpoint configs), cdgs_gen.pipelines,
+cdgs_gen.eval and cdgs_gen.eval.benchmarks, both as a wheel and editable."""
 
 import shutil
 import subprocess
@@ -10,8 +11,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBE = (
-    "import json, cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval, cdgs_gen.eval.toy_chain, cdgs_gen.toy;"
+    "import json, cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval, cdgs_gen.eval.benchmarks.toy_chain, cdgs_gen.toy;"
+    "import cdgs_gen.testing;"
     "from cdgs_gen.synthetic import DEMO_DIR;"
+    "from cdgs_gen.testing import load_checkpoint_config; assert load_checkpoint_config('sd2_base')['unet'];"
     "missing = [str(p) for p in ('panorama/unet/config.json', 'panorama/unet/diffusion_pytorch_model.safetensors',"
     " 'panorama/tokenizer/tokenizer.json', 'video/transformer/diffusion_pytorch_model.safetensors',"
     " 'video/tokenizer/tokenizer.json') if not (DEMO_DIR / p).is_file()];"

@@ -2,8 +2,8 @@ import pytest
 import torch
 from diffusers import CogVideoXDPMScheduler, CogVideoXPipeline, EulerDiscreteScheduler
 
-from cdgs_gen.eval.tiny_components import tiny_cogvideox_components
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline, dynamic_guidance_scale
+from cdgs_gen.testing.tiny_components import tiny_cogvideox_components
 
 # tiny CogVideoX: native clip 9 frames = 3 latent frames; 33 frames = 9 latent frames -> windows of 3 at stride 2: 4
 

@@ -6,8 +6,8 @@ import torch
 from diffusers import PNDMScheduler
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.eval.tiny_components import tiny_sd_components
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+from cdgs_gen.testing.tiny_components import tiny_sd_components
 
 # tiny UNet: sample_size 16 latent px windows; VAE factor 8; 64 x 384 px -> latent 8 x 48 -> 5 windows at stride 8
 

@@ -2,8 +2,8 @@ import pytest
 import torch
 from diffusers import StableDiffusionXLPipeline
 
-from cdgs_gen.eval.tiny_components import tiny_sdxl_components
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.testing.tiny_components import tiny_sdxl_components
 
 # tiny SDXL: 16 latent px windows (128 px), VAE factor 8
 

@@ -1,13 +1,10 @@
 """The configurations of the checkpoints users load (their config.json values, as JSON fixtures in
-``cdgs_gen/eval/checkpoints``), instantiated
+``cdgs_gen/testing/checkpoints``), instantiated
 without weights on the meta device: each pipeline accepts the checkpoint's own scheduler, and the sizes the pipelines
 derive from the configs (windows, VAE factors, patch and rotary sizes) are the published ones.
 
 The parameter counts pin the fixtures to the real architectures: a wrong block list or head size changes them.
 """
-
-import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -19,17 +16,15 @@ from diffusers import (
 )
 from diffusers import schedulers as diffusers_schedulers
 
-import cdgs_gen.eval
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
-
-# shipped with the eval package (the panorama benchmark builds SD 2 base from the same file)
-FIXTURES = Path(cdgs_gen.eval.__file__).parent / "checkpoints"
+from cdgs_gen.testing import load_checkpoint_config
 
 
 def _load(name: str) -> dict:
-    return json.loads((FIXTURES / f"{name}.json").read_text())
+    # shipped with cdgs_gen.testing (the panorama benchmark builds SD 2 base from the same file)
+    return load_checkpoint_config(name)
 
 
 def _scheduler(config: dict):

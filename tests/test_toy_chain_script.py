@@ -1,6 +1,6 @@
 import json
 
-from cdgs_gen.eval import toy_chain
+from cdgs_gen.eval.benchmarks import toy_chain
 
 
 def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):

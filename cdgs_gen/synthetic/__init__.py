@@ -39,7 +39,7 @@ def _load(kind: str, cls_path: str, path=None, **kwargs):
     folder = Path(path) if path is not None else DEMO_DIR / kind
     if not (folder / "model_index.json").is_file():
         raise FileNotFoundError(
-            f"the demo {kind} model is not at {folder}; rebuild it with `python -m cdgs_gen.eval.fit_demo_models`."
+            f"the demo {kind} model is not at {folder}; rebuild it with `python -m cdgs_gen.testing.fit_demo_models`."
         )
     # diffusers loads the closed-form components by module name only once that module has been imported
     importlib.import_module("cdgs_gen.synthetic.models")

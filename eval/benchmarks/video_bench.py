@@ -1,7 +1,7 @@
 """Long-video cost per method, and the effect of the first-latent weight, side by side in one run.
 
-    python -m cdgs_gen.eval.video_bench                         # tiny random-weight CogVideoX on CPU
-    python -m cdgs_gen.eval.video_bench --architecture cogvideox-2b --device cuda --dtype float16 \\
+    python -m cdgs_gen.eval.benchmarks.video_bench                         # tiny random-weight CogVideoX on CPU
+    python -m cdgs_gen.eval.benchmarks.video_bench --architecture cogvideox-2b --device cuda --dtype float16 \\
         --height 480 --width 720 --frames 49 349 --steps 30 --candidates 10     # the 2B transformer, random weights
 
 Table 1: seconds, transformer window-evaluations and peak memory per video for multidiffusion / resample / cdgs
@@ -25,8 +25,8 @@ import torch
 
 
 def build_pipeline(args):
-    from cdgs_gen.eval.tiny_components import tiny_cogvideox_components
     from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
+    from cdgs_gen.testing.tiny_components import tiny_cogvideox_components
 
     if args.architecture == "tiny":
         comps = tiny_cogvideox_components()

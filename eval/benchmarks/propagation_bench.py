@@ -1,6 +1,6 @@
 """How far information travels along a composed panorama: the reach of an anchored window's style.
 
-    python -m cdgs_gen.eval.propagation_bench [--seeds 8] [--width 2048]
+    python -m cdgs_gen.eval.benchmarks.propagation_bench [--seeds 8] [--width 2048]
 
 The first window of a 64 x ``width`` demo panorama (31 windows at 2048 px) is held at a clean crop of one style
 (the core's anchors, matched noise), the prompt names no style, and the rest is generated in parallel by composition

@@ -1,6 +1,7 @@
 """Does the guidance scale of the curvature scores change what CDGS keeps? Measured on the synthetic video world.
 
-    python -m cdgs_gen.eval.inversion_guidance_bench [--seeds 12] [--guidance 6] [--out runs/inversion_guidance]
+    python -m cdgs_gen.eval.benchmarks.inversion_guidance_bench [--seeds 12] [--guidance 6] \
+        [--out runs/inversion_guidance]
 
 The video pipeline with CogVideoX's dynamic CFG (the sampling scale rises from 1 to 1 + g over the schedule) on the
 styled prompt (``"a red subject moving"``: CFG sharpens the named subject; the negative prompt names none), the
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.eval.length_bench import WORLDS, Runner
+from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
 
 SETTINGS = {"sampling": "sampling", "call's guidance_scale (default)": None, "1.0 (no guidance)": 1.0}
 PROMPT = "a red subject moving"

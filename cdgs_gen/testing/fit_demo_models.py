@@ -1,6 +1,6 @@
 """Fits the bundled demo models to the synthetic worlds and saves them as diffusers pipelines.
 
-    python -m cdgs_gen.eval.fit_demo_models [--out cdgs_gen/synthetic/demo_models] [--crops 8000] [--seed 0]
+    python -m cdgs_gen.testing.fit_demo_models [--out cdgs_gen/synthetic/demo_models] [--crops 8000] [--seed 0]
 
 Closed form over training crops: for every style, ``--crops`` windows are cut at random places from long samples
 of the world (each a plausible crop of one scene of one style); the window model of that style is the Gaussian
@@ -52,9 +52,9 @@ def _style_token_ids(tokenizer, names) -> list[list[int]]:
 
 def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
 
-    from cdgs_gen.eval.tiny_components import build_clip_tokenizer, sd_ddim_scheduler
     from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
     from cdgs_gen.synthetic.models import DemoAutoencoder, DemoPanoramaUNet, DemoTextEncoder
+    from cdgs_gen.testing.tiny_components import build_clip_tokenizer, sd_ddim_scheduler
 
     world = PanoramaWorld()
     generator = torch.Generator().manual_seed(seed)
@@ -90,9 +90,9 @@ def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
 
 def build_video_pipeline(crops: int = 8000, seed: int = 0):
 
-    from cdgs_gen.eval.tiny_components import build_t5_tokenizer, cogvideox_2b_scheduler
     from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
     from cdgs_gen.synthetic.models import DemoTextEncoder, DemoVideoAutoencoder, DemoVideoTransformer
+    from cdgs_gen.testing.tiny_components import build_t5_tokenizer, cogvideox_2b_scheduler
 
     world = VideoWorld()
     generator = torch.Generator().manual_seed(seed + 1)

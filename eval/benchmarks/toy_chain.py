@@ -1,6 +1,7 @@
 """The paper's toy chain: success rate against horizon for multidiffusion / resample / cdgs.
 
-    python -m cdgs_gen.eval.toy_chain [--trials 100] [--horizons 4 7 10 15 20] [--json out.json] [--plot out.png]
+    python -m cdgs_gen.eval.benchmarks.toy_chain [--trials 100] [--horizons 4 7 10 15 20] [--json out.json] \
+        [--plot out.png]
 
 Exact-score pair factors (see :mod:`cdgs_gen.toy.chain`), cosine schedule, T=50 DDIM with eta=1, start and goal
 anchored at 0. A trial succeeds when every middle value is within 0.3 of +-0.75 with one sign throughout and both

@@ -1,6 +1,6 @@
 """Peak memory and time of Intra-LPIPS at a panorama size, with the pairs batched or all at once, in fresh processes.
 
-    python -m cdgs_gen.eval.intra_lpips_memory [--height 512] [--width 3072] [--pair-batch none 4 1]
+    python -m cdgs_gen.eval.benchmarks.intra_lpips_memory [--height 512] [--width 3072] [--pair-batch none 4 1]
 
 LPIPS-VGG with random weights (the same seed in every process, so the numbers must agree): the cost is the
 network's, not the weights'. Prints the value, peak RSS and seconds per setting.

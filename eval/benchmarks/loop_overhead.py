@@ -1,6 +1,6 @@
 """How much of the guided-search wall time is the loop itself, and how many model evaluations each method costs.
 
-    python -m cdgs_gen.eval.loop_overhead [--windows 65] [--steps 50] [--candidates 10] [--max-resample 10]
+    python -m cdgs_gen.eval.benchmarks.loop_overhead [--windows 65] [--steps 50] [--candidates 10] [--max-resample 10]
 
 A 65-window chain (the window count of a 512x4608 panorama at stride 8) with the paper's panorama settings. The
 "model" is a fixed-cost stand-in: a small MLP over each window row, so its share of the time is measurable; the

@@ -1,10 +1,12 @@
 """Seconds, UNet window-evaluations and peak memory per panorama for each method, side by side in one run.
 
-    python -m cdgs_gen.eval.panorama_bench                      # tiny random-weight SD on CPU (seconds)
-    python -m cdgs_gen.eval.panorama_bench --architecture sd2-base --device cuda --dtype float16 \\
+    python -m cdgs_gen.eval.benchmarks.panorama_bench                      # tiny random-weight SD on CPU (seconds)
+    python -m cdgs_gen.eval.benchmarks.panorama_bench --architecture sd2-base --device cuda --dtype float16 \\
         --height 512 --width 4608 --steps 50 --candidates 10   # SD 2 base architecture, random weights, on a GPU
-    python -m cdgs_gen.eval.panorama_bench --count-only        # window evaluations at 512x4608 with SD 2 base windows
-    python -m cdgs_gen.eval.panorama_bench --one-window        # one full-size SD 2 base window, timed; table priced
+    python -m cdgs_gen.eval.benchmarks.panorama_bench --count-only
+        # window evaluations at 512x4608 with SD 2 base windows
+    python -m cdgs_gen.eval.benchmarks.panorama_bench --one-window
+        # one full-size SD 2 base window, timed; table priced
 
 Random weights: the numbers measure the search's cost structure (model evaluations, time per evaluation, where the
 time goes, memory), not image quality. A window evaluation is one window through the UNet with both CFG branches.
@@ -26,20 +28,9 @@ from pathlib import Path
 import torch
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.testing import load_checkpoint_config
 
 METHODS = ("multidiffusion", "spotdiffusion", "sequential", "syncdiffusion", "resample", "cdgs", "cdgs-paper")
-
-
-def load_checkpoint_config(name: str) -> dict:
-    """The shipped config.json values of a real checkpoint (``cdgs_gen/eval/checkpoints/<name>.json``): its scheduler,
-    UNet or transformer and VAE, as the hub has them."""
-    import json
-
-    path = Path(__file__).parent / "checkpoints" / f"{name}.json"
-    if not path.is_file():
-        names = sorted(p.stem for p in path.parent.glob("*.json"))
-        raise ValueError(f"`name` must be one of {names}, got {name!r}.")
-    return json.loads(path.read_text())
 
 
 def sd2_base_components(folder: Path) -> dict:
@@ -47,7 +38,7 @@ def sd2_base_components(folder: Path) -> dict:
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    from cdgs_gen.eval.tiny_components import build_clip_tokenizer
+    from cdgs_gen.testing.tiny_components import build_clip_tokenizer
 
     tokenizer = build_clip_tokenizer(folder / "tokenizer")
     tokenizer.model_max_length = 77
@@ -86,8 +77,8 @@ def sd2_base_components(folder: Path) -> dict:
 
 
 def build_pipeline(args):
-    from cdgs_gen.eval.tiny_components import tiny_sd_components
     from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+    from cdgs_gen.testing.tiny_components import tiny_sd_components
 
     with tempfile.TemporaryDirectory() as tmp:
         build = sd2_base_components if args.architecture == "sd2-base" else tiny_sd_components

@@ -1,6 +1,6 @@
 """Coherence against length and cost on the synthetic worlds: every method at 1x, 2x and 4x the default length.
 
-    python -m cdgs_gen.eval.length_bench [--seeds 20] [--paper-seeds 8] [--out runs/length] [--quick]
+    python -m cdgs_gen.eval.benchmarks.length_bench [--seeds 20] [--paper-seeds 8] [--out runs/length] [--quick]
 
 Worlds and lengths (the demo models and checkers of :mod:`cdgs_gen.synthetic`, unchanged; multimodal prompts):
 
@@ -41,7 +41,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.eval.synthetic_bench import WORLDS as SYNTHETIC_WORLDS
+from cdgs_gen.eval.benchmarks.synthetic_bench import WORLDS as SYNTHETIC_WORLDS
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -407,7 +407,7 @@ def main(argv=None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     runner = Runner()
     given = argv if argv is not None else sys.argv[1:]
-    command = "python -m cdgs_gen.eval.length_bench " + " ".join(given)
+    command = "python -m cdgs_gen.eval.benchmarks.length_bench " + " ".join(given)
     results: dict = {"command": command.strip(), "settings": vars(args) | {"out": str(args.out)}, "main": {}}
     for world in args.worlds:
         results["main"][world] = {}

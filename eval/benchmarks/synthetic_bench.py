@@ -1,6 +1,6 @@
 """Ground-truth benchmark for mode averaging on the synthetic worlds, through the real pipelines and demo models.
 
-    python -m cdgs_gen.eval.synthetic_bench [--seeds 20] [--out runs/synthetic] [--quick]
+    python -m cdgs_gen.eval.benchmarks.synthetic_bench [--seeds 20] [--out runs/synthetic] [--quick]
 
 For each world (panorama: 64 x 512 px, 7 windows; video: 49 frames = 13 latent frames, 5 windows) and each method —
 multidiffusion, resample, cdgs, syncdiffusion (panorama) and best-of-N multidiffusion at (about) the model
