@@ -12,7 +12,6 @@ checkpoint cache (``$TORCH_HOME/hub/checkpoints``); for hub models, the Hugging 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -165,27 +164,38 @@ def load_vgg19_style(path: str | None = None) -> StyleFeatures:
 # --- CLIP -------------------------------------------------------------------------------------------------------
 
 
-@dataclass
-class ClipBackbone:
-    """A CLIP model with its tokenizer and image normalisation.
+class ClipBackbone(nn.Module):
+    """A CLIP model with its tokenizer and image normalisation (a module, so ``.to(device)`` moves the model).
 
-    Attributes:
+    Args:
         model: has ``encode_image(pixels)`` and ``encode_text(tokens)`` (open_clip models do).
         tokenizer: ``tokenizer(list_of_str) -> tokens``.
         image_size: square input side.
         mean, std: per-channel normalisation of [0, 1] pixels.
     """
 
-    model: nn.Module
-    tokenizer: object
-    image_size: int = 224
-    mean: tuple = (0.48145466, 0.4578275, 0.40821073)
-    std: tuple = (0.26862954, 0.26130258, 0.27577711)
+    def __init__(
+        self,
+        model: nn.Module,
+        tokenizer,
+        image_size: int = 224,
+        mean: tuple = (0.48145466, 0.4578275, 0.40821073),
+        std: tuple = (0.26862954, 0.26130258, 0.27577711),
+    ):
+        super().__init__()
+        self.model, self.tokenizer, self.image_size, self.mean, self.std = model, tokenizer, image_size, mean, std
+
+    def _device(self) -> torch.device:
+        return next(self.model.parameters()).device
 
     def encode_image(self, images: torch.Tensor) -> torch.Tensor:
         """`(N, 3, H, W)` in [0, 1] -> `(N, D)` embeddings (resized to the input size, bicubic, as CLIP does)."""
         x = torch.nn.functional.interpolate(
-            images, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False, antialias=True
+            images.to(self._device()),
+            size=(self.image_size, self.image_size),
+            mode="bicubic",
+            align_corners=False,
+            antialias=True,
         ).clamp(0, 1)
         mean = torch.tensor(self.mean, device=x.device).view(1, 3, 1, 1)
         std = torch.tensor(self.std, device=x.device).view(1, 3, 1, 1)
@@ -193,13 +203,10 @@ class ClipBackbone:
 
     def encode_normalized(self, pixels: torch.Tensor) -> torch.Tensor:
         """`(N, 3, S, S)` pixels already resized and normalised (e.g. VBench's ``clip_transform``) -> `(N, D)`."""
-        device = next(self.model.parameters()).device
-        return self.model.encode_image(pixels.to(device))
+        return self.model.encode_image(pixels.to(self._device()))
 
     def encode_text(self, texts: list[str]) -> torch.Tensor:
-        tokens = self.tokenizer(texts)
-        device = next(self.model.parameters()).device
-        return self.model.encode_text(tokens.to(device))
+        return self.model.encode_text(self.tokenizer(texts).to(self._device()))
 
     @property
     def _cdgs_pretrained(self) -> bool:
@@ -207,14 +214,14 @@ class ClipBackbone:
 
 
 CLIP_SOURCES = {
-    "ViT-B-16": "hf-hub:timm/vit_base_patch16_clip_224.openai (open_clip 'openai' ViT-B-16)",
     "ViT-B-32": "hf-hub:timm/vit_base_patch32_clip_224.openai (open_clip 'openai' ViT-B-32; VBench's background)",
     "ViT-L-14": "hf-hub:timm/vit_large_patch14_clip_224.openai (open_clip 'openai' ViT-L-14)",
 }
 
 
-def load_clip(name: str = "ViT-B-16", path: str | None = None) -> ClipBackbone:
-    """An OpenAI CLIP through open_clip, from a local checkpoint file or the Hugging Face cache (offline)."""
+def load_clip(name: str, path: str | None = None) -> ClipBackbone:
+    """An OpenAI CLIP through open_clip (VBench's background consistency: ViT-B-32; aesthetic quality: ViT-L-14), from
+    a local checkpoint file or the Hugging Face cache (offline)."""
     import open_clip
 
     if name not in CLIP_SOURCES:
@@ -234,6 +241,113 @@ def load_clip(name: str = "ViT-B-16", path: str | None = None) -> ClipBackbone:
                 f"${WEIGHTS_ENV}/{filename}, or have it in the Hugging Face cache ({type(error).__name__})."
             ) from error
     return ClipBackbone(mark_pretrained(model.eval()), open_clip.get_tokenizer(name))
+
+
+# --- CLIP ViT-B/16 through transformers and torchmetrics (Mean-CLIP-S, frame CLIP score) ------------------------
+
+HF_CLIP_ID = "openai/clip-vit-base-patch16"
+
+
+class CLIPScoreModel(nn.Module):
+    """A transformers ``CLIPModel`` and its ``CLIPProcessor``, scored by torchmetrics' ``clip_score`` as SyncDiffusion
+    scores Mean-CLIP-S (``CLIPScore("openai/clip-vit-base-patch16")`` on 0..255 integer pixels).
+
+    It stands in for the model in torchmetrics' call so that ``get_image_features`` / ``get_text_features`` return
+    the projected embeddings: transformers 5 returns an output object there, which torchmetrics 1.9 does not unwrap
+    (torchmetrics PR #3408)."""
+
+    def __init__(self, model: nn.Module, processor):
+        super().__init__()
+        self.model, self.processor = model, processor
+
+    @property
+    def config(self):
+        return self.model.config
+
+    def get_image_features(self, pixel_values):
+        out = self.model.get_image_features(pixel_values)
+        return getattr(out, "pooler_output", out)
+
+    def get_text_features(self, input_ids, attention_mask=None):
+        out = self.model.get_text_features(input_ids, attention_mask)
+        return getattr(out, "pooler_output", out)
+
+    def score(self, images: torch.Tensor, texts: list[str]) -> torch.Tensor:
+        """`(N, 3, H, W)` in [0, 1] and N prompts -> `(N,)` x100 cosines, each clamped at 0 (one image per call, as
+        SyncDiffusion calls the metric)."""
+        from torchmetrics.functional.multimodal import clip_score
+
+        pixels = (images * 255).round().to(torch.int64)  # SyncDiffusion: ToTensor() * 255 -> int64
+        device = next(self.model.parameters()).device
+        return torch.stack(
+            [
+                clip_score(p.to(device), text, model_name_or_path=lambda: (self, self.processor)).float()
+                for p, text in zip(pixels, texts, strict=True)
+            ]
+        )
+
+    @property
+    def _cdgs_pretrained(self) -> bool:
+        return is_pretrained(self.model)
+
+
+def load_hf_clip(model_id_or_path: str = HF_CLIP_ID) -> CLIPScoreModel:
+    """transformers' CLIP ViT-B/16 (OpenAI weights) and its processor from a local directory or the Hugging Face cache
+    (offline): the model torchmetrics' CLIPScore loads for SyncDiffusion's Mean-CLIP-S."""
+    from transformers import CLIPModel, CLIPProcessor
+
+    try:
+        model = CLIPModel.from_pretrained(model_id_or_path, local_files_only=True)
+        processor = CLIPProcessor.from_pretrained(model_id_or_path, local_files_only=True)
+    except Exception as error:
+        raise MissingWeightsError(
+            f"CLIP ViT-B/16: {model_id_or_path!r} is not a local directory or in the Hugging Face cache. Download the "
+            f"hub model {HF_CLIP_ID} (huggingface-cli download {HF_CLIP_ID}) or pass a local directory."
+        ) from error
+    return CLIPScoreModel(mark_pretrained(model.eval()), processor)
+
+
+def open_clip_bpe_tokenizer(folder: str | os.PathLike):
+    """CLIP's BPE tokenizer as a transformers ``CLIPTokenizer``, written from the vocabulary open_clip ships (the same
+    ``bpe_simple_vocab_16e6`` file OpenAI's CLIP uses), so it is available offline."""
+    import json
+
+    import open_clip
+    from transformers import CLIPTokenizer
+
+    bpe = open_clip.tokenizer.SimpleTokenizer()
+    names = {"<start_of_text>": "<|startoftext|>", "<end_of_text>": "<|endoftext|>"}  # open_clip's / OpenAI's names
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "vocab.json").write_text(json.dumps({names.get(k, k): v for k, v in bpe.encoder.items()}))
+    merges = sorted(bpe.bpe_ranks, key=bpe.bpe_ranks.get)
+    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
+    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"))
+
+
+def random_hf_clip() -> CLIPScoreModel:
+    """CLIP ViT-B/16's architecture with random weights and CLIP's real tokenizer (dry runs only)."""
+    import tempfile
+
+    from transformers import CLIPConfig, CLIPImageProcessor, CLIPModel, CLIPProcessor
+
+    config = CLIPConfig(
+        text_config={"hidden_size": 512, "intermediate_size": 2048, "num_attention_heads": 8, "num_hidden_layers": 12},
+        vision_config={
+            "hidden_size": 768,
+            "intermediate_size": 3072,
+            "num_attention_heads": 12,
+            "num_hidden_layers": 12,
+            "patch_size": 16,
+            "image_size": 224,
+        },
+        projection_dim=512,
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        tokenizer = open_clip_bpe_tokenizer(folder)
+    return CLIPScoreModel(
+        CLIPModel(config).eval(), CLIPProcessor(image_processor=CLIPImageProcessor(), tokenizer=tokenizer)
+    )
 
 
 # --- DINO (subject consistency) and the LAION aesthetic head -----------------------------------------------------
@@ -276,3 +390,52 @@ def load_aesthetic_head(path: str | None = None) -> nn.Module:
     head = nn.Linear(768, 1)
     head.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
     return mark_pretrained(head.eval())
+
+
+# --- MUSIQ (imaging quality) -----------------------------------------------------------------------------------
+
+MUSIQ_FILE = "musiq_spaq_ckpt-358bb6af.pth"
+MUSIQ_URL = "https://github.com/chaofengc/IQA-PyTorch/releases/download/v0.1-weights/musiq_spaq_ckpt-358bb6af.pth"
+
+
+def _pyiqa_musiq():
+    try:
+        from pyiqa.archs.musiq_arch import MUSIQ
+    except ImportError as error:
+        raise ImportError(
+            "imaging quality needs pyiqa (the MUSIQ implementation VBench itself imports): "
+            "pip install 'cdgs-gen[vbench]' (or pip install pyiqa)."
+        ) from error
+    return MUSIQ
+
+
+def load_musiq(path: str | None = None) -> nn.Module:
+    """pyiqa's MUSIQ with the SPAQ weights VBench uses, built as VBench builds it
+    (``MUSIQ(pretrained_model_path=...)``, pyiqa's own loader), from a local file."""
+    weights = find_weight_file(MUSIQ_FILE, MUSIQ_URL, "MUSIQ (pyiqa, SPAQ)", path)
+    model = _pyiqa_musiq()(pretrained_model_path=str(weights))
+    return mark_pretrained(model.eval())
+
+
+def random_musiq() -> nn.Module:
+    """The same MUSIQ architecture with random weights (dry runs and tests only)."""
+    return _pyiqa_musiq()(pretrained=False).eval()
+
+
+# --- ViCLIP (overall consistency) ------------------------------------------------------------------------------
+
+VICLIP_FILE = "ViClip-InternVid-10M-FLT.pth"
+VICLIP_URL = "https://huggingface.co/OpenGVLab/VBench_Used_Models/resolve/main/ViClip-InternVid-10M-FLT.pth"
+
+
+def load_viclip(path: str | None = None) -> nn.Module:
+    """ViCLIP-L/14 (InternVid-10M-FLT), VBench's overall-consistency model: the official file's ``model`` state dict,
+    loaded strictly into :class:`cdgs_gen.eval.viclip.ViCLIP`."""
+    from .viclip import ViCLIP
+
+    weights = find_weight_file(VICLIP_FILE, VICLIP_URL, "ViCLIP-L/14 (InternVid-10M-FLT)", path)
+    checkpoint = torch.load(weights, map_location="cpu", weights_only=True)
+    state = checkpoint["model"] if isinstance(checkpoint, dict) and "model" in checkpoint else checkpoint
+    model = ViCLIP()
+    model.load_state_dict(state)
+    return mark_pretrained(model.eval())

@@ -22,6 +22,7 @@ import csv
 import json
 import os
 import sys
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,14 +35,18 @@ from tqdm.auto import tqdm
 from cdgs_gen.manifest import MANIFEST, read_manifest
 
 from .backbones import MissingWeightsError
-from .image_metrics import STYLE_AGGREGATIONS, intra_lpips, intra_style_loss, panorama_clip_score
-from .video_metrics import (
-    aesthetic_quality,
-    background_consistency,
-    dynamic_degree,
-    frame_clip_score,
-    subject_consistency,
-    temporal_flickering,
+from .functional.image import STYLE_AGGREGATIONS
+from .functional.video import IMAGING_QUALITY_MODES
+from .image import IntraLPIPS, IntraStyleLoss, PanoramaCLIPScore
+from .video import (
+    AestheticQuality,
+    BackgroundConsistency,
+    DynamicDegree,
+    FrameCLIPScore,
+    ImagingQuality,
+    OverallConsistency,
+    SubjectConsistency,
+    TemporalFlickering,
 )
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".webp"}
@@ -53,10 +58,12 @@ VIDEO_METRICS = (
     "temporal_flickering",
     "dynamic_degree",
     "aesthetic",
+    "imaging_quality",
+    "overall_consistency",
     "frame_clip_score",
 )
 ALL_METRICS = PANORAMA_METRICS + VIDEO_METRICS
-NEEDS_PROMPT = {"clip_score", "frame_clip_score"}
+NEEDS_PROMPT = {"clip_score", "overall_consistency", "frame_clip_score"}
 
 
 @dataclass
@@ -75,6 +82,7 @@ class EvalSettings:
     style_aggregation: str = "sum"
     clip_views: str = "random"
     clip_seed: int = 2023
+    imaging_quality_mode: str = "longer"
     allow_random_weights: bool = False
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
@@ -154,11 +162,14 @@ def video_fps(path: Path) -> float:
 
 
 def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
-    """Real-weight backbones for the requested metrics, or same-architecture random ones when explicitly allowed."""
+    """Real-weight backbones for the requested metrics, or same-architecture random ones when explicitly allowed
+    (seeded, so every process of a distributed dry run builds the same ones)."""
     from . import backbones as bb
 
     wanted, out = set(metrics), {}
     random_ok = allow_random_weights
+    if random_ok:
+        torch.manual_seed(0)
 
     def clip(name):
         if not random_ok:
@@ -182,7 +193,7 @@ def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
         else:
             out["style"] = bb.load_vgg19_style()
     if wanted & {"clip_score", "frame_clip_score"}:
-        out["clip"] = clip("ViT-B-16")
+        out["clip"] = bb.random_hf_clip() if random_ok else bb.load_hf_clip()
     if "dynamic_degree" in wanted:
         if random_ok:
             from torchvision.models.optical_flow import raft_large
@@ -195,6 +206,15 @@ def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
     if "aesthetic" in wanted:
         out["clip_l14"] = clip("ViT-L-14")
         out["aesthetic_head"] = torch.nn.Linear(768, 1).eval() if random_ok else bb.load_aesthetic_head()
+    if "imaging_quality" in wanted:
+        out["musiq"] = bb.random_musiq() if random_ok else bb.load_musiq()
+    if "overall_consistency" in wanted:
+        if random_ok:
+            from .viclip import ViCLIP
+
+            out["viclip"] = ViCLIP().eval()
+        else:
+            out["viclip"] = bb.load_viclip()
     if "subject_consistency" in wanted:
         if random_ok:
             from transformers import ViTConfig, ViTModel
@@ -203,89 +223,118 @@ def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:
         else:
             out["dino"] = bb.load_dino()
     for value in out.values():
-        target = value.model if isinstance(value, bb.ClipBackbone) else value
-        target.to(device)
+        value.to(device)
         bb.check_backbone(value, allow_random_weights, type(value).__name__)
     return out
 
 
-def evaluate_items(items: list[Item], backbones: dict, settings: EvalSettings) -> list[dict]:
-    """Per-file metric values (a metric that does not apply to a file, or lacks its prompt, is absent)."""
+def build_metrics(metrics, backbones: dict, settings: EvalSettings, generator: np.random.RandomState) -> dict:
+    """One torchmetrics object per metric name, on the given (shared) backbones. The CLIP-score crops of every method
+    come from the one ``generator`` stream, over the files in order, as SyncDiffusion seeds it once."""
+    random_ok = settings.allow_random_weights
+    factories = {
+        "intra_lpips": lambda: IntraLPIPS(
+            backbones["lpips"], settings.crop, settings.stride, allow_random_weights=random_ok
+        ),
+        "intra_style": lambda: IntraStyleLoss(
+            backbones["style"],
+            settings.crop,
+            settings.stride,
+            settings.style_aggregation,
+            allow_random_weights=random_ok,
+        ),
+        "clip_score": lambda: PanoramaCLIPScore(
+            backbones["clip"],
+            settings.crop,
+            settings.clip_views,
+            settings.clip_seed,
+            generator=generator,
+            allow_random_weights=random_ok,
+        ),
+        "subject_consistency": lambda: SubjectConsistency(backbones["dino"], allow_random_weights=random_ok),
+        "background_consistency": lambda: BackgroundConsistency(backbones["clip_b32"], allow_random_weights=random_ok),
+        "temporal_flickering": TemporalFlickering,
+        "dynamic_degree": lambda: DynamicDegree(backbones["raft"], allow_random_weights=random_ok),
+        "aesthetic": lambda: AestheticQuality(
+            backbones["clip_l14"], backbones["aesthetic_head"], allow_random_weights=random_ok
+        ),
+        "imaging_quality": lambda: ImagingQuality(
+            backbones["musiq"], settings.imaging_quality_mode, allow_random_weights=random_ok
+        ),
+        "overall_consistency": lambda: OverallConsistency(backbones["viclip"], allow_random_weights=random_ok),
+        "frame_clip_score": lambda: FrameCLIPScore(backbones["clip"], allow_random_weights=random_ok),
+    }
+    return {name: factories[name]().to(settings.device) for name in metrics}
+
+
+def _applies(metric: str, item: Item) -> bool:
+    kinds = PANORAMA_METRICS if item.kind == "panorama" else VIDEO_METRICS
+    return metric in kinds and (metric not in NEEDS_PROMPT or bool(item.prompt))
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    with Image.open(path) as img:  # the header only
+        return img.height, img.width
+
+
+def evaluate_items(
+    items: list[Item], metrics: dict, settings: EvalSettings, rank: int = 0, world_size: int = 1
+) -> list[dict]:
+    """Per-file metric values (a metric that does not apply to a file, or lacks its prompt, is absent), for the files
+    of this process (every ``world_size``-th from ``rank``). ``metrics``: method -> name -> torchmetrics object; each
+    file's value is the object's ``forward`` (the batch value), which also adds the file to the method's state."""
     rows = []
     device = settings.device
-    for item in tqdm(items, desc="cdgs-eval", unit="file"):
-        row = {"file": str(item.path), "kind": item.kind, "method": item.method, "prompt": item.prompt}
+    mine = [(i, item) for i, item in enumerate(items) if i % world_size == rank]
+    progress = tqdm(total=len(mine), desc="cdgs-eval", unit="file", disable=rank > 0)
+    for index, item in enumerate(items):
+        wanted = [m for m in metrics[item.method] if _applies(m, item)]
+        if index % world_size != rank:
+            if "clip_score" in wanted:  # stay on the single-process crop stream
+                metrics[item.method]["clip_score"].skip(*_image_size(item.path))
+            continue
+        row = {"index": index, "file": str(item.path), "kind": item.kind, "method": item.method, "prompt": item.prompt}
         if item.kind == "panorama":
             image = load_image(item.path)[None].to(device)
-            signed = image * 2 - 1
-            for metric in settings.metrics:
-                if metric not in PANORAMA_METRICS or (metric in NEEDS_PROMPT and not item.prompt):
-                    continue
-                if metric == "intra_lpips":
-                    value = intra_lpips(signed, backbones["lpips"], settings.crop, settings.stride)
-                elif metric == "intra_style":
-                    value = intra_style_loss(
-                        signed, backbones["style"], settings.crop, settings.stride, settings.style_aggregation
-                    )
-                else:
-                    value = panorama_clip_score(
-                        image,
-                        [item.prompt],
-                        backbones["clip"],
-                        settings.crop,
-                        settings.clip_views,
-                        generator=settings.extra["clip_generator"],
-                    )
-                row[metric] = float(value[0])
+            for name in wanted:
+                metric = metrics[item.method][name]
+                row[name] = float(metric(image, [item.prompt]) if name in NEEDS_PROMPT else metric(image * 2 - 1))
         else:
             video = load_video(item.path).to(device)
             row["frames"] = int(video.shape[0])
-            for metric in settings.metrics:
-                if metric not in VIDEO_METRICS or (metric in NEEDS_PROMPT and not item.prompt):
-                    continue
-                if metric == "temporal_flickering":
-                    value = temporal_flickering(video)
-                elif metric == "subject_consistency":
-                    value = subject_consistency(video, backbones["dino"])
-                elif metric == "background_consistency":
-                    value = background_consistency(video, backbones["clip_b32"])
-                elif metric == "dynamic_degree":
-                    value = dynamic_degree(video, backbones["raft"], video_fps(item.path))
-                elif metric == "aesthetic":
-                    value = aesthetic_quality(video, backbones["clip_l14"], backbones["aesthetic_head"])
+            for name in wanted:
+                metric = metrics[item.method][name]
+                if name in NEEDS_PROMPT:
+                    value = metric(video, item.prompt)
+                elif name == "dynamic_degree":
+                    value = metric(video, video_fps(item.path))
                 else:
-                    value = frame_clip_score(video, item.prompt, backbones["clip"])
-                row[metric] = float(value)
+                    value = metric(video)
+                row[name] = float(value)
         rows.append(row)
+        progress.update()
+    progress.close()
     return rows
 
 
-# VBench's subject and background consistency average over every frame pair of every video (sim / cnt), so a
-# longer video weighs more; its other dimensions average the per-video values.
-FRAME_PAIR_WEIGHTED = {"subject_consistency", "background_consistency"}
-
-
-def summarise(rows: list[dict], metrics) -> dict:
-    """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean. The mean of a frame-pair-weighted
-    metric weighs each video by its F - 1 frame pairs, as VBench does; std is over the per-file values."""
+def summarise(rows: list[dict], metrics, means: dict | None = None) -> dict:
+    """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean. ``means`` (method -> metric ->
+    value, from the metrics' ``compute()``: VBench's weighting, reduced over every process) gives the means; without
+    it they are the plain mean of the per-file values. std is over the per-file values."""
     by_method: dict = defaultdict(lambda: defaultdict(list))
-    weights: dict = defaultdict(lambda: defaultdict(list))
     by_prompt: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for row in rows:
         for metric in metrics:
             if metric in row:
                 by_method[row["method"]][metric].append(row[metric])
-                pairs = row.get("frames", 2) - 1 if metric in FRAME_PAIR_WEIGHTED else 1
-                weights[row["method"]][metric].append(pairs)
                 by_prompt[row["method"]][row["prompt"] or ""][metric].append(row[metric])
 
-    def stats(values, w):
-        t = torch.tensor(values, dtype=torch.float64)
-        w = torch.tensor(w, dtype=torch.float64)
-        mean = float((t * w).sum() / w.sum())
-        return {"mean": mean, "std": t.std().item() if len(values) > 1 else 0.0, "n": len(values)}
+    def stats(method, metric, values):
+        mean = means[method][metric] if means is not None else float(np.mean(values))
+        std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+        return {"mean": float(mean), "std": std, "n": len(values)}
 
-    methods = {m: {k: stats(v, weights[m][k]) for k, v in d.items()} for m, d in by_method.items()}
+    methods = {m: {k: stats(m, k, v) for k, v in d.items()} for m, d in by_method.items()}
     prompts = {
         m: {p: {k: float(np.mean(v)) for k, v in d.items()} for p, d in pd.items()} for m, pd in by_prompt.items()
     }
@@ -301,6 +350,8 @@ METRIC_LABELS = {
     "temporal_flickering": "Temporal flickering (higher better)",
     "dynamic_degree": "Dynamic degree, share of moving videos (RAFT)",
     "aesthetic": "Aesthetic quality (higher better)",
+    "imaging_quality": "Imaging quality, MUSIQ-SPAQ / 100 (higher better)",
+    "overall_consistency": "Overall consistency, ViCLIP cosine (higher better)",
     "frame_clip_score": "Frame CLIP score x100, ViT-B/16 per frame (not VBench's ViCLIP; higher better)",
 }
 
@@ -393,8 +444,37 @@ def _figures(out: Path, items, summary, metrics, settings) -> list[Path]:
     return [*written, path]
 
 
+def init_distributed(device: str) -> tuple[int, int, str]:
+    """(rank, world size, device) of this process. Under ``accelerate launch`` or torchrun (``WORLD_SIZE`` > 1 in the
+    environment) it joins their process group (NCCL for CUDA, gloo for the CPU) and a ``cuda`` device becomes this
+    process's ``cuda:<LOCAL_RANK>``; one process otherwise."""
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available() and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    if not (dist.is_available() and dist.is_initialized()):
+        return 0, 1, device
+    if device == "cuda":
+        device = f"cuda:{os.environ.get('LOCAL_RANK', '0')}"
+    return dist.get_rank(), dist.get_world_size(), device
+
+
+def _gather_rows(rows: list[dict], world_size: int) -> list[dict]:
+    if world_size == 1:
+        return rows
+    import torch.distributed as dist
+
+    gathered: list = [None] * world_size
+    dist.all_gather_object(gathered, rows)
+    return sorted((row for part in gathered for row in part), key=lambda row: row["index"])
+
+
 def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: EvalSettings | None = None) -> dict:
-    """Discovers, evaluates and writes everything; returns the summary. Injected ``backbones`` skip loading."""
+    """Discovers, evaluates and writes everything; returns the summary. Injected ``backbones`` skip loading.
+
+    Under torch.distributed (``accelerate launch -m cdgs_gen.eval.evaluate ...``) each process evaluates every
+    world-size-th file, the metrics' states are reduced across processes for the means, the per-file rows are gathered,
+    and process 0 writes the outputs: the same numbers as one process."""
     settings = settings or EvalSettings()
     unknown = [m for m in settings.metrics if m not in ALL_METRICS]
     if unknown:
@@ -403,6 +483,10 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
         raise ValueError(
             f"`style_aggregation` must be one of {STYLE_AGGREGATIONS}, got {settings.style_aggregation!r}."
         )
+    if settings.imaging_quality_mode not in IMAGING_QUALITY_MODES:
+        raise ValueError(
+            f"`imaging_quality_mode` must be one of {IMAGING_QUALITY_MODES}, got {settings.imaging_quality_mode!r}."
+        )
     items = discover(Path(folder))
     kinds = {i.kind for i in items}
     settings.metrics = tuple(
@@ -410,6 +494,7 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
         for m in settings.metrics
         if (m in PANORAMA_METRICS and "panorama" in kinds) or (m in VIDEO_METRICS and "video" in kinds)
     )
+    rank, world_size, settings.device = init_distributed(settings.device)
     if backbones is None:
         backbones = build_backbones(settings.metrics, settings.allow_random_weights, settings.device)
     else:
@@ -417,10 +502,23 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
 
         for name, module in backbones.items():
             check_backbone(module, settings.allow_random_weights, name)
-    settings.extra["clip_generator"] = torch.Generator().manual_seed(settings.clip_seed)
-    rows = evaluate_items(items, backbones, settings)
-    summary = summarise(rows, settings.metrics)
-    written = write_outputs(Path(out or folder), items, rows, summary, settings)
+    from .functional.image import crop_stream
+
+    generator = crop_stream(settings.clip_seed)
+    methods = list(dict.fromkeys(item.method for item in items))
+    metrics = {method: build_metrics(settings.metrics, backbones, settings, generator) for method in methods}
+    rows = _gather_rows(evaluate_items(items, metrics, settings, rank, world_size), world_size)
+    # compute() reduces each state over the processes: every process calls it, in the same order, for the same
+    # (method, metric) pairs, those that apply to at least one file of the method
+    means: dict = defaultdict(dict)
+    for method in methods:
+        for name, metric in metrics[method].items():
+            if any(item.method == method and _applies(name, item) for item in items):
+                with warnings.catch_warnings():  # a process with no file of this method has nothing to add
+                    warnings.filterwarnings("ignore", message=".*compute.*called before the ``update``")
+                    means[method][name] = float(metric.compute())
+    summary = summarise(rows, settings.metrics, means)
+    written = write_outputs(Path(out or folder), items, rows, summary, settings) if rank == 0 else []
     return {"summary": summary, "written": [str(p) for p in written], "rows": rows}
 
 
@@ -444,6 +542,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clip-views", choices=("random", "all"), default="random")
     parser.add_argument("--clip-seed", type=int, default=2023)
     parser.add_argument(
+        "--imaging-quality-mode",
+        choices=IMAGING_QUALITY_MODES,
+        default="longer",
+        help="VBench's imaging_quality_preprocessing_mode (default 'longer', as VBench's evaluate.py)",
+    )
+    parser.add_argument(
         "--weights-dir", type=Path, default=None, help="directory of weight files (else $CDGS_EVAL_WEIGHTS)"
     )
     parser.add_argument("--device", default="cpu")
@@ -460,6 +564,7 @@ def main(argv: list[str] | None = None) -> int:
         style_aggregation=args.style_aggregation,
         clip_views=args.clip_views,
         clip_seed=args.clip_seed,
+        imaging_quality_mode=args.imaging_quality_mode,
         allow_random_weights=args.allow_random_weights,
         device=args.device,
     )
@@ -468,6 +573,8 @@ def main(argv: list[str] | None = None) -> int:
     except (MissingWeightsError, ValueError) as error:
         print(f"cdgs-eval: error: {error}", file=sys.stderr)
         return 2
+    if not result["written"]:  # not process 0 of a distributed run: process 0 prints and writes
+        return 0
     for method, stats in result["summary"]["by_method"].items():
         print(method + ": " + ", ".join(f"{k}={v['mean']:.4f}±{v['std']:.4f}" for k, v in stats.items()))
     print("wrote: " + ", ".join(Path(p).name for p in result["written"]))

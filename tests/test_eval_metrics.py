@@ -5,11 +5,9 @@ import pytest
 import torch
 from torch import nn
 
+from cdgs_gen.eval import IntraLPIPS, IntraStyleLoss, PanoramaCLIPScore, SubjectConsistency, TemporalFlickering
 from cdgs_gen.eval import backbones as bb
-from cdgs_gen.eval.image_metrics import (
-    IntraLPIPS,
-    IntraStyleLoss,
-    MeanCLIPScore,
+from cdgs_gen.eval.functional.image import (
     clip_score,
     crop_starts,
     gram_matrix,
@@ -18,9 +16,7 @@ from cdgs_gen.eval.image_metrics import (
     panorama_clip_score,
     view_crops,
 )
-from cdgs_gen.eval.video_metrics import (
-    SubjectConsistency,
-    TemporalFlickering,
+from cdgs_gen.eval.functional.video import (
     consistency_from_features,
     subject_consistency,
     temporal_flickering,
@@ -98,7 +94,7 @@ def test_subject_consistency_on_a_fixed_random_vit():
     still = torch.randint(0, 255, (1, 3, 40, 60), dtype=torch.uint8).expand(4, -1, -1, -1).clone()
     assert subject_consistency(still, dino).item() == pytest.approx(1.0, abs=1e-5)
     changing = torch.randint(0, 255, (4, 3, 40, 60), dtype=torch.uint8)
-    from cdgs_gen.eval.video_metrics import dino_preprocess
+    from cdgs_gen.eval.functional.video import dino_preprocess
 
     with torch.no_grad():
         expected = consistency_from_features(dino(dino_preprocess(changing)))
@@ -126,8 +122,10 @@ def test_intra_lpips_is_the_mean_over_all_view_pairs():
     assert len(pairs) == 6
     assert got.item() == pytest.approx(sum(abs(a - b) for a, b in pairs) / 6)
     metric = IntraLPIPS(MeanDistance(), crop=8, stride=8, allow_random_weights=True)
-    metric.update(torch.cat([pano, _panorama([0.0, 0.0, 0.0, 0.0])]))
-    assert metric.per_sample().tolist() == pytest.approx([got.item(), 0.0])
+    assert metric(torch.cat([pano, _panorama([0.0, 0.0, 0.0, 0.0])])).item() == pytest.approx(got.item() / 2)
+    assert metric.last_values.tolist() == pytest.approx([got.item(), 0.0])
+    assert metric(pano).item() == pytest.approx(got.item())  # forward: this batch's value
+    assert metric.compute().item() == pytest.approx(2 * got.item() / 3)  # compute: all three panoramas
 
 
 def test_image_range_is_checked():
@@ -228,12 +226,17 @@ def test_panorama_clip_score_random_view_is_seeded_and_all_views_average():
     a = panorama_clip_score(pano, ["red"], clip, crop=8, seed=2023)
     b = panorama_clip_score(pano, ["red"], clip, crop=8, seed=2023)
     assert torch.equal(a, b)
-    metric = MeanCLIPScore(clip, crop=8, allow_random_weights=True)
-    for _ in range(2):
-        metric.update(pano, ["red"])
-    batched = MeanCLIPScore(clip, crop=8, allow_random_weights=True)
-    batched.update(torch.cat([pano, pano]), ["red", "red"])
-    assert torch.allclose(metric.per_sample(), batched.per_sample())  # same crops however batched
+    metric = PanoramaCLIPScore(clip, crop=8, allow_random_weights=True)
+    one_by_one = torch.stack([metric(pano, ["red"]) for _ in range(3)])
+    batched = PanoramaCLIPScore(clip, crop=8, allow_random_weights=True)
+    batched.update(torch.cat([pano, pano, pano]), ["red"] * 3)
+    assert torch.allclose(one_by_one, batched.last_values)  # same crops however batched
+    assert len(set(one_by_one.tolist())) > 1  # the crops move: a random view each time
+    # a process that skips a panorama stays on the stream: its next crop is the single-process third one
+    skipping = PanoramaCLIPScore(clip, crop=8, allow_random_weights=True)
+    skipping.skip(8, 16)
+    skipping.skip(8, 16)
+    assert torch.allclose(skipping(pano, ["red"]), one_by_one[2])
 
 
 # --- offline behaviour -----------------------------------------------------------------------------------------
@@ -276,7 +279,7 @@ def test_lpips_vgg_loader_maps_torchvision_vgg16_weights(tmp_path):
 def test_dino_preprocess_is_vbench_resize_with_torchvision_truncation():
     """VBench resizes the shorter side to 224 with torchvision (bilinear, no antialias): 854x480 -> 398 px wide
     (torchvision truncates 398.53; rounding gave 399)."""
-    from cdgs_gen.eval.video_metrics import dino_preprocess
+    from cdgs_gen.eval.functional.video import dino_preprocess
 
     video = torch.randint(0, 256, (2, 3, 480, 854), dtype=torch.uint8)
     out = dino_preprocess(video)
@@ -291,7 +294,7 @@ def test_clip_preprocess_centre_crops_instead_of_squashing():
     """VBench's clip_transform: shorter side to 224 (480 x 720 -> 224 x 336), then the centre 224 x 224, i.e. original
     columns 120..600. A frame white on columns 100..620 and black outside is all white after it (a squash of the whole
     frame would keep the black edges)."""
-    from cdgs_gen.eval.video_metrics import CLIP_MEAN, CLIP_STD, clip_preprocess
+    from cdgs_gen.eval.functional.video import CLIP_MEAN, CLIP_STD, clip_preprocess
 
     video = torch.zeros(2, 3, 480, 720, dtype=torch.uint8)
     video[..., 100:620] = 255
@@ -311,10 +314,10 @@ def test_an_openai_layout_clip_file_builds_quickgelu(tmp_path, monkeypatch):
 
     from cdgs_gen.eval.backbones import load_clip
 
-    model = open_clip.create_model("ViT-B-16", pretrained=None)
-    torch.save(model.state_dict(), tmp_path / "open_clip_ViT-B-16_openai.bin")
+    model = open_clip.create_model("ViT-B-32", pretrained=None)
+    torch.save(model.state_dict(), tmp_path / "open_clip_ViT-B-32_openai.bin")
     monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path))
-    clip = load_clip("ViT-B-16")
+    clip = load_clip("ViT-B-32")
     acts = [m for m in clip.model.modules() if isinstance(m, (QuickGELU, torch.nn.GELU))]
     assert acts and all(isinstance(m, QuickGELU) for m in acts)
     assert torch.equal(clip.model.visual.conv1.weight, model.visual.conv1.weight)  # the file's weights
@@ -323,7 +326,7 @@ def test_an_openai_layout_clip_file_builds_quickgelu(tmp_path, monkeypatch):
 def test_intra_lpips_in_chunks_of_pairs_is_the_same_number():
     import lpips
 
-    from cdgs_gen.eval.image_metrics import intra_lpips
+    from cdgs_gen.eval.functional.image import intra_lpips
 
     net = lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False)
     images = torch.rand(1, 3, 64, 320, generator=torch.Generator().manual_seed(0)) * 2 - 1  # 5 views, 10 pairs
@@ -334,18 +337,36 @@ def test_intra_lpips_in_chunks_of_pairs_is_the_same_number():
         intra_lpips(images, net, crop=64, stride=64, pair_batch=0)
 
 
-def test_subject_consistency_summary_weighs_videos_by_frame_pairs_as_vbench():
-    """VBench's overall subject consistency is sim / cnt over every frame pair of every video: a 49-frame video at 0.9
-    and a 9-frame one at 0.5 give (48 * 0.9 + 8 * 0.5) / 56, not their plain mean; other metrics stay plain means."""
-    from cdgs_gen.eval.evaluate import summarise
+def test_subject_consistency_weighs_videos_by_frame_pairs_as_vbench():
+    """VBench's overall subject consistency is sim / cnt over every frame pair of every video: a 9-frame video at 1.0
+    and a 3-frame one at 0.25 give (8 * 1 + 2 * 0.25) / 10, not their plain mean; temporal flickering stays a plain
+    mean over videos."""
+    still = torch.zeros(9, 3, 8, 8, dtype=torch.uint8)
+    still[:, 0] = 200  # every frame red
+    metric = SubjectConsistency(_DominantChannel(), allow_random_weights=True)
+    assert metric(still).item() == pytest.approx(1.0)
+    short = torch.zeros(3, 3, 8, 8, dtype=torch.uint8)
+    for k in range(3):
+        short[k, k] = 200  # red, green, blue: every pair of frames has cosine 1/4 (previous and first alike)
+    assert metric(short).item() == pytest.approx(0.25, abs=1e-6)
+    assert metric.compute().item() == pytest.approx((8 * 1.0 + 2 * 0.25) / 10, abs=1e-6)
+    flicker = TemporalFlickering()
+    flicker.update(still)
+    flicker.update(torch.tensor([0, 255], dtype=torch.uint8).view(2, 1, 1, 1).expand(2, 3, 4, 4))
+    assert flicker.compute().item() == pytest.approx(0.5)
 
-    rows = [
-        {"method": "cdgs", "prompt": "p", "frames": 49, "subject_consistency": 0.9, "temporal_flickering": 0.9},
-        {"method": "cdgs", "prompt": "p", "frames": 9, "subject_consistency": 0.5, "temporal_flickering": 0.5},
-    ]
-    stats = summarise(rows, ["subject_consistency", "temporal_flickering"])["by_method"]["cdgs"]
-    assert stats["subject_consistency"]["mean"] == pytest.approx((48 * 0.9 + 8 * 0.5) / 56)
-    assert stats["temporal_flickering"]["mean"] == pytest.approx(0.7)
+
+class _DominantChannel(nn.Module):
+    """A DINO stand-in: a frame's feature is the one-hot of its dominant colour channel times sqrt(3/4), plus a
+    constant sqrt(1/4) coordinate, so frames of different colours have cosine 1/4 and frames of one colour 1."""
+
+    def __init__(self):
+        super().__init__()
+        self.anchor = nn.Parameter(torch.zeros(1))
+
+    def forward(self, pixels):
+        one_hot = torch.nn.functional.one_hot(pixels.mean(dim=(2, 3)).argmax(dim=1), 3).float()
+        return torch.cat([one_hot * math.sqrt(0.75), torch.full_like(one_hot[:, :1], math.sqrt(0.25))], dim=-1)
 
 
 def test_intra_style_resizes_the_shorter_side_to_the_view_size_as_syncdiffusion():
@@ -354,7 +375,7 @@ def test_intra_style_resizes_the_shorter_side_to_the_view_size_as_syncdiffusion(
     from torchvision.transforms import InterpolationMode
     from torchvision.transforms import functional as TF
 
-    from cdgs_gen.eval.image_metrics import intra_style_loss
+    from cdgs_gen.eval.functional.image import intra_style_loss
 
     def features(views):
         pooled = torch.nn.functional.avg_pool2d(views, 16)
@@ -378,7 +399,7 @@ class _MeanColourClip:
 
 
 def test_background_consistency_is_the_subject_formula_on_vbench_clip_features():
-    from cdgs_gen.eval.video_metrics import background_consistency, clip_preprocess, consistency_from_features
+    from cdgs_gen.eval.functional.video import background_consistency, clip_preprocess, consistency_from_features
 
     still = torch.full((4, 3, 48, 64), 120, dtype=torch.uint8)
     assert float(background_consistency(still, _MeanColourClip())) == pytest.approx(1.0)
@@ -407,7 +428,7 @@ class _StubRaft(torch.nn.Module):
 def test_dynamic_degree_follows_vbench_thresholds_and_counts():
     """64 x 60 frames at 8 fps: threshold 6 * 60 / 256 = 1.406; 16 frames need round(4 * 16 / 16) = 4 moving pairs.
     Frames are padded to a multiple of 8 and scaled to [-1, 1]; RAFT runs 20 updates."""
-    from cdgs_gen.eval.video_metrics import dynamic_degree
+    from cdgs_gen.eval.functional.video import dynamic_degree
 
     video = torch.randint(0, 256, (16, 3, 60, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
     assert float(dynamic_degree(video, _StubRaft([1.5] * 15))) == 1.0

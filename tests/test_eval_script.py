@@ -50,6 +50,31 @@ class MeanPool(nn.Module):
         return self.proj(pixels.mean(dim=(2, 3)))
 
 
+class MeanMusiq(nn.Module):
+    """A MUSIQ stand-in: 100 x the frame's mean pixel (VBench hands MUSIQ [0, 1] frames)."""
+
+    def __init__(self):
+        super().__init__()
+        self.anchor = nn.Parameter(torch.zeros(1))
+
+    def forward(self, frame):
+        return frame.mean() * 100
+
+
+class MeanViclip(nn.Module):
+    """A ViCLIP stand-in: the video feature is the mean colour of the sampled frames, the text one fixed."""
+
+    def __init__(self):
+        super().__init__()
+        self.anchor = nn.Parameter(torch.zeros(1))
+
+    def encode_vision(self, frames):
+        return frames.mean(dim=(1, 3, 4)) + 3.0
+
+    def encode_text(self, texts):
+        return torch.tensor([[1.0, 0.5, 0.25]] * len(texts))
+
+
 def _folder(tmp_path):
     rng = np.random.default_rng(0)
     root = tmp_path / "runs"
@@ -79,6 +104,8 @@ def _backbones():
         "raft": StillRaft(),
         "aesthetic_head": nn.Linear(3, 1),
         "dino": MeanPool(),
+        "musiq": MeanMusiq(),
+        "viclip": MeanViclip(),
     }
 
 
@@ -100,6 +127,8 @@ def test_script_runs_end_to_end_and_writes_every_output(tmp_path):
             "temporal_flickering",
             "dynamic_degree",
             "aesthetic",
+            "imaging_quality",
+            "overall_consistency",
             "frame_clip_score",
         )
     } <= names

@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PROBE = (
     "import json, cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval, cdgs_gen.eval.benchmarks.toy_chain, cdgs_gen.toy;"
-    "import cdgs_gen.testing;"
+    "import cdgs_gen.testing, cdgs_gen.eval.functional, cdgs_gen.eval.viclip;"
     "from cdgs_gen.synthetic import DEMO_DIR;"
     "from cdgs_gen.testing import load_checkpoint_config; assert load_checkpoint_config('sd2_base')['unet'];"
     "missing = [str(p) for p in ('panorama/unet/config.json', 'panorama/unet/diffusion_pytorch_model.safetensors',"

@@ -14,7 +14,7 @@ import sys
 
 CHILD = """
 import resource, sys, time, torch, lpips
-from cdgs_gen.eval.image_metrics import intra_lpips
+from cdgs_gen.eval.functional.image import intra_lpips
 chunk = None if sys.argv[1] == "none" else int(sys.argv[1])
 torch.manual_seed(0)
 net = lpips.LPIPS(net="vgg", pnet_rand=True, verbose=False)

@@ -1,5 +1,5 @@
-"""Panorama metrics of the SyncDiffusion protocol (the paper's panorama table): Intra-LPIPS, Intra-Style-L and
-Mean-CLIP-S. A functional form and a Metric class (``update`` / ``compute`` / ``reset``) for each.
+"""Panorama metrics of the SyncDiffusion protocol (the paper's panorama table), functional forms: Intra-LPIPS,
+Intra-Style-L and Mean-CLIP-S. Their torchmetrics classes (same names in CamelCase) are in :mod:`cdgs_gen.eval.image`.
 
 Images are `(N, 3, H, W)` float tensors in [-1, 1] (Intra-LPIPS, Intra-Style-L) or [0, 1] / uint8 (CLIP score),
 as each function says; shapes and ranges are checked and a wrong one is named in the error.
@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import itertools
 
+import numpy as np
 import torch
-
-from .backbones import load_clip, load_lpips_vgg, load_vgg19_style, resolve_backbone
 
 STYLE_AGGREGATIONS = ("sum", "mean")
 
@@ -124,14 +123,39 @@ def intra_style_loss(
 
 
 def clip_score(images: torch.Tensor, texts: list[str], clip) -> torch.Tensor:
-    """100 * max(cos(image, text), 0) per pair (torchmetrics' CLIPScore). Images `(N, 3, H, W)` in [0, 1] or uint8."""
+    """100 * max(cos(image, text), 0) per pair. Images `(N, 3, H, W)` in [0, 1] or uint8 -> `(N,)`.
+
+    A ``clip`` with a ``score`` method (:class:`cdgs_gen.eval.backbones.CLIPScoreModel`: transformers' CLIP through
+    torchmetrics' ``clip_score``, SyncDiffusion's protocol) scores the pairs itself; otherwise the cosine of its
+    ``encode_image`` / ``encode_text`` embeddings is used (open_clip backbones, test stand-ins)."""
     images = check_images(images, (0.0, 1.0))
     if len(texts) != images.shape[0]:
         raise ValueError(f"`texts` must have one prompt per image ({images.shape[0]}), got {len(texts)}.")
     with torch.no_grad():
+        if hasattr(clip, "score"):
+            return clip.score(images, list(texts))
         img = torch.nn.functional.normalize(clip.encode_image(images).float(), dim=-1)
         txt = torch.nn.functional.normalize(clip.encode_text(list(texts)).float(), dim=-1)
     return (100 * (img * txt).sum(-1)).clamp(min=0)
+
+
+def crop_stream(seed: int = 2023) -> np.random.RandomState:
+    """The random-view stream of SyncDiffusion's ``crop_panorama.py``: NumPy's legacy generator seeded once."""
+    return np.random.RandomState(seed)
+
+
+def draw_crop(generator: np.random.RandomState, height: int, width: int, crop: int) -> tuple[int, int]:
+    """The (top, left) of the next random ``crop`` x ``crop`` view, as SyncDiffusion draws it: ``left =
+    randint(0, W - crop)`` (so W must exceed ``crop``) over the full height; a panorama taller than ``crop`` (not in
+    SyncDiffusion, which asserts H = 512) also draws ``top = randint(0, H - crop)``. The same draws happen whether or
+    not the view is then scored, so a process that skips a panorama evaluated elsewhere stays on the stream."""
+    if height < crop or width <= crop:
+        raise ValueError(
+            f"`crop` {crop} px needs a panorama at least that high and wider than it, got {height}x{width} px."
+        )
+    left = int(generator.randint(0, width - crop))
+    top = int(generator.randint(0, height - crop)) if height > crop else 0
+    return top, left
 
 
 def panorama_clip_score(
@@ -141,101 +165,21 @@ def panorama_clip_score(
     crop: int = 512,
     views: str = "random",
     seed: int = 2023,
-    generator: torch.Generator | None = None,
+    generator: np.random.RandomState | None = None,
 ) -> torch.Tensor:
-    """Mean-CLIP-S per panorama: CLIP score of one seeded random `crop` x `crop` view (SyncDiffusion, seed 2023), or
-    the mean over all non-overlapping views (``views="all"``). Images in [0, 1] or uint8 -> `(N,)`."""
+    """Mean-CLIP-S per panorama: CLIP score of one random `crop` x `crop` view drawn from ``generator`` (default: a new
+    :func:`crop_stream` of ``seed``, SyncDiffusion's 2023), or the mean over all non-overlapping views
+    (``views="all"``). Images in [0, 1] or uint8 -> `(N,)`."""
     images = check_images(images, (0.0, 1.0))
     if views not in ("random", "all"):
         raise ValueError(f"`views` must be 'random' or 'all', got {views!r}.")
-    generator = generator or torch.Generator().manual_seed(seed)
+    generator = generator if generator is not None else crop_stream(seed)
     scores = []
     for image, text in zip(images, texts, strict=True):
-        h, w = image.shape[-2:]
         if views == "random":
-            if crop > h or crop > w:
-                raise ValueError(f"`crop` {crop} px is larger than the panorama {h}x{w} px.")
-            top = int(torch.randint(0, h - crop + 1, (1,), generator=generator))
-            left = int(torch.randint(0, w - crop + 1, (1,), generator=generator))
+            top, left = draw_crop(generator, *image.shape[-2:], crop)
             crops = image[None, :, top : top + crop, left : left + crop]
         else:
             crops = view_crops(image, crop, crop)
         scores.append(clip_score(crops, [text] * len(crops), clip).mean())
     return torch.stack(scores)
-
-
-class _Metric:
-    """torchmetrics-shaped accumulator: ``update`` adds per-sample values, ``compute`` returns their mean."""
-
-    def __init__(self):
-        self.values: list[torch.Tensor] = []
-
-    def reset(self) -> None:
-        self.values = []
-
-    def _add(self, values: torch.Tensor) -> torch.Tensor:
-        self.values.append(values.detach().cpu())
-        return values
-
-    def compute(self) -> torch.Tensor:
-        if not self.values:
-            raise ValueError(f"{type(self).__name__}.compute() called before any update().")
-        return torch.cat(self.values).mean()
-
-    def per_sample(self) -> torch.Tensor:
-        return torch.cat(self.values) if self.values else torch.empty(0)
-
-
-class IntraLPIPS(_Metric):
-    """Intra-LPIPS (lower = more coherent views). ``net``: an LPIPS module or factory (default LPIPS-VGG)."""
-
-    def __init__(self, net=None, crop: int = 512, stride: int = 512, allow_random_weights: bool = False):
-        super().__init__()
-        self.net = resolve_backbone(net, load_lpips_vgg, allow_random_weights, "LPIPS")
-        self.crop, self.stride = crop, stride
-
-    def update(self, images: torch.Tensor) -> torch.Tensor:
-        return self._add(intra_lpips(images, self.net, self.crop, self.stride))
-
-
-class IntraStyleLoss(_Metric):
-    """Intra-Style-L (lower = more uniform style). ``aggregation`` ``"sum"`` (published) or ``"mean"`` over pairs."""
-
-    def __init__(
-        self,
-        features=None,
-        crop: int = 512,
-        stride: int = 512,
-        aggregation: str = "sum",
-        allow_random_weights: bool = False,
-    ):
-        super().__init__()
-        if aggregation not in STYLE_AGGREGATIONS:
-            raise ValueError(f"`aggregation` must be one of {STYLE_AGGREGATIONS}, got {aggregation!r}.")
-        self.features = resolve_backbone(features, load_vgg19_style, allow_random_weights, "VGG-19 style")
-        self.crop, self.stride, self.aggregation = crop, stride, aggregation
-
-    def update(self, images: torch.Tensor) -> torch.Tensor:
-        return self._add(intra_style_loss(images, self.features, self.crop, self.stride, self.aggregation))
-
-
-class MeanCLIPScore(_Metric):
-    """Mean-CLIP-S (higher = better prompt alignment), default backbone CLIP ViT-B/16 as published."""
-
-    def __init__(
-        self, clip=None, crop: int = 512, views: str = "random", seed: int = 2023, allow_random_weights: bool = False
-    ):
-        super().__init__()
-        self.clip = resolve_backbone(clip, load_clip, allow_random_weights, "CLIP")
-        self.crop, self.views, self.seed = crop, views, seed
-        self.generator = torch.Generator().manual_seed(seed)
-
-    def reset(self) -> None:
-        super().reset()
-        self.generator = torch.Generator().manual_seed(self.seed)
-
-    def update(self, images: torch.Tensor, texts: list[str]) -> torch.Tensor:
-        # one seeded stream of crops over all updates: the same crops however the panoramas are batched
-        return self._add(
-            panorama_clip_score(images, texts, self.clip, self.crop, self.views, generator=self.generator)
-        )

@@ -1,20 +1,21 @@
-"""VBench-style video metrics (formulas as in VBench; see REFERENCES.md): subject consistency, temporal flickering,
-aesthetic quality, and the frame CLIP score. A functional form and a Metric class for each.
+"""VBench's video dimensions, functional forms (formulas and preprocessing as in VBench's code; see REFERENCES.md and
+the README's protocol table): subject and background consistency, temporal flickering, dynamic degree, aesthetic and
+imaging quality, overall consistency (ViCLIP), and the frame CLIP score. Their torchmetrics classes (same names in
+CamelCase) are in :mod:`cdgs_gen.eval.video`.
 
-Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench works on 0..255 frames.
-Imaging quality (MUSIQ) is not offered yet: the maintained ``pyiqa`` package provides the architecture (and would
-need its weight file offline); wiring it in is left for a later version. ViCLIP alignment is not offered either;
-``frame_clip_score`` is the x100 CLIP ViT-B/16 score over frames (the scale the paper's "prompt alignment" numbers,
-~25, fit). It is named for what it is: VBench's text-video dimensions use ViCLIP, which is not offered.
+Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench works on the uint8 frames it reads
+from the file, so float frames are rounded to them first. Motion smoothness is not offered: VBench measures it with
+AMT frame interpolation, which no maintained package provides, and a stand-in under its name would be a different
+number.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .backbones import load_aesthetic_head, load_clip, load_dino, resolve_backbone
-from .image_metrics import _Metric, clip_score
+from .image import clip_score
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -145,41 +146,66 @@ def aesthetic_quality(video: torch.Tensor, clip, head) -> torch.Tensor:
 
 
 def frame_clip_score(video: torch.Tensor, prompt: str, clip) -> torch.Tensor:
-    """x100 CLIP score of every frame against the prompt, mean over frames (clamped at 0 per frame)."""
+    """x100 CLIP score of every frame against the prompt, mean over frames (clamped at 0 per frame). Not a VBench
+    dimension (VBench's text-video dimensions use ViCLIP: :func:`overall_consistency`); the scale the paper's "prompt
+    alignment" numbers (~25) fit."""
     frames = check_video(video) / 255
     return clip_score(frames, [prompt] * frames.shape[0], clip).mean()
 
 
-class TemporalFlickering(_Metric):
-    def update(self, video: torch.Tensor) -> torch.Tensor:
-        return self._add(temporal_flickering(video)[None])
+IMAGING_QUALITY_MODES = ("longer", "shorter", "shorter_centercrop", "None")
 
 
-class SubjectConsistency(_Metric):
-    """``dino``: a module mapping normalised frames to `(F, D)` features (default DINO ViT-B/16 CLS)."""
+def imaging_quality_preprocess(video: torch.Tensor, mode: str = "longer") -> torch.Tensor:
+    """VBench's imaging-quality ``transform`` on uint8 frames: ``"longer"`` (VBench's default) resizes a frame whose
+    longer side exceeds 512 so that it is 512 (bilinear, antialias off, each side ``int(scale * side)``);
+    ``"shorter"`` does that to the shorter side, ``"shorter_centercrop"`` then centre-crops 512; ``"None"`` keeps the
+    size. Returns float frames in [0, 1]."""
+    if mode not in IMAGING_QUALITY_MODES:
+        raise ValueError(f"`mode` must be one of {IMAGING_QUALITY_MODES}, got {mode!r}.")
+    from torchvision.transforms import InterpolationMode
+    from torchvision.transforms import functional as TF
 
-    def __init__(self, dino=None, allow_random_weights: bool = False):
-        super().__init__()
-        self.dino = resolve_backbone(dino, load_dino, allow_random_weights, "DINO")
-
-    def update(self, video: torch.Tensor) -> torch.Tensor:
-        return self._add(subject_consistency(video, self.dino)[None])
-
-
-class AestheticQuality(_Metric):
-    def __init__(self, clip=None, head=None, allow_random_weights: bool = False):
-        super().__init__()
-        self.clip = resolve_backbone(clip, lambda: load_clip("ViT-L-14"), allow_random_weights, "CLIP ViT-L/14")
-        self.head = resolve_backbone(head, load_aesthetic_head, allow_random_weights, "aesthetic head")
-
-    def update(self, video: torch.Tensor) -> torch.Tensor:
-        return self._add(aesthetic_quality(video, self.clip, self.head)[None])
+    frames = _vbench_frames(video)
+    h, w = frames.shape[-2:]
+    side = max(h, w) if mode == "longer" else min(h, w)
+    if mode != "None" and side > 512:
+        scale = 512.0 / side
+        size = [int(scale * h), int(scale * w)]
+        frames = TF.resize(frames, size, interpolation=InterpolationMode.BILINEAR, antialias=False)
+        if mode == "shorter_centercrop":
+            frames = TF.center_crop(frames, [512, 512])
+    return frames.float() / 255
 
 
-class FrameCLIPScore(_Metric):
-    def __init__(self, clip=None, allow_random_weights: bool = False):
-        super().__init__()
-        self.clip = resolve_backbone(clip, load_clip, allow_random_weights, "CLIP")
+def imaging_quality(video: torch.Tensor, musiq, mode: str = "longer") -> torch.Tensor:
+    """VBench's imaging quality of one video: MUSIQ (pyiqa's, SPAQ weights) of every preprocessed frame, one frame at a
+    time, mean over frames, on MUSIQ's 0-100 scale. VBench reports the mean over videos divided by 100 (the class
+    :class:`cdgs_gen.eval.video.ImagingQuality` does)."""
+    frames = imaging_quality_preprocess(video, mode)
+    device = next(musiq.parameters()).device
+    with torch.no_grad():
+        scores = [float(musiq(frame[None].to(device))) for frame in frames]
+    return torch.tensor(scores, dtype=torch.float64).mean()
 
-    def update(self, video: torch.Tensor, prompt: str) -> torch.Tensor:
-        return self._add(frame_clip_score(video, prompt, self.clip)[None])
+
+def middle_frame_indices(length: int, count: int = 8) -> list[int]:
+    """VBench's ``get_frame_indices(sample="middle")``: the middle frame of each of ``count`` equal intervals (a
+    video shorter than ``count`` frames gives all its frames, padded with the last)."""
+    samples = min(count, length)
+    edges = np.linspace(0, length, samples + 1).astype(int)
+    indices = [(int(a) + int(b) - 1) // 2 for a, b in zip(edges[:-1], edges[1:])]
+    return indices + [indices[-1]] * (count - len(indices))
+
+
+def overall_consistency(video: torch.Tensor, prompt: str, viclip) -> torch.Tensor:
+    """VBench's overall consistency of one video: the cosine between ViCLIP's embedding of 8 middle-sampled frames
+    (``clip_transform(224)``) and its embedding of the prompt (raw cosine, about 0.2-0.3; VBench averages it over
+    videos)."""
+    frames = check_video(video)
+    pixels = clip_preprocess(frames[middle_frame_indices(frames.shape[0])] / 255, 224)
+    device = next(viclip.parameters()).device
+    with torch.no_grad():
+        video_features = F.normalize(viclip.encode_vision(pixels[None].to(device)).float(), dim=-1)
+        text_features = F.normalize(viclip.encode_text([prompt]).float(), dim=-1)
+    return (video_features @ text_features.T)[0, 0]
