@@ -12,6 +12,7 @@ checkpoint cache (``$TORCH_HOME/hub/checkpoints``); for hub models, the Hugging 
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 
 import torch
@@ -434,7 +435,12 @@ def load_viclip(path: str | None = None) -> nn.Module:
     from .viclip import ViCLIP
 
     weights = find_weight_file(VICLIP_FILE, VICLIP_URL, "ViCLIP-L/14 (InternVid-10M-FLT)", path)
-    checkpoint = torch.load(weights, map_location="cpu", weights_only=True)
+    try:
+        checkpoint = torch.load(weights, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # a training checkpoint may pickle its config beside the tensors, which torch's safe loader refuses; VBench
+        # loads this published file with plain torch.load, and so does this fallback (only for that file)
+        checkpoint = torch.load(weights, map_location="cpu", weights_only=False)
     state = checkpoint["model"] if isinstance(checkpoint, dict) and "model" in checkpoint else checkpoint
     model = ViCLIP()
     model.load_state_dict(state)

@@ -272,6 +272,35 @@ def _applies(metric: str, item: Item) -> bool:
     return metric in kinds and (metric not in NEEDS_PROMPT or bool(item.prompt))
 
 
+def check_panorama_sizes(items: list[Item], settings: EvalSettings) -> None:
+    """Refuses, before any backbone loads, a panorama that a requested view metric cannot score (naming the file):
+    Intra-LPIPS and Intra-Style-L need two views, the random Mean-CLIP-S view a panorama wider than the view."""
+    from .functional.image import crop_starts
+
+    crop, stride = settings.crop, settings.stride
+    for item in items:
+        if item.kind != "panorama":
+            continue
+        h, w = _image_size(item.path)
+        if _applies("clip_score", item) and "clip_score" in settings.metrics and settings.clip_views == "random":
+            if h < crop or w <= crop:
+                raise ValueError(
+                    f"{item.path}: clip_score's random `crop` {crop} px needs a panorama at least that high and wider "
+                    f"than it, got {h}x{w} px."
+                )
+        for metric, (vh, vw) in (("intra_lpips", (h, w)), ("intra_style", (crop, round(w * crop / min(h, w))))):
+            if metric not in settings.metrics:
+                continue
+            if h < crop or w < crop:
+                raise ValueError(f"{item.path}: {metric}'s `crop` {crop} px is larger than the panorama {h}x{w} px.")
+            if metric == "intra_style" and h > w:
+                vh, vw = round(h * crop / w), crop
+            if len(crop_starts(vh, crop, stride)) * len(crop_starts(vw, crop, stride)) < 2:
+                raise ValueError(
+                    f"{item.path}: {metric} compares pairs of {crop}-px views, and a {h}x{w} panorama has one."
+                )
+
+
 def _image_size(path: Path) -> tuple[int, int]:
     with Image.open(path) as img:  # the header only
         return img.height, img.width
@@ -494,6 +523,7 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
         for m in settings.metrics
         if (m in PANORAMA_METRICS and "panorama" in kinds) or (m in VIDEO_METRICS and "video" in kinds)
     )
+    check_panorama_sizes(items, settings)
     rank, world_size, settings.device = init_distributed(settings.device)
     if backbones is None:
         backbones = build_backbones(settings.metrics, settings.allow_random_weights, settings.device)

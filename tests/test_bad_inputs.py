@@ -188,6 +188,31 @@ def test_cdgs_eval_refuses(tmp_path, capsys, case):
     _assert_one_line(capsys.readouterr().err, "cdgs-eval", needle)
 
 
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--imaging-quality-mode", "square"], "--imaging-quality-mode: invalid choice: 'square'"),
+        (["--metrics", "motion_smoothness"], "--metrics: invalid choice: 'motion_smoothness'"),
+        (["--metrics", "clip_score", "--crop", "64"], "a.png: clip_score's random `crop` 64 px needs a panorama"),
+        (["--metrics", "intra_lpips", "--crop", "64"], "a.png: intra_lpips compares pairs of 64-px views"),
+        (["--metrics", "intra_style", "--crop", "128"], "a.png: intra_style's `crop` 128 px is larger than"),
+    ],
+    ids=["imaging mode", "motion smoothness", "clip view", "one lpips view", "style crop"],
+)
+def test_cdgs_eval_refuses_arguments(tmp_path, capsys, extra, needle):
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    _png(folder / "a.png", size=(64, 64))
+    (folder / "a.txt").write_text("a lake")
+    try:
+        code = evaluate.main([str(folder), "--allow-random-weights", "--out", str(tmp_path / "e"), *extra])
+    except SystemExit as exit_:  # argparse's choices
+        code = exit_.code
+    assert code == 2
+    _assert_one_line(capsys.readouterr().err, "cdgs-eval", needle)
+    assert not (tmp_path / "e" / "results.json").exists()
+
+
 def test_cdgs_eval_tolerates_a_torn_last_line_and_counts_a_duplicate_once(tmp_path):
     from cdgs_gen.eval.evaluate import discover
 

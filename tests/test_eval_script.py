@@ -162,7 +162,19 @@ def test_manifest_is_read_and_paths_outside_are_refused(tmp_path):
 def test_cli_without_weights_exits_2_with_the_missing_file(tmp_path, monkeypatch, capsys):
     root = _folder(tmp_path)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
-    code = main([str(root), "--metrics", "intra_lpips", "--weights-dir", str(tmp_path / "empty")])
+    code = main(
+        [
+            str(root),
+            "--metrics",
+            "intra_lpips",
+            "--crop",
+            "8",
+            "--stride",
+            "8",
+            "--weights-dir",
+            str(tmp_path / "empty"),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2
     assert "vgg16-397923af.pth" in err and "download.pytorch.org" in err

@@ -2,6 +2,7 @@
 torchmetrics), their loaders on random state dicts in the official files' key layouts, and the torchmetrics shape of
 every metric class, one process and distributed."""
 
+import argparse
 import json
 import math
 import os
@@ -197,7 +198,8 @@ def test_viclip_has_the_official_layout_and_the_loader_reads_it(tmp_path, monkey
     # the loader, on a random file in that layout (half precision, to keep the file small)
     torch.manual_seed(0)
     state = {k: torch.randn(s, dtype=torch.float16) for k, s in shapes.items()}
-    torch.save({"model": state}, tmp_path / bb.VICLIP_FILE)
+    # a training checkpoint: the weights under "model", beside a pickled config torch's safe loader refuses
+    torch.save({"model": state, "config": argparse.Namespace(num_frames=8)}, tmp_path / bb.VICLIP_FILE)
     monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path))
     model = bb.load_viclip()
     assert bb.is_pretrained(model)
