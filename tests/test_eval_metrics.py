@@ -460,3 +460,46 @@ def test_raft_loader_reads_torchvision_c_t_v1_file(tmp_path, monkeypatch):
     assert is_pretrained(model)
     first = next(iter(reference.state_dict()))
     assert torch.equal(model.state_dict()[first], reference.state_dict()[first])
+
+
+def test_vgg19_style_loader_reads_torchvision_vgg19_file(tmp_path, monkeypatch):
+    from torchvision.models import vgg19
+
+    torch.manual_seed(0)
+    reference = vgg19()
+    # torchvision's file layout (features.* and classifier.*), stored in half precision to keep the file small
+    torch.save({k: v.half() for k, v in reference.state_dict().items()}, tmp_path / bb.VGG19_FILE)
+    monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path))
+    features = bb.load_vgg19_style()
+    assert bb.is_pretrained(features) and len(features.features) == max(bb.STYLE_LAYERS) + 1
+    assert torch.equal(features.features[10].weight, reference.features[10].weight.half().float())
+
+
+def test_aesthetic_head_loader_reads_the_laion_linear_file(tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    reference = nn.Linear(768, 1)
+    torch.save(reference.state_dict(), tmp_path / bb.AESTHETIC_FILE)
+    monkeypatch.setenv("CDGS_EVAL_WEIGHTS", str(tmp_path))
+    head = bb.load_aesthetic_head()
+    assert (
+        bb.is_pretrained(head)
+        and torch.equal(head.weight, reference.weight)
+        and torch.equal(head.bias, reference.bias)
+    )
+
+
+def test_dino_loader_reads_a_hub_layout_directory(tmp_path):
+    from transformers import ViTConfig, ViTModel
+
+    torch.manual_seed(0)
+    config = ViTConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=16)
+    ViTModel(config, add_pooling_layer=False).save_pretrained(tmp_path / "dino")
+    dino = bb.load_dino(str(tmp_path / "dino"))
+    assert bb.is_pretrained(dino)
+    frames = torch.randn(2, 3, 224, 336)
+    with torch.no_grad():
+        features = dino(frames)
+        direct = ViTModel.from_pretrained(tmp_path / "dino", add_pooling_layer=False)(
+            pixel_values=frames, interpolate_pos_encoding=True
+        ).last_hidden_state[:, 0]
+    assert features.shape == (2, 32) and torch.allclose(features, direct, atol=1e-6)
