@@ -641,7 +641,11 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
     matched noise at every level and resampled U(t) times (RePaint), so each window continues its finished
     neighbour. Every window starts from the caller's noise at its positions. Costs M * sum_t U(t) window evaluations
     per candidate, i.e. MultiDiffusion's count at U = 1; B > 1 candidates are ranked at the end as usual.
-    ``step_callback`` is called after each window's last step with the window index as ``i``; ``guidance`` at every
+
+    Without anchors the windows go left to right (first frame to last). With anchors they go outward from them
+    (:func:`window_order`), so every window is generated next to something already fixed, and a window lying wholly
+    inside the anchors is skipped (no model call). ``step_callback`` is called after each generated window's last
+    step with the number of windows generated before it as ``i``; ``guidance`` at every
     step of every window, with that window's latents. After an ``interrupt`` the finished windows come back (the
     positions no window finished are zero), unranked.
     """
@@ -667,12 +671,16 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
         clean = torch.where(finished, anchors.values.to(latents).expand_as(latents), clean)
     progress = hooks.progress_bar
     history: list[StepRecord] | None = [] if config.return_history else None
+    order = window_order(compositor, finished)
     with progress(m_total * n) as bar:
-        for m in range(m_total):
+        for k, m in enumerate(order):
             rows = rows_all.select(torch.arange(batch, device=latents.device) * m_total + m)
             where = _window_index(compositor, m, latents.device)
             held = finished[where].expand(batch, *compositor.window_shape(latents.shape))
             held_values = clean[where]
+            if bool(held.all()):  # inside the anchors: nothing to generate, no model call
+                bar.update(n)
+                continue
             window_anchor = Anchors(mask=held, values=held_values)
             x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
             scheduler.reset_history()
@@ -695,11 +703,11 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
                         scheduler.reset_history()
                 x = x_next
                 if history is not None:
-                    history.append(StepRecord(step=m * n + i, timestep=float(t), resample=resample, pruned=False))
+                    history.append(StepRecord(step=k * n + i, timestep=float(t), resample=resample, pruned=False))
                 bar.update()
             clean = _write_window(clean, torch.where(held, held_values.to(x), x), where)
             finished = _write_window(finished, torch.ones_like(held[:1]), where)
-            if prunes and m < m_total - 1 and m % config.prune_every == 0:
+            if prunes and k < m_total - 1 and k % config.prune_every == 0:
                 # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
                 # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
                 g = _curvature(score_predict, clean[where], rows, scheduler, compositor, config, phase="prune")
@@ -715,10 +723,38 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
                     history[-1].pruned = True
                     history[-1].scores, history[-1].survivors = scores.tolist(), index.tolist()
             if step_callback is not None:
-                changed = step_callback(m, scheduler.timesteps[-1], clean)
+                changed = step_callback(k, scheduler.timesteps[-1], clean)
                 if changed is not None:
                     clean = changed
     return _finish(score_predict, clean, scheduler, compositor, config, groups, history)
+
+
+def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]:
+    """The order in which the sequential loop generates the windows: outward from the first fixed (anchored) run of
+    positions along the chained axis, nearest first (around the circle for a 360-degree plan), ties left to right.
+    With nothing fixed, or a run at the left edge, that is left to right.
+
+    Growing from one run only means the generated part is always one piece that continues the first anchor; another
+    anchor further on is met once, by the window that bridges to it (as the right end of a chain held at both ends
+    is), never by two pieces grown towards each other. ``fixed``: a bool tensor broadcastable to one latent
+    `(1, *S)`."""
+    m_total = compositor.num_windows
+    axis = compositor.chain_axis
+    plan = compositor.plans[axis]
+    dims = [d for d in range(fixed.ndim) if d != axis]
+    anchored = torch.nonzero(fixed.any(dim=dims).reshape(-1)).flatten().cpu()
+    if anchored.numel() == 0:
+        return list(range(m_total))
+    gaps = torch.nonzero(anchored.diff() > 1).flatten()
+    anchored = anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored  # the first run
+    distance = []
+    for m in range(m_total):
+        positions = plan.index[m % plan.num_windows].cpu()  # the chain plan is the fastest-varying in m
+        gap = (positions[:, None] - anchored[None, :]).abs()
+        if plan.circular:
+            gap = torch.minimum(gap, plan.length - gap)
+        distance.append(int(gap.min()))
+    return sorted(range(m_total), key=lambda m: (distance[m], m))
 
 
 @dataclass(frozen=True)

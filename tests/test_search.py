@@ -320,3 +320,80 @@ def test_paper_presets_follow_the_paper():
     )
     assert (video.exploration_end, video.pruning_end) == (0.3, 0.6)
     assert pano.num_inversion_steps(50) == 25 and video.num_inversion_steps(30) == 15
+
+
+def _order(length, window, stride, fixed_positions, circular=False):
+    from cdgs_gen.search import window_order
+
+    comp = WindowCompositor({1: plan_windows(length, window, stride, circular=circular)})
+    fixed = torch.zeros(1, length, dtype=torch.bool)
+    fixed[0, list(fixed_positions)] = True
+    return window_order(comp, fixed)
+
+
+def test_sequential_windows_grow_outward_from_the_first_anchor():
+    # windows of 2 at stride 2 over 10 positions: [0,1] [2,3] [4,5] [6,7] [8,9]
+    assert _order(10, 2, 2, []) == [0, 1, 2, 3, 4]  # nothing fixed: left to right
+    assert _order(10, 2, 2, [0]) == [0, 1, 2, 3, 4]  # a left-edge anchor: left to right
+    assert _order(10, 2, 2, [4, 5]) == [2, 1, 3, 0, 4]  # a centre anchor: outward, ties to the left first
+    assert _order(10, 2, 2, [5]) == [2, 3, 1, 4, 0]  # nearest first: [6, 7] is 1 away, [2, 3] 2
+    assert _order(10, 2, 2, [9]) == [4, 3, 2, 1, 0]  # a right-edge anchor: right to left
+    # two anchored runs: grown from the first only, the second met by the window that bridges to it
+    assert _order(10, 2, 2, [4, 5, 9]) == [2, 1, 3, 0, 4]
+    assert _order(10, 2, 2, [0, 9]) == [0, 1, 2, 3, 4]  # a chain held at both ends: as before, left to right
+    # a 360-degree plan: the windows across the seam are next to an anchor at the left edge
+    assert _order(10, 2, 2, [0], circular=True)[:3] == [0, 4, 1]  # [8, 9] is 1 away across the seam
+
+
+def test_a_centre_anchor_is_continued_on_both_sides(quiet):
+    """Toy chain of 9 (middle values +-0.75), only the middle value held, at +0.75: the sequential loop grows from it,
+    so both halves take its sign. Generated left to right, the left half would come before the anchor is seen: with
+    the ends held too (the first anchored run is then the left end, so the order is left to right), 46 % of these
+    chains come out positive throughout (same seeds, U = 5)."""
+    from cdgs_gen import Anchors
+
+    chain = ToyChain(9)
+    trials = 24
+    mask = torch.zeros(1, 9, dtype=torch.bool)
+    mask[0, 4] = True
+    values = torch.zeros(1, 9, dtype=torch.float64)
+    values[0, 4] = 0.75
+    x = torch.randn(trials, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    res, comp = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod),
+        x,
+        DDIMScheduler,
+        CDGSConfig(method="sequential", num_candidates=1, max_resample=5),
+        0,
+        {1: plan_windows(9, 2, 1)},
+        steps=30,
+        quiet=quiet,
+        anchors=Anchors(mask=mask, values=values),
+        scheduler_config={"beta_schedule": "squaredcos_cap_v2"},
+    )
+    assert torch.equal(res.latents[:, 4], torch.full((trials,), 0.75, dtype=torch.float64))
+    same_sign = (res.latents[:, 1:8] > 0).all(dim=1).float().mean()
+    assert same_sign >= 0.9
+
+
+def test_a_window_wholly_inside_the_anchors_makes_no_model_call(quiet):
+    chain = ToyChain(6)
+    mask = torch.zeros(1, 6, dtype=torch.bool)
+    mask[0, :2] = True  # the first window [0, 1] is fixed
+    from cdgs_gen import Anchors
+
+    anchors = Anchors(mask=mask, values=torch.full((1, 6), 0.3, dtype=torch.float64))
+    x = torch.randn(2, 6, dtype=torch.float64)
+    res, comp = _search(
+        lambda s: chain.denoiser(s.alphas_cumprod),
+        x,
+        DDIMScheduler,
+        CDGSConfig(method="sequential", num_candidates=1),
+        0,
+        {1: plan_windows(6, 2, 2)},  # three windows
+        steps=10,
+        quiet=quiet,
+        anchors=anchors,
+    )
+    assert comp.stats.by_phase["sample"] == 2 * 2 * 10  # two candidates x two windows x ten steps
+    assert torch.equal(res.latents[:, :2], torch.full((2, 2), 0.3, dtype=torch.float64))
