@@ -4,6 +4,7 @@ The core is domain-agnostic: it sees latents, window plans and one window-denois
 transformer or text encoder.
 """
 
+from . import _quiet  # noqa: F401  (first: before anything imports diffusers)
 from .compositor import EvaluationStats, WindowCompositor, WindowRows
 from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
 from .resampling import (

@@ -28,6 +28,38 @@ class _Output(BaseOutput):
     sample: torch.Tensor
 
 
+class _PointLatent:
+    """The ``latent_dist`` of a deterministic encoder: mode, mean and samples are the latent itself (so diffusers'
+    ``retrieve_latents`` works on it as on an AutoencoderKL's posterior)."""
+
+    def __init__(self, latent: torch.Tensor):
+        self.mean = latent
+
+    def mode(self) -> torch.Tensor:
+        return self.mean
+
+    def sample(self, generator=None) -> torch.Tensor:
+        return self.mean
+
+
+class _EncoderOutput(BaseOutput):
+    latent_dist: _PointLatent
+
+
+def _upsampling_inverse(images: torch.Tensor, factor: int) -> torch.Tensor:
+    """`(N, C, H, W)` -> `(N, C, H / f, W / f)`: the least-squares inverse of the bilinear x f upsampling that
+    :meth:`DemoAutoencoder.decode` does, one axis at a time (it is separable and linear), so ``encode(decode(z))`` is
+    ``z`` to float precision wherever the decode did not clamp."""
+    out = images.double()
+    for dim in (2, 3):
+        n = out.shape[dim] // factor
+        eye = torch.eye(n, dtype=torch.float64)[None, None]  # (1, 1, n, n): column j is the j-th unit latent
+        up = F.interpolate(eye, size=(n * factor, n), mode="bilinear", align_corners=False)[0, 0]  # (n f, n)
+        inverse = torch.linalg.pinv(up)  # (n, n f)
+        out = torch.movedim(torch.movedim(out, dim, -1) @ inverse.T, -1, dim)
+    return out.to(images.dtype)
+
+
 def mixture_posterior(x: torch.Tensor, abar: torch.Tensor, means, eigvecs, eigvals, log_prior: torch.Tensor):
     """Exact (eps, x0) of a mixture of Gaussians N(mu_k, U_k diag(l_k) U_k^T) at VP level ``abar``.
 
@@ -236,8 +268,11 @@ class DemoAutoencoder(ModelMixin, ConfigMixin):
         image = F.interpolate(z.float(), scale_factor=self.factor, mode="bilinear", align_corners=False).clamp(-1, 1)
         return DecoderOutput(sample=image.to(z.dtype)) if return_dict else (image.to(z.dtype),)
 
-    def encode_to_latent(self, images):
-        return F.avg_pool2d(images, self.factor)
+    def encode(self, x, return_dict: bool = True):
+        """`(N, 3, H, W)` images in [-1, 1] -> their latents (see :func:`_upsampling_inverse`), as AutoencoderKL's
+        ``encode`` returns them (``.latent_dist.mode()``)."""
+        latent = _upsampling_inverse(x.float(), self.factor).to(x.dtype)
+        return _EncoderOutput(latent_dist=_PointLatent(latent)) if return_dict else (_PointLatent(latent),)
 
 
 class DemoVideoAutoencoder(DemoAutoencoder):
@@ -256,6 +291,20 @@ class DemoVideoAutoencoder(DemoAutoencoder):
         temporal_compression_ratio: int = 4,
     ):
         super().__init__()
+
+    def encode(self, x, return_dict: bool = True):
+        """`(B, 3, F, H, W)` frames -> `(B, 3, 1 + (F - 1) / 4, H / 8, W / 8)` latents, causal as CogVideoX's VAE:
+        latent 0 is frame 0, latent k the frame 4k (which :meth:`decode` reproduces exactly; the three frames before
+        it are the interpolation from latent k - 1)."""
+        r = self.config.temporal_compression_ratio
+        b, c, f, h, w = x.shape
+        if (f - 1) % r:
+            raise ValueError(f"the demo video VAE encodes {r}k+1 frames, got {f}.")
+        picked = x[:, :, ::r]  # frames 0, r, 2r, ...
+        flat = picked.permute(0, 2, 1, 3, 4).reshape(-1, c, h, w)
+        latent = _upsampling_inverse(flat.float(), self.factor).reshape(b, -1, c, h // self.factor, w // self.factor)
+        latent = latent.permute(0, 2, 1, 3, 4).to(x.dtype)
+        return _EncoderOutput(latent_dist=_PointLatent(latent)) if return_dict else (_PointLatent(latent),)
 
     def decode(self, z, return_dict: bool = True, generator=None):
         b, c, f, h, w = z.shape
