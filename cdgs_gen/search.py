@@ -336,6 +336,10 @@ class Anchors:
     mask: torch.Tensor
     values: torch.Tensor
 
+    def hold(self, sample: torch.Tensor) -> torch.Tensor:
+        """The anchored positions set to their clean values exactly."""
+        return torch.where(self.mask.to(sample.device), self.values.to(sample).expand_as(sample), sample)
+
     def inpaint(self, sample: torch.Tensor, level: int, scheduler: ResamplingScheduler, generator: Generator):
         """Replaces the anchored positions by the anchors forward-noised to ``level`` (matched noise)."""
         clean = self.values.to(sample).expand_as(sample)
@@ -616,6 +620,10 @@ def guided_search(
                 history.append(record)
             bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
             bar.update()
+    if anchors is not None and not interrupted:
+        # the clean end holds the anchors themselves: a scheduler's last level may keep abar < 1 (DDIM without
+        # set_alpha_to_one), and its matched noise would otherwise stay on the anchored positions
+        x = anchors.hold(x)
     return _finish(score_predict, x, scheduler, compositor, config, groups, history, interrupted)
 
 

@@ -395,6 +395,7 @@ class CDGSPipelineMixin:
         callback_names: dict[str, str],
         generator,
         guidance=None,
+        anchors=None,
     ) -> SearchResult:
         """The core's search with diffusers' conventions: ``callback_on_step_end`` sees the parent's tensors (and
         what it returns is read back), the pipeline's progress bar, ``pipe._interrupt`` stops the loop."""
@@ -422,6 +423,7 @@ class CDGSPipelineMixin:
             compositor,
             config,
             generator=generator,
+            anchors=anchors,
             step_callback=step_callback,
             progress_bar=progress,
             guidance=guidance,
@@ -515,6 +517,134 @@ def decode_panorama(
     return image
 
 
+IMAGE_POSITIONS = ("left", "center", "right")
+
+
+def image_pixels(image, name: str = "image") -> torch.Tensor:
+    """One image (PIL, `(H, W, 3)` array or `(3, H, W)` / `(1, 3, H, W)` tensor; arrays and tensors in [0, 1], uint8
+    arrays in 0..255) -> `(1, 3, H, W)` float in [-1, 1], at its own size (never resized)."""
+    if isinstance(image, PIL.Image.Image):
+        array = np.asarray(image.convert("RGB"), dtype=np.float32) / 255
+        pixels = torch.from_numpy(array.copy()).permute(2, 0, 1)[None]
+    elif isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[-1] == 3:
+        array = image.astype(np.float32) / (255 if image.dtype == np.uint8 else 1)
+        pixels = torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)[None]
+    elif isinstance(image, torch.Tensor) and image.ndim in (3, 4) and image.shape[-3] == 3:
+        pixels = (image if image.ndim == 4 else image[None]).float()
+        if pixels.shape[0] != 1:
+            raise ValueError(f"`{name}` must be one image per entry, got a tensor batch of {pixels.shape[0]}.")
+    else:
+        described = tuple(image.shape) if hasattr(image, "shape") else type(image).__name__
+        raise ValueError(f"`{name}` must be a PIL image, an (H, W, 3) array or a (3, H, W) tensor, got {described}.")
+    low, high = float(pixels.min()), float(pixels.max())
+    if not (math.isfinite(low) and math.isfinite(high)) or low < -1e-3 or high > 1 + 1e-3:
+        raise ValueError(f"`{name}` values must lie in [0, 1] (or 0..255 for uint8), got [{low:.3f}, {high:.3f}].")
+    return pixels * 2 - 1
+
+
+def vae_encode(vae, pixels: torch.Tensor) -> torch.Tensor:
+    """`(N, 3, H, W)` pixels in [-1, 1] -> the latents the UNet sees: the posterior's mode, scaled (and, for VAEs with
+    ``latents_mean`` / ``latents_std``, normalised) exactly as the pipelines' decode undoes it."""
+    from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion_img2img import retrieve_latents
+
+    z = retrieve_latents(vae.encode(pixels.to(vae.device, vae.dtype)), sample_mode="argmax")
+    cfg = vae.config
+    mean, std = getattr(cfg, "latents_mean", None), getattr(cfg, "latents_std", None)
+    if mean is not None and std is not None:
+        m = torch.tensor(mean).view(1, -1, 1, 1).to(z)
+        s = torch.tensor(std).view(1, -1, 1, 1).to(z)
+        return (z - m) * cfg.scaling_factor / s
+    return z * cfg.scaling_factor
+
+
+@dataclass
+class PlacedImage:
+    """An image to keep in a panorama: `(1, 3, h, w)` pixels in [-1, 1] and its top-left corner in pixels."""
+
+    pixels: torch.Tensor
+    top: int
+    left: int
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return tuple(self.pixels.shape[-2:])
+
+
+def place_images(image, image_position, height: int, width: int, factor: int) -> list[PlacedImage]:
+    """Validates ``image`` / ``image_position`` against a ``height`` x ``width`` panorama on a latent grid of
+    ``factor`` px; each error names the argument. An image lower than the panorama is centred vertically (on the
+    grid); ``image_position`` is the left edge in px (a multiple of ``factor``) or ``"left"`` / ``"center"`` /
+    ``"right"``, one per image (None: ``"left"`` for a single image)."""
+    if image is None:
+        if image_position is not None:
+            raise ValueError(f"`image_position` {image_position!r} was given without an `image`.")
+        return []
+    images = list(image) if isinstance(image, (list, tuple)) else [image]
+    if not images:
+        raise ValueError("`image` is an empty list; pass None for no image.")
+    if image_position is None:
+        if len(images) > 1:
+            raise ValueError(f"`image_position` is needed for {len(images)} images: one position per image.")
+        positions = ["left"]
+    else:
+        positions = list(image_position) if isinstance(image_position, (list, tuple)) else [image_position]
+    if len(positions) != len(images):
+        raise ValueError(
+            f"`image_position` must give one position per image ({len(images)}), got {len(positions)}: {positions!r}."
+        )
+    placed = []
+    for k, (img, pos) in enumerate(zip(images, positions)):
+        name = "image" if len(images) == 1 else f"image[{k}]"
+        pixels = image_pixels(img, name)
+        h, w = pixels.shape[-2:]
+        if h % factor or w % factor:
+            raise ValueError(
+                f"`{name}` is {h}x{w} px, not on the latent grid: both sides must be multiples of {factor}."
+            )
+        if h > height:
+            raise ValueError(f"`{name}` is {h} px high, taller than the panorama (height={height}).")
+        if w > width:
+            raise ValueError(f"`{name}` is {w} px wide, wider than the panorama (width={width}).")
+        if isinstance(pos, str):
+            if pos not in IMAGE_POSITIONS:
+                raise ValueError(f"`image_position` {pos!r} must be an int (px) or one of {IMAGE_POSITIONS}.")
+            left = {"left": 0, "center": (width - w) // 2 // factor * factor, "right": width - w}[pos]
+        elif isinstance(pos, (int, np.integer)) and not isinstance(pos, bool):
+            left = int(pos)
+            if left % factor or not 0 <= left <= width - w:
+                raise ValueError(
+                    f"`image_position` {left} px for `{name}` ({w} px wide) must be a multiple of {factor} in "
+                    f"[0, {width - w}] (the image inside the panorama width {width})."
+                )
+        else:
+            raise ValueError(f"`image_position` {pos!r} must be an int (px) or one of {IMAGE_POSITIONS}.")
+        placed.append(PlacedImage(pixels, (height - h) // 2 // factor * factor, left))
+    spans = sorted((p.left, p.left + p.size[1], k) for k, p in enumerate(placed))
+    for (a0, a1, i), (b0, b1, j) in zip(spans, spans[1:]):
+        if b0 < a1:
+            raise ValueError(
+                f"`image_position`: image {i} (px {a0}..{a1}) and image {j} (px {b0}..{b1}) overlap; images must not."
+            )
+    return placed
+
+
+def image_anchors(vae, placed: list[PlacedImage], latent_shape: tuple[int, ...], factor: int, device, dtype):
+    """The core's :class:`~cdgs_gen.Anchors` holding each placed image's latents: `(1, 1, h, w)` mask and `(1, C,
+    h, w)` values over the panorama's latent (every prompt and candidate keeps the same images)."""
+    from cdgs_gen import Anchors
+
+    _, c, lh, lw = latent_shape
+    mask = torch.zeros(1, 1, lh, lw, dtype=torch.bool, device=device)
+    values = torch.zeros(1, c, lh, lw, dtype=dtype, device=device)
+    for image in placed:
+        z = vae_encode(vae, image.pixels)
+        top, left = image.top // factor, image.left // factor
+        rows, cols = z.shape[-2:]
+        values[..., top : top + rows, left : left + cols] = z.to(device, dtype)
+        mask[..., top : top + rows, left : left + cols] = True
+    return Anchors(mask=mask, values=values)
+
+
 class CDGSPanoramaMixin(CDGSPipelineMixin):
     """The panorama body both panorama pipelines run: their ``__call__`` encodes the prompts (each its own way) and
     hands the per-row conditioning, the UNet's extra keywords and the VAE decode to :meth:`_generate_panorama`."""
@@ -574,6 +704,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
             raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
         check_scheduler_supported(self.scheduler)
+        place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
         channels = self.unet.config.in_channels
         f = self.vae_scale_factor
@@ -623,6 +754,10 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         compositor = panorama_compositor(
             latents.shape[-2], latents.shape[-1], window, args.stride, args.circular_padding, args.max_batch_windows
         )
+        placed = place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
+        anchors = None
+        if placed:
+            anchors = image_anchors(self.vae, placed, latents.shape, self.vae_scale_factor, device, latents.dtype)
 
         def unet_call(model_in, t, kwargs):
             return self.unet(
@@ -640,7 +775,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
 
             guidance = syncdiffusion_guidance(self, args, predictors[0], compositor, decode)
         result = self._run_search(
-            args, config, predictors, latents, compositor, conditioning, callback_names, generator, guidance
+            args, config, predictors, latents, compositor, conditioning, callback_names, generator, guidance, anchors
         )
         has_nsfw = None
         if args.output_type == "latent":
@@ -698,13 +833,139 @@ VIDEO_PROMPT_LAYOUTS = ("batch", "time")
 VIDEO_SCHEDULERS = ("CogVideoXDDIMScheduler", "CogVideoXDPMScheduler", "DDIMScheduler")
 
 
+def video_pixels(video, name: str = "video") -> torch.Tensor:
+    """Frames (a list of PIL images / `(H, W, 3)` arrays, an `(F, H, W, 3)` array, or an `(F, 3, H, W)` tensor; in
+    [0, 1], uint8 arrays in 0..255) -> `(F, 3, H, W)` float in [-1, 1]."""
+    if isinstance(video, (list, tuple)):
+        if not video:
+            raise ValueError(f"`{name}` is an empty list of frames.")
+        frames = [image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)]
+        if len({tuple(f.shape) for f in frames}) > 1:
+            raise ValueError(
+                f"`{name}`: every frame must have the same size, got {sorted({f.shape[-2:] for f in frames})}."
+            )
+        return torch.cat(frames)
+    if isinstance(video, np.ndarray) and video.ndim == 4:
+        return torch.cat([image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)])
+    if isinstance(video, torch.Tensor) and video.ndim == 4 and video.shape[1] == 3:
+        return torch.cat([image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)])
+    described = tuple(video.shape) if hasattr(video, "shape") else type(video).__name__
+    raise ValueError(
+        f"`{name}` must be a list of frames, an (F, H, W, 3) array or an (F, 3, H, W) tensor, got {described}."
+    )
+
+
+@dataclass
+class VideoAnchor:
+    """Pixel frames `(F, 3, H, W)` in [-1, 1] to encode with the causal VAE, and the latent frames they fix: the
+    encoded latents ``take`` (a slice of the encoding) go to latent positions ``start`` onwards."""
+
+    frames: torch.Tensor
+    start: int
+    take: slice
+
+
+def place_video_anchors(video, image, keyframes, num_frames: int, height: int, width: int, temporal: int):
+    """Validates ``video`` / ``image`` / ``keyframes`` against the output's frames and size; each error names the
+    argument. The causal VAE's first-latent rule: latent 0 stands for pixel frame 0 alone, latent k >= 1 for frames
+    4k-3..4k (``temporal`` = 4). So ``video`` (the frames to continue) must have 4k+1 frames and fixes latents 0..k;
+    ``image`` is a one-frame ``video``; a keyframe at frame 0 fixes latent 0, and one at frame f = 4k (k >= 1)
+    fixes latent k, encoded as the image held still over frames 4k-3..4k (a still 4k+1-frame clip whose last latent
+    is taken), so the output holds the keyframe for those four frames."""
+    if video is not None and image is not None:
+        raise ValueError("pass either `video` (frames to continue) or `image` (the first frame), not both.")
+    anchors, fixed = [], set()
+
+    def check_size(frames, name):
+        if tuple(frames.shape[-2:]) != (height, width):
+            raise ValueError(
+                f"`{name}` frames are {frames.shape[-2]}x{frames.shape[-1]} px; the video is {height}x{width} "
+                "(pass height / width to match, or resize the frames)."
+            )
+
+    if image is not None:
+        video, video_name = [image], "image"
+    else:
+        video_name = "video"
+    if video is not None:
+        frames = video_pixels(video, video_name)
+        check_size(frames, video_name)
+        count = frames.shape[0]
+        if (count - 1) % temporal:
+            trimmed = (count - 1) // temporal * temporal + 1
+            raise ValueError(
+                f"`{video_name}` has {count} frames; the causal VAE needs {temporal}k+1 (1, 5, 9, ...): frame 0 is "
+                f"one latent, every later {temporal} frames another. Trim it to {trimmed}."
+            )
+        if count > num_frames:
+            raise ValueError(f"`{video_name}` has {count} frames, more than `num_frames`={num_frames}.")
+        latents = (count - 1) // temporal + 1
+        anchors.append(VideoAnchor(frames, 0, slice(0, latents)))
+        fixed.update(range(latents))
+    if keyframes is not None:
+        if not isinstance(keyframes, dict) or not keyframes:
+            raise ValueError(
+                f"`keyframes` must be a non-empty dict of frame index -> image, got {type(keyframes).__name__}."
+            )
+        for index, frame in sorted(keyframes.items(), key=lambda kv: kv[0] if isinstance(kv[0], int) else -1):
+            if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < num_frames:
+                raise ValueError(f"`keyframes` index {index!r} must be an int frame in [0, {num_frames - 1}].")
+            if index % temporal:
+                below = index // temporal * temporal
+                raise ValueError(
+                    f"`keyframes` frame {index} is not on the latent grid: a keyframe fixes one latent, at frame 0 or "
+                    f"a multiple of {temporal} (e.g. {below} or {below + temporal})."
+                )
+            pixels = image_pixels(frame, f"keyframes[{index}]")
+            check_size(pixels, f"keyframes[{index}]")
+            k = index // temporal
+            if k in fixed:
+                raise ValueError(
+                    f"`keyframes` frame {index} (latent {k}) is already fixed by `{video_name}` or another keyframe."
+                )
+            fixed.add(k)
+            still = pixels.expand(1 + temporal if k else 1, -1, -1, -1)
+            anchors.append(VideoAnchor(still, k, slice(-1, None)))
+    return anchors
+
+
 class CDGSVideoMixin(CDGSPipelineMixin):
-    """The long-video pipeline's defaults and checks (its body is its ``__call__``)."""
+    """The long-video pipeline's defaults, checks and anchors (its body is its ``__call__``)."""
 
     _cdgs_methods = VIDEO_METHODS
     _cdgs_preset = "video"
     _cdgs_scheduler = "cogvideox-ddim"
     _cdgs_outputs = "num_videos_per_prompt"
+
+    def _video_anchors(self, args, latent_shape: tuple[int, ...], device, dtype):
+        """The core's :class:`~cdgs_gen.Anchors` over the video's latent frames for ``video`` / ``image`` /
+        ``keyframes`` (None without them): each encoded by the causal VAE (the posterior's mode, times the image
+        scaling factor, as the parent's image-to-video pipeline does)."""
+        from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion_img2img import retrieve_latents
+
+        from cdgs_gen import Anchors
+
+        placed = place_video_anchors(
+            args.video,
+            args.image,
+            args.keyframes,
+            args.num_frames,
+            args.height,
+            args.width,
+            self.vae_scale_factor_temporal,
+        )
+        if not placed:
+            return None
+        _, f, c, h, w = latent_shape
+        mask = torch.zeros(1, f, 1, 1, 1, dtype=torch.bool, device=device)
+        values = torch.zeros(1, f, c, h, w, dtype=dtype, device=device)
+        for anchor in placed:
+            clip = anchor.frames.permute(1, 0, 2, 3)[None].to(self.vae.device, self.vae.dtype)  # (1, 3, F, H, W)
+            z = retrieve_latents(self.vae.encode(clip), sample_mode="argmax") * self.vae_scaling_factor_image
+            z = z.permute(0, 2, 1, 3, 4)[:, anchor.take]  # (1, F_taken, C, h, w)
+            values[:, anchor.start : anchor.start + z.shape[1]] = z.to(device, dtype)
+            mask[:, anchor.start : anchor.start + z.shape[1]] = True
+        return Anchors(mask=mask, values=values)
 
     def native_latent_frames(self) -> int:
         """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
@@ -754,6 +1015,9 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         f = self.vae_scale_factor_spatial
         self._check_latents(
             args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
+        )
+        place_video_anchors(
+            args.video, args.image, args.keyframes, num_frames, args.height, args.width, self.vae_scale_factor_temporal
         )
         if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
             raise ValueError(

@@ -136,8 +136,11 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         vae_tiling_decode: bool = False,
         search: CDGSConfig | None = None,
         inversion_guidance_scale: float | str | None = None,
+        video=None,
+        image=None,
+        keyframes: dict | None = None,
     ):
-        r"""Generates long videos.
+        r"""Generates long videos (continuing ``video`` or ``image``, through ``keyframes``, when given).
 
         Args:
             prompt, negative_prompt, height, width, num_inference_steps, guidance_scale, use_dynamic_cfg,
@@ -168,6 +171,13 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             inversion_guidance_scale: the guidance scale the curvature scores (prunes, final ranking) are measured at:
                 None (default) the call's ``guidance_scale`` for the whole call, whatever the dynamic CFG schedule
                 gives the sampler at that step; a number; or ``"sampling"`` (the sampler's scale of the moment).
+
+            video: frames to continue (a list of PIL images / arrays, an `(F, H, W, 3)` array or an `(F, 3, H, W)`
+                tensor in [0, 1]), 4k+1 of them at the output's size: they are encoded by the causal VAE and their
+                latent frames (0..k) are held fixed while the rest is generated after them.
+            image: a first frame to start from (a one-frame ``video``); not with ``video``.
+            keyframes: frame index -> image, frames at 0 or multiples of 4 (one latent each; a keyframe at 4k is
+                held over frames 4k-3..4k, the frames that latent stands for in the causal VAE).
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
@@ -265,6 +275,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"},
             generator,
             guidance=set_guidance,
+            anchors=self._video_anchors(args, latents.shape, device, latents.dtype),
         )
         self._current_timestep = None
         final = result.latents.to(cond.dtype)

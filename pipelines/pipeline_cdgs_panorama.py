@@ -107,6 +107,8 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         ip_adapter_image_embeds=None,
         search: CDGSConfig | None = None,
         inversion_guidance_scale: float | str | None = None,
+        image=None,
+        image_position: int | str | list | None = None,
     ):
         r"""Generates panoramas.
 
@@ -147,6 +149,13 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
             inversion_guidance_scale: the guidance scale the curvature scores (prunes, final ranking) are measured at:
                 None (default) the call's ``guidance_scale`` for the whole call, a number, or ``"sampling"`` (whatever
                 scale the sampler has at that moment, e.g. after a CFG-cutoff callback).
+            image: an image (or a list) to keep in the panorama and generate around: PIL, an `(H, W, 3)` array or a
+                `(3, H, W)` tensor in [0, 1] (uint8 arrays in 0..255), each side a multiple of the VAE scale factor, at
+                most the panorama's size. Its VAE latents are held fixed (with matched noise at every level) while
+                everything else is composed, resampled and searched; with ``circular_padding`` that is a 360-degree
+                panorama around it. An image lower than the panorama is centred vertically.
+            image_position: the left edge of each image in px (a multiple of the VAE scale factor), or ``"left"``,
+                ``"center"``, ``"right"``; one per image (default ``"left"`` for one image). Images must not overlap.
             ip_adapter_image, ip_adapter_image_embeds: not supported (a ``ValueError``, as is a loaded IP-Adapter).
 
         Returns:

@@ -128,8 +128,10 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         ip_adapter_image_embeds=None,
         search: CDGSConfig | None = None,
         inversion_guidance_scale: float | str | None = None,
+        image=None,
+        image_position: int | str | list | None = None,
     ):
-        r"""Generates SDXL panoramas.
+        r"""Generates SDXL panoramas (around ``image`` when given, as ``CDGSPanoramaPipeline``).
 
         Arguments are those of ``StableDiffusionXLPipeline`` (``denoising_end``, IP adapters and the negative size
         conditioning are not offered) plus the panorama ones of ``CDGSPanoramaPipeline.__call__``. Differences:
@@ -193,8 +195,10 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
                 z = z / vae_config.scaling_factor
             return self.vae.decode(z, return_dict=False)[0]
 
-        # SDXL's fp16 VAE overflows: decode in float32 as the parent does, then put it back.
-        needs_upcasting = self.vae.dtype == torch.float16 and vae_config.force_upcast and output_type != "latent"
+        # SDXL's fp16 VAE overflows: decode (and encode an anchor image) in float32 as the parent does, then put it
+        # back.
+        needs_upcasting = self.vae.dtype == torch.float16 and vae_config.force_upcast
+        needs_upcasting = needs_upcasting and (output_type != "latent" or image is not None)
         if needs_upcasting:
             self.vae.to(dtype=torch.float32)
         try:

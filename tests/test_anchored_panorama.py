@@ -1,0 +1,142 @@
+"""Panorama outpainting: ``image=`` / ``image_position=`` hold the image's VAE latents fixed while the rest is
+generated around it, in both panorama pipelines, every method, one or several images, 360-degree panoramas."""
+
+import numpy as np
+import PIL.Image
+import pytest
+import torch
+
+from cdgs_gen.pipelines.common import vae_encode
+from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.synthetic import PanoramaWorld, load_demo_panorama
+from cdgs_gen.testing.tiny_components import tiny_sd_components, tiny_sdxl_components
+
+
+@pytest.fixture(scope="module")
+def demo():
+    pipe = load_demo_panorama()
+    pipe.set_progress_bar_config(disable=True)
+    return pipe
+
+
+def _scene_image(pipe, style="day", latent_width=16, seed=0):
+    """A world scene decoded by the demo VAE: `(3, 64, 8 * latent_width)` in [0, 1]."""
+    z = PanoramaWorld().sample(style, latent_width, generator=torch.Generator().manual_seed(seed)).float()
+    return (pipe.vae.decode(z).sample[0] + 1) / 2
+
+
+DEMO = dict(height=64, width=512, num_inference_steps=12, guidance_scale=1.0, output_type="latent")
+
+
+@pytest.mark.parametrize("method", ["cdgs", "multidiffusion", "sequential", "spotdiffusion", "resample"])
+def test_the_anchored_region_is_the_image_latent_exactly(demo, method):
+    image = _scene_image(demo)
+    out = demo(
+        "a wide landscape",
+        image=image,
+        image_position="center",
+        method=method,
+        generator=torch.Generator().manual_seed(1),
+        **DEMO,
+    )
+    encoded = vae_encode(demo.vae, image[None] * 2 - 1)[0]
+    latent = out.images[0]
+    assert torch.equal(latent[:, :, 24:40], encoded)  # (512 - 128) / 2 = 192 px = latent column 24
+    assert not torch.equal(latent[:, :, :24], torch.zeros_like(latent[:, :, :24]))
+
+
+def test_decoded_interior_is_the_vae_round_trip_and_the_rest_differs(demo):
+    image = _scene_image(demo, "sunset")
+    out = demo(
+        "a wide landscape",
+        image=image,
+        image_position=128,
+        generator=torch.Generator().manual_seed(2),
+        **{**DEMO, "output_type": "pt"},
+    )
+    round_trip = (demo.vae.decode(vae_encode(demo.vae, image[None] * 2 - 1)).sample[0] + 1) / 2
+    got = out.images[0][:, :, 128:256]
+    # bilinear decoding reads one latent px beyond a pixel's own: 8 px from the image's border on, it is the image's
+    assert torch.allclose(got[:, 8:-8, 8:-8], round_trip[:, 8:-8, 8:-8], atol=1e-5)
+    mse = float(((got - round_trip) ** 2).mean())
+    assert 10 * np.log10(1 / max(mse, 1e-12)) > 30  # PSNR over the whole image region, borders included
+
+
+def test_several_images_and_a_360_degree_panorama(demo):
+    left, right = _scene_image(demo, "night", 8, seed=3), _scene_image(demo, "night", 8, seed=4)
+    out = demo(
+        "a wide landscape",
+        image=[left, right],
+        image_position=[0, 448],
+        circular_padding=True,
+        generator=torch.Generator().manual_seed(5),
+        **DEMO,
+    )
+    latent = out.images[0]
+    assert torch.equal(latent[:, :, :8], vae_encode(demo.vae, left[None] * 2 - 1)[0])
+    assert torch.equal(latent[:, :, 56:], vae_encode(demo.vae, right[None] * 2 - 1)[0])
+
+
+def test_image_types_and_a_lower_image_centred(demo):
+    pixels = (_scene_image(demo, "day", 8).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # (64, 64, 3)
+    lower = pixels[16:48]  # 32 px high: centred vertically at rows 16..48 (latent 2..6)
+    for image in (PIL.Image.fromarray(lower), lower, torch.from_numpy(lower).permute(2, 0, 1).float() / 255):
+        out = demo(
+            "a wide landscape", image=image, image_position="right", generator=torch.Generator().manual_seed(0), **DEMO
+        )
+        encoded = vae_encode(demo.vae, torch.from_numpy(lower).permute(2, 0, 1)[None].float() / 255 * 2 - 1)[0]
+        assert torch.allclose(out.images[0][:, 2:6, 56:], encoded, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(image=torch.rand(3, 128, 64)), r"`image` is 128 px high, taller than the panorama \(height=64\)"),
+        (dict(image=torch.rand(3, 64, 60)), r"`image` is 64x60 px, not on the latent grid"),
+        (dict(image=torch.rand(3, 64, 64), image_position=480), r"`image_position` 480 px .* in \[0, 448\]"),
+        (dict(image=torch.rand(3, 64, 64), image_position=-8), r"`image_position` -8 px"),
+        (dict(image=torch.rand(3, 64, 64), image_position=12), r"`image_position` 12 px .* multiple of 8"),
+        (dict(image=torch.rand(3, 64, 64), image_position="middle"), r"`image_position` 'middle' must be"),
+        (dict(image=[torch.rand(3, 64, 64)] * 2, image_position=[0, 32]), r"image 0 .* and image 1 .* overlap"),
+        (dict(image=[torch.rand(3, 64, 64)] * 2), r"`image_position` is needed for 2 images"),
+        (dict(image=[torch.rand(3, 64, 64)] * 2, image_position=[0]), r"one position per image \(2\), got 1"),
+        (dict(image_position="left"), r"`image_position` 'left' was given without an `image`"),
+        (dict(image=torch.rand(3, 64, 64) * 2), r"`image` values must lie in \[0, 1\]"),
+        (dict(image="photo.png"), r"`image` must be a PIL image, an \(H, W, 3\) array or a \(3, H, W\) tensor"),
+    ],
+)
+def test_bad_images_and_positions_are_refused_before_any_work(demo, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        demo("a wide landscape", **DEMO, **kwargs)
+
+
+def test_stable_diffusion_and_sdxl_pipelines_encode_with_their_vae(tmp_path):
+    sd = CDGSPanoramaPipeline(**tiny_sd_components(tmp_path / "sd"))
+    sd.set_progress_bar_config(disable=True)
+    image = torch.rand(3, 64, 64, generator=torch.Generator().manual_seed(0))
+    out = sd(
+        "a lake",
+        height=64,
+        width=192,
+        num_inference_steps=3,
+        output_type="latent",
+        image=image,
+        image_position=64,
+        generator=torch.Generator().manual_seed(0),
+    )
+    expected = vae_encode(sd.vae, image[None] * 2 - 1)[0]
+    assert torch.equal(out.images[0][:, :, 8:16], expected)  # SD: posterior mode x scaling_factor
+    xl = CDGSPanoramaXLPipeline(**tiny_sdxl_components(tmp_path / "xl"))
+    xl.set_progress_bar_config(disable=True)
+    xl_out = xl(
+        "a lake",
+        height=64,
+        width=256,
+        num_inference_steps=3,
+        output_type="latent",
+        image=image,
+        image_position="left",
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert torch.equal(xl_out.images[0][:, :, :8], vae_encode(xl.vae, image[None] * 2 - 1)[0])

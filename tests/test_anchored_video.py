@@ -1,0 +1,87 @@
+"""Video continuation and keyframes: ``video=`` / ``image=`` / ``keyframes=`` hold latent frames fixed (the causal
+VAE's first-latent rule respected) while the rest of the video is generated around them."""
+
+import numpy as np
+import PIL.Image
+import pytest
+import torch
+
+from cdgs_gen.synthetic import VideoWorld, load_demo_video
+
+
+@pytest.fixture(scope="module")
+def demo():
+    pipe = load_demo_video()
+    pipe.set_progress_bar_config(disable=True)
+    return pipe
+
+
+RUN = dict(num_frames=49, num_inference_steps=8, guidance_scale=1.0, output_type="latent", max_sequence_length=32)
+
+
+def _clip(pipe, subject="red", latent_frames=4, seed=0):
+    """A world clip decoded by the demo VAE: `(4 (latent_frames - 1) + 1, 3, 64, 64)` frames in [0, 1]."""
+    z = VideoWorld().sample(subject, latent_frames, generator=torch.Generator().manual_seed(seed)).float()
+    video = pipe.vae.decode(z.permute(0, 2, 1, 3, 4)).sample[0].permute(1, 0, 2, 3)
+    return ((video + 1) / 2).clamp(0, 1)
+
+
+def _encode(pipe, frames):
+    """The latent frames the pipeline holds for these pixel frames: `(F_latent, 3, 8, 8)`."""
+    clip = (frames * 2 - 1).permute(1, 0, 2, 3)[None]
+    return pipe.vae.encode(clip).latent_dist.mode()[0].permute(1, 0, 2, 3) * pipe.vae_scaling_factor_image
+
+
+@pytest.mark.parametrize("method", ["cdgs", "multidiffusion", "sequential"])
+def test_a_continued_video_keeps_its_frames_exactly(demo, method):
+    frames = _clip(demo)  # 13 frames = latents 0..3
+    out = demo("a subject moving", video=frames, method=method, generator=torch.Generator().manual_seed(1), **RUN)
+    latent = out.frames[0]
+    assert latent.shape == (13, 3, 8, 8)
+    assert torch.equal(latent[:4], _encode(demo, frames))
+    assert not torch.allclose(latent[4:], torch.zeros_like(latent[4:]))
+
+
+def test_an_image_is_the_first_frame_and_keyframes_hold_their_latent(demo):
+    frames = _clip(demo, "blue", 7, seed=2)  # 25 frames
+    first = PIL.Image.fromarray((frames[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
+    out = demo("a subject moving", image=first, generator=torch.Generator().manual_seed(0), **RUN)
+    pixels = torch.from_numpy(np.asarray(first)).permute(2, 0, 1)[None].float() / 255
+    assert torch.allclose(out.frames[0][0], _encode(demo, pixels)[0], atol=1e-6)
+    # a keyframe at frame 24 is latent 6: the image held still over frames 21..24 (a still 5-frame clip's last latent)
+    key = frames[24]
+    out = demo(
+        "a subject moving", keyframes={0: frames[0], 24: key}, generator=torch.Generator().manual_seed(0), **RUN
+    )
+    still = _encode(demo, key[None].expand(5, -1, -1, -1))
+    assert torch.equal(out.frames[0][6], still[-1])
+    assert torch.equal(out.frames[0][0], _encode(demo, frames[:1])[0])
+    decoded = demo(
+        "a subject moving",
+        keyframes={24: key},
+        generator=torch.Generator().manual_seed(0),
+        **{**RUN, "output_type": "pt"},
+    )
+    assert torch.allclose(decoded.frames[0][24], key, atol=2e-3)  # the keyframe itself comes back at its frame
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(video=torch.rand(12, 3, 64, 64)), r"`video` has 12 frames; the causal VAE needs 4k\+1 .* Trim it to 9"),
+        (dict(video=torch.rand(53, 3, 64, 64)), r"`video` has 53 frames, more than `num_frames`=49"),
+        (dict(video=torch.rand(5, 3, 32, 64)), r"`video` frames are 32x64 px; the video is 64x64"),
+        (dict(video=torch.rand(5, 3, 64, 64), image=torch.rand(3, 64, 64)), r"either `video` .* or `image`"),
+        (dict(keyframes={10: torch.rand(3, 64, 64)}), r"`keyframes` frame 10 is not on the latent grid.*8 or 12"),
+        (dict(keyframes={49: torch.rand(3, 64, 64)}), r"`keyframes` index 49 must be an int frame in \[0, 48\]"),
+        (dict(keyframes=[torch.rand(3, 64, 64)]), r"`keyframes` must be a non-empty dict"),
+        (
+            dict(video=torch.rand(9, 3, 64, 64), keyframes={8: torch.rand(3, 64, 64)}),
+            r"`keyframes` frame 8 \(latent 2\) is already fixed",
+        ),
+        (dict(image=torch.rand(3, 64, 64) + 1), r"`image\[0\]` values must lie in \[0, 1\]"),
+    ],
+)
+def test_bad_videos_and_keyframes_are_refused_before_any_work(demo, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        demo("a subject moving", **RUN, **kwargs)
