@@ -967,6 +967,100 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             mask[:, anchor.start : anchor.start + z.shape[1]] = True
         return Anchors(mask=mask, values=values)
 
+    def _check_streaming(self, args, batch: int, latent_frames: int, placed) -> None:
+        """Streaming makes one video, chunk by chunk, from a batch prompt; each error names the argument."""
+        if not callable(args.frame_sink):
+            raise ValueError(
+                f"`frame_sink` must be callable (it receives each chunk's frames), got {args.frame_sink!r}."
+            )
+        if batch * args.num_videos_per_prompt != 1:
+            raise ValueError(
+                f"streaming makes one video: one prompt and `num_videos_per_prompt`=1, got {batch} prompt(s) x "
+                f"{args.num_videos_per_prompt}."
+            )
+        if args.prompt_layout != "batch":
+            raise ValueError("`prompt_layout`='time' is not offered when streaming (each chunk is placed on its own).")
+        if args.latents is not None:
+            raise ValueError("`latents` cannot be given when streaming: each chunk draws its own noise.")
+        if args.keyframes is not None:
+            raise ValueError("`keyframes` are not offered when streaming; `video` / `image` are.")
+        chunk = self._stream_chunk(args)
+        window = args.window_frames
+        if chunk <= window:
+            raise ValueError(
+                f"`stream_chunk_frames` must give more latent frames than one window ({window}), got {chunk}."
+            )
+        if placed and placed[0].take.stop >= chunk:
+            name = "image" if args.image is not None else "video"
+            raise ValueError(
+                f"`{name}` fills {placed[0].take.stop} latent frames, not fewer than one stream chunk ({chunk}): pass "
+                "a larger `stream_chunk_frames`."
+            )
+
+    def _stream_chunk(self, args) -> int:
+        """Latent frames per stream chunk: ``stream_chunk_frames`` (pixel frames, 4k+1) or two windows."""
+        if args.stream_chunk_frames is None:
+            return 2 * args.window_frames
+        frames, temporal = args.stream_chunk_frames, self.vae_scale_factor_temporal
+        if not isinstance(frames, int) or frames < 1 or (frames - 1) % temporal:
+            raise ValueError(f"`stream_chunk_frames` must be of the form {temporal}k+1 pixel frames, got {frames!r}.")
+        return (frames - 1) // temporal + 1
+
+    def _stream(self, args, run_chunk, decode, generator, device, dtype):
+        """Generates the video in chunks of latent frames with flat memory, handing each chunk's final frames to
+        ``args.frame_sink`` as soon as they are final.
+
+        Chunk c covers latent frames [start, start + L) and holds the frames an earlier chunk finished in that range
+        as anchors (at least the window overlap, ``window - stride``), so each chunk continues the last; only the
+        newly finished latents' frames go out. The causal VAE decodes a chunk from its first latent, and the frames
+        of the anchored latents are dropped (so each pixel frame is written once: 1 + 4 (F - 1) in all).
+        ``run_chunk(noise, anchors, length)`` runs the search on one chunk and returns the core's result;
+        ``decode(z)`` gives `(F, H, W, 3)` frames in [0, 1]. Returns the window evaluations per phase, summed."""
+        from cdgs_gen import Anchors
+
+        total = (args.num_frames - 1) // self.vae_scale_factor_temporal + 1
+        chunk = self._stream_chunk(args)
+        overlap = max(1, args.window_frames - args.stride)
+        cfg = self.transformer.config
+        carried = None  # the finished latents a next chunk may hold: (1, <= chunk, C, h, w)
+        finished, evaluations = 0, {}
+        while finished < total:
+            start = 0 if finished == 0 else max(0, min(finished - overlap, total - chunk))
+            length = min(chunk, total - start)
+            noise = self.prepare_latents(
+                args.num_candidates,
+                cfg.in_channels,
+                (length - 1) * self.vae_scale_factor_temporal + 1,
+                args.height,
+                args.width,
+                dtype,
+                device,
+                generator,
+                None,
+            )
+            anchors = None
+            held = finished - start
+            if held > 0:
+                mask = torch.zeros(1, length, 1, 1, 1, dtype=torch.bool, device=device)
+                mask[:, :held] = True
+                values = torch.zeros(1, length, *noise.shape[2:], dtype=dtype, device=device)
+                values[:, :held] = carried[:, carried.shape[1] - held :]
+                anchors = Anchors(mask=mask, values=values)
+            else:  # the caller's video / image (if any) starts the first chunk
+                anchors = self._video_anchors(args, (1, length, *noise.shape[2:]), device, dtype)
+            result = run_chunk(noise, anchors, length)
+            for phase, count in result.stats.by_phase.items():
+                evaluations[phase] = evaluations.get(phase, 0) + count
+            best = result.latents[:1].to(dtype)
+            frames = decode(best)  # (1 + 4 (length - 1), H, W, 3)
+            drop = 0 if held <= 0 else 1 + self.vae_scale_factor_temporal * (held - 1)
+            args.frame_sink(frames[drop:])
+            carried = best if carried is None else torch.cat([carried, best[:, held:]], dim=1)[:, -chunk:]
+            finished = start + length
+            if getattr(self, "_interrupt", False):
+                break
+        return evaluations
+
     def native_latent_frames(self) -> int:
         """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
         cfg = self.transformer.config
@@ -1016,9 +1110,13 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         self._check_latents(
             args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
         )
-        place_video_anchors(
+        placed = place_video_anchors(
             args.video, args.image, args.keyframes, num_frames, args.height, args.width, self.vae_scale_factor_temporal
         )
+        if args.frame_sink is not None:
+            self._check_streaming(args, batch, latent_frames, placed)
+        elif args.stream_chunk_frames is not None:
+            raise ValueError("`stream_chunk_frames` only applies when streaming: pass a `frame_sink` too.")
         if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
             raise ValueError(
                 f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "

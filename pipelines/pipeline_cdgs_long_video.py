@@ -139,6 +139,8 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         video=None,
         image=None,
         keyframes: dict | None = None,
+        frame_sink=None,
+        stream_chunk_frames: int | None = None,
     ):
         r"""Generates long videos (continuing ``video`` or ``image``, through ``keyframes``, when given).
 
@@ -178,6 +180,11 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             image: a first frame to start from (a one-frame ``video``); not with ``video``.
             keyframes: frame index -> image, frames at 0 or multiples of 4 (one latent each; a keyframe at 4k is
                 held over frames 4k-3..4k, the frames that latent stands for in the causal VAE).
+            frame_sink: streaming: a callable that receives the video's frames, an `(F, H, W, 3)` float array in
+                [0, 1] at a time, as soon as they are final (e.g. a video writer's append). The video is generated in
+                chunks, each holding the previous chunk's last latent frames as anchors, so memory stays flat however
+                long ``num_frames`` is; the output's ``frames`` is then None. One prompt, one video, batch layout.
+            stream_chunk_frames: pixel frames per stream chunk, 4k+1 (default two windows: 101 for 13-latent windows).
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
@@ -209,30 +216,20 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
 
         self.scheduler.set_timesteps(num_inference_steps, device=device)
         self._num_timesteps = len(self.scheduler.timesteps)
-        latents = self.prepare_latents(
-            batch_size * num_candidates,
-            cfg.in_channels,
-            num_frames,
-            height,
-            width,
-            cond.dtype,
-            device,
-            generator,
-            latents,
-        )
-        latent_frames = latents.shape[1]
-        plan = plan_windows(latent_frames, window, stride)
+        latent_frames = (num_frames - 1) // self.vae_scale_factor_temporal + 1
 
         def first_latent_rule(any_plan):
             weights = torch.ones(any_plan.num_windows, any_plan.window, dtype=torch.float64)
             weights[[m for m, s in enumerate(any_plan.starts) if s > 0], 0] = first_latent_weight
             return weights
 
-        compositor = WindowCompositor(
-            {1: plan},
-            max_batch=max_batch_windows,
-            window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
-        )
+        def compositor_for(length: int) -> WindowCompositor:
+            return WindowCompositor(
+                {1: plan_windows(length, window, stride)},
+                max_batch=max_batch_windows,
+                window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
+            )
+
         rotary = (
             self._prepare_rotary_positional_embeddings(height, width, window, device)
             if cfg.use_rotary_positional_embeddings
@@ -265,18 +262,49 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
                 self._guidance_scale = dynamic_guidance_scale(guidance_scale, i, num_steps)
             return current
 
-        result = self._run_search(
-            args,
-            config,
-            self._predictors(args, conditioning, transformer_call, use_cfg=do_cfg),
-            latents,
-            compositor,
-            conditioning,
-            {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"},
+        predictors = self._predictors(args, conditioning, transformer_call, use_cfg=do_cfg)
+        callback_names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
+
+        def run(noise, anchors, length):
+            return self._run_search(
+                args,
+                config,
+                predictors,
+                noise,
+                compositor_for(length),
+                conditioning,
+                callback_names,
+                generator,
+                guidance=set_guidance,
+                anchors=anchors,
+            )
+
+        if frame_sink is not None:
+
+            def decode(z):
+                decoded = self.decode_latents(z.to(self.vae.dtype))
+                return self.video_processor.postprocess_video(video=decoded, output_type="np")[0]
+
+            with vae_tiling(self.vae, vae_tiling_decode):
+                evaluations = self._stream(args, run, decode, generator, device, cond.dtype)
+            self._current_timestep = None
+            self.maybe_free_model_hooks()
+            output = CDGSLongVideoPipelineOutput(
+                frames=None, scores=None, history=None, window_evaluations=evaluations
+            )
+            return output if return_dict else (None,)
+        latents = self.prepare_latents(
+            batch_size * num_candidates,
+            cfg.in_channels,
+            num_frames,
+            height,
+            width,
+            cond.dtype,
+            device,
             generator,
-            guidance=set_guidance,
-            anchors=self._video_anchors(args, latents.shape, device, latents.dtype),
+            latents,
         )
+        result = run(latents, self._video_anchors(args, latents.shape, device, latents.dtype), latent_frames)
         self._current_timestep = None
         final = result.latents.to(cond.dtype)
         if output_type == "latent":

@@ -85,3 +85,72 @@ def test_an_image_is_the_first_frame_and_keyframes_hold_their_latent(demo):
 def test_bad_videos_and_keyframes_are_refused_before_any_work(demo, kwargs, match):
     with pytest.raises(ValueError, match=match):
         demo("a subject moving", **RUN, **kwargs)
+
+
+def _streamed(pipe, **kwargs):
+    chunks = []
+    out = pipe(frame_sink=chunks.append, **kwargs)
+    return out, chunks
+
+
+def _latents_of(pipe, frames):
+    """The latent frames behind streamed frames: the demo VAE's encode inverts its frames 4k exactly."""
+    pixels = torch.from_numpy(frames[::4]).permute(0, 3, 1, 2).float() * 2 - 1
+    return torch.stack([pipe.vae.encode(p[None, :, None]).latent_dist.mode()[0, :, 0] for p in pixels])
+
+
+def test_streaming_writes_every_frame_once_in_chunks_and_stays_coherent(demo):
+    from cdgs_gen.eval.benchmarks.length_bench import WORLDS
+    from cdgs_gen.synthetic import check_coherence, nll_threshold
+
+    kwargs = {**RUN, "num_frames": 97, "num_inference_steps": 12}
+    kwargs.pop("output_type")
+    out, chunks = _streamed(demo, prompt="a red subject moving", generator=torch.Generator().manual_seed(0), **kwargs)
+    # chunks of 8 latent frames (two 4-frame windows) overlapping by window - stride = 2: 29 + 24 + 24 + 20 frames
+    assert [c.shape[0] for c in chunks] == [29, 24, 24, 20] and out.frames is None
+    assert sum(out.window_evaluations.values()) > 0
+    latent = _latents_of(demo, np.concatenate(chunks)).double()
+    assert latent.shape[0] == 25
+    world = VideoWorld()
+    spec = WORLDS["video"]
+    report = check_coherence(
+        world, latent, 0, spec["window"], spec["stride"], nll_threshold(world, spec["window"]) + 0.5
+    )
+    assert report.coherent and set(report.styles) == {"red"}
+
+
+def test_a_streamed_video_can_continue_a_clip(demo):
+    frames = _clip(demo, "green", 4, seed=7)  # 13 frames = 4 latents, fewer than a chunk's 8
+    kwargs = {**RUN, "num_frames": 65}
+    kwargs.pop("output_type")
+    _, chunks = _streamed(
+        demo, prompt="a subject moving", video=frames, generator=torch.Generator().manual_seed(1), **kwargs
+    )
+    streamed = np.concatenate(chunks)
+    assert streamed.shape[0] == 65
+    assert torch.allclose(_latents_of(demo, streamed[:13]), _encode(demo, frames), atol=2e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(frame_sink="out.mp4"), r"`frame_sink` must be callable"),
+        (dict(prompt=["a", "b"]), r"streaming makes one video: one prompt and `num_videos_per_prompt`=1, got 2"),
+        (dict(num_videos_per_prompt=2, num_candidates=2), r"streaming makes one video"),
+        (dict(prompt=["a", "b"], prompt_layout="time"), r"`prompt_layout`='time' is not offered when streaming"),
+        (dict(latents=torch.zeros(4, 13, 3, 8, 8)), r"`latents` cannot be given when streaming"),
+        (dict(keyframes={8: torch.rand(3, 64, 64)}), r"`keyframes` are not offered when streaming"),
+        (dict(stream_chunk_frames=14), r"`stream_chunk_frames` must be of the form 4k\+1"),
+        (dict(stream_chunk_frames=13), r"`stream_chunk_frames` must give more latent frames than one window \(4\)"),
+        (dict(video=torch.rand(29, 3, 64, 64)), r"`video` fills 8 latent frames, not fewer than one stream chunk"),
+    ],
+)
+def test_bad_streaming_arguments_are_refused(demo, kwargs, match):
+    call = {**RUN, "prompt": "a subject moving", "frame_sink": lambda frames: None}
+    call.pop("output_type")
+    call.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        demo(**call)
+    if "frame_sink" not in kwargs:
+        with pytest.raises(ValueError, match=r"`stream_chunk_frames` only applies when streaming"):
+            demo("a subject moving", **RUN, stream_chunk_frames=33)
