@@ -69,6 +69,10 @@ OVERRIDES = {
         "stride": int,
     },
 }
+# jsonl keys that name files (read relative to the prompt file), per kind; checked and read before any work
+ANCHOR_KEYS = {"panorama": ("image", "image_position"), "video": ("video", "image", "keyframes")}
+IMAGE_FILE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
+VIDEO_FILE_EXTS = (".mp4", ".gif", ".webm", ".mov", ".avi")
 # Seeds are 32-bit (what every RNG takes); a --seeds list is at most this long (it is built in memory).
 MAX_SEED = 2**32 - 1
 MAX_SEEDS = 100_000
@@ -110,8 +114,94 @@ class Item:
     args: dict
 
 
-def parse_prompt_file(path: Path, kind: str) -> list[PromptLine]:
+def _anchor_path(value, where: str, key: str, root: Path, allow_absolute: bool, exts: tuple[str, ...]) -> str:
+    """A file a jsonl line names: relative to the prompt file's folder and inside it (absolute only with
+    ``--allow-absolute-paths``), an existing file of an allowed type. Returns the resolved path."""
+    if not isinstance(value, str) or not value.strip():
+        raise CLIError(f"{where}: {key!r} must be a file path (a string), got {value!r}.")
+    given = Path(value)
+    if given.is_absolute() and not allow_absolute:
+        raise CLIError(f"{where}: {key!r} is the absolute path {value!r}; pass --allow-absolute-paths to allow it.")
+    path = (given if given.is_absolute() else root / given).resolve()
+    if not given.is_absolute() and root.resolve() not in path.parents:
+        raise CLIError(f"{where}: {key!r} path {value!r} leaves the prompt file's folder {str(root)!r}.")
+    if path.suffix.lower() not in exts:
+        raise CLIError(f"{where}: {key!r} file {value!r} must be one of {', '.join(exts)}.")
+    if not path.is_file():
+        raise CLIError(f"{where}: {key!r} file {value!r} does not exist ({path}).")
+    return str(path)
+
+
+def read_image_file(path: str, where: str = "image"):
+    """A PIL image, fully read (a corrupt or truncated file is a CLIError naming it)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            return image.convert("RGB")
+    except (OSError, SyntaxError, ValueError) as error:
+        raise CLIError(f"{where}: {path} is not a readable image ({type(error).__name__}: {error}).") from None
+
+
+def read_video_file(path: str, where: str = "video"):
+    """`(F, H, W, 3)` uint8 frames (imageio; a file it cannot read is a CLIError naming it)."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    try:
+        frames = iio.imread(path)
+    except Exception as error:  # imageio's plugins raise assorted types for unreadable files
+        raise CLIError(f"{where}: {path} is not a readable video ({type(error).__name__}: {error}).") from None
+    return np.ascontiguousarray(frames[None] if frames.ndim == 3 else frames)[..., :3]
+
+
+def _digest(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _parse_anchors(kind: str, key: str, value, where: str, root: Path, allow_absolute: bool) -> dict:
+    """The overrides a jsonl anchor key gives: resolved paths, each file read once here (so a missing or unreadable
+    one stops the command before any work) and its content digest (so a changed file is a different item)."""
+    if key == "image_position":
+        ok = isinstance(value, (int, str)) and not isinstance(value, bool)
+        if isinstance(value, list):
+            ok = all(isinstance(v, (int, str)) and not isinstance(v, bool) for v in value) and bool(value)
+        if not ok:
+            raise CLIError(f"{where}: 'image_position' must be an int (px), a name or a list of them, got {value!r}.")
+        return {key: value}
+    if key == "keyframes":
+        if not isinstance(value, dict) or not value:
+            raise CLIError(f"{where}: 'keyframes' must be an object of frame index -> image path, got {value!r}.")
+        resolved = {}
+        for frame, file in value.items():
+            if not (isinstance(frame, str) and frame.isdigit()):
+                raise CLIError(f"{where}: 'keyframes' key {frame!r} must be a frame index (digits).")
+            resolved[str(int(frame))] = _anchor_path(
+                file, where, f"keyframes[{frame}]", root, allow_absolute, IMAGE_FILE_EXTS
+            )
+            read_image_file(resolved[str(int(frame))], where)
+        return {key: resolved, f"{key}_sha256": {k: _digest(v) for k, v in resolved.items()}}
+    if key == "video":
+        path = _anchor_path(value, where, key, root, allow_absolute, VIDEO_FILE_EXTS)
+        read_video_file(path, where)
+        return {key: path, f"{key}_sha256": _digest(path)}
+    # image: one path (video: the first frame), or a list of paths for a panorama's several images
+    values = value if isinstance(value, list) and kind == "panorama" else [value]
+    if not values:
+        raise CLIError(f"{where}: 'image' is an empty list.")
+    paths = [_anchor_path(v, where, key, root, allow_absolute, IMAGE_FILE_EXTS) for v in values]
+    for path in paths:
+        read_image_file(path, where)
+    single = not isinstance(value, list)
+    return {key: paths[0] if single else paths, f"{key}_sha256": [_digest(p) for p in paths]}
+
+
+def parse_prompt_file(path: Path, kind: str, allow_absolute_paths: bool = False) -> list[PromptLine]:
     """Reads a ``.txt`` (one prompt a line; blank lines and ``#`` comments skipped) or ``.jsonl`` prompt file.
+
+    A jsonl line may also name anchor files (panorama: ``image``, ``image_position``; video: ``video``, ``image``,
+    ``keyframes``), relative to the prompt file's folder and inside it, absolute only with ``allow_absolute_paths``;
+    each is read here, so a missing or unreadable file is a ``file:line`` error before any work.
 
     Raises:
         CLIError: naming the file and line of the first malformed line (nothing is evaluated as code).
@@ -156,9 +246,13 @@ def parse_prompt_file(path: Path, kind: str) -> list[PromptLine]:
         for key, value in row.items():
             if key == "prompt":
                 continue
+            if key in ANCHOR_KEYS[kind]:
+                overrides.update(_parse_anchors(kind, key, value, f"{path}:{n}", path.parent, allow_absolute_paths))
+                continue
             expected = OVERRIDES[kind].get(key)
             if expected is None:
-                raise CLIError(f"{path}:{n}: unknown key {key!r}; allowed: prompt, {', '.join(OVERRIDES[kind])}.")
+                allowed = ", ".join([*OVERRIDES[kind], *ANCHOR_KEYS[kind]])
+                raise CLIError(f"{path}:{n}: unknown key {key!r}; allowed: prompt, {allowed}.")
             ok = isinstance(value, expected) and not isinstance(value, bool)
             if expected is float:
                 ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -447,17 +541,48 @@ def _call_kwargs(kind: str, item: Item, args: argparse.Namespace) -> dict:
     return kw
 
 
+def key_arguments(kind: str, item: Item, args: argparse.Namespace) -> dict:
+    """What an item's key hashes beyond prompt, seed and model: the pipeline arguments, the anchor files (paths and
+    content digests) and, for video, whether it was streamed (a different way to make it)."""
+    kw = _call_kwargs(kind, item, args)
+    anchors = {k: v for k, v in item.args.items() if k.split("_sha256")[0] in ANCHOR_KEYS[kind]}
+    stream = {"stream": True} if kind == "video" and getattr(args, "stream", False) else {}
+    return {**kw, **anchors, **stream}
+
+
+def _validation_sink(frames) -> None:
+    """Stands for the streaming writer in the pipeline's checks (a streamed call must have a callable sink)."""
+
+
+def anchor_kwargs(kind: str, item: Item) -> dict:
+    """The item's anchor files, read, as the pipeline takes them (``image`` / ``image_position``; ``video`` /
+    ``image`` / ``keyframes``)."""
+    a, kw = item.args, {}
+    if a.get("image") is not None:
+        images = a["image"] if isinstance(a["image"], list) else [a["image"]]
+        read = [read_image_file(path, f"item {item.id}") for path in images]
+        kw["image"] = read if isinstance(a["image"], list) else read[0]
+    if kind == "panorama" and a.get("image_position") is not None:
+        kw["image_position"] = a["image_position"]
+    if kind == "video" and a.get("video") is not None:
+        kw["video"] = read_video_file(a["video"], f"item {item.id}")
+    if kind == "video" and a.get("keyframes"):
+        kw["keyframes"] = {int(k): read_image_file(v, f"item {item.id}") for k, v in a["keyframes"].items()}
+    return kw
+
+
 def validate(pipe, kind: str, items: list[Item], args) -> None:
     """Runs each distinct argument set through the pipeline's own checks before any generation."""
     seen = set()
     for item in items:
         kw = _call_kwargs(kind, item, args)
-        key = json.dumps(kw, sort_keys=True)
+        key = json.dumps({**kw, **{k: item.args.get(k) for k in ANCHOR_KEYS[kind]}}, sort_keys=True)
         if key in seen:
             continue
         seen.add(key)
+        streamed = {"frame_sink": _validation_sink} if kind == "video" and args.stream else {}
         try:
-            pipe.validate_call(prompt=item.prompt, **kw)
+            pipe.validate_call(prompt=item.prompt, **kw, **anchor_kwargs(kind, item), **streamed)
         except ValueError as error:
             raise CLIError(f"item {item.id}: {error}") from None
 
@@ -477,16 +602,34 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
     # one generator per candidate, seeded from the item seed: the same output whatever process runs it
     generators = [torch.Generator("cpu").manual_seed(candidate_seed(item.seed, k)) for k in range(b)]
     start = time.perf_counter()
+    anchors = anchor_kwargs(kind, item)
     if kind == "panorama":
-        result = pipe(item.prompt, generator=generators, **kw)
+        result = pipe(item.prompt, generator=generators, **kw, **anchors)
         final = out / f"{item.id}.png"
         with atomic_path(final) as tmp:
             result.images[0].save(tmp, format="PNG")
             _crash_point("partial-written")
+    elif args.stream:
+        import imageio.v2 as imageio
+        import numpy as np
+
+        final = out / f"{item.id}.mp4"
+        with atomic_path(final) as tmp:
+            # frames go into the file as each chunk is final; the file is renamed only once the video is whole
+            writer = imageio.get_writer(str(tmp), fps=args.fps, codec="libx264", macro_block_size=1)
+            try:
+
+                def sink(frames):
+                    for frame in frames:
+                        writer.append_data((np.clip(frame, 0, 1) * 255).round().astype(np.uint8))
+
+                result = pipe(item.prompt, generator=generators, frame_sink=sink, **kw, **anchors)
+            finally:
+                writer.close()
     else:
         from diffusers.utils import export_to_video
 
-        result = pipe(item.prompt, generator=generators, **kw)
+        result = pipe(item.prompt, generator=generators, **kw, **anchors)
         final = out / f"{item.id}.mp4"
         with atomic_path(final) as tmp:
             export_to_video(result.frames[0], str(tmp), fps=args.fps)
@@ -499,13 +642,15 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
     _crash_point("renamed")
     return {
         "id": item.id,
-        "key": item_key(kind, item, kw, model_id, revision, type(pipe.scheduler).__name__),
+        "key": item_key(
+            kind, item, key_arguments(kind, item, args), model_id, revision, type(pipe.scheduler).__name__
+        ),
         "file": final.name,
         "kind": kind,
         "prompt": item.prompt,
         "seed": item.seed,
         "method": kw["method"],
-        "arguments": {**item.args, **{k: v for k, v in kw.items()}},
+        "arguments": {**item.args, **key_arguments(kind, item, args)},
         "model": model_id,
         "revision": revision,
         "scheduler": type(pipe.scheduler).__name__,
@@ -563,12 +708,23 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--num-frames", type=int, default=None, help="4k+1 (default 349, demo 49)")
             p.add_argument("--fps", type=int, default=8)
+            p.add_argument(
+                "--stream",
+                action="store_true",
+                help="generate each video in chunks and write its frames as they are final (flat memory at any "
+                "length; one video per item)",
+            )
         p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: accelerate's device)")
         p.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
         p.add_argument("--cpu-offload", action="store_true", help="enable_model_cpu_offload()")
         p.add_argument("--vae-tiling", action="store_true", help="vae.enable_tiling()")
         p.add_argument("--max-batch-windows", type=int, default=None)
         p.add_argument("--compile", action="store_true", help="torch.compile the denoiser")
+        p.add_argument(
+            "--allow-absolute-paths",
+            action="store_true",
+            help="let jsonl anchor files (image, video, keyframes) be absolute paths outside the prompt file's folder",
+        )
     return parser
 
 
@@ -672,7 +828,7 @@ def _check_resume(kind, items, args, out, model_id, revision, scheduler) -> None
         row = done.get(item.id)
         if row is None:
             continue
-        kw = _call_kwargs(kind, item, args)
+        kw = key_arguments(kind, item, args)
         key = item_key(kind, item, kw, model_id, revision, scheduler)
         if row.get("key") != key:
             before = row.get("arguments", {})
@@ -688,7 +844,7 @@ def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     kind = args.kind
     demo = args.model is None
-    lines = parse_prompt_file(args.prompts, kind)
+    lines = parse_prompt_file(args.prompts, kind, args.allow_absolute_paths)
     seeds = parse_seeds(args.seeds)
     base = _defaults(kind, args, demo)
     items = build_items(lines, seeds, base)

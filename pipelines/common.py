@@ -13,6 +13,7 @@ imports only (the pipeline files load as diffusers custom pipelines).
 from __future__ import annotations
 
 import contextlib
+import copy
 import inspect
 import logging
 import math
@@ -326,6 +327,17 @@ class CDGSPipelineMixin:
             **knobs,
         )
         check_eta_supported(self.scheduler, config.eta)
+        if config.scores_final() or (config.method == "cdgs" and config.prune_score == "curvature"):
+            # the curvature needs two inversion levels with abar > 0: a too-short schedule is refused here, not at
+            # the first prune (CogVideoX's zero-terminal-SNR first level does not count)
+            from cdgs_gen.search import inversion_levels
+
+            probe = copy.deepcopy(self.scheduler)
+            probe.set_timesteps(args.num_inference_steps)
+            try:
+                inversion_levels(ResamplingScheduler(probe), config)
+            except ValueError as error:
+                raise ValueError(f"`num_inference_steps`={args.num_inference_steps}: {error}") from None
         return config
 
     def _check_call_numbers(self, args) -> None:
