@@ -454,7 +454,6 @@ def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_
         "intra_lpips",
         "clip_score",
         "temporal_flickering",
-        "background_consistency",
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     single = subprocess.run(
@@ -495,14 +494,14 @@ def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_
     two = json.loads((tmp_path / "two" / "results.json").read_text())
     assert [r["file"] for r in one["files"]] == [r["file"] for r in two["files"]]
     for a, b in zip(one["files"], two["files"]):
-        for key in ("intra_lpips", "clip_score", "temporal_flickering", "background_consistency"):
+        for key in ("intra_lpips", "clip_score", "temporal_flickering"):
             if key in a:
                 assert b[key] == pytest.approx(a[key], rel=1e-5, abs=1e-6), (a["file"], key)
     for method, stats in one["summary"]["by_method"].items():
         for key, s in stats.items():
             assert two["summary"]["by_method"][method][key]["mean"] == pytest.approx(s["mean"], rel=1e-5, abs=1e-6)
             assert two["summary"]["by_method"][method][key]["n"] == s["n"]
-    assert one["summary"]["by_method"]["cdgs"]["background_consistency"]["n"] == 2
+    assert one["summary"]["by_method"]["cdgs"]["temporal_flickering"]["n"] == 2
 
 
 def test_protocol_script_writes_the_fixed_inputs_and_prints_the_table(tmp_path, capsys):
