@@ -397,3 +397,28 @@ def test_a_window_wholly_inside_the_anchors_makes_no_model_call(quiet):
     )
     assert comp.stats.by_phase["sample"] == 2 * 2 * 10  # two candidates x two windows x ten steps
     assert torch.equal(res.latents[:, :2], torch.full((2, 2), 0.3, dtype=torch.float64))
+
+
+def test_the_score_counts_a_windows_disagreement_with_an_anchor():
+    """Pruning and the final ranking score every window, anchored positions included: a chain that flips sign right
+    next to a held middle value scores worse on exactly the windows that touch it."""
+    chain = ToyChain(6)
+    scheduler = make_scheduler(DDIMScheduler, steps=20, beta_schedule="squaredcos_cap_v2")
+    comp = WindowCompositor({1: plan_windows(6, 2, 1)})  # windows (0,1) (1,2) (2,3) (3,4) (4,5)
+    m = chain.mode
+    agrees = torch.tensor([[0.0, m, m, m, m, 0.0]], dtype=torch.float64)  # position 2 is the anchor, +mode
+    flips = torch.tensor([[0.0, -m, m, -m, -m, 0.0]], dtype=torch.float64)  # disagrees with it on both sides
+    cfg = CDGSConfig(method="cdgs", num_candidates=2, inversion_steps=6)
+    scores = score_candidates(
+        chain.denoiser(scheduler.alphas_cumprod),
+        torch.cat([agrees, flips]),
+        ResamplingScheduler(scheduler),
+        comp,
+        cfg,
+        per_window=True,
+    )
+    touching = [1, 2]
+    assert (scores[1, touching] > scores[0, touching] + 1e-3).all()
+    # the windows away from the anchor are in distribution for both (the world is symmetric in the sign)
+    assert torch.allclose(scores[1, [0, 3, 4]], scores[0, [0, 3, 4]], rtol=1e-6, atol=1e-9)
+    assert scores[1].sum() > scores[0].sum()
