@@ -176,10 +176,9 @@ def _parse_anchors(kind: str, key: str, value, where: str, root: Path, allow_abs
         for frame, file in value.items():
             if not (isinstance(frame, str) and frame.isdigit()):
                 raise CLIError(f"{where}: 'keyframes' key {frame!r} must be a frame index (digits).")
-            resolved[str(int(frame))] = _anchor_path(
-                file, where, f"keyframes[{frame}]", root, allow_absolute, IMAGE_FILE_EXTS
-            )
-            read_image_file(resolved[str(int(frame))], where)
+            index = str(int(frame))
+            resolved[index] = _anchor_path(file, where, f"keyframes[{frame}]", root, allow_absolute, IMAGE_FILE_EXTS)
+            read_image_file(resolved[index], where)
         return {key: resolved, f"{key}_sha256": {k: _digest(v) for k, v in resolved.items()}}
     if key == "video":
         path = _anchor_path(value, where, key, root, allow_absolute, VIDEO_FILE_EXTS)

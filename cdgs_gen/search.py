@@ -250,10 +250,9 @@ class CDGSConfig:
                 f"`num_outputs` ({_OUTPUTS_ALIAS}) {self.num_outputs} must be at most `num_candidates` "
                 f"{self.num_candidates}: the outputs are the best of the population."
             )
-        if not isinstance(self.eta, (int, float)) or isinstance(self.eta, bool) or not self.eta >= 0:
-            raise ValueError(f"`eta` must be a finite float >= 0, got {self.eta!r}.")
-        if not math.isfinite(self.eta):
-            raise ValueError(f"`eta` must be a finite float >= 0, got {self.eta!r}.")
+        eta = self.eta
+        if not isinstance(eta, (int, float)) or isinstance(eta, bool) or not (math.isfinite(eta) and eta >= 0):
+            raise ValueError(f"`eta` must be a finite float >= 0, got {eta!r}.")
         if self.composition is not None and self.composition not in COMPOSITIONS:
             raise ValueError(f"`composition` must be None or one of {COMPOSITIONS}, got {self.composition!r}.")
         for name, allowed in (("selection", SELECTIONS), ("prune_score", PRUNE_SCORES)):
@@ -676,7 +675,7 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
     clean = torch.zeros_like(latents)
     if anchors is not None:
         finished = finished | anchors.mask.to(latents.device).expand_as(finished)
-        clean = torch.where(finished, anchors.values.to(latents).expand_as(latents), clean)
+        clean = anchors.hold(clean)
     progress = hooks.progress_bar
     history: list[StepRecord] | None = [] if config.return_history else None
     order = window_order(compositor, finished)

@@ -24,7 +24,7 @@ import os
 import sys
 import warnings
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +85,6 @@ class EvalSettings:
     imaging_quality_mode: str = "longer"
     allow_random_weights: bool = False
     device: str = "cpu"
-    extra: dict = field(default_factory=dict)
 
 
 def discover(root: Path) -> list[Item]:
@@ -402,7 +401,7 @@ def write_outputs(out: Path, items, rows, summary, settings: EvalSettings) -> li
     if settings.allow_random_weights:
         notes["WARNING"] = "computed on RANDOM backbone weights: not comparable with any published number"
     payload = {
-        "settings": {k: v for k, v in settings.__dict__.items() if k != "extra"},
+        "settings": dict(settings.__dict__),
         "notes": notes,
         "files": rows,
         "summary": summary,

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torchmetrics import Metric
 
-from .backbones import check_backbone, resolve_backbone
+from .backbones import resolve_backbone
 
 
 class WeightedMeanMetric(Metric):
@@ -60,4 +60,4 @@ class WeightedMeanMetric(Metric):
         return self
 
 
-__all__ = ["WeightedMeanMetric", "check_backbone"]
+__all__ = ["WeightedMeanMetric"]

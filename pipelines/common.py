@@ -716,7 +716,10 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
             raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
         check_scheduler_supported(self.scheduler)
-        place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
+        # validated and converted once per call; the body reads them back
+        args.placed_images = place_images(
+            args.image, args.image_position, args.height, args.width, self.vae_scale_factor
+        )
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
         channels = self.unet.config.in_channels
         f = self.vae_scale_factor
@@ -766,10 +769,11 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         compositor = panorama_compositor(
             latents.shape[-2], latents.shape[-1], window, args.stride, args.circular_padding, args.max_batch_windows
         )
-        placed = place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
         anchors = None
-        if placed:
-            anchors = image_anchors(self.vae, placed, latents.shape, self.vae_scale_factor, device, latents.dtype)
+        if args.placed_images:
+            anchors = image_anchors(
+                self.vae, args.placed_images, latents.shape, self.vae_scale_factor, device, latents.dtype
+            )
 
         def unet_call(model_in, t, kwargs):
             return self.unet(
@@ -848,23 +852,22 @@ VIDEO_SCHEDULERS = ("CogVideoXDDIMScheduler", "CogVideoXDPMScheduler", "DDIMSche
 def video_pixels(video, name: str = "video") -> torch.Tensor:
     """Frames (a list of PIL images / `(H, W, 3)` arrays, an `(F, H, W, 3)` array, or an `(F, 3, H, W)` tensor; in
     [0, 1], uint8 arrays in 0..255) -> `(F, 3, H, W)` float in [-1, 1]."""
-    if isinstance(video, (list, tuple)):
-        if not video:
-            raise ValueError(f"`{name}` is an empty list of frames.")
-        frames = [image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)]
-        if len({tuple(f.shape) for f in frames}) > 1:
-            raise ValueError(
-                f"`{name}`: every frame must have the same size, got {sorted({f.shape[-2:] for f in frames})}."
-            )
-        return torch.cat(frames)
-    if isinstance(video, np.ndarray) and video.ndim == 4:
-        return torch.cat([image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)])
-    if isinstance(video, torch.Tensor) and video.ndim == 4 and video.shape[1] == 3:
-        return torch.cat([image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)])
-    described = tuple(video.shape) if hasattr(video, "shape") else type(video).__name__
-    raise ValueError(
-        f"`{name}` must be a list of frames, an (F, H, W, 3) array or an (F, 3, H, W) tensor, got {described}."
+    is_stack = (isinstance(video, np.ndarray) and video.ndim == 4) or (
+        isinstance(video, torch.Tensor) and video.ndim == 4 and video.shape[1] == 3
     )
+    if not (isinstance(video, (list, tuple)) or is_stack):
+        described = tuple(video.shape) if hasattr(video, "shape") else type(video).__name__
+        raise ValueError(
+            f"`{name}` must be a list of frames, an (F, H, W, 3) array or an (F, 3, H, W) tensor, got {described}."
+        )
+    if len(video) == 0:
+        raise ValueError(f"`{name}` has no frames.")
+    frames = [image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)]
+    if len({tuple(f.shape) for f in frames}) > 1:
+        raise ValueError(
+            f"`{name}`: every frame must have the same size, got {sorted({f.shape[-2:] for f in frames})}."
+        )
+    return torch.cat(frames)
 
 
 @dataclass
@@ -957,15 +960,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
 
         from cdgs_gen import Anchors
 
-        placed = place_video_anchors(
-            args.video,
-            args.image,
-            args.keyframes,
-            args.num_frames,
-            args.height,
-            args.width,
-            self.vae_scale_factor_temporal,
-        )
+        placed = args.video_anchors  # validated and converted once, by the call's checks
         if not placed:
             return None
         _, f, c, h, w = latent_shape
@@ -979,7 +974,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             mask[:, anchor.start : anchor.start + z.shape[1]] = True
         return Anchors(mask=mask, values=values)
 
-    def _check_streaming(self, args, batch: int, latent_frames: int, placed) -> None:
+    def _check_streaming(self, args, batch: int, placed) -> None:
         """Streaming makes one video, chunk by chunk, from a batch prompt; each error names the argument."""
         if not callable(args.frame_sink):
             raise ValueError(
@@ -1122,11 +1117,11 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         self._check_latents(
             args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
         )
-        placed = place_video_anchors(
+        args.video_anchors = place_video_anchors(
             args.video, args.image, args.keyframes, num_frames, args.height, args.width, self.vae_scale_factor_temporal
         )
         if args.frame_sink is not None:
-            self._check_streaming(args, batch, latent_frames, placed)
+            self._check_streaming(args, batch, args.video_anchors)
         elif args.stream_chunk_frames is not None:
             raise ValueError("`stream_chunk_frames` only applies when streaming: pass a `frame_sink` too.")
         if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
