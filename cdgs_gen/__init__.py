@@ -6,6 +6,7 @@ transformer or text encoder.
 
 from . import _quiet  # noqa: F401  (first: before anything imports diffusers)
 from .compositor import EvaluationStats, WindowCompositor, WindowRows
+from .parallel import PARALLEL_MODES, SearchGroup, join_process_group
 from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
 from .resampling import (
     ResamplingScheduler,
@@ -41,10 +42,12 @@ __all__ = [
     "CDGSPanoramaPipeline",
     "CDGSPanoramaXLPipeline",
     "METHODS",
+    "PARALLEL_MODES",
     "Anchors",
     "CDGSConfig",
     "EvaluationStats",
     "ResamplingScheduler",
+    "SearchGroup",
     "SearchResult",
     "StepRecord",
     "WindowCompositor",
@@ -56,6 +59,7 @@ __all__ = [
     "convert_model_output",
     "guided_search",
     "inversion_curvature",
+    "join_process_group",
     "plan_windows",
     "refill_counts",
     "refill_index",

@@ -581,9 +581,16 @@ def validate(pipe, kind: str, items: list[Item], args) -> None:
         seen.add(key)
         streamed = {"frame_sink": _validation_sink} if kind == "video" and args.stream else {}
         try:
-            pipe.validate_call(prompt=item.prompt, **kw, **anchor_kwargs(kind, item), **streamed)
+            pipe.validate_call(
+                prompt=item.prompt, **kw, **anchor_kwargs(kind, item), **streamed, parallel=_search_parallel(args)
+            )
         except ValueError as error:
             raise CLIError(f"item {item.id}: {error}") from None
+
+
+def _search_parallel(args) -> str | None:
+    """The pipelines' ``parallel`` for ``--parallel``: None when whole items are dealt to processes."""
+    return None if args.parallel == "items" or _world_size() == 1 else args.parallel
 
 
 def candidate_seed(seed: int, k: int) -> int:
@@ -593,17 +600,25 @@ def candidate_seed(seed: int, k: int) -> int:
     return int.from_bytes(digest[:8], "little") & (2**63 - 1)
 
 
-def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, model_id: str, revision) -> dict:
+def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, model_id: str, revision) -> dict | None:
+    """Generates one item and writes its file; returns its manifest row. Under ``--parallel candidates|windows``
+    every process of the group makes the call and process 0 alone writes (the others return None)."""
     import torch
 
     kw = _call_kwargs(kind, item, args)
+    parallel = _search_parallel(args)
+    writes = parallel is None or _rank() == 0
     b = kw["num_candidates"]
     # one generator per candidate, seeded from the item seed: the same output whatever process runs it
     generators = [torch.Generator("cpu").manual_seed(candidate_seed(item.seed, k)) for k in range(b)]
     start = time.perf_counter()
     anchors = anchor_kwargs(kind, item)
+    if not writes:  # a helper process of one parallel generation: its share of the search, no file
+        sink = {"frame_sink": _validation_sink} if kind == "video" and args.stream else {}
+        pipe(item.prompt, generator=generators, **kw, **anchors, **sink, parallel=parallel, output_type="latent")
+        return None
     if kind == "panorama":
-        result = pipe(item.prompt, generator=generators, **kw, **anchors)
+        result = pipe(item.prompt, generator=generators, **kw, **anchors, parallel=parallel)
         final = out / f"{item.id}.png"
         with atomic_path(final) as tmp:
             result.images[0].save(tmp, format="PNG")
@@ -622,13 +637,13 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
                     for frame in frames:
                         writer.append_data((np.clip(frame, 0, 1) * 255).round().astype(np.uint8))
 
-                result = pipe(item.prompt, generator=generators, frame_sink=sink, **kw, **anchors)
+                result = pipe(item.prompt, generator=generators, frame_sink=sink, **kw, **anchors, parallel=parallel)
             finally:
                 writer.close()
     else:
         from diffusers.utils import export_to_video
 
-        result = pipe(item.prompt, generator=generators, **kw, **anchors)
+        result = pipe(item.prompt, generator=generators, **kw, **anchors, parallel=parallel)
         final = out / f"{item.id}.mp4"
         with atomic_path(final) as tmp:
             export_to_video(result.frames[0], str(tmp), fps=args.fps)
@@ -661,6 +676,7 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
             "python": platform.python_version(),
         },
         "device": device,
+        "parallel": {"mode": args.parallel, "processes": _world_size()},
         "seconds": round(seconds, 4),
         "nfe": result.window_evaluations,
         "nfe_total": sum(result.window_evaluations.values()),
@@ -719,6 +735,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--vae-tiling", action="store_true", help="vae.enable_tiling()")
         p.add_argument("--max-batch-windows", type=int, default=None)
         p.add_argument("--compile", action="store_true", help="torch.compile the denoiser")
+        p.add_argument(
+            "--parallel",
+            default="items",
+            choices=["items", "candidates", "windows"],
+            help="under accelerate launch: deal whole items to processes (default), or run each item on all of them "
+            "(its candidates, or its windows, split between the processes; process 0 writes)",
+        )
         p.add_argument(
             "--allow-absolute-paths",
             action="store_true",
@@ -855,9 +878,16 @@ def run(argv: list[str] | None = None) -> int:
         check_generation_args(item.args, lambda name, item=item: f"item {item.id}: {name}")
     _check_out(args.out)
     check_device(args.device)
+    import torch
     from accelerate import PartialState
 
+    from cdgs_gen import join_process_group
+
+    # the launcher's process group (gloo on the CPU, NCCL for CUDA) is joined first; accelerate then adopts it
+    join_process_group(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     state = PartialState(cpu=args.device == "cpu")
+    if args.parallel != "items" and state.num_processes == 1:
+        print(f"cdgs-gen: --parallel {args.parallel} on one process: nothing to split, each item runs whole.")
     pipe, model_id, revision = load_pipeline(kind, args.model, args.dtype, args.revision)
     choose_scheduler(pipe, kind, args.scheduler)
     validate(pipe, kind, items, args)
@@ -884,11 +914,14 @@ def run(argv: list[str] | None = None) -> int:
     state.wait_for_everyone()
     ids = {item.id for item in items}
     done = finished_ids(args.out) & ids
+    if done and state.is_main_process:
+        print(f"cdgs-gen: resuming: {len(done)} of {len(items)} items already done.")
+    if args.parallel != "items" and state.num_processes > 1:
+        _run_items_together(pipe, kind, [i for i in items if i.id not in done], args, device, model_id, revision)
+        return _finish_run(state, args, ids, items)
     mine = [i for i in shard(items, state.process_index, state.num_processes) if i.id not in done]
     from tqdm.auto import tqdm
 
-    if done and state.is_main_process:
-        print(f"cdgs-gen: resuming: {len(done)} of {len(items)} items already done.")
     for item in tqdm(
         mine,
         desc=f"cdgs-gen {kind} [{state.process_index}]",
@@ -911,11 +944,57 @@ def run(argv: list[str] | None = None) -> int:
         finally:
             _crash_point("appended")
             release(args.out, item.id)
+    return _finish_run(state, args, ids, items)
+
+
+def _finish_run(state, args, ids, items) -> int:
     state.wait_for_everyone()
     if state.is_main_process:
         count = len(finished_ids(args.out) & ids)
         print(f"cdgs-gen: {count} of {len(items)} items in {args.out / MANIFEST}")
     return 0
+
+
+def _run_items_together(pipe, kind: str, todo: list[Item], args, device: str, model_id: str, revision) -> None:
+    """``--parallel candidates|windows``: every process takes part in every item, one item at a time. Process 0
+    claims each item (other jobs may share the folder), tells the others whether to run it, and writes it."""
+    import torch.distributed as dist
+    from tqdm.auto import tqdm
+
+    main = _rank() == 0
+    if not main:  # one progress bar per item, process 0's
+        pipe.set_progress_bar_config(disable=True)
+    for item in tqdm(todo, desc=f"cdgs-gen {kind} [{args.parallel}]", unit="item", disable=not main):
+        go = [None]
+        if main:
+            go[0] = claim(args.out, item.id)
+            if go[0] and item.id in finished_ids(args.out):
+                release(args.out, item.id)
+                go[0] = False
+        dist.broadcast_object_list(go, src=0)
+        if not go[0]:
+            continue
+        try:
+            row = generate_item(pipe, kind, item, args, device, args.out, model_id, revision)
+            if main:
+                append_manifest(args.out, row)
+        except OSError as error:
+            raise CLIError(f"cannot write {item.id} into {args.out}: {error.strerror or error}.") from None
+        finally:
+            if main:
+                release(args.out, item.id)
+
+
+def _rank() -> int:
+    import torch.distributed as dist
+
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
+def _world_size() -> int:
+    import torch.distributed as dist
+
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -123,6 +123,9 @@ class WindowCompositor:
         self.stats = EvaluationStats()
         self._warned_oom = False
         self._cache: dict = {}  # (kind, key, device, dtype) -> constant tensors reused on every step
+        # set by a parallel search for its duration (cdgs_gen.parallel.SearchGroup): which rows this process evaluates
+        self.share = None
+        self.share_candidates: int | None = None
 
     def with_plan(self, dim: int, plan: WindowPlan) -> WindowCompositor:
         """A compositor with axis ``dim`` re-planned (e.g. a shifted tiling) that shares this one's statistics and
@@ -131,6 +134,7 @@ class WindowCompositor:
         weights = {d: rule for d, rule in self.weight_rules.items()}
         other = WindowCompositor(plans, blend=self.blend, max_batch=self.max_batch, window_weights=weights)
         other.stats = self.stats
+        other.share, other.share_candidates = self.share, self.share_candidates
         return other
 
     @property
@@ -241,8 +245,23 @@ class WindowCompositor:
     def evaluate(
         self, predict: WindowPredictor, windows: torch.Tensor, t: torch.Tensor, rows: WindowRows, phase: str = "sample"
     ) -> torch.Tensor:
-        """Runs ``predict`` over all rows in chunks of at most ``max_batch`` rows; halves the chunk on OOM."""
+        """Runs ``predict`` over all rows in chunks of at most ``max_batch`` rows; halves the chunk on OOM.
+
+        In a parallel search (``self.share`` set) this process evaluates only its rows (its candidates', or its
+        share of the rows) and the others are filled in as the mode says (:meth:`SearchGroup.complete`)."""
+        share = self.share
+        if share is None:
+            return self._evaluate(predict, windows, t, rows, phase)
         n = windows.shape[0]
+        mine = share.rows_to_evaluate(rows.sample_index, self.share_candidates)
+        local = self._evaluate(predict, windows[mine], t, rows.select(mine), phase)
+        return share.complete(local, mine, n, what=f"gathering {phase} window outputs")
+
+    def _evaluate(self, predict, windows, t, rows, phase):
+        n = windows.shape[0]
+        if n == 0:  # a parallel process with no row in this call
+            self.stats.add(0, 0, phase)
+            return windows.new_zeros(0, *windows.shape[1:])
         while True:
             chunk = n if self.max_batch is None else min(self.max_batch, n)
             try:

@@ -271,7 +271,8 @@ def splice(
 
 def distinct_elites(scores: torch.Tensor, latents: torch.Tensor, num_elites: int) -> torch.LongTensor:
     """Like :func:`select_elites`, but a candidate bit-identical to a better one takes no elite slot while distinct
-    candidates remain (copies of one elite must not crowd out the others)."""
+    candidates remain (copies of one elite must not crowd out the others). ``latents`` `(G * B, ...)` are the
+    candidates, or any per-candidate key that is equal exactly for copies (the search passes :func:`row_digest`)."""
     groups, b = scores.shape
     order = torch.sort(scores, dim=1, stable=True).indices
     flat = latents.reshape(groups, b, -1)
@@ -285,3 +286,24 @@ def distinct_elites(scores: torch.Tensor, latents: torch.Tensor, num_elites: int
                 picked.append(j)
         chosen.append((picked + dupes)[:num_elites])
     return torch.tensor(chosen, dtype=torch.long, device=scores.device)
+
+
+_DIGEST_WEIGHTS: dict = {}
+
+
+def row_digest(rows: torch.Tensor) -> torch.LongTensor:
+    """`(N, ...)` -> `(N, 2)` int64: two 64-bit hashes of each row's bytes, equal for bit-identical rows and, for
+    different rows, equal with probability about 2^-128. Integer arithmetic wraps modulo 2^64 and is associative, so
+    the digest is the same on any device and under any summation order (a parallel search compares candidates held
+    by different processes through it)."""
+    flat = rows.detach().reshape(rows.shape[0], -1)
+    width = flat.element_size()
+    as_int = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}[width]
+    values = flat.contiguous().view(as_int).to(torch.int64)
+    key = (values.shape[1], str(values.device))
+    if key not in _DIGEST_WEIGHTS:
+        g = torch.Generator().manual_seed(0x5EED)
+        weights = torch.randint(-(2**62), 2**62, (2, values.shape[1]), generator=g, dtype=torch.int64) * 2 + 1
+        _DIGEST_WEIGHTS[key] = weights.to(values.device)
+    weights = _DIGEST_WEIGHTS[key]
+    return torch.stack([(values * weights[0]).sum(1), (values * weights[1]).sum(1)], dim=1)

@@ -92,8 +92,8 @@ class _Adapter:
     def reset_history(self) -> None:
         pass
 
-    def reindex(self, index: torch.LongTensor) -> None:
-        pass
+    def remap(self, take) -> None:
+        """Rebuilds per-candidate history rows with ``take(tensor) -> tensor`` (e.g. ``lambda t: t[index]``)."""
 
 
 class _DiscreteVPAdapter(_Adapter):
@@ -168,9 +168,9 @@ class _CogVideoXDPMAdapter(_DiscreteVPAdapter):
     def reset_history(self):
         self.old_x0 = None
 
-    def reindex(self, index):
+    def remap(self, take):
         if self.old_x0 is not None:
-            self.old_x0 = self.old_x0[index]
+            self.old_x0 = take(self.old_x0)
 
 
 class _SigmaAdapter(_Adapter):
@@ -206,9 +206,9 @@ class _DPMSolverMultistepAdapter(_SigmaAdapter):
         s.model_outputs = [None] * s.config.solver_order
         s.lower_order_nums = 0
 
-    def reindex(self, index):
+    def remap(self, take):
         s = self.scheduler
-        s.model_outputs = [None if m is None else m[index] for m in s.model_outputs]
+        s.model_outputs = [None if m is None else take(m) for m in s.model_outputs]
 
 
 # Order matters only for subclasses; the families are matched by isinstance.
@@ -385,7 +385,12 @@ class ResamplingScheduler:
 
     def reindex(self, index: torch.LongTensor) -> None:
         """Keeps per-candidate history aligned when the population is rebuilt from elites."""
-        self.adapter.reindex(index)
+        self.adapter.remap(lambda history: history[index])
+
+    def remap(self, take) -> None:
+        """Like :meth:`reindex` with the rows rebuilt by ``take(tensor) -> tensor`` (a parallel search moves the
+        survivors' history between processes)."""
+        self.adapter.remap(take)
 
     def predict_x0(self, model_output: torch.Tensor, model_input: torch.Tensor, abar: float) -> torch.Tensor:
         """Tweedie estimate of the clean sample (paper Eq. 2) from a model output at VP level ``abar``."""

@@ -40,6 +40,7 @@ from tqdm.auto import tqdm
 
 from .compositor import EvaluationStats, WindowCompositor, WindowPredictor
 from .multiscale import apply_global_view, global_view_weight
+from .parallel import SearchGroup
 from .pruning import (
     SCORE_AGGREGATIONS,
     aggregate_scores,
@@ -50,6 +51,7 @@ from .pruning import (
     refill_copies,
     refill_counts,
     refill_index,
+    row_digest,
     select_paths,
     splice,
     splice_paths,
@@ -460,7 +462,57 @@ class _Composer:
         return out, window_out
 
 
-def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups):
+class _Population:
+    """The search's operations across candidate rows, on one process or spread over a :class:`SearchGroup`: the
+    same calls either way, so the loop has one code path (single process: plain indexing, no communication)."""
+
+    def __init__(self, share: SearchGroup | None, num_rows: int):
+        self.share = share
+        self.num_rows = num_rows
+
+    def at(self, phase: str, step: int) -> None:
+        if self.share is not None:
+            self.share.phase, self.share.step = phase, step
+
+    def gather(self, values: torch.Tensor, per: int = 1, what: str = "gathering the scores") -> torch.Tensor:
+        """Per-candidate values (``per`` rows each) made whole: each candidate's rows from the process that owns it."""
+        if self.share is None:
+            return values
+        return self.share.gather_owned(values, self.num_rows, per=per, what=what)
+
+    def digests(self, latents: torch.Tensor) -> torch.Tensor:
+        """Per-candidate keys for the duplicate check of :func:`distinct_elites` (128-bit digests of the rows)."""
+        return self.gather(row_digest(latents), what="gathering the candidates' digests")
+
+    def take(self, values: torch.Tensor, index: torch.LongTensor) -> torch.Tensor:
+        """``values[index]`` for the rows this process keeps (survivors move between processes as needed)."""
+        return values[index] if self.share is None else self.share.take(values, index)
+
+    def everywhere(self, values: torch.Tensor, index: torch.LongTensor) -> torch.Tensor:
+        """``values[index]`` on every process (the winners)."""
+        return values[index] if self.share is None else self.share.rows_everywhere(values, index)
+
+    def interrupted(self, interrupt: Callable[[], bool] | None) -> bool:
+        flag = interrupt is not None and bool(interrupt())
+        if self.share is None or interrupt is None:
+            return flag
+        return self.share.any(flag)
+
+    def total(self, stats: EvaluationStats) -> EvaluationStats:
+        """The group's model work: every process's counts summed (one process: its own)."""
+        if self.share is None:
+            return stats
+        parts = self.share.objects((stats.window_evals, stats.model_calls, stats.by_phase), "summing the counts")
+        total = EvaluationStats()
+        for rows, calls, by_phase in parts:
+            total.window_evals += rows
+            total.model_calls += calls
+            for phase, count in by_phase.items():
+                total.by_phase[phase] = total.by_phase.get(phase, 0) + count
+        return total
+
+
+def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups, pop):
     """One prune: rank (whole candidates or window splices), rebuild the population. Returns the new latents, model
     outputs, a `(G * B,)` bool mask of refilled copies (they take a diverging step), the record's scores and the
     survivors (source row of every new candidate; None for splices)."""
@@ -472,13 +524,14 @@ def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler
     costs = None
     if need_windows:
         window_x0 = scheduler.predict_x0(window_out, compositor.split(model_in), abar)
+        window_x0 = pop.gather(window_x0, per=compositor.num_windows, what="gathering the window estimates")
         axis = compositor.chain_axis
         costs = overlap_costs(window_x0, compositor.plans[axis], axis - 1, groups, b)
     unary = None
     if config.prune_score == "curvature":
         x0 = scheduler.predict_x0(out, model_in, abar)
         g = score_candidates(score_predict, x0, scheduler, compositor, config, per_window=True)  # (G*B, M)
-        unary = g.reshape(groups, b, -1)
+        unary = pop.gather(g).reshape(groups, b, -1)
     k = config.num_elites if config.selection == "candidate" or config.num_elites < b else b
     counts = torch.tensor(refill_counts(b, k), device=x.device)
     copies = refill_copies(b, k, groups, x.device)
@@ -487,9 +540,9 @@ def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler
             scores = aggregate_scores(unary.reshape(groups * b, -1), config.score_aggregation).reshape(groups, b)
         else:
             scores = own_disagreement(costs)
-        index = refill_index(distinct_elites(scores, x, k), b)
-        scheduler.reindex(index)
-        return x[index], out[index], copies, scores, index.tolist()
+        index = refill_index(distinct_elites(scores, pop.digests(x), k), b)
+        scheduler.remap(lambda history: pop.take(history, index))
+        return pop.take(x, index), pop.take(out, index), copies, scores, index.tolist()
     axis = compositor.chain_axis
     plan = compositor.plans[axis]
     m_chain = plan.num_windows
@@ -504,8 +557,9 @@ def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler
     refilled = chosen.repeat_interleave(counts, dim=1)  # (G, B, M)
     owner = owner_windows(plan)
     scheduler.reset_history()  # a spliced candidate has no single history
-    new_x = splice(x, refilled, owner, axis, b)
-    new_out = splice(out, refilled, owner, axis, b)
+    # a splice takes windows from any candidate: the population is made whole on every process first
+    new_x = splice(pop.gather(x, what="gathering the population"), refilled, owner, axis, b)
+    new_out = splice(pop.gather(out, what="gathering the population"), refilled, owner, axis, b)
     return new_x, new_out, copies, torch.sort(total, dim=1).values, None
 
 
@@ -522,6 +576,7 @@ def guided_search(
     guidance: LatentGuidance | None = None,
     interrupt: Callable[[], bool] | None = None,
     score_predict: WindowPredictor | None = None,
+    group: SearchGroup | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to the window-by-window loop (``composition="sequential"``).
@@ -544,6 +599,9 @@ def guided_search(
         score_predict: the denoiser the curvature scores ask (prunes and the final ranking); default ``predict``.
             The pipelines pass one at a fixed guidance scale, so that under a dynamic CFG schedule every score of a
             call is measured in the same field.
+        group: a :class:`~cdgs_gen.parallel.SearchGroup` to spread this one search over the processes of a
+            torch.distributed group (candidate or window parallelism; every process makes the same call and gets
+            the same result); None for one process.
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
@@ -561,8 +619,28 @@ def guided_search(
             f"({latents.shape[0]})."
         )
     hooks = _Hooks(step_callback, progress_bar or _default_progress, guidance, interrupt, score_predict or predict)
+    if group is not None and not isinstance(group, SearchGroup):
+        raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
+    pop = _Population(group, latents.shape[0])
+    if group is None:
+        return _search(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
+    group.check_population(latents.shape[0])
+    group.phase, group.step = "setup", -1
+    group.check_same(latents, "latents")
+    compositor.share = group
+    compositor.share_candidates = latents.shape[0] if group.mode == "candidates" else None
+    try:
+        return _search(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
+    finally:
+        compositor.share, compositor.share_candidates = None, None
+
+
+def _search(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop) -> SearchResult:
+    """The loop of :func:`guided_search` once its inputs are checked (``pop``: this process's share, if any)."""
     if config.effective_composition == "sequential":
-        return _sequential_generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks)
+        return _sequential_generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
+    step_callback, guidance, interrupt = hooks.step_callback, hooks.guidance, hooks.interrupt
+    b = config.num_candidates
     score_predict = hooks.score_predict
     groups = latents.shape[0] // b
     n = scheduler.num_steps
@@ -576,7 +654,8 @@ def guided_search(
     interrupted = False
     with progress(n) as bar:
         for i in range(n):
-            if interrupt is not None and interrupt():
+            pop.at("step", i)
+            if pop.interrupted(interrupt):
                 interrupted = True
                 break
             t = scheduler.timesteps[i]
@@ -595,8 +674,21 @@ def guided_search(
             record = StepRecord(step=i, timestep=float(t), resample=resample, pruned=False)
             copies = None
             if config.prunes_at(i, n):
+                pop.at("prune", i)
                 x, out, copies, scores, survivors = _prune(
-                    predict, score_predict, x, out, window_out, model_in, i, t, scheduler, compositor, config, groups
+                    predict,
+                    score_predict,
+                    x,
+                    out,
+                    window_out,
+                    model_in,
+                    i,
+                    t,
+                    scheduler,
+                    compositor,
+                    config,
+                    groups,
+                    pop,
                 )
                 record.pruned = True
                 if history is not None:
@@ -623,26 +715,34 @@ def guided_search(
         # the clean end holds the anchors themselves: a scheduler's last level may keep abar < 1 (DDIM without
         # set_alpha_to_one), and its matched noise would otherwise stay on the anchored positions
         x = anchors.hold(x)
-    return _finish(score_predict, x, scheduler, compositor, config, groups, history, interrupted)
+    return _finish(score_predict, x, scheduler, compositor, config, groups, history, pop, interrupted)
 
 
-def _finish(predict, x, scheduler, compositor, config, groups, history, interrupted=False) -> SearchResult:
+def _finish(predict, x, scheduler, compositor, config, groups, history, pop, interrupted=False) -> SearchResult:
     """Final ranking: the best ``num_outputs`` distinct candidates per group first (none after an interrupt)."""
     b = config.num_candidates
     scores = None
     k = config.num_outputs
     order = torch.arange(k, device=x.device).expand(groups, k)
+    pop.at("final", scheduler.num_steps)
     if config.scores_final() and not interrupted:
-        all_scores = score_candidates(predict, x, scheduler, compositor, config, phase="final").reshape(groups, b)
-        order = distinct_elites(all_scores, x, k)
+        all_scores = score_candidates(predict, x, scheduler, compositor, config, phase="final")
+        all_scores = pop.gather(all_scores).reshape(groups, b)
+        order = distinct_elites(all_scores, pop.digests(x), k)
         scores = torch.gather(all_scores, 1, order)
     flat = (order + torch.arange(groups, device=x.device)[:, None] * b).reshape(-1)
     return SearchResult(
-        latents=x[flat], scores=scores, population_index=order, history=history, stats=compositor.stats
+        latents=pop.everywhere(x, flat),
+        scores=scores,
+        population_index=order,
+        history=history,
+        stats=pop.total(compositor.stats),
     )
 
 
-def _sequential_generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks) -> SearchResult:
+def _sequential_generation(
+    predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop
+) -> SearchResult:
     """The sequential baseline (``method="sequential"``): windows one after another (left to right, first frame to
     last), each denoised on its own while the positions earlier windows finished are held as anchors, inpainted with
     matched noise at every level and resampled U(t) times (RePaint), so each window continues its finished
@@ -692,9 +792,10 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
             x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
             scheduler.reset_history()
             for i in range(n):
-                if interrupt is not None and interrupt():
+                pop.at("step", k * n + i)
+                if pop.interrupted(interrupt):
                     return _finish(
-                        score_predict, clean, scheduler, compositor, config, groups, history, interrupted=True
+                        score_predict, clean, scheduler, compositor, config, groups, history, pop, interrupted=True
                     )
                 t = scheduler.timesteps[i]
                 if guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
@@ -717,15 +818,16 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
             if prunes and k < m_total - 1 and k % config.prune_every == 0:
                 # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
                 # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
+                pop.at("prune", k * n + n - 1)
                 g = _curvature(score_predict, clean[where], rows, scheduler, compositor, config, phase="prune")
-                cumulative = cumulative + g.double()
+                cumulative = cumulative + pop.gather(g).double()
                 scores = cumulative.reshape(groups, b)
-                index = refill_index(distinct_elites(scores, clean, config.num_elites), b)
+                index = refill_index(distinct_elites(scores, pop.digests(clean), config.num_elites), b)
                 copies = refill_copies(b, config.num_elites, groups, latents.device)
                 copies = copies.reshape(-1, *([1] * (latents.ndim - 1)))
                 fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
-                clean, cumulative = clean[index], cumulative[index]
-                noise = torch.where(copies, fresh * scheduler.init_noise_scale, noise[index])
+                clean, cumulative = pop.take(clean, index), cumulative[index]
+                noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(noise, index))
                 if history is not None:
                     history[-1].pruned = True
                     history[-1].scores, history[-1].survivors = scores.tolist(), index.tolist()
@@ -733,7 +835,7 @@ def _sequential_generation(predict, latents, scheduler, compositor, config, gene
                 changed = step_callback(k, scheduler.timesteps[-1], clean)
                 if changed is not None:
                     clean = changed
-    return _finish(score_predict, clean, scheduler, compositor, config, groups, history)
+    return _finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
 
 
 def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]:

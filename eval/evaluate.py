@@ -473,18 +473,11 @@ def _figures(out: Path, items, summary, metrics, settings) -> list[Path]:
 
 
 def init_distributed(device: str) -> tuple[int, int, str]:
-    """(rank, world size, device) of this process. Under ``accelerate launch`` or torchrun (``WORLD_SIZE`` > 1 in the
-    environment) it joins their process group (NCCL for CUDA, gloo for the CPU) and a ``cuda`` device becomes this
-    process's ``cuda:<LOCAL_RANK>``; one process otherwise."""
-    import torch.distributed as dist
+    """(rank, world size, device) of this process: :func:`cdgs_gen.join_process_group` (the launcher's group, if
+    any)."""
+    from cdgs_gen.parallel import join_process_group
 
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available() and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-    if not (dist.is_available() and dist.is_initialized()):
-        return 0, 1, device
-    if device == "cuda":
-        device = f"cuda:{os.environ.get('LOCAL_RANK', '0')}"
-    return dist.get_rank(), dist.get_world_size(), device
+    return join_process_group(device)
 
 
 def _gather_rows(rows: list[dict], world_size: int) -> list[dict]:

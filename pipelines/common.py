@@ -29,8 +29,10 @@ from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion import resca
 from diffusers.utils import BaseOutput
 
 from cdgs_gen import (
+    PARALLEL_MODES,
     CDGSConfig,
     ResamplingScheduler,
+    SearchGroup,
     SearchResult,
     WindowCompositor,
     WindowRows,
@@ -288,7 +290,35 @@ class CDGSPipelineMixin:
         self._cdgs_defaults(args)
         names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
         self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
+        args.search_group = self._search_group(args)
         return args, config
+
+    def _search_group(self, args) -> SearchGroup | None:
+        """``parallel`` as the core's :class:`SearchGroup` (None for one process), checked before any work."""
+        parallel = args.parallel
+        if parallel is None:
+            return None
+        if isinstance(parallel, str) and parallel in PARALLEL_MODES:
+            group = SearchGroup(parallel)
+        elif isinstance(parallel, SearchGroup):
+            group = parallel
+        else:
+            raise ValueError(
+                f"`parallel` must be None, one of {PARALLEL_MODES} or a cdgs_gen.SearchGroup, got {parallel!r}."
+            )
+        if args.method == "syncdiffusion":
+            raise ValueError(
+                "`parallel` is not offered with `method='syncdiffusion'`: its LPIPS guidance back-propagates through "
+                "the UNet and the VAE outside the window composition; run it on one process per item (the CLI's "
+                "`--parallel items`)."
+            )
+        group.check_population(args.population)
+        return group
+
+    @staticmethod
+    def _decodes_here(args) -> bool:
+        """Whether this process decodes the result: always alone, process 0 only in a parallel call."""
+        return args.search_group is None or args.search_group.is_main
 
     def validate_call(self, **kwargs) -> CDGSConfig:
         """Runs every check a call with these keyword arguments would run, without encoding or generating anything
@@ -441,6 +471,7 @@ class CDGSPipelineMixin:
             guidance=guidance,
             interrupt=lambda: bool(getattr(self, "_interrupt", False)),
             score_predict=score_predict,
+            group=args.search_group,
         )
 
 
@@ -721,6 +752,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             args.image, args.image_position, args.height, args.width, self.vae_scale_factor
         )
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
+        args.population = batch * args.num_candidates
         channels = self.unet.config.in_channels
         f = self.vae_scale_factor
         self._check_latents(args, (batch * args.num_candidates, channels, args.height // f, args.width // f))
@@ -796,6 +828,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         has_nsfw = None
         if args.output_type == "latent":
             image = result.latents
+        elif not self._decodes_here(args):
+            image = None
         else:
             with torch.no_grad():
                 image = decode_panorama(
@@ -1059,9 +1093,10 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             for phase, count in result.stats.by_phase.items():
                 evaluations[phase] = evaluations.get(phase, 0) + count
             best = result.latents[:1].to(dtype)
-            frames = decode(best)  # (1 + 4 (length - 1), H, W, 3)
-            drop = 0 if held <= 0 else 1 + self.vae_scale_factor_temporal * (held - 1)
-            args.frame_sink(frames[drop:])
+            if self._decodes_here(args):
+                frames = decode(best)  # (1 + 4 (length - 1), H, W, 3)
+                drop = 0 if held <= 0 else 1 + self.vae_scale_factor_temporal * (held - 1)
+                args.frame_sink(frames[drop:])
             carried = best if carried is None else torch.cat([carried, best[:, held:]], dim=1)[:, -chunk:]
             finished = start + length
             if getattr(self, "_interrupt", False):
@@ -1112,6 +1147,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         if not isinstance(w, (int, float)) or not 0 < w <= 1:
             raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
+        args.population = batch * args.num_candidates
         cfg = self.transformer.config
         f = self.vae_scale_factor_spatial
         self._check_latents(

@@ -24,7 +24,7 @@ import torch
 from diffusers import CogVideoXPipeline
 from diffusers.utils import BaseOutput
 
-from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
+from cdgs_gen import CDGSConfig, SearchGroup, WindowCompositor, plan_windows
 from cdgs_gen.pipelines.common import (
     CDGSVideoMixin,
     RowConditioning,
@@ -141,6 +141,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         keyframes: dict | None = None,
         frame_sink=None,
         stream_chunk_frames: int | None = None,
+        parallel: str | SearchGroup | None = None,
     ):
         r"""Generates long videos (continuing ``video`` or ``image``, through ``keyframes``, when given).
 
@@ -185,6 +186,12 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
                 chunks, each holding the previous chunk's last latent frames as anchors, so memory stays flat however
                 long ``num_frames`` is; the output's ``frames`` is then None. One prompt, one video, batch layout.
             stream_chunk_frames: pixel frames per stream chunk, 4k+1 (default two windows: 101 for 13-latent windows).
+            parallel: spread this one generation over the processes of a torch.distributed group (``accelerate
+                launch`` / ``torchrun``; every process makes the same call with the same seeds): ``"candidates"``
+                deals the population to the processes, ``"windows"`` splits every model call's windows (for fewer
+                candidates than processes); a :class:`cdgs_gen.SearchGroup` names another group. The result is
+                decoded on process 0 only; on the others ``frames`` is None (and only
+                process 0 calls ``frame_sink``).
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
@@ -309,6 +316,8 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         final = result.latents.to(cond.dtype)
         if output_type == "latent":
             frames = final
+        elif not self._decodes_here(args):
+            frames = None
         else:
             # one video at a time: never hold every decoded candidate at once
             videos = []

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from diffusers import StableDiffusionPipeline
 
-from cdgs_gen import CDGSConfig
+from cdgs_gen import CDGSConfig, SearchGroup
 from cdgs_gen.pipelines.common import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput, RowConditioning
 
 __all__ = ["CDGSPanoramaPipeline", "CDGSPanoramaPipelineOutput"]
@@ -109,6 +109,7 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         inversion_guidance_scale: float | str | None = None,
         image=None,
         image_position: int | str | list | None = None,
+        parallel: str | SearchGroup | None = None,
     ):
         r"""Generates panoramas.
 
@@ -156,6 +157,11 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
                 panorama around it. An image lower than the panorama is centred vertically.
             image_position: the left edge of each image in px (a multiple of the VAE scale factor), or ``"left"``,
                 ``"center"``, ``"right"``; one per image (default ``"left"`` for one image). Images must not overlap.
+            parallel: spread this one generation over the processes of a torch.distributed group (``accelerate
+                launch`` / ``torchrun``; every process makes the same call with the same seeds): ``"candidates"``
+                deals the population to the processes, ``"windows"`` splits every model call's windows (for fewer
+                candidates than processes); a :class:`cdgs_gen.SearchGroup` names another group. The result is
+                decoded on process 0 only; on the others ``images`` is None. Not with ``method="syncdiffusion"``.
             ip_adapter_image, ip_adapter_image_embeds: not supported (a ``ValueError``, as is a loaded IP-Adapter).
 
         Returns:

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from diffusers import StableDiffusionXLPipeline
 
-from cdgs_gen import CDGSConfig
+from cdgs_gen import CDGSConfig, SearchGroup
 from cdgs_gen.pipelines.common import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput, RowConditioning
 
 __all__ = ["CDGSPanoramaXLPipeline", "CDGSPanoramaPipelineOutput"]
@@ -130,6 +130,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         inversion_guidance_scale: float | str | None = None,
         image=None,
         image_position: int | str | list | None = None,
+        parallel: str | SearchGroup | None = None,
     ):
         r"""Generates SDXL panoramas (around ``image`` when given, as ``CDGSPanoramaPipeline``).
 

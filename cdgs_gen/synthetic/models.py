@@ -107,6 +107,26 @@ class _WindowGaussianMixture(ModelMixin, ConfigMixin):
         any_named = named.any(dim=1, keepdim=True)
         return torch.where(any_named & ~named, torch.full_like(named, -1e4, dtype=torch.float32), 0.0)
 
+    # Rows per matrix product. BLAS picks its kernel (and so its rounding) by the number of rows, so a model that
+    # multiplied whatever batch it was given would answer a row differently with other rows beside it. Fixed-size
+    # blocks (the last one zero-padded) make every row's answer independent of its batch: results then do not depend
+    # on ``max_batch_windows`` or on how a parallel search splits the rows between processes.
+    BLOCK_ROWS = 16
+
+    def _blocked_posterior(self, flat: torch.Tensor, abar: torch.Tensor, log_prior: torch.Tensor):
+        n, r = flat.shape[0], self.BLOCK_ROWS
+        pad = (-n) % r
+        if pad:
+            flat = torch.cat([flat, flat.new_zeros(pad, flat.shape[1])])
+            abar = torch.cat([abar, abar[-1:].expand(pad, -1)])
+            log_prior = torch.cat([log_prior, log_prior.new_zeros(pad, log_prior.shape[1])])
+        args = (self.means.double(), self.eigvecs.double(), self.eigvals.double())
+        parts = [
+            mixture_posterior(flat[s : s + r], abar[s : s + r], *args, log_prior[s : s + r])
+            for s in range(0, n + pad, r)
+        ]
+        return torch.cat([p[0] for p in parts])[:n], torch.cat([p[1] for p in parts])[:n]
+
     def predict(self, x: torch.Tensor, timestep, encoder_hidden_states) -> torch.Tensor:
         n = x.shape[0]
         flat = x.reshape(n, -1).double()
@@ -127,9 +147,7 @@ class _WindowGaussianMixture(ModelMixin, ConfigMixin):
         between = 1 / (1 + (sig_lo * (1 - frac) + sig_hi * frac) ** 2)
         abar = torch.where(frac > 0, between, ac[lo])[:, None]
         log_prior = self.style_log_prior(encoder_hidden_states, n, x.device).double()
-        eps, x0 = mixture_posterior(
-            flat, abar, self.means.double(), self.eigvecs.double(), self.eigvals.double(), log_prior
-        )
+        eps, x0 = self._blocked_posterior(flat, abar, log_prior)
         if self.config.prediction_type == "v_prediction":
             out = abar.sqrt() * eps - (1 - abar).sqrt() * x0
         else:

@@ -1,0 +1,130 @@
+"""One generation spread over 2 or 3 processes (torch.distributed, gloo on the CPU, launched as users launch it):
+panoramas and videos of the demo models bit-identical to one process for every method with pruning, in both
+modes; the work really split; a failing process stops the group with a clear error; the CLI's --parallel."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from parallel_cases import CASES, load_pipes, modes_for, run_case
+
+from cdgs_gen import SearchGroup, cli
+
+WORKER = Path(__file__).parent / "parallel_worker.py"
+# three processes deal a population of 4 as 2 / 1 / 1 and split the rows unevenly: the cases whose state moves
+THREE_PROCESS_CASES = ["panorama-cdgs", "panorama-cdgs-splice", "panorama-cdgs-dpm", "video-cdgs", "video-multidiffusion"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict:
+    # one thread per process: the processes share this machine's cores (the results do not depend on it)
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(WORKER.parent)}
+
+
+def _launch(processes: int, *args, timeout: int = 240) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes)]
+    command += ["--master_addr", "127.0.0.1", "--master_port", str(_free_port()), str(WORKER), *map(str, args)]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=_env())
+
+
+@pytest.fixture(scope="module")
+def pipes():
+    return load_pipes()
+
+
+@pytest.fixture(scope="module")
+def reference(pipes):
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = run_case(pipes, name)
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("processes", [2, 3])
+def test_one_generation_on_a_process_group_is_bit_identical_to_one_process(processes, tmp_path, reference):
+    cases = list(CASES) if processes == 2 else THREE_PROCESS_CASES
+    done = _launch(processes, "--out", tmp_path, "--cases", ",".join(cases))
+    assert done.returncode == 0, done.stderr[-4000:]
+    results = [torch.load(tmp_path / f"rank{r}.pt") for r in range(processes)]
+    expected = {f"{name}/{mode}" for name in cases for mode in modes_for(name, processes)}
+    for rank, got in enumerate(results):
+        assert set(got) == expected
+        for key, run in got.items():
+            ref = reference(key.split("/")[0])
+            assert torch.equal(run["latents"], ref["latents"]), f"{key} on process {rank}"
+            if ref["scores"] is None:
+                assert run["scores"] is None
+            else:
+                assert torch.equal(run["scores"], ref["scores"]), f"{key} on process {rank}"
+            assert run["evaluations"] == ref["evaluations"], key  # the group's total, counted as one process does
+    for key in expected:
+        # the work was split: every process evaluated a part, the parts add up to one process's work
+        parts = [got[key]["rows_here"] for got in results]
+        assert sum(parts) == reference(key.split("/")[0])["rows_here"], key
+        assert max(parts) < sum(parts), key
+        if key.endswith("/windows"):  # even shares of every call, give or take a row per call
+            assert max(parts) <= 1.5 * sum(parts) / processes, (key, parts)
+
+
+def test_a_process_failing_mid_run_stops_every_process_with_a_clear_error(tmp_path):
+    done = _launch(3, "--out", tmp_path, "--fail-at", 3, timeout=180)  # a hang would run into the timeout
+    log = done.stdout + done.stderr
+    assert done.returncode != 0
+    # seeds that differ on one process are refused on every process before any model call
+    for rank in range(3):
+        assert f"process {rank} refused: `latents` differs between the processes of the group" in log
+    assert "injected failure on process 1 at step 3" in log
+    for rank in (0, 2):
+        assert f"CDGS parallel search (candidates, process {rank} of 3): the process group broke while" in log
+
+
+def test_a_search_group_needs_a_process_group_and_a_known_mode():
+    with pytest.raises(ValueError, match="`parallel` must be one of"):
+        SearchGroup("pipeline")
+    if not torch.distributed.is_initialized():
+        with pytest.raises(ValueError, match="needs an initialised torch.distributed process group"):
+            SearchGroup("candidates")
+
+
+def test_pipelines_refuse_a_bad_parallel_before_any_work(pipes):
+    pipe = pipes["panorama"]
+    with pytest.raises(ValueError, match="`parallel` must be None, one of"):
+        pipe("a landscape", height=64, width=256, num_inference_steps=4, parallel="gpus")
+    with pytest.raises(ValueError, match="needs an initialised torch.distributed"):
+        pipe("a landscape", height=64, width=256, num_inference_steps=4, parallel="windows")
+
+
+def test_cli_parallel_candidates_writes_what_one_process_writes(tmp_path):
+    prompts = tmp_path / "prompts.txt"
+    prompts.write_text("a wide landscape at sunset\n")
+    flags = ["--prompts", prompts, "--steps", "8", "--width", "256", "--device", "cpu", "--seeds", "3"]
+    command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2"]
+    command += ["--main_process_port", str(_free_port()), "-m", "cdgs_gen.cli", "panorama"]
+    command += [*map(str, flags), "--out", str(tmp_path / "group"), "--parallel", "candidates"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=_env())
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert cli.main(["panorama", *map(str, flags), "--out", str(tmp_path / "one")]) == 0
+    group, one = tmp_path / "group", tmp_path / "one"
+    assert (group / "p0001-s3.png").read_bytes() == (one / "p0001-s3.png").read_bytes()
+    row_group = json.loads((group / "manifest.jsonl").read_text())
+    row_one = json.loads((one / "manifest.jsonl").read_text())
+    assert row_group["key"] == row_one["key"]  # the same item: a job may resume on another number of GPUs
+    assert row_group["nfe"] == row_one["nfe"] and row_group["scores"] == row_one["scores"]
+    assert row_group["parallel"] == {"mode": "candidates", "processes": 2}
+    assert len((group / "manifest.jsonl").read_text().splitlines()) == 1  # written once, by process 0
