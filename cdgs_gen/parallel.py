@@ -61,6 +61,8 @@ def join_process_group(device: str = "cpu") -> tuple[int, int, str]:
         return 0, 1, device
     if device == "cuda":
         device = f"cuda:{os.environ.get('LOCAL_RANK', '0')}"
+    if device.startswith("cuda"):
+        torch.cuda.set_device(torch.device(device))  # NCCL's collectives run on the current device
     return dist.get_rank(), dist.get_world_size(), device
 
 
@@ -131,6 +133,7 @@ class SearchGroup:
         self.log = CommunicationLog()
         self.phase = "setup"  # the search names what it is doing, for the log and for errors
         self.step = -1
+        self.device: torch.device | None = None  # the search's latents' device, set by the search
 
     def __repr__(self) -> str:
         return f"SearchGroup(mode={self.mode!r}, rank={self.rank}, size={self.size}, backend={self.backend!r})"
@@ -255,12 +258,13 @@ class SearchGroup:
         if not sends and not recvs:
             return out
         ops, received = [], []
-        for p, payload in sends:
-            ops.append(dist.P2POp(dist.isend, self._comm_device(payload.contiguous()), p, self.process_group))
+        for p, payload in sends:  # point-to-point peers are named by their global rank
+            peer = self._global_rank(p)
+            ops.append(dist.P2POp(dist.isend, self._comm_device(payload.contiguous()), peer, self.process_group))
         for q, rows in recvs:
             buffer = self._comm_device(tensor.new_empty(len(rows), *tensor.shape[1:]))
             received.append((rows, buffer))
-            ops.append(dist.P2POp(dist.irecv, buffer, q, self.process_group))
+            ops.append(dist.P2POp(dist.irecv, buffer, self._global_rank(q), self.process_group))
         nbytes = sum(b.element_size() * b.numel() for _, b in received)
 
         def exchange():
@@ -315,5 +319,13 @@ class SearchGroup:
                 "process must make the same call with the same seeds (one generator per candidate, seeded the same)."
             )
 
+    def _global_rank(self, group_rank: int) -> int:
+        import torch.distributed as dist
+
+        return group_rank if self.process_group is None else dist.get_global_rank(self.process_group, group_rank)
+
     def _device(self):
-        return torch.device("cuda", torch.cuda.current_device()) if self.backend == "nccl" else torch.device("cpu")
+        """Where small control tensors live: the search's device under NCCL (set by the search), else the CPU."""
+        if self.backend == "nccl":
+            return self.device if self.device is not None else torch.device("cuda", torch.cuda.current_device())
+        return torch.device("cpu")

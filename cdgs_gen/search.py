@@ -625,7 +625,7 @@ def guided_search(
     if group is None:
         return _search(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
     group.check_population(latents.shape[0])
-    group.phase, group.step = "setup", -1
+    group.phase, group.step, group.device = "setup", -1, latents.device
     group.check_same(latents, "latents")
     compositor.share = group
     compositor.share_candidates = latents.shape[0] if group.mode == "candidates" else None

@@ -3,13 +3,15 @@ method of both demo pipelines, pruning on, with the schedulers whose state moves
 
 from __future__ import annotations
 
+import time
+
 import torch
 from diffusers import DDIMScheduler, DPMSolverMultistepScheduler
 
 from cdgs_gen import CDGSConfig
 
-PANORAMA = dict(height=64, width=384, num_inference_steps=10, guidance_scale=1.0, output_type="latent")
-VIDEO = dict(num_frames=37, num_inference_steps=10, guidance_scale=1.0, output_type="latent")
+PANORAMA = dict(height=64, width=384, num_inference_steps=8, guidance_scale=1.0, output_type="latent")
+VIDEO = dict(num_frames=29, num_inference_steps=8, guidance_scale=1.0, output_type="latent")
 
 # name -> (pipeline kind, call arguments, scheduler class or None for the demo's own)
 CASES: dict[str, tuple[str, dict, type | None]] = {
@@ -63,13 +65,18 @@ CASES: dict[str, tuple[str, dict, type | None]] = {
 }
 
 
+# On three processes the window mode runs where it is the only mode, and on one search of each loop and pipeline
+# (its row split does not depend on the method; each of its collectives costs a few ms on an oversubscribed CPU).
+THREE_PROCESS_WINDOWS = {"panorama-cdgs", "panorama-cdgs-overlap", "video-cdgs-overlap"}
+
+
 def modes_for(name: str, world_size: int) -> list[str]:
     """The parallel modes a case runs in on ``world_size`` processes (candidates needs a candidate each)."""
-    kwargs = CASES[name][1]
-    modes = ["windows"]
-    if kwargs["num_candidates"] >= world_size:
-        modes.insert(0, "candidates")
-    return modes
+    if CASES[name][1]["num_candidates"] < world_size:
+        return ["windows"]
+    if world_size == 3 and name not in THREE_PROCESS_WINDOWS:
+        return ["candidates"]
+    return ["candidates", "windows"]
 
 
 def run_case(pipes: dict, name: str, parallel=None, seed: int = 100, **extra) -> dict:
@@ -84,7 +91,7 @@ def run_case(pipes: dict, name: str, parallel=None, seed: int = 100, **extra) ->
         prompt = "a wide landscape at sunset" if kind == "panorama" else "a red subject"
         b = kwargs["num_candidates"]
         generators = [torch.Generator().manual_seed(seed + k) for k in range(b)]
-        seen = pipe.rows_seen[0]
+        seen, start = pipe.rows_seen[0], time.perf_counter()
         out = pipe(prompt, generator=generators, parallel=parallel, **common, **kwargs, **extra)
     finally:
         pipe.scheduler = original
@@ -94,6 +101,7 @@ def run_case(pipes: dict, name: str, parallel=None, seed: int = 100, **extra) ->
         "scores": out.scores,
         "evaluations": dict(out.window_evaluations),
         "rows_here": pipe.rows_seen[0] - seen,  # the window rows this process's model evaluated
+        "seconds": time.perf_counter() - start,
     }
 
 

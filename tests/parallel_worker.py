@@ -1,22 +1,25 @@
-"""Run under ``python -m torch.distributed.run --nproc_per_node P`` by ``test_parallel.py``: every case of
-``parallel_cases.py`` in every mode the group can run it in; each process saves what it got to ``<out>/rank<r>.pt``.
+"""Run by ``test_parallel.py`` under ``python -m torch.distributed.run --nproc_per_node 3``: every case of
+``parallel_cases.py`` on one process (process 2, while 0 and 1 run it), on a group of two (processes 0 and 1, a
+``SearchGroup`` over a sub-group) and on the group of three, in every mode each can run it in; every process saves
+what it got to ``<out>/rank<r>.pt``.
 
-``--fail-at STEP`` instead runs one case and makes process 1 raise at that step (the failure test)."""
+``--fail-at STEP`` instead runs a call whose seeds differ on one process (refused everywhere), then one case in
+which process 1 raises at that step (the failure test)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 
 sys.path.insert(0, str(Path(__file__).parent))
 
 from parallel_cases import CASES, load_pipes, modes_for, run_case  # noqa: E402
 
-from cdgs_gen import join_process_group  # noqa: E402
+from cdgs_gen import SearchGroup, join_process_group  # noqa: E402
 
 
 def main() -> None:
@@ -28,7 +31,7 @@ def main() -> None:
     rank, world, _ = join_process_group("cpu")
     pipes = load_pipes()
     if args.fail_at is not None:
-        try:  # first a call whose seeds differ on one process: refused on every process, before any model call
+        try:  # a call whose seeds differ on one process: refused on every process, before any model call
             run_case(pipes, "panorama-best-of-3", parallel="candidates", seed=100 + (rank == 1))
         except ValueError as error:
             print(f"process {rank} refused: {error}", flush=True)
@@ -40,12 +43,17 @@ def main() -> None:
 
         run_case(pipes, "panorama-cdgs-overlap", parallel="candidates", callback_on_step_end=fail)
         return
+    assert world == 3, "run with --nproc_per_node 3"
+    pair = dist.new_group([0, 1])  # every process creates it; 0 and 1 are its members
     results = {}
     for name in args.cases.split(","):
-        for mode in modes_for(name, world):
-            start = time.perf_counter()
-            results[f"{name}/{mode}"] = run_case(pipes, name, parallel=mode)
-            results[f"{name}/{mode}"]["seconds"] = time.perf_counter() - start
+        if rank == 2:
+            results[f"{name}/1/one"] = run_case(pipes, name)
+        else:
+            for mode in modes_for(name, 2):
+                results[f"{name}/2/{mode}"] = run_case(pipes, name, parallel=SearchGroup(mode, process_group=pair))
+        for mode in modes_for(name, 3):
+            results[f"{name}/3/{mode}"] = run_case(pipes, name, parallel=mode)
     args.out.mkdir(parents=True, exist_ok=True)
     torch.save(results, args.out / f"rank{rank}.pt")
 

@@ -61,29 +61,28 @@ def reference(tmp_path_factory):
     prompts = root / "p.txt"
     prompts.write_text(PROMPTS)
     out = root / "out"
-    subprocess.run(_cmd(prompts, out, "--seeds", "0-1"), check=True, env=_env(), capture_output=True, timeout=300)
+    assert cli.main(_cmd(prompts, out, "--seeds", "0-1")[3:]) == 0  # in this process: the same bytes, no start-up
     return prompts, _outputs(out), {(r["id"], r["key"], r["file"]) for r in _rows(out)}
 
 
 @pytest.mark.parametrize("point", ["probe", "claimed", "partial-written", "renamed", "appended"])
-def test_kill_9_then_resume_is_byte_identical(tmp_path, reference, point):
+def test_kill_9_then_resume_is_byte_identical(tmp_path, reference, point, capsys):
     prompts, expected_files, expected_rows = reference
     out = tmp_path / "out"
     killed = subprocess.run(
         _cmd(prompts, out, "--seeds", "0-1"), env=_env(CDGS_GEN_KILL_AT=point), capture_output=True, timeout=300
     )
     assert killed.returncode == -9, killed.stderr[-500:]
-    resumed = subprocess.run(_cmd(prompts, out, "--seeds", "0-1"), env=_env(), capture_output=True, timeout=300)
-    assert resumed.returncode == 0, resumed.stderr[-500:]
+    assert cli.main(_cmd(prompts, out, "--seeds", "0-1")[3:]) == 0  # the rerun, in this process
     assert _outputs(out) == expected_files
     rows = _rows(out)
     assert {(r["id"], r["key"], r["file"]) for r in rows} == expected_rows
     assert len(rows) == len(expected_rows)  # every item once in the manifest
     assert _leftovers(out) == []  # no partial, probe or claim survives the resume
-    assert b"4 of 4 items" in resumed.stdout
+    assert "4 of 4 items" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("processes", [2, 3])
+@pytest.mark.parametrize("processes", [3])  # two processes: test_cli's accelerate run shares one folder too
 def test_concurrent_processes_compute_each_item_once(tmp_path, reference, processes):
     prompts, expected_files, expected_rows = reference
     out = tmp_path / "out"

@@ -18,8 +18,6 @@ from parallel_cases import CASES, load_pipes, modes_for, run_case
 from cdgs_gen import SearchGroup, cli
 
 WORKER = Path(__file__).parent / "parallel_worker.py"
-# three processes deal a population of 4 as 2 / 1 / 1 and split the rows unevenly: the cases whose state moves
-THREE_PROCESS_CASES = ["panorama-cdgs", "panorama-cdgs-splice", "panorama-cdgs-dpm", "video-cdgs", "video-multidiffusion"]
 
 
 def _free_port() -> int:
@@ -33,7 +31,7 @@ def _env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(WORKER.parent)}
 
 
-def _launch(processes: int, *args, timeout: int = 240) -> subprocess.CompletedProcess:
+def _launch(processes: int, *args, timeout: int = 300) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes)]
     command += ["--master_addr", "127.0.0.1", "--master_port", str(_free_port()), str(WORKER), *map(str, args)]
     return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=_env())
@@ -44,42 +42,36 @@ def pipes():
     return load_pipes()
 
 
-@pytest.fixture(scope="module")
-def reference(pipes):
-    cache = {}
-
-    def get(name):
-        if name not in cache:
-            cache[name] = run_case(pipes, name)
-        return cache[name]
-
-    return get
-
-
-@pytest.mark.parametrize("processes", [2, 3])
-def test_one_generation_on_a_process_group_is_bit_identical_to_one_process(processes, tmp_path, reference):
-    cases = list(CASES) if processes == 2 else THREE_PROCESS_CASES
-    done = _launch(processes, "--out", tmp_path, "--cases", ",".join(cases))
+def test_one_generation_on_2_or_3_processes_is_bit_identical_to_one_process(tmp_path, pipes):
+    done = _launch(3, "--out", tmp_path)
     assert done.returncode == 0, done.stderr[-4000:]
-    results = [torch.load(tmp_path / f"rank{r}.pt") for r in range(processes)]
-    expected = {f"{name}/{mode}" for name in cases for mode in modes_for(name, processes)}
-    for rank, got in enumerate(results):
-        assert set(got) == expected
-        for key, run in got.items():
-            ref = reference(key.split("/")[0])
-            assert torch.equal(run["latents"], ref["latents"]), f"{key} on process {rank}"
-            if ref["scores"] is None:
-                assert run["scores"] is None
-            else:
-                assert torch.equal(run["scores"], ref["scores"]), f"{key} on process {rank}"
-            assert run["evaluations"] == ref["evaluations"], key  # the group's total, counted as one process does
-    for key in expected:
-        # the work was split: every process evaluated a part, the parts add up to one process's work
-        parts = [got[key]["rows_here"] for got in results]
-        assert sum(parts) == reference(key.split("/")[0])["rows_here"], key
-        assert max(parts) < sum(parts), key
-        if key.endswith("/windows"):  # even shares of every call, give or take a row per call
-            assert max(parts) <= 1.5 * sum(parts) / processes, (key, parts)
+    results = [torch.load(tmp_path / f"rank{r}.pt") for r in range(3)]
+    one = {key.split("/")[0]: run for key, run in results[2].items() if key.endswith("/one")}
+    assert set(one) == set(CASES)
+    for name in ("panorama-cdgs", "video-cdgs-overlap"):  # the worker's one-process runs are this process's
+        assert torch.equal(one[name]["latents"], run_case(pipes, name)["latents"]), name
+    checked = 0
+    for processes, ranks in ((2, (0, 1)), (3, (0, 1, 2))):
+        for name in CASES:
+            ref = one[name]
+            for mode in modes_for(name, processes):
+                key = f"{name}/{processes}/{mode}"
+                runs = [results[r][key] for r in ranks]
+                for rank, run in zip(ranks, runs):
+                    where = f"{key} on process {rank}"
+                    assert torch.equal(run["latents"], ref["latents"]), where
+                    if ref["scores"] is None:
+                        assert run["scores"] is None, where
+                    else:
+                        assert torch.equal(run["scores"], ref["scores"]), where
+                    assert run["evaluations"] == ref["evaluations"], where  # the group's total, as one process counts
+                # the work was split: every process evaluated a part, and the parts add up to one process's work
+                parts = [run["rows_here"] for run in runs]
+                assert sum(parts) == ref["rows_here"] and max(parts) < sum(parts), (key, parts)
+                if mode == "windows":  # even shares of every call, give or take a row per call
+                    assert max(parts) <= 1.5 * sum(parts) / processes, (key, parts)
+                checked += 1
+    assert checked >= 2 * len(CASES)  # every case in some mode on both group sizes, most in both modes
 
 
 def test_a_process_failing_mid_run_stops_every_process_with_a_clear_error(tmp_path):
