@@ -277,16 +277,22 @@ class SearchGroup:
         return out
 
     def rows_everywhere(self, tensor: torch.Tensor, index: torch.LongTensor, what: str = "gathering the winners"):
-        """``tensor[index]`` on every process (candidates mode: each row from its owner)."""
+        """``tensor[index]`` on every process (candidates mode: each row broadcast by the process that owns it)."""
         if self.mode == "windows":
             return tensor[index]
+        import torch.distributed as dist
+
         index = index.to("cpu")
         owner = self.owner(tensor.shape[0])[index]
-        rows_by_rank = [index[owner == p] for p in range(self.size)]
-        gathered = self._share(what, tensor, rows_by_rank)
-        order = torch.cat([torch.nonzero(owner == p).flatten() for p in range(self.size)])
-        out = torch.empty_like(gathered)
-        out[order.to(out.device)] = gathered
+        out = tensor[index.to(tensor.device)].clone()  # this process's own rows are right already
+        for j in range(index.shape[0]):
+            src = int(owner[j])
+            buffer = self._comm_device(out[j : j + 1].contiguous())
+            nbytes = 0 if src == self.rank else buffer.element_size() * buffer.numel()
+            self._collective(
+                what, lambda: dist.broadcast(buffer, self._global_rank(src), group=self.process_group), nbytes
+            )
+            out[j : j + 1] = buffer.to(out.device)
         return out
 
     def any(self, flag: bool, what: str = "agreeing on an interrupt") -> bool:

@@ -1,7 +1,8 @@
 """One CDGS panorama on several processes: its candidates dealt between them (``parallel="candidates"``).
 
-    accelerate launch --multi_gpu --num_processes 2 examples/parallel_panorama.py            # demo model, CPU, offline
-    accelerate launch --multi_gpu --num_processes 8 examples/parallel_panorama.py --model stabilityai/stable-diffusion-2-base
+    accelerate launch --multi_gpu --num_processes 2 examples/parallel_panorama.py      # demo model, CPU, offline
+    accelerate launch --multi_gpu --num_processes 8 examples/parallel_panorama.py \
+        --model stabilityai/stable-diffusion-2-base --candidates 16
 
 Every process runs this same script: the same call, the same seeds (one generator per candidate). Process 0 gets
 the decoded panorama and saves it; the others did their share of the search. On the demo model the file is bit for
@@ -42,4 +43,4 @@ out = pipe(
 )
 if rank == 0:
     out.images[0].save(args.out)
-    print(f"{world} process(es): saved {args.out}; score {out.scores[0].tolist()}; evaluations {out.window_evaluations}")
+    print(f"{world} process(es): saved {args.out}; score {out.scores[0].tolist()}; NFE {out.window_evaluations}")

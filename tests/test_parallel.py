@@ -102,6 +102,42 @@ def test_pipelines_refuse_a_bad_parallel_before_any_work(pipes):
         pipe("a landscape", height=64, width=256, num_inference_steps=4, parallel="windows")
 
 
+@pytest.fixture
+def group_of_one():
+    """A gloo process group of one process in this process (torch.distributed initialised, nothing to split)."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{_free_port()}", rank=0, world_size=1)
+    yield
+    dist.destroy_process_group()
+
+
+def test_a_group_of_one_gives_the_plain_result_and_refuses_what_it_cannot_split(pipes, group_of_one):
+    for name in ("panorama-cdgs-overlap", "video-sequential"):
+        for mode in ("candidates", "windows"):
+            assert torch.equal(run_case(pipes, name, parallel=mode)["latents"], run_case(pipes, name)["latents"])
+    with pytest.raises(ValueError, match="not offered with `method='syncdiffusion'`"):
+        pipes["panorama"]("a landscape", height=64, width=256, method="syncdiffusion", parallel="candidates")
+
+
+def test_guided_search_refuses_a_group_that_is_not_a_search_group():
+    from diffusers import DDIMScheduler
+
+    from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+
+    scheduler = DDIMScheduler()
+    scheduler.set_timesteps(4)
+    with pytest.raises(ValueError, match="`group` must be a cdgs_gen.SearchGroup or None, got str"):
+        guided_search(
+            lambda w, t, r: w,
+            torch.zeros(2, 1, 8),
+            ResamplingScheduler(scheduler),
+            WindowCompositor({2: plan_windows(8, 4, 2)}),
+            CDGSConfig(method="multidiffusion", num_candidates=2, num_outputs=1),
+            group="candidates",
+        )
+
+
 def test_cli_parallel_candidates_writes_what_one_process_writes(tmp_path):
     prompts = tmp_path / "prompts.txt"
     prompts.write_text("a wide landscape at sunset\n")

@@ -228,6 +228,9 @@ def report(runs: list, window_ms: dict, latency_us: float, bandwidth_gbs: float)
         largest = max(measured)
         mode = CASES[[c[0] for c in CASES].index(case)][2]
         t1 = ref["total_rows"] * t_w
+        if largest == 1:
+            lines.append("(no process group was measured: run with --processes 1,2,4 for the communication model)")
+            continue
         for processes in sorted(set(measured) | {8}):
             busiest = _shares(ref["calls"], mode, processes, ref["population"]) if processes > 1 else ref["total_rows"]
             if processes == 1:
@@ -252,7 +255,7 @@ def report(runs: list, window_ms: dict, latency_us: float, bandwidth_gbs: float)
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--processes", default="1,2,4")
-    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=4, help="denoising steps (bytes are reported per step and prune)")
     parser.add_argument("--geometry", nargs="+", default=list(GEOMETRIES), choices=list(GEOMETRIES))
     parser.add_argument(
         "--window-ms",
