@@ -12,8 +12,9 @@ How the work is split:
   prune and of the final ranking). A prune all-gathers the scores (one float per candidate and window) and a 128-bit
   digest per candidate (for the duplicate check), then every process computes the same survivors and only the rows a
   process now owns but did not hold travel, point to point (latents, model output, the scheduler's multistep
-  history). The final ranking gathers the scores and then the winners. Window-splice selection compares every pair
-  of candidates on every overlap, so its prunes gather the population's window estimates, latents and outputs.
+  history). The final ranking gathers the scores and each winner is broadcast by its owner. Window-splice
+  selection compares every pair of candidates on every overlap, so its prunes gather the population's window
+  estimates, latents and outputs.
 * ``"windows"``: every process holds the whole population and each model call's rows (windows x candidates) are
   split evenly between the processes and all-gathered before the merge. This is the mode for a population smaller
   than the group (multidiffusion, B = 1) and for the sequential composition's single window at a time.
