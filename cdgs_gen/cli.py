@@ -5,6 +5,7 @@
     cdgs-gen video --prompts prompts/video.jsonl --model zai-org/CogVideoX-2b --num-frames 349 --out runs/video
     accelerate launch -m cdgs_gen.cli panorama ...      # the same job split over every GPU / node
     cdgs-gen panorama --prompts prompts/panorama.txt --out runs/demo   # no --model: the bundled demo model, offline
+    cdgs-gen app                                                       # the web page (pip install "cdgs-gen[app]")
 
 Items are (prompt line, seed) pairs. Every item has a deterministic seed (the line's ``seed``, or each of
 ``--seeds``) and a stable id ``p<line>-s<seed>`` that names its file; nothing is derived from the prompt text. A
@@ -998,6 +999,11 @@ def _world_size() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["app"]:  # the web page (an optional extra): cdgs_gen.app
+        from cdgs_gen.app import main as app_main
+
+        return app_main(argv[1:])
     try:
         return run(argv)
     except SystemExit as exit_:  # argparse: --help (0) or a one-line usage error (2)

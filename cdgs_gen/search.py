@@ -381,6 +381,7 @@ class SearchResult:
 
 StepCallback = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor | None]
 LatentGuidance = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
+EstimateCallback = Callable[[int, torch.Tensor], None]
 
 
 def _default_progress(total: int):
@@ -577,6 +578,7 @@ def guided_search(
     interrupt: Callable[[], bool] | None = None,
     score_predict: WindowPredictor | None = None,
     group: SearchGroup | None = None,
+    estimate_callback: EstimateCallback | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to the window-by-window loop (``composition="sequential"``).
@@ -602,6 +604,10 @@ def guided_search(
         group: a :class:`~cdgs_gen.parallel.SearchGroup` to spread this one search over the processes of a
             torch.distributed group (candidate or window parallelism; every process makes the same call and gets
             the same result); None for one process.
+        estimate_callback: ``estimate_callback(i, x0)`` with the population's Tweedie estimate of the clean sample
+            `(G * B, *S)` (paper Eq. 2, from the composed output already computed: no extra model call) after the
+            model is asked at step ``i``; in the sequential composition, after each window, with the finished
+            positions (``i`` = windows done). For previews of the search (``cdgs-gen app``).
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
@@ -618,7 +624,14 @@ def guided_search(
             f"`generator` is a list of {len(generator)}; pass one generator or one per candidate row "
             f"({latents.shape[0]})."
         )
-    hooks = _Hooks(step_callback, progress_bar or _default_progress, guidance, interrupt, score_predict or predict)
+    hooks = _Hooks(
+        step_callback,
+        progress_bar or _default_progress,
+        guidance,
+        interrupt,
+        score_predict or predict,
+        estimate_callback,
+    )
     if group is not None and not isinstance(group, SearchGroup):
         raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
     pop = _Population(group, latents.shape[0])
@@ -671,6 +684,8 @@ def _search(predict, latents, scheduler, compositor, config, generator, anchors,
                         x_next = anchors.inpaint(x_next, i + 1, scheduler, generator)
                     x = scheduler.renoise(x_next, i, generator)
                     scheduler.reset_history()
+            if hooks.estimate_callback is not None:
+                hooks.estimate_callback(i, scheduler.predict_x0(out, model_in, scheduler.abar(i)))
             record = StepRecord(step=i, timestep=float(t), resample=resample, pruned=False)
             copies = None
             if config.prunes_at(i, n):
@@ -831,6 +846,8 @@ def _sequential_generation(
                 if history is not None:
                     history[-1].pruned = True
                     history[-1].scores, history[-1].survivors = scores.tolist(), index.tolist()
+            if hooks.estimate_callback is not None:
+                hooks.estimate_callback(k + 1, clean)
             if step_callback is not None:
                 changed = step_callback(k, scheduler.timesteps[-1], clean)
                 if changed is not None:
@@ -875,6 +892,7 @@ class _Hooks:
     guidance: LatentGuidance | None
     interrupt: Callable[[], bool] | None
     score_predict: WindowPredictor
+    estimate_callback: EstimateCallback | None = None
 
 
 def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:

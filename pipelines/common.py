@@ -291,6 +291,11 @@ class CDGSPipelineMixin:
         names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
         self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
         args.search_group = self._search_group(args)
+        if args.callback_on_estimate is not None and not callable(args.callback_on_estimate):
+            raise ValueError(
+                f"`callback_on_estimate` must be None or a callable (pipe, i, x0), got "
+                f"{type(args.callback_on_estimate).__name__}."
+            )
         return args, config
 
     def _search_group(self, args) -> SearchGroup | None:
@@ -472,7 +477,12 @@ class CDGSPipelineMixin:
             interrupt=lambda: bool(getattr(self, "_interrupt", False)),
             score_predict=score_predict,
             group=args.search_group,
+            estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
         )
+
+    def _estimates(self, args):
+        """``callback_on_estimate(pipe, i, x0)`` as the core's estimate hook."""
+        return lambda i, x0: args.callback_on_estimate(self, i, x0)
 
 
 # -- panoramas --------------------------------------------------------------------------------------------------------

@@ -142,6 +142,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         frame_sink=None,
         stream_chunk_frames: int | None = None,
         parallel: str | SearchGroup | None = None,
+        callback_on_estimate=None,
     ):
         r"""Generates long videos (continuing ``video`` or ``image``, through ``keyframes``, when given).
 
@@ -192,6 +193,10 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
                 candidates than processes); a :class:`cdgs_gen.SearchGroup` names another group. The result is
                 decoded on process 0 only; on the others ``frames`` is None (and only
                 process 0 calls ``frame_sink``).
+            callback_on_estimate: ``callback_on_estimate(pipe, i, x0)`` after the model is asked at each step
+                ``i``, with every candidate's Tweedie estimate of the clean latents `x0` (batch x num_candidates
+                first; in the sequential composition after each window, the finished part, ``i`` = windows done):
+                previews of the search at no extra model call (the app decodes them).
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).

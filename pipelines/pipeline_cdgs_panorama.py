@@ -110,6 +110,7 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         image=None,
         image_position: int | str | list | None = None,
         parallel: str | SearchGroup | None = None,
+        callback_on_estimate=None,
     ):
         r"""Generates panoramas.
 
@@ -162,6 +163,10 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
                 deals the population to the processes, ``"windows"`` splits every model call's windows (for fewer
                 candidates than processes); a :class:`cdgs_gen.SearchGroup` names another group. The result is
                 decoded on process 0 only; on the others ``images`` is None. Not with ``method="syncdiffusion"``.
+            callback_on_estimate: ``callback_on_estimate(pipe, i, x0)`` after the model is asked at each step
+                ``i``, with every candidate's Tweedie estimate of the clean latents `x0` (batch x num_candidates
+                first; in the sequential composition after each window, the finished part, ``i`` = windows done):
+                previews of the search at no extra model call (the app decodes them).
             ip_adapter_image, ip_adapter_image_embeds: not supported (a ``ValueError``, as is a loaded IP-Adapter).
 
         Returns:

@@ -131,6 +131,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         image=None,
         image_position: int | str | list | None = None,
         parallel: str | SearchGroup | None = None,
+        callback_on_estimate=None,
     ):
         r"""Generates SDXL panoramas (around ``image`` when given, as ``CDGSPanoramaPipeline``).
 

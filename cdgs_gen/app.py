@@ -1,0 +1,473 @@
+"""``cdgs-gen app``: a Gradio page to generate panoramas and long videos, watch the search, compare methods.
+
+    cdgs-gen app                                   # the bundled demo models, offline, on http://127.0.0.1:7860
+    cdgs-gen app --model stabilityai/stable-diffusion-2-base --video-model zai-org/CogVideoX-2b --device cuda
+    python -m cdgs_gen.app ...                      # the same
+
+Gradio is an optional extra (``pip install "cdgs-gen[app]"``). The page's work is done by plain functions
+(:func:`generate`, :func:`compare`, :func:`score_chart`) that the tests call without a browser; the page only wires
+them to inputs. One request runs at a time; the others wait in Gradio's queue. Bad input (a size, a knob) comes
+back as the pipeline's own message on the page (``gr.Error``), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+INSTALL_HINT = 'the app needs Gradio, an optional extra: pip install "cdgs-gen[app]"'
+KINDS = ("panorama", "video")
+
+
+@dataclass
+class Models:
+    """Where the app's pipelines come from (None: the bundled demo model), loaded once, on first use."""
+
+    panorama: str | None = None
+    video: str | None = None
+    device: str = "cpu"
+    dtype: str = "float32"
+    _pipes: dict = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def pipe(self, kind: str):
+        from cdgs_gen.cli import load_pipeline
+
+        with self._lock:
+            if kind not in self._pipes:
+                pipe, model_id, _ = load_pipeline(kind, getattr(self, kind), self.dtype, None)
+                pipe.set_progress_bar_config(disable=True)
+                self._pipes[kind] = (pipe.to(self.device), model_id)
+            return self._pipes[kind]
+
+    @property
+    def demo(self) -> dict:
+        return {kind: getattr(self, kind) is None for kind in KINDS}
+
+
+@dataclass
+class Settings:
+    """One generation's inputs, as the page gives them (prompt lines: one per window region, left to right or in
+    time, when there are several)."""
+
+    kind: str = "panorama"
+    prompt: str = "a wide landscape panorama"
+    method: str = "cdgs"
+    seed: int = 0
+    steps: int = 20
+    num_candidates: int | None = None  # None: the method's own (cdgs: the preset's population; baselines: 1)
+    elite_fraction: float | None = None
+    max_resample: int | None = None
+    width: int = 512  # panorama px
+    height: int = 64
+    num_frames: int = 49  # video
+    preview_every: int = 2  # steps between previews
+
+    def call_kwargs(self, demo: bool) -> dict:
+        lines = [line.strip() for line in self.prompt.splitlines() if line.strip()]
+        if not lines:
+            raise ValueError("`prompt` is empty: type what to generate (one line, or one per region).")
+        prompt = lines[0] if len(lines) == 1 else lines
+        kw = dict(
+            prompt=prompt,
+            method=self.method,
+            num_inference_steps=self.steps,
+            num_candidates=self.num_candidates,
+            elite_fraction=self.elite_fraction,
+            max_resample=self.max_resample,
+        )
+        if len(lines) > 1:
+            kw["prompt_layout"] = "width" if self.kind == "panorama" else "time"
+        if demo:
+            kw["guidance_scale"] = 1.0  # the demo models are exact
+        if self.kind == "panorama":
+            kw.update(height=self.height, width=self.width)
+        else:
+            kw.update(num_frames=self.num_frames)
+        return kw
+
+
+@dataclass
+class Run:
+    """What one generation gives the page."""
+
+    kind: str
+    method: str
+    output: object  # PIL image (panorama) or list of frames (video)
+    file: Path  # the PNG / MP4 to download
+    manifest: dict  # the line cdgs-gen would append to manifest.jsonl
+    history: list | None
+    previews: list = field(default_factory=list)  # (step, [per-candidate preview images])
+
+
+def _check_int(name: str, value, low: int) -> int:
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"`{name}` must be an int >= {low}, got {value!r}.")
+    return value
+
+
+def _preview_images(pipe, kind: str, x0, limit: int = 8) -> list:
+    """Each candidate's Tweedie estimate decoded (a panorama, or a video's middle frame), as PIL images."""
+    import numpy as np
+    import PIL.Image
+    import torch
+
+    images = []
+    with torch.no_grad():
+        for z in x0[:limit]:
+            z = z[None].to(pipe.vae.dtype)
+            if kind == "panorama":
+                pixels = pipe.vae.decode(z / pipe.vae.config.scaling_factor, return_dict=False)[0][0]
+            else:
+                decoded = pipe.decode_latents(z)  # (1, C, F, H, W)
+                pixels = decoded[0, :, decoded.shape[2] // 2]
+            array = ((pixels.float().clamp(-1, 1) + 1) * 127.5).round().byte().permute(1, 2, 0).cpu().numpy()
+            images.append(PIL.Image.fromarray(np.ascontiguousarray(array)))
+    return images
+
+
+def generate(models: Models, settings: Settings, out_dir: Path, on_preview=None, on_progress=None) -> Run:
+    """Runs one generation and writes its file; ``on_preview(step, images)`` gets each candidate's decoded Tweedie
+    estimate every ``preview_every`` steps, ``on_progress(done, total)`` the search's progress. Raises ValueError
+    (the pipeline's own message) for bad input, before any model work."""
+    import torch
+
+    if settings.kind not in KINDS:
+        raise ValueError(f"`kind` must be one of {KINDS}, got {settings.kind!r}.")
+    _check_int("seed", settings.seed, 0)
+    _check_int("preview_every", settings.preview_every, 1)
+    pipe, model_id = models.pipe(settings.kind)
+    kw = settings.call_kwargs(models.demo[settings.kind])
+    b = pipe.validate_call(**kw).num_candidates  # every check, before any work: a ValueError names the argument
+    previews: list = []
+
+    def estimate(p, i, x0):
+        if on_preview is not None and i % settings.preview_every == 0:
+            images = _preview_images(pipe, settings.kind, x0)
+            previews.append((i, images))
+            on_preview(i, images)
+
+    from cdgs_gen.cli import candidate_seed
+
+    generators = [torch.Generator().manual_seed(candidate_seed(settings.seed, k)) for k in range(b)]
+    start = time.perf_counter()
+    with _reporting_progress(pipe, on_progress):
+        result = pipe(**kw, generator=generators, return_history=True, callback_on_estimate=estimate)
+    seconds = time.perf_counter() - start
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = f"{settings.kind}-{settings.method}-s{settings.seed}"
+    if settings.kind == "panorama":
+        output = result.images[0]
+        file = out_dir / f"{stem}.png"
+        output.save(file)
+    else:
+        from diffusers.utils import export_to_video
+
+        output = result.frames[0]
+        file = out_dir / f"{stem}.mp4"
+        export_to_video(output, str(file), fps=8)
+    manifest = {
+        "kind": settings.kind,
+        "prompt": kw["prompt"],
+        "seed": settings.seed,
+        "method": settings.method,
+        "arguments": {k: v for k, v in kw.items() if k != "prompt"},
+        "model": model_id,
+        "file": file.name,
+        "seconds": round(seconds, 4),
+        "nfe": result.window_evaluations,
+        "nfe_total": sum(result.window_evaluations.values()),
+        "scores": None if result.scores is None else result.scores[0].tolist(),
+    }
+    return Run(settings.kind, settings.method, output, file, manifest, result.history, previews)
+
+
+class _Reporter:
+    """A tqdm stand-in for the pipeline's progress bar that reports ``(done, total)``."""
+
+    def __init__(self, total: int, report):
+        self.total, self.done, self.report = total, 0, report
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, n: int = 1):
+        self.done += n
+        self.report(self.done, self.total)
+
+    def set_description(self, *args, **kwargs):
+        pass
+
+    def set_postfix(self, *args, **kwargs):
+        pass
+
+
+class _reporting_progress:
+    """Within it, ``pipe.progress_bar(total=...)`` reports to ``on_progress`` (the page's progress bar)."""
+
+    def __init__(self, pipe, on_progress):
+        self.pipe, self.on_progress = pipe, on_progress
+
+    def __enter__(self):
+        if self.on_progress is not None:
+            self.pipe.progress_bar = lambda total=None, **kw: _Reporter(total or 1, self.on_progress)
+        return self
+
+    def __exit__(self, *exc):
+        self.pipe.__dict__.pop("progress_bar", None)  # back to the pipeline's own method
+        return False
+
+
+def score_chart(history: list | None):
+    """The search over steps: every candidate's score at each prune (lower is better), survivors filled, the pruned
+    hollow. None when the run did not prune."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    prunes = [r for r in (history or []) if r.pruned and r.scores]
+    if not prunes:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for r in prunes:
+        scores = r.scores[0]
+        kept = set(r.survivors or range(len(scores)))
+        for j, score in enumerate(scores):
+            ax.scatter(r.step, score, s=28, color="C0", facecolors="C0" if j in kept else "none")
+    ax.set_xlabel("step")
+    ax.set_ylabel("curvature score (lower is better)")
+    ax.set_title("filled: survived, hollow: pruned", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def compare(models: Models, settings: Settings, methods: list[str], out_dir: Path) -> list[Run]:
+    """The same prompt and seed with each method, in order (NFE and seconds in each run's manifest line)."""
+    if not methods:
+        raise ValueError("pick at least one method to compare.")
+    return [generate(models, _replace(settings, method=m), out_dir) for m in methods]
+
+
+def _replace(settings: Settings, **changes) -> Settings:
+    from dataclasses import replace
+
+    return replace(settings, **changes)
+
+
+def compare_table(runs: list[Run]) -> str:
+    rows = ["| method | NFE | seconds | score |", "|---|---|---|---|"]
+    for run in runs:
+        m = run.manifest
+        score = "-" if m["scores"] is None else f"{m['scores'][0]:.3f}"
+        rows.append(f"| {run.method} | {m['nfe_total']} | {m['seconds']:.2f} | {score} |")
+    return "\n".join(rows)
+
+
+# -- the page ----------------------------------------------------------------------------------------------------
+
+
+def page_handlers(models: Models, out_dir: Path):
+    """The page's two actions as plain functions (the tests call them without a browser): ``generate(kind,
+    prompt, method, seed, steps, candidates, elite_fraction, max_resample, size_a, size_b)``, a generator of page
+    updates (previews while the search runs, then the result), and ``compare(kind, prompt, methods, seed, steps)``.
+    Both turn any failure into ``gr.Error`` with the message (shown on the page, never a traceback)."""
+    import gradio as gr
+
+    demo = models.demo
+
+    def settings_from(kind, prompt, method, seed, steps, candidates, elite, resample, a, b):
+        size = dict(width=int(a), height=int(b)) if kind == "panorama" else dict(num_frames=int(a))
+        return Settings(
+            kind=kind,
+            prompt=prompt,
+            method=method,
+            seed=int(seed),
+            steps=int(steps),
+            num_candidates=int(candidates),
+            elite_fraction=float(elite),
+            max_resample=int(resample),
+            **size,
+        )
+
+    def run_streaming(kind, *values, progress=gr.Progress()):  # noqa: B008 (Gradio's way to ask for a bar)
+        """A generator for the page: previews while the search runs, then the result."""
+        import queue
+
+        settings = settings_from(kind, *values)
+        updates: queue.Queue = queue.Queue()
+        outcome: dict = {}
+
+        def work():
+            try:
+                outcome["run"] = generate(
+                    models,
+                    settings,
+                    out_dir,
+                    on_preview=lambda i, images: updates.put(("preview", i, images)),
+                    on_progress=lambda done, total: updates.put(("progress", done, total)),
+                )
+            except Exception as error:  # shown on the page below
+                outcome["error"] = error
+            updates.put(("done", None, None))
+
+        thread = threading.Thread(target=work, daemon=True)
+        thread.start()
+        gallery: list = []
+        while True:
+            what, a, b = updates.get()
+            if what == "done":
+                break
+            if what == "progress":
+                progress(a / max(1, b), desc=f"search step {a} of {b}")
+            else:
+                gallery = [(image, f"candidate {j} at step {a}") for j, image in enumerate(b)]
+                yield gr.update(), gr.update(value=gallery), gr.update(), gr.update(), gr.update()
+        thread.join()
+        if "error" in outcome:
+            error = outcome["error"]
+            message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
+            raise gr.Error(message)
+        run = outcome["run"]
+        shown = run.output if kind == "panorama" else str(run.file)
+        yield shown, gr.update(value=gallery), str(run.file), json.dumps(run.manifest), score_chart(run.history)
+
+    def run_compare(kind, prompt, methods, seed, steps):
+        settings = Settings(
+            kind=kind,
+            prompt=prompt,
+            seed=int(seed),
+            steps=int(steps),
+            **({"width": 512, "height": 64} if demo.get(kind) and kind == "panorama" else {}),
+            **({"num_frames": 49} if kind == "video" else {}),
+        )
+        try:
+            runs = compare(models, settings, list(methods), out_dir)
+        except Exception as error:  # the message on the page, not a traceback
+            message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
+            raise gr.Error(message) from None
+        if kind == "panorama":
+            stacked = [(run.output, run.method) for run in runs]
+        else:
+            stacked = [(run.output[len(run.output) // 2], f"{run.method} (middle frame)") for run in runs]
+        return stacked, compare_table(runs)
+
+    return run_streaming, run_compare
+
+
+def build(models: Models, out_dir: Path | None = None):
+    """The Gradio Blocks of the app (not launched)."""
+    import gradio as gr
+
+    from cdgs_gen import CDGSConfig
+    from cdgs_gen.pipelines.common import PANORAMA_METHODS, VIDEO_METHODS
+
+    out_dir = Path(out_dir or tempfile.mkdtemp(prefix="cdgs-app-"))
+    demo = models.demo
+
+    run_streaming, run_compare = page_handlers(models, out_dir)
+
+    def tab(kind: str, methods: tuple[str, ...]):
+        with gr.Row():
+            with gr.Column():
+                prompt = gr.Textbox(
+                    label="prompt (several lines: one per region, "
+                    + ("left to right)" if kind == "panorama" else "in time)"),
+                    value="a wide landscape panorama" if kind == "panorama" else "a red subject moving",
+                    lines=2,
+                    elem_id=f"{kind}-prompt",
+                )
+                if kind == "panorama":
+                    a = gr.Number(label="width px", value=512 if demo[kind] else 4608, precision=0)
+                    b = gr.Number(label="height px", value=64 if demo[kind] else 512, precision=0)
+                else:
+                    a = gr.Number(label="frames (4k+1)", value=49 if demo[kind] else 349, precision=0)
+                    b = gr.Number(visible=False, value=0)
+                method = gr.Dropdown(list(methods), value="cdgs", label="method")
+                seed = gr.Number(label="seed", value=0, precision=0)
+                steps = gr.Slider(4, 100, value=20 if demo[kind] else 50, step=1, label="steps")
+                defaults = CDGSConfig.preset(kind)  # the search's own defaults
+                candidates = gr.Slider(1, 16, value=defaults.num_candidates, step=1, label="candidates B")
+                elite = gr.Slider(0.05, 1.0, value=defaults.elite_fraction, step=0.05, label="elite fraction")
+                resample = gr.Slider(
+                    1, 20, value=defaults.effective_max_resample, step=1, label="max resample U (at the first step)"
+                )
+                button = gr.Button(f"Generate {kind}", variant="primary", elem_id=f"{kind}-generate")
+            with gr.Column():
+                if kind == "panorama":
+                    result = gr.Image(label="panorama", type="pil", elem_id=f"{kind}-result")
+                else:
+                    result = gr.Video(label="video", elem_id=f"{kind}-result")
+                previews = gr.Gallery(
+                    label="the search: candidates' Tweedie estimates",
+                    columns=1 if kind == "panorama" else 4,
+                    object_fit="contain",
+                    height=240,
+                )
+                download = gr.File(label="download")
+                manifest = gr.Code(label="manifest line", language="json")
+                chart = gr.Plot(label="scores at each prune", elem_id=f"{kind}-chart")
+        inputs = [gr.State(kind), prompt, method, seed, steps, candidates, elite, resample, a, b]
+        button.click(run_streaming, inputs, [result, previews, download, manifest, chart])
+
+    with gr.Blocks(title="cdgs-gen") as page:
+        gr.Markdown(
+            "# cdgs-gen\nLong panoramas and videos from short-window models with Compositional Diffusion with "
+            "Guided Search: a population of candidates, resampled and pruned by the model's own inversion curvature."
+            + (" Running the bundled demo models (offline)." if all(demo.values()) else "")
+        )
+        with gr.Tab("Panorama"):
+            tab("panorama", PANORAMA_METHODS)
+        with gr.Tab("Video"):
+            tab("video", VIDEO_METHODS)
+        with gr.Tab("Compare"):
+            with gr.Row():
+                with gr.Column():
+                    kind = gr.Radio(list(KINDS), value="panorama", label="kind")
+                    prompt = gr.Textbox(label="prompt", value="a wide landscape panorama")
+                    methods = gr.CheckboxGroup(
+                        list(PANORAMA_METHODS), value=["multidiffusion", "cdgs"], label="methods (same seed)"
+                    )
+                    seed = gr.Number(label="seed", value=0, precision=0)
+                    steps = gr.Slider(4, 100, value=20, step=1, label="steps")
+                    button = gr.Button("Compare", variant="primary", elem_id="compare-run")
+                with gr.Column():
+                    stacked = gr.Gallery(label="side by side", columns=1, elem_id="compare-result")
+                    table = gr.Markdown()
+            button.click(run_compare, [kind, prompt, methods, seed, steps], [stacked, table])
+    page.queue(default_concurrency_limit=1)  # one generation at a time; a second request waits its turn
+    return page
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cdgs-gen app", description=__doc__)
+    parser.add_argument("--model", default=None, help="panorama checkpoint (default: the bundled demo model)")
+    parser.add_argument("--video-model", default=None, help="video checkpoint (default: the bundled demo model)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
+    parser.add_argument("--port", type=int, default=7860)
+    parser.add_argument("--share", action="store_true", help="a public Gradio link (off: 127.0.0.1 only)")
+    args = parser.parse_args(argv)
+    try:
+        import gradio  # noqa: F401
+    except ImportError:
+        print(f"cdgs-gen: error: {INSTALL_HINT}", file=sys.stderr)
+        return 2
+    models = Models(panorama=args.model, video=args.video_model, device=args.device, dtype=args.dtype)
+    build(models).launch(server_name="127.0.0.1", server_port=args.port, share=args.share)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""The web page (``cdgs-gen app``): its functions without a browser, and the real page in headless Chromium."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import sys
+
+import pytest
+
+gr = pytest.importorskip("gradio", reason="the app's tests need the app extra: pip install 'cdgs-gen[app]'")
+
+from cdgs_gen import app, cli  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def models():
+    return app.Models()  # the demo models, offline
+
+
+def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(models, tmp_path):
+    seen = []
+    progress = []
+    run = app.generate(
+        models,
+        app.Settings(kind="panorama", steps=8, num_candidates=4, preview_every=2),
+        tmp_path,
+        on_preview=lambda i, images: seen.append((i, len(images), images[0].size)),
+        on_progress=lambda done, total: progress.append((done, total)),
+    )
+    assert run.file.exists() and run.file.suffix == ".png"
+    assert run.output.size == (512, 64)
+    # the sequential composition reports after each of its 7 windows: previews at windows 2, 4, 6, every candidate
+    assert [s[0] for s in seen] == [2, 4, 6] and all(n == 4 and size == (512, 64) for _, n, size in seen)
+    assert progress[-1][0] == progress[-1][1]  # the page's bar reaches its end
+    line = run.manifest
+    assert line["nfe_total"] == sum(line["nfe"].values()) > 0 and line["file"] == run.file.name
+    assert line["method"] == "cdgs" and line["scores"] is not None
+    # the chart shows every candidate at every prune, the pruned ones hollow
+    prunes = [r for r in run.history if r.pruned]
+    assert prunes
+    figure = app.score_chart(run.history)
+    points = sum(len(c.get_offsets()) for c in figure.axes[0].collections)
+    assert points == sum(len(r.scores[0]) for r in prunes)
+    hollow = sum(
+        1 for c in figure.axes[0].collections if len(c.get_facecolors()) == 0 or c.get_facecolors()[0][3] == 0
+    )
+    assert hollow == sum(len(r.scores[0]) - len(set(r.survivors)) for r in prunes)
+
+
+def test_a_video_comes_as_an_mp4_and_methods_compare_on_one_seed(models, tmp_path):
+    run = app.generate(models, app.Settings(kind="video", steps=8, num_frames=29), tmp_path)
+    assert run.file.suffix == ".mp4" and run.file.stat().st_size > 0 and len(run.output) == 29
+    runs = app.compare(models, app.Settings(kind="panorama", steps=8), ["multidiffusion", "cdgs"], tmp_path)
+    assert [r.method for r in runs] == ["multidiffusion", "cdgs"]
+    table = app.compare_table(runs)
+    for r in runs:  # each method's own NFE and seconds, side by side
+        assert f"| {r.method} | {r.manifest['nfe_total']} |" in table
+    assert runs[0].manifest["nfe_total"] < runs[1].manifest["nfe_total"]  # one candidate against a population
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(width=500), "divisible by 8"),
+        (dict(prompt="  "), "`prompt` is empty"),
+        (dict(elite_fraction=1.5), "elite_fraction"),
+        (dict(seed=-1), "`seed` must be an int >= 0"),
+    ],
+)
+def test_bad_input_is_a_message_on_the_page_not_a_traceback(models, tmp_path, changes, match):
+    with pytest.raises(ValueError, match=match):
+        app.generate(models, app.Settings(kind="panorama", steps=8, **changes), tmp_path)
+    generate, compare = app.page_handlers(models, tmp_path)
+    s = app.Settings(**changes)
+    values = [s.prompt, s.method, s.seed, 8, 4, s.elite_fraction or 0.4, 1, s.width, s.height]
+    with pytest.raises(gr.Error, match=match):
+        list(generate("panorama", *values, progress=lambda *a, **k: None))
+    with pytest.raises(gr.Error, match="pick at least one method"):
+        compare("panorama", "a landscape", [], 0, 8)
+
+
+def test_the_page_queues_requests_one_at_a_time(models, tmp_path):
+    page = app.build(models, tmp_path)
+    assert page._queue.default_concurrency_limit == 1  # a second request waits while one runs
+
+
+def test_cdgs_gen_app_without_gradio_says_how_to_install_it(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "gradio", None)  # import gradio now raises ImportError
+    assert cli.main(["app", "--port", "0"]) == 2
+    assert 'pip install "cdgs-gen[app]"' in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+
+
+@pytest.mark.skipif(
+    not (CHROMIUM and CHROMEDRIVER),
+    reason="no system browser: apt-get install chromium chromium-driver (.ci/run does)",
+)
+def test_the_real_page_in_headless_chromium(models, tmp_path):
+    webdriver = pytest.importorskip("selenium.webdriver", reason="pip install selenium (in the test extra)")
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support import expected_conditions as ec
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    port = _free_port()
+    page = app.build(models, tmp_path / "out")
+    page.launch(server_name="127.0.0.1", server_port=port, prevent_thread_lock=True, quiet=True)
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1400,1800"):
+        options.add_argument(flag)
+    browser = webdriver.Chrome(service=webdriver.ChromeService(executable_path=CHROMEDRIVER), options=options)
+    try:
+        browser.get(f"http://127.0.0.1:{port}/")
+        wait = WebDriverWait(browser, 120)
+        box = wait.until(ec.element_to_be_clickable((By.CSS_SELECTOR, "#panorama-prompt textarea")))
+        box.clear()
+        box.send_keys("a desert panorama at sunset")
+        browser.find_element(By.CSS_SELECTOR, "#panorama-generate").click()
+        image = wait.until(ec.visibility_of_element_located((By.CSS_SELECTOR, "#panorama-result img")))
+        wait.until(lambda b: b.execute_script("return arguments[0].naturalWidth", image) > 0)
+        chart = wait.until(ec.visibility_of_element_located((By.CSS_SELECTOR, "#panorama-chart img")))
+        wait.until(lambda b: b.execute_script("return arguments[0].naturalWidth", chart) > 0)
+        width = browser.execute_script("return arguments[0].naturalWidth", image)
+        shot = tmp_path / "app.png"
+        browser.save_screenshot(str(shot))
+        assert width == 512  # the panorama itself, at its size
+        assert shot.stat().st_size > 10_000
+    finally:
+        browser.quit()
+        page.close()
