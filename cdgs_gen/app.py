@@ -134,10 +134,13 @@ def _preview_images(pipe, kind: str, x0, limit: int = 8) -> list:
     return images
 
 
-def generate(models: Models, settings: Settings, out_dir: Path, on_preview=None, on_progress=None) -> Run:
+def generate(
+    models: Models, settings: Settings, out_dir: Path, on_preview=None, on_progress=None, on_prune=None
+) -> Run:
     """Runs one generation and writes its file; ``on_preview(step, images)`` gets each candidate's decoded Tweedie
-    estimate every ``preview_every`` steps, ``on_progress(done, total)`` the search's progress. Raises ValueError
-    (the pipeline's own message) for bad input, before any model work."""
+    estimate every ``preview_every`` steps, ``on_prune(record)`` each prune's scores and survivors as it happens,
+    ``on_progress(done, total)`` the search's progress. Raises ValueError (the pipeline's own message) for bad
+    input, before any model work."""
     import torch
 
     if settings.kind not in KINDS:
@@ -160,7 +163,13 @@ def generate(models: Models, settings: Settings, out_dir: Path, on_preview=None,
     generators = [torch.Generator().manual_seed(candidate_seed(settings.seed, k)) for k in range(b)]
     start = time.perf_counter()
     with _reporting_progress(pipe, on_progress):
-        result = pipe(**kw, generator=generators, return_history=True, callback_on_estimate=estimate)
+        result = pipe(
+            **kw,
+            generator=generators,
+            return_history=True,
+            callback_on_estimate=estimate,
+            callback_on_prune=None if on_prune is None else (lambda p, record: on_prune(record)),
+        )
     seconds = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"{settings.kind}-{settings.method}-s{settings.seed}"
@@ -253,6 +262,19 @@ def score_chart(history: list | None):
     return fig
 
 
+def population_strip(images: list, vertical: bool = True, gap: int = 2):
+    """The population's previews in one image: one row per candidate (panoramas) or side by side (video frames)."""
+    import PIL.Image
+
+    w, h = images[0].size
+    n = len(images)
+    size = (w, n * h + (n - 1) * gap) if vertical else (n * w + (n - 1) * gap, h)
+    strip = PIL.Image.new("RGB", size, (255, 255, 255))
+    for j, image in enumerate(images):
+        strip.paste(image, (0, j * (h + gap)) if vertical else (j * (w + gap), 0))
+    return strip
+
+
 def compare(models: Models, settings: Settings, methods: list[str], out_dir: Path) -> list[Run]:
     """The same prompt and seed with each method, in order (NFE and seconds in each run's manifest line)."""
     if not methods:
@@ -264,6 +286,17 @@ def _replace(settings: Settings, **changes) -> Settings:
     from dataclasses import replace
 
     return replace(settings, **changes)
+
+
+def prune_line(record) -> str:
+    """One prune as the page's search log shows it: every candidate's score, the survivors marked."""
+    scores = record.scores[0]
+    if record.survivors is None:  # window selection: the best spliced paths' costs, best first
+        return f"step {record.step}: spliced paths " + " ".join(f"{score:.2f}" for score in scores)
+    kept = set(record.survivors)
+    marks = ["**" if j in kept else "~~" for j in range(len(scores))]
+    parts = [f"{mark}{score:.2f}{mark}" for mark, score in zip(marks, scores)]
+    return f"step {record.step}: " + " ".join(parts) + f" ({len(kept)} survive)"
 
 
 def compare_table(runs: list[Run]) -> str:
@@ -317,6 +350,7 @@ def page_handlers(models: Models, out_dir: Path):
                     out_dir,
                     on_preview=lambda i, images: updates.put(("preview", i, images)),
                     on_progress=lambda done, total: updates.put(("progress", done, total)),
+                    on_prune=lambda record: updates.put(("prune", record, None)),
                 )
             except Exception as error:  # shown on the page below
                 outcome["error"] = error
@@ -324,16 +358,20 @@ def page_handlers(models: Models, out_dir: Path):
 
         thread = threading.Thread(target=work, daemon=True)
         thread.start()
-        gallery: list = []
+        strip = None
+        log: list[str] = []
         while True:
             what, a, b = updates.get()
             if what == "done":
                 break
             if what == "progress":
                 progress(a / max(1, b), desc=f"search step {a} of {b}")
+                continue
+            if what == "prune":
+                log.append(prune_line(a))
             else:
-                gallery = [(image, f"candidate {j} at step {a}") for j, image in enumerate(b)]
-                yield gr.update(), gr.update(value=gallery), gr.update(), gr.update(), gr.update()
+                strip = population_strip(b, vertical=kind == "panorama")
+            yield gr.update(), strip, gr.update(), gr.update(), gr.update(), "\n\n".join(log)
         thread.join()
         if "error" in outcome:
             error = outcome["error"]
@@ -341,7 +379,8 @@ def page_handlers(models: Models, out_dir: Path):
             raise gr.Error(message)
         run = outcome["run"]
         shown = run.output if kind == "panorama" else str(run.file)
-        yield shown, gr.update(value=gallery), str(run.file), json.dumps(run.manifest), score_chart(run.history)
+        chart = score_chart(run.history)
+        yield shown, strip, str(run.file), json.dumps(run.manifest), chart, "\n\n".join(log)
 
     def run_compare(kind, prompt, methods, seed, steps):
         settings = Settings(
@@ -358,9 +397,9 @@ def page_handlers(models: Models, out_dir: Path):
             message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
             raise gr.Error(message) from None
         if kind == "panorama":
-            stacked = [(run.output, run.method) for run in runs]
-        else:
-            stacked = [(run.output[len(run.output) // 2], f"{run.method} (middle frame)") for run in runs]
+            stacked = population_strip([run.output for run in runs], vertical=True, gap=6)
+        else:  # each video's middle frame, side by side
+            stacked = population_strip([run.output[len(run.output) // 2] for run in runs], vertical=False, gap=6)
         return stacked, compare_table(runs)
 
     return run_streaming, run_compare
@@ -409,17 +448,19 @@ def build(models: Models, out_dir: Path | None = None):
                     result = gr.Image(label="panorama", type="pil", elem_id=f"{kind}-result")
                 else:
                     result = gr.Video(label="video", elem_id=f"{kind}-result")
-                previews = gr.Gallery(
-                    label="the search: candidates' Tweedie estimates",
-                    columns=1 if kind == "panorama" else 4,
-                    object_fit="contain",
-                    height=240,
+                previews = gr.Image(
+                    label="the search: each candidate's Tweedie estimate (one "
+                    + ("row" if kind == "panorama" else "middle frame")
+                    + " each), updated every two steps",
+                    type="pil",
+                    elem_id=f"{kind}-previews",
                 )
                 download = gr.File(label="download")
                 manifest = gr.Code(label="manifest line", language="json")
                 chart = gr.Plot(label="scores at each prune", elem_id=f"{kind}-chart")
+                log = gr.Markdown(label="prunes (bold: survived)", elem_id=f"{kind}-prunes")
         inputs = [gr.State(kind), prompt, method, seed, steps, candidates, elite, resample, a, b]
-        button.click(run_streaming, inputs, [result, previews, download, manifest, chart])
+        button.click(run_streaming, inputs, [result, previews, download, manifest, chart, log])
 
     with gr.Blocks(title="cdgs-gen") as page:
         gr.Markdown(
@@ -443,7 +484,11 @@ def build(models: Models, out_dir: Path | None = None):
                     steps = gr.Slider(4, 100, value=20, step=1, label="steps")
                     button = gr.Button("Compare", variant="primary", elem_id="compare-run")
                 with gr.Column():
-                    stacked = gr.Gallery(label="side by side", columns=1, elem_id="compare-result")
+                    stacked = gr.Image(
+                        label="the methods in the order picked (panoramas stacked; videos' middle frames)",
+                        type="pil",
+                        elem_id="compare-result",
+                    )
                     table = gr.Markdown()
             button.click(run_compare, [kind, prompt, methods, seed, steps], [stacked, table])
     page.queue(default_concurrency_limit=1)  # one generation at a time; a second request waits its turn

@@ -579,6 +579,7 @@ def guided_search(
     score_predict: WindowPredictor | None = None,
     group: SearchGroup | None = None,
     estimate_callback: EstimateCallback | None = None,
+    prune_callback: Callable[[StepRecord], None] | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to the window-by-window loop (``composition="sequential"``).
@@ -608,6 +609,8 @@ def guided_search(
             `(G * B, *S)` (paper Eq. 2, from the composed output already computed: no extra model call) after the
             model is asked at step ``i``; in the sequential composition, after each window, with the finished
             positions (``i`` = windows done). For previews of the search (``cdgs-gen app``).
+        prune_callback: ``prune_callback(record)`` after each prune with its :class:`StepRecord` (every candidate's
+            score, the survivors), while the search runs.
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
@@ -631,6 +634,7 @@ def guided_search(
         interrupt,
         score_predict or predict,
         estimate_callback,
+        prune_callback,
     )
     if group is not None and not isinstance(group, SearchGroup):
         raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
@@ -706,8 +710,9 @@ def _search(predict, latents, scheduler, compositor, config, generator, anchors,
                     pop,
                 )
                 record.pruned = True
-                if history is not None:
-                    record.scores, record.survivors = scores.tolist(), survivors
+                record.scores, record.survivors = scores.tolist(), survivors
+                if hooks.prune_callback is not None:
+                    hooks.prune_callback(record)
             x_next = scheduler.step(out, i, x, generator, eta=config.eta)
             if copies is not None and copies.any():
                 # refilled copies of one elite would stay bit-identical under a noise-free step: they take the
@@ -843,9 +848,18 @@ def _sequential_generation(
                 fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
                 clean, cumulative = pop.take(clean, index), cumulative[index]
                 noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(noise, index))
+                record = StepRecord(
+                    step=k * n + n - 1,
+                    timestep=float(scheduler.timesteps[-1]),
+                    resample=config.resample_at(n - 1, n),
+                    pruned=True,
+                    scores=scores.tolist(),
+                    survivors=index.tolist(),
+                )
                 if history is not None:
-                    history[-1].pruned = True
-                    history[-1].scores, history[-1].survivors = scores.tolist(), index.tolist()
+                    history[-1] = record
+                if hooks.prune_callback is not None:
+                    hooks.prune_callback(record)
             if hooks.estimate_callback is not None:
                 hooks.estimate_callback(k + 1, clean)
             if step_callback is not None:
@@ -893,6 +907,7 @@ class _Hooks:
     interrupt: Callable[[], bool] | None
     score_predict: WindowPredictor
     estimate_callback: EstimateCallback | None = None
+    prune_callback: Callable[[StepRecord], None] | None = None
 
 
 def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:

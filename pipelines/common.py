@@ -291,11 +291,10 @@ class CDGSPipelineMixin:
         names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
         self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
         args.search_group = self._search_group(args)
-        if args.callback_on_estimate is not None and not callable(args.callback_on_estimate):
-            raise ValueError(
-                f"`callback_on_estimate` must be None or a callable (pipe, i, x0), got "
-                f"{type(args.callback_on_estimate).__name__}."
-            )
+        for name, signature in (("callback_on_estimate", "(pipe, i, x0)"), ("callback_on_prune", "(pipe, record)")):
+            hook = getattr(args, name)
+            if hook is not None and not callable(hook):
+                raise ValueError(f"`{name}` must be None or a callable {signature}, got {type(hook).__name__}.")
         return args, config
 
     def _search_group(self, args) -> SearchGroup | None:
@@ -478,6 +477,7 @@ class CDGSPipelineMixin:
             score_predict=score_predict,
             group=args.search_group,
             estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
+            prune_callback=None if args.callback_on_prune is None else (lambda r: args.callback_on_prune(self, r)),
         )
 
     def _estimates(self, args):

@@ -143,6 +143,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         stream_chunk_frames: int | None = None,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
+        callback_on_prune=None,
     ):
         r"""Generates long videos (continuing ``video`` or ``image``, through ``keyframes``, when given).
 
@@ -197,6 +198,8 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
                 ``i``, with every candidate's Tweedie estimate of the clean latents `x0` (batch x num_candidates
                 first; in the sequential composition after each window, the finished part, ``i`` = windows done):
                 previews of the search at no extra model call (the app decodes them).
+            callback_on_prune: ``callback_on_prune(pipe, record)`` after each prune, with its
+                :class:`~cdgs_gen.StepRecord` (every candidate's score, the survivors), while the search runs.
 
         Returns:
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).

@@ -111,6 +111,7 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         image_position: int | str | list | None = None,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
+        callback_on_prune=None,
     ):
         r"""Generates panoramas.
 
@@ -167,6 +168,8 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
                 ``i``, with every candidate's Tweedie estimate of the clean latents `x0` (batch x num_candidates
                 first; in the sequential composition after each window, the finished part, ``i`` = windows done):
                 previews of the search at no extra model call (the app decodes them).
+            callback_on_prune: ``callback_on_prune(pipe, record)`` after each prune, with its
+                :class:`~cdgs_gen.StepRecord` (every candidate's score, the survivors), while the search runs.
             ip_adapter_image, ip_adapter_image_embeds: not supported (a ``ValueError``, as is a loaded IP-Adapter).
 
         Returns:

@@ -132,6 +132,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         image_position: int | str | list | None = None,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
+        callback_on_prune=None,
     ):
         r"""Generates SDXL panoramas (around ``image`` when given, as ``CDGSPanoramaPipeline``).
 

@@ -19,14 +19,14 @@ def models():
 
 
 def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(models, tmp_path):
-    seen = []
-    progress = []
+    seen, progress, pruned = [], [], []
     run = app.generate(
         models,
         app.Settings(kind="panorama", steps=8, num_candidates=4, preview_every=2),
         tmp_path,
         on_preview=lambda i, images: seen.append((i, len(images), images[0].size)),
         on_progress=lambda done, total: progress.append((done, total)),
+        on_prune=lambda record: pruned.append((len(seen), record)),
     )
     assert run.file.exists() and run.file.suffix == ".png"
     assert run.output.size == (512, 64)
@@ -38,7 +38,10 @@ def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(mo
     assert line["method"] == "cdgs" and line["scores"] is not None
     # the chart shows every candidate at every prune, the pruned ones hollow
     prunes = [r for r in run.history if r.pruned]
-    assert prunes
+    assert prunes and [r for _, r in pruned] == prunes  # every prune reported while the search ran
+    assert pruned[0][0] < len(seen)  # ... before the last preview, not after the run
+    line = app.prune_line(prunes[0])
+    assert line.startswith(f"step {prunes[0].step}: ") and line.count("**") == 2 * len(set(prunes[0].survivors))
     figure = app.score_chart(run.history)
     points = sum(len(c.get_offsets()) for c in figure.axes[0].collections)
     assert points == sum(len(r.scores[0]) for r in prunes)
@@ -129,6 +132,10 @@ def test_the_real_page_in_headless_chromium(models, tmp_path):
         image = wait.until(ec.visibility_of_element_located((By.CSS_SELECTOR, "#panorama-result img")))
         wait.until(lambda b: b.execute_script("return arguments[0].naturalWidth", image) > 0)
         chart = wait.until(ec.visibility_of_element_located((By.CSS_SELECTOR, "#panorama-chart img")))
+        log = browser.find_element(By.CSS_SELECTOR, "#panorama-prunes").text
+        assert "survive" in log  # the search log: every prune's scores
+        strip = browser.find_element(By.CSS_SELECTOR, "#panorama-previews img")
+        assert browser.execute_script("return arguments[0].naturalHeight", strip) == 4 * 64 + 3 * 2  # 4 candidates
         wait.until(lambda b: b.execute_script("return arguments[0].naturalWidth", chart) > 0)
         width = browser.execute_script("return arguments[0].naturalWidth", image)
         shot = tmp_path / "app.png"
