@@ -64,8 +64,8 @@ class Settings:
     num_candidates: int | None = None  # None: the method's own (cdgs: the preset's population; baselines: 1)
     elite_fraction: float | None = None
     max_resample: int | None = None
-    width: int = 512  # panorama px
-    height: int = 64
+    width: int | None = 512  # panorama px (the demo's; None: the pipeline's default)
+    height: int | None = 64
     num_frames: int = 49  # video
     preview_every: int = 2  # steps between previews
 
@@ -86,8 +86,8 @@ class Settings:
             kw["prompt_layout"] = "width" if self.kind == "panorama" else "time"
         if demo:
             kw["guidance_scale"] = 1.0  # the demo models are exact
-        if self.kind == "panorama":
-            kw.update(height=self.height, width=self.width)
+        if self.kind == "panorama":  # None: the pipeline's default (one window high, four wide)
+            kw.update({k: v for k, v in dict(height=self.height, width=self.width).items() if v is not None})
         else:
             kw.update(num_frames=self.num_frames)
         return kw
@@ -388,7 +388,7 @@ def page_handlers(models: Models, out_dir: Path):
             prompt=prompt,
             seed=int(seed),
             steps=int(steps),
-            **({"width": 512, "height": 64} if demo.get(kind) and kind == "panorama" else {}),
+            **({} if demo.get(kind) else {"width": None, "height": None}),
             **({"num_frames": 49} if kind == "video" else {}),
         )
         try:
