@@ -16,6 +16,7 @@ CONSUMERS = ("cdgs_gen.pipelines", "cdgs_gen.eval", "transformers", "open_clip",
 PACKAGE = Path(__file__).resolve().parents[1] / "cdgs_gen"
 NOT_CORE = {
     "cli.py": "the application: it loads pipelines by design",
+    "app.py": "the web page, an application like the CLI: it loads pipelines by design",
     "synthetic/models.py": "the demo models themselves (closed-form stand-ins for UNet, transformer, text encoder)",
     "synthetic/__init__.py": "the demo loaders: they load the demo pipelines lazily, by name",
     "testing/tiny_components.py": "test fixtures: tiny UNet / transformer / text encoder built from configs",

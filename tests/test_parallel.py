@@ -31,8 +31,10 @@ def _env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(WORKER.parent)}
 
 
-def _launch(processes: int, *args, timeout: int = 300) -> subprocess.CompletedProcess:
+def _launch(processes: int, *args, timeout: int = 300, monitor: float | None = None) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes)]
+    if monitor is not None:  # how often the launcher looks at its processes (it stops them all once one fails)
+        command += ["--monitor-interval", str(monitor)]
     command += ["--master_addr", "127.0.0.1", "--master_port", str(_free_port()), str(WORKER), *map(str, args)]
     return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=_env())
 
@@ -75,7 +77,10 @@ def test_one_generation_on_2_or_3_processes_is_bit_identical_to_one_process(tmp_
 
 
 def test_a_process_failing_mid_run_stops_every_process_with_a_clear_error(tmp_path):
-    done = _launch(3, "--out", tmp_path, "--fail-at", 3, timeout=180)  # a hang would run into the timeout
+    # the launcher stops every process once one has failed; looking every 5 s, it lets the others meet the broken
+    # group themselves first (else, on a loaded machine, some are stopped before they can say so). A hang would run
+    # into the timeout.
+    done = _launch(3, "--out", tmp_path, "--fail-at", 3, timeout=180, monitor=5)
     log = done.stdout + done.stderr
     assert done.returncode != 0
     # seeds that differ on one process are refused on every process before any model call
