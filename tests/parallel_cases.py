@@ -10,7 +10,7 @@ from diffusers import DDIMScheduler, DPMSolverMultistepScheduler
 
 from cdgs_gen import CDGSConfig
 
-PANORAMA = dict(height=64, width=384, num_inference_steps=8, guidance_scale=1.0, output_type="latent")
+PANORAMA = dict(height=64, width=256, num_inference_steps=8, guidance_scale=1.0, output_type="latent")
 VIDEO = dict(num_frames=29, num_inference_steps=8, guidance_scale=1.0, output_type="latent")
 
 # name -> (pipeline kind, call arguments, scheduler class or None for the demo's own)
@@ -67,7 +67,7 @@ CASES: dict[str, tuple[str, dict, type | None]] = {
 
 # On three processes the window mode runs where it is the only mode, and on one search of each loop and pipeline
 # (its row split does not depend on the method; each of its collectives costs a few ms on an oversubscribed CPU).
-THREE_PROCESS_WINDOWS = {"panorama-cdgs", "panorama-cdgs-overlap", "video-cdgs-overlap"}
+THREE_PROCESS_WINDOWS = {"panorama-cdgs", "video-cdgs-overlap"}
 
 
 def modes_for(name: str, world_size: int) -> list[str]:

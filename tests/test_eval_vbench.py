@@ -456,14 +456,9 @@ def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_
         "temporal_flickering",
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
-    single = subprocess.run(
-        [sys.executable, "-m", "cdgs_gen.eval.evaluate", *common, "--out", str(tmp_path / "one")],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert single.returncode == 0, single.stderr[-2000:]
+    from cdgs_gen.eval import evaluate
+
+    assert evaluate.main([*common, "--out", str(tmp_path / "one")]) == 0  # one process: this one
     launched = subprocess.run(
         [
             sys.executable,
