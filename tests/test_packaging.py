@@ -24,8 +24,9 @@ PROBE = (
 
 
 def _copy_source(dst: Path) -> Path:
+    # the source tree only: a virtual environment kept in the checkout (.venv) is gigabytes, copied twice per run
     ignore = shutil.ignore_patterns(
-        ".git", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache", "runs"
+        ".git", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache", "runs", ".venv", "venv", ".tox"
     )
     shutil.copytree(ROOT, dst, ignore=ignore)
     return dst
