@@ -21,6 +21,7 @@ NOT_CORE = {
     "synthetic/__init__.py": "the demo loaders: they load the demo pipelines lazily, by name",
     "testing/tiny_components.py": "test fixtures: tiny UNet / transformer / text encoder built from configs",
     "testing/fit_demo_models.py": "fits the demo models' weights: builds their text encoders and denoisers",
+    "testing/train_demo_models.py": "trains the demo networks (a UNet2DConditionModel, a CogVideoXTransformer3DModel)",
 }
 
 

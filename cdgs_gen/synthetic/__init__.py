@@ -9,27 +9,40 @@ from pathlib import Path
 
 from .worlds import (
     PANORAMA_STYLES,
+    SMOOTH_FLOOR_RATIO,
     VIDEO_SUBJECTS,
     CoherenceReport,
     PanoramaWorld,
     VideoWorld,
+    boundary_energy,
     check_coherence,
+    check_every_offset,
     nll_threshold,
+    seam_cost,
+    seam_ratio,
+    window_gaps,
 )
 
 DEMO_DIR = Path(__file__).parent / "demo_models"
 
 __all__ = [
     "DEMO_DIR",
+    "DEMO_WORLDS",
     "PANORAMA_STYLES",
+    "SMOOTH_FLOOR_RATIO",
     "VIDEO_SUBJECTS",
     "CoherenceReport",
     "PanoramaWorld",
     "VideoWorld",
+    "boundary_energy",
     "check_coherence",
+    "check_every_offset",
     "load_demo_panorama",
     "load_demo_video",
     "nll_threshold",
+    "seam_cost",
+    "seam_ratio",
+    "window_gaps",
 ]
 
 
@@ -38,8 +51,9 @@ def _load(kind: str, cls_path: str, path=None, **kwargs):
 
     folder = Path(path) if path is not None else DEMO_DIR / kind
     if not (folder / "model_index.json").is_file():
+        script = "train_demo_models" if kind.endswith("_trained") else "fit_demo_models"
         raise FileNotFoundError(
-            f"the demo {kind} model is not at {folder}; rebuild it with `python -m cdgs_gen.testing.fit_demo_models`."
+            f"the demo {kind} model is not at {folder}; rebuild it with `python -m cdgs_gen.testing.{script}`."
         )
     # diffusers loads the closed-form components by module name only once that module has been imported
     importlib.import_module("cdgs_gen.synthetic.models")
@@ -49,13 +63,55 @@ def _load(kind: str, cls_path: str, path=None, **kwargs):
     return pipe
 
 
-def load_demo_panorama(path=None, **kwargs):
+DEMO_WORLDS = ("default", "smooth")
+
+
+def _check_world(world: str) -> None:
+    if world not in DEMO_WORLDS:
+        raise ValueError(f"`world` must be one of {DEMO_WORLDS}, got {world!r}.")
+
+
+def _exact(kind: str):
+    # the smooth worlds' exact models are built from the worlds' own moments in about a second, not shipped
+    from cdgs_gen.testing import fit_demo_models
+
+    if kind == "panorama":
+        pipe = fit_demo_models.build_panorama_pipeline(world=PanoramaWorld().smooth(), exact=True)
+    else:
+        pipe = fit_demo_models.build_video_pipeline(world=VideoWorld().smooth(), exact=True)
+    pipe.set_progress_bar_config(leave=False)
+    return pipe
+
+
+def _pick(kind: str, world: str, trained: bool) -> str | None:
+    """The shipped folder to load, or None for the smooth world's exact model (built in process)."""
+    _check_world(world)
+    if trained and world != "smooth":
+        raise ValueError(f"`trained=True` is shipped for world='smooth' only, got world={world!r}.")
+    if trained:
+        return f"{kind}_smooth_trained"
+    return None if world == "smooth" else kind
+
+
+def load_demo_panorama(path=None, world: str = "default", trained: bool = False, **kwargs):
     """The bundled demo panorama pipeline (a ``CDGSPanoramaPipeline``): 64-px-high scenes in four styles
-    (day, sunset, night, desert); windows 128 px wide. Use ``guidance_scale=1.0`` (the model is exact)."""
-    return _load("panorama", "cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline", path, **kwargs)
+    (day, sunset, night, desert); windows 128 px wide. Use ``guidance_scale=1.0`` (the model is exact).
+
+    ``world="smooth"``: the exact model of :meth:`PanoramaWorld().smooth() <GaussianWorld.smooth>` (the noise floor's
+    variance / 100), built in process; with ``trained=True`` a ``UNet2DConditionModel`` trained on that world
+    (``python -m cdgs_gen.testing.train_demo_models``), loaded with ``from_pretrained``."""
+    folder = _pick("panorama", world, trained)
+    if folder is None:
+        return _exact("panorama")
+    cls = "cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline"
+    return _load(folder, cls, path, **kwargs)
 
 
-def load_demo_video(path=None, **kwargs):
+def load_demo_video(path=None, world: str = "default", trained: bool = False, **kwargs):
     """The bundled demo video pipeline (a ``CDGSLongVideoPipeline``): 64 x 64 clips of a red, green, blue or yellow
-    subject; native clip 13 frames. Use ``guidance_scale=1.0``."""
-    return _load("video", "cdgs_gen.pipelines.pipeline_cdgs_long_video.CDGSLongVideoPipeline", path, **kwargs)
+    subject; native clip 13 frames. Use ``guidance_scale=1.0``. ``world`` and ``trained`` as in
+    :func:`load_demo_panorama` (the trained model is a ``CogVideoXTransformer3DModel``)."""
+    folder = _pick("video", world, trained)
+    if folder is None:
+        return _exact("video")
+    return _load(folder, "cdgs_gen.pipelines.pipeline_cdgs_long_video.CDGSLongVideoPipeline", path, **kwargs)

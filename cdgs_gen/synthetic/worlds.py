@@ -11,13 +11,23 @@ noise`` with a stationary Gaussian process ``z`` along the width (panorama) or t
 
 Values live in latent space, which for the demo models is the image at 1/8 resolution with channels = RGB in
 [-1, 1] (the demo VAE upsamples); so a sample can be looked at directly.
+
+**Smoothness.** ``noise_std`` is the per-value noise floor of the window covariance. Today's worlds (0.04) hide a
+seam: a jump of a few hundredths between two columns or frames costs little next to independent noise of that size.
+:meth:`GaussianWorld.smooth` divides the floor's variance by 100 (std 0.004), as real skies, walls and water are
+smooth: there a jump is far less likely than any lone sample (:func:`seam_cost` says by how much, in nats).
+:func:`check_every_offset` judges every crop at stride 1, not at the plan's windows, and :func:`seam_ratio` measures
+the difference energy across window boundaries of a decoded output against the same statistic elsewhere.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
+
+# The smooth variants' noise floor: the variance of today's floor (noise_std 0.04) over 100.
+SMOOTH_FLOOR_RATIO = 0.01
 
 
 def _se_kernel(n: int, lengthscale: float, variance: float) -> torch.Tensor:
@@ -57,14 +67,32 @@ class GaussianWorld:
     def window_moments(self, style: str, window: int) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
 
+    def smooth(self, floor_ratio: float = SMOOTH_FLOOR_RATIO):
+        """The same world with its per-value noise floor's variance times ``floor_ratio`` (default 1/100)."""
+        if not 0 < floor_ratio <= 1:
+            raise ValueError(f"`floor_ratio` must be in (0, 1], got {floor_ratio!r}.")
+        return replace(self, noise_std=self.noise_std * floor_ratio**0.5)
+
+    @property
+    def is_smooth(self) -> bool:
+        return self.noise_std < 0.04 - 1e-12
+
+    def _distributions(self, window: int) -> list:
+        # the Cholesky factors of every style's window covariance, once per window size (checking every offset of
+        # a long sample asks for the same few thousand-dimensional Gaussians hundreds of times)
+        cache = self.__dict__.setdefault("_nll_cache", {})
+        key = (window, self.noise_std)
+        if key not in cache:
+            cache[key] = [
+                torch.distributions.MultivariateNormal(*self.window_moments(style, window))
+                for style in self.style_names()
+            ]
+        return cache[key]
+
     def window_nll(self, windows: torch.Tensor, window: int) -> torch.Tensor:
         """`(N, *window_shape)` -> `(N, K)` exact negative log-likelihood per style, per dimension (nats)."""
         x = windows.reshape(windows.shape[0], -1).double()
-        out = []
-        for style in self.style_names():
-            mean, cov = self.window_moments(style, window)
-            dist = torch.distributions.MultivariateNormal(mean, covariance_matrix=cov)
-            out.append(-dist.log_prob(x) / x.shape[1])
+        out = [-dist.log_prob(x) / x.shape[1] for dist in self._distributions(window)]
         return torch.stack(out, dim=1)
 
 
@@ -110,6 +138,7 @@ class PanoramaWorld(GaussianWorld):
         return scene + noise
 
     def window_moments(self, style: str, window: int):
+        """Mean `(D,)` and covariance `(D, D)` of a `(3, H, window)` crop of one style (flattened row-major)."""
         mean, loading = self.profile(style)
         m = mean[:, :, None].expand(3, self.height, window).reshape(-1)
         kg = _se_kernel(window, self.ridge_lengthscale, self.ridge_std**2)
@@ -160,6 +189,7 @@ class VideoWorld(GaussianWorld):
         return clip + torch.randn(clip.shape, generator=generator, dtype=torch.float64) * self.noise_std
 
     def window_moments(self, style: str, window: int):
+        """Mean `(D,)` and covariance `(D, D)` of a `(window, 3, S, S)` clip of one style (flattened row-major)."""
         mean, d_col, d_row = self.frame_basis(style)
         m = mean[None].expand(window, *mean.shape).reshape(-1)
         kt = _se_kernel(window, self.motion_lengthscale, self.motion_std**2)
@@ -222,3 +252,82 @@ def check_coherence(
     ood = (best.values > threshold).tolist()
     switches = sum(a != b for a, b in zip(styles, styles[1:]))
     return CoherenceReport(styles, best.values.tolist(), ood, switches, switches == 0 and not any(ood))
+
+
+def check_every_offset(world: GaussianWorld, sample: torch.Tensor, axis: int, window: int, threshold: float):
+    """:func:`check_coherence` at stride 1: every crop of ``window`` along ``axis``, wherever it starts, so a crop
+    that straddles a window boundary of the generating plan is judged like any other (a seam cannot hide between
+    the plan's windows)."""
+    return check_coherence(world, sample, axis, window, 1, threshold)
+
+
+def seam_cost(world: GaussianWorld, axis: int, window: int, jump: float, count: int = 256, seed: int = 0) -> dict:
+    """What a seam costs on ``world``: exact windows of one style with a step of ``jump`` added to every value from
+    the middle of the window on (the same image on both sides, shifted), against the same windows without it.
+
+    Returns the mean NLL increase in nats per value and for the whole window, and the fraction of seamed windows
+    still under the world's own 0.9999 quantile (:func:`nll_threshold`)."""
+    gen = torch.Generator().manual_seed(seed)
+    style = world.style_names()[0]
+    mean, cov = world.window_moments(style, window)
+    x = mean + torch.randn(count, mean.numel(), generator=gen, dtype=torch.float64) @ torch.linalg.cholesky(cov).T
+    shape = _window_shape(world, window)
+    x = x.reshape(count, *shape)
+    step = torch.zeros(shape, dtype=torch.float64)
+    step.narrow(axis, window // 2, window - window // 2).fill_(jump)
+    before = world.window_nll(x, window).min(dim=1).values
+    after = world.window_nll(x + step, window).min(dim=1).values
+    threshold = nll_threshold(world, window)
+    per_value = float((after - before).mean())
+    return {
+        "jump": jump,
+        "nats_per_value": per_value,
+        "nats_per_window": per_value * mean.numel(),
+        "in_distribution": float((after <= threshold).double().mean()),
+    }
+
+
+def _window_shape(world: GaussianWorld, window: int) -> tuple[int, ...]:
+    if isinstance(world, PanoramaWorld):
+        return (3, world.height, window)
+    return (window, 3, world.size, world.size)
+
+
+def boundary_energy(
+    sample: torch.Tensor, axis: int, gaps: list[int], band: int = 1, offset: int | None = None
+) -> tuple[float, float]:
+    """Mean squared difference between neighbours along ``axis`` in the bands at the ``gaps``, and the same mean over
+    every other difference.
+
+    A gap ``g`` sits between latent positions ``g - 1`` and ``g``. On a latent (``band=1``) its band is the one
+    difference between them. On a decoded sample a latent step spreads over ``band`` differences (the decoder's
+    upsampling), starting at difference ``band * g - offset``: ``offset = band // 2`` for the demo VAE's bilinear
+    upsampling of a panorama's width (pixel ``8g - 4`` to ``8g + 4``), ``offset = band`` for its causal decode in
+    time (frames ``4(g - 1)`` to ``4g`` move from latent ``g - 1`` to ``g``).
+
+    Returns ``(at the gaps, elsewhere)``."""
+    offset = (band // 2 if band > 1 else 1) if offset is None else offset
+    diff = sample.double().diff(dim=axis).pow(2)
+    diff = diff.movedim(axis, 0).reshape(diff.shape[axis], -1).mean(dim=1)  # (L - 1,) mean over the other axes
+    at = torch.zeros(diff.shape[0], dtype=torch.bool)
+    for g in gaps:
+        lo = max(band * g - offset, 0)
+        at[lo : lo + band] = True
+    if not at.any() or at.all():
+        raise ValueError(f"`gaps` must mark some but not all differences, got {gaps!r} on length {diff.shape[0] + 1}.")
+    return float(diff[at].mean()), float(diff[~at].mean())
+
+
+def seam_ratio(sample: torch.Tensor, axis: int, gaps: list[int], band: int = 1, offset: int | None = None) -> float:
+    """The seam measure: difference energy across the window boundaries over the difference energy elsewhere
+    (:func:`boundary_energy`). A stationary sample gives about 1 (the world's lone samples say how close); a seam at
+    every boundary gives more. ``sample`` is one output, latent or decoded (`(C, H, W)` with ``axis=2``,
+    `(C, F, H, W)` with ``axis=1``); ``gaps`` are boundaries in latent units."""
+    at, elsewhere = boundary_energy(sample, axis, gaps, band, offset)
+    return at / max(elsewhere, 1e-30)
+
+
+def window_gaps(length: int, stride: int) -> list[int]:
+    """The window boundaries of a plan with ``stride`` along ``length`` latent positions, as gaps: every multiple of
+    the stride strictly inside (where one window starts and, with two-fold overlap, the one before the last ends)."""
+    return list(range(stride, length, stride))

@@ -50,17 +50,25 @@ def _style_token_ids(tokenizer, names) -> list[list[int]]:
     return [tokenizer(name, add_special_tokens=False).input_ids for name in names]
 
 
-def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
+def _moments(world, window: int, crops_of, crops: int, generator, exact: bool) -> list:
+    if exact:  # the world's own window Gaussians: the model is the exact score of the world
+        return [world.window_moments(s, window) for s in world.style_names()]
+    return [empirical_moments(crops_of(world, s, crops, generator)) for s in world.style_names()]
 
+
+def build_panorama_pipeline(crops: int = 8000, seed: int = 0, world: PanoramaWorld | None = None, exact: bool = False):
+    """The demo panorama pipeline fitted to ``world`` (default: today's :class:`PanoramaWorld`) from ``crops``
+    training crops per style, or with ``exact=True`` from the world's own window moments (no crops, no seed)."""
     from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
     from cdgs_gen.synthetic.models import DemoAutoencoder, DemoPanoramaUNet, DemoTextEncoder
     from cdgs_gen.testing.tiny_components import build_clip_tokenizer, sd_ddim_scheduler
 
-    world = PanoramaWorld()
+    world = world or PanoramaWorld()
     generator = torch.Generator().manual_seed(seed)
     names = world.style_names()
-    moments = [empirical_moments(panorama_crops(world, s, crops, generator)) for s in names]
-    scheduler = sd_ddim_scheduler()
+    moments = _moments(world, PANORAMA_WINDOW, panorama_crops, crops, generator, exact)
+    # a smooth world's floor (std 0.004) is below the noise SD's DDIM leaves at its last level: end at the clean level
+    scheduler = sd_ddim_scheduler(set_alpha_to_one=world.is_smooth)
     unet = DemoPanoramaUNet(
         num_styles=len(names), sample_size=PANORAMA_WINDOW, window_height=world.height, style_names=tuple(names)
     )
@@ -88,16 +96,17 @@ def build_panorama_pipeline(crops: int = 8000, seed: int = 0):
     )
 
 
-def build_video_pipeline(crops: int = 8000, seed: int = 0):
-
+def build_video_pipeline(crops: int = 8000, seed: int = 0, world: VideoWorld | None = None, exact: bool = False):
+    """The demo video pipeline fitted to ``world`` (default: today's :class:`VideoWorld`), as
+    :func:`build_panorama_pipeline`."""
     from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
     from cdgs_gen.synthetic.models import DemoTextEncoder, DemoVideoAutoencoder, DemoVideoTransformer
     from cdgs_gen.testing.tiny_components import build_t5_tokenizer, cogvideox_2b_scheduler
 
-    world = VideoWorld()
+    world = world or VideoWorld()
     generator = torch.Generator().manual_seed(seed + 1)
     names = world.style_names()
-    moments = [empirical_moments(video_crops(world, s, crops, generator)) for s in names]
+    moments = _moments(world, VIDEO_WINDOW_FRAMES, video_crops, crops, generator, exact)
     scheduler = cogvideox_2b_scheduler()
     transformer = DemoVideoTransformer(
         num_styles=len(names),

@@ -41,15 +41,17 @@ def build_clip_tokenizer(folder: Path) -> CLIPTokenizer:
     return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=16)
 
 
-def sd_ddim_scheduler():
+def sd_ddim_scheduler(set_alpha_to_one: bool = False):
     """Stable Diffusion's noise schedule (scaled linear 0.00085..0.012, offset 1) on DDIM, as the pipelines build it
-    from the PNDM that SD checkpoints ship."""
+    from the PNDM that SD checkpoints ship. ``set_alpha_to_one=True`` ends at the clean level (the last step returns
+    the model's x0 estimate) instead of at abar = 0.99915, whose noise (std 0.029) would drown a smooth world's
+    noise floor."""
     return DDIMScheduler(
         beta_start=0.00085,
         beta_end=0.012,
         beta_schedule="scaled_linear",
         clip_sample=False,
-        set_alpha_to_one=False,
+        set_alpha_to_one=set_alpha_to_one,
         steps_offset=1,
     )
 
