@@ -16,7 +16,16 @@ from .resampling import (
     resample_count,
     supported_scheduler_names,
 )
-from .search import METHODS, Anchors, CDGSConfig, SearchResult, StepRecord, guided_search, score_candidates
+from .search import (
+    METHODS,
+    Anchors,
+    CDGSConfig,
+    SearchResult,
+    StepRecord,
+    guided_search,
+    harmonize,
+    score_candidates,
+)
 from .windows import WindowPlan, plan_windows
 
 __version__ = "0.1.0"
@@ -58,6 +67,7 @@ __all__ = [
     "check_scheduler_supported",
     "convert_model_output",
     "guided_search",
+    "harmonize",
     "inversion_curvature",
     "join_process_group",
     "plan_windows",

@@ -77,8 +77,9 @@ class WindowCompositor:
             the batch). Several axes give a grid of windows (their product).
         blend: ``"uniform"`` or ``"feathered"`` (see :mod:`cdgs_gen.windows`).
         max_batch: most rows per call of the callable; ``None`` sends everything at once (and halves on OOM).
-        window_weights: optional per-axis `(num_windows, window)` positive weights that replace the blend weights of
-            that axis, e.g. to trust a window less at one position (the long-video pipeline down-weights the first
+        window_weights: optional per-axis `(num_windows, window)` positive weights that multiply the blend weights
+            of that axis (with the default uniform blend: replace them), e.g. to trust a window less at one position
+            (the long-video pipeline down-weights the first
             latent frame of windows that start mid-video), or a rule ``weights(plan) -> tensor`` that builds them
             for any plan of that axis (so shifted tilings get them too).
     """
@@ -127,6 +128,18 @@ class WindowCompositor:
         self.share = None
         self.share_candidates: int | None = None
 
+    def with_blend(self, blend: str) -> WindowCompositor:
+        """This compositor with other blend weights (sharing its statistics and batching budget); itself if equal."""
+        if blend == self.blend:
+            return self
+        if blend not in BLEND_MODES:
+            raise ValueError(f"`blend` must be one of {BLEND_MODES}, got {blend!r}.")
+        weights = {**self.window_weights, **self.weight_rules}
+        other = WindowCompositor(self.plans, blend=blend, max_batch=self.max_batch, window_weights=weights)
+        other.stats = self.stats
+        other.share, other.share_candidates = self.share, self.share_candidates
+        return other
+
     def with_plan(self, dim: int, plan: WindowPlan) -> WindowCompositor:
         """A compositor with axis ``dim`` re-planned (e.g. a shifted tiling) that shares this one's statistics and
         batching budget. Per-axis weight rules are applied to the new plan; fixed weight tensors are dropped there."""
@@ -172,9 +185,10 @@ class WindowCompositor:
     def axis_weights(self, dim: int) -> torch.Tensor:
         """`(num_windows, window)` float64 merge weights of axis ``dim``."""
         plan = self.plans[dim]
+        blend = plan.weights(self.blend).expand(plan.num_windows, -1)
         if dim in self.window_weights:
-            return self.window_weights[dim]
-        return plan.weights(self.blend).expand(plan.num_windows, -1)
+            return self.window_weights[dim] * blend
+        return blend
 
     def rows(self, batch_size: int, device: torch.device | str = "cpu") -> WindowRows:
         """Row identities for ``batch_size`` candidates, in the order :meth:`split` emits rows."""

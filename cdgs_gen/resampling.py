@@ -400,6 +400,25 @@ class ResamplingScheduler:
         return convert_model_output(model_output, model_input, abar, self.prediction_type)[1]
 
 
+def model_output_from_x0(
+    x0: torch.Tensor, model_input: torch.Tensor, abar: float, prediction_type: str
+) -> torch.Tensor:
+    """The model output (in ``prediction_type``) that implies the clean estimate ``x0`` at VP input ``model_input`` and
+    level ``abar`` < 1: the inverse of :func:`convert_model_output` (eps = (x - sqrt(abar) x0) / sqrt(1 - abar);
+    v = sqrt(abar) eps - sqrt(1 - abar) x0)."""
+    if not abar < 1:
+        raise ValueError(f"`abar` must be below 1 (a noisy level) to express x0 as a model output, got {abar!r}.")
+    a, s = math.sqrt(abar), math.sqrt(1.0 - abar)
+    eps = (model_input - a * x0) / s
+    if prediction_type == "epsilon":
+        return eps
+    if prediction_type == "v_prediction":
+        return a * eps - s * x0
+    if prediction_type == "sample":
+        return x0
+    raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")
+
+
 def convert_model_output(
     model_output: torch.Tensor, model_input: torch.Tensor, abar: float, prediction_type: str
 ) -> tuple[torch.Tensor, torch.Tensor]:

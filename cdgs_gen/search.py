@@ -56,14 +56,22 @@ from .pruning import (
     splice,
     splice_paths,
 )
-from .resampling import RESAMPLE_SCHEDULES, Generator, ResampleSchedule, ResamplingScheduler, resample_count
-from .windows import owner_windows, shifted_tiling
+from .resampling import (
+    RESAMPLE_SCHEDULES,
+    Generator,
+    ResampleSchedule,
+    ResamplingScheduler,
+    model_output_from_x0,
+    resample_count,
+)
+from .windows import BLEND_MODES, owner_windows, plan_windows, shifted_tiling
 
 METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential")
 FINAL_SCORING = ("auto", "always", "never")
 SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
 COMPOSITIONS = ("overlap", "spot", "sequential")
+HELD_POSITIONS = ("replace", "reconstruction")
 # Where the video default differs from the panorama default (the dataclass defaults).
 _VIDEO_DEFAULTS: dict = {}
 # Weyl sequence step for SpotDiffusion shifts: equidistributed over [0, 1) and reproducible without drawing randomness
@@ -121,6 +129,39 @@ class CDGSConfig:
             window, one extra model row per candidate and evaluation) sets the coarse band of the composed estimate;
             0 turns it off (see :mod:`cdgs_gen.multiscale`).
         global_view_weight: its weight at the first step, decaying to 0 at ``global_view_end``; in (0, 1].
+        blend: overlap weights of the parallel composition and of the harmonisation pass: ``"uniform"`` (a flat
+            average, 0.5 on a two-fold overlap: the paper's Bethe weights), ``"feathered"`` (a ramp across each
+            window, so a position's estimate moves smoothly from one window to the next instead of changing at every
+            window border, where a flat average leaves a seam on smooth content) or None: uniform for a parallel
+            composition, feathered for the harmonisation pass.
+        resample_between: None (resample at every step, as ``resample_schedule`` says) or ``(start, end)`` progress
+            fractions: U(t) iterations only at steps whose progress lies in [start, end), one elsewhere (RePaint's
+            jumps at chosen noise levels only).
+        harmonize_from: sequential composition only: a progress fraction in [0, 1], 1 (no pass) or None (the
+            method's default: 0.8 for ``cdgs``, no pass for the ``sequential`` baseline). When the sequence has fixed
+            the layout, every candidate is forward-noised to that level (one exact draw) and finished by the parallel
+            composition (then the final ranking chooses among the harmonised candidates), so every position is again
+            the average of the windows covering it and the seams the sequence left where each window met the
+            finished part are denoised away (an SDEdit of the composite). Costs (1 - harmonize_from) T x M' x
+            ``harmonize_resample`` window evaluations per candidate (M' windows at ``harmonize_stride``); with
+            ``harmonize_population=False`` per returned output.
+        harmonize_resample: resampling iterations U at every step of the harmonisation pass (>= 1).
+        harmonize_population: True (default): harmonise every candidate before the final ranking, which then sees
+            the pass's outcome and drops a candidate whose pass flipped a decision (on the toy chain a pass over the
+            outputs alone does, the ranked one does not); False: harmonise only the returned outputs, after the
+            ranking (B / num_outputs times cheaper).
+        held_positions: sequential composition: how a window continues the positions it holds (finished windows,
+            anchors): ``"replace"`` (RePaint: they are replaced by the held values forward-noised, matched noise) or
+            ``"reconstruction"`` (replaced, and the new positions' clean estimate follows the gradient of the held
+            part's reconstruction error through the model's x0 estimate: Ho et al. 2022, "Video Diffusion Models",
+            Sec. 3.1, x0_b - (w_r sqrt(abar) / 2) grad_{x_b} ||x_a - x0_a(x)||^2). Needs a model that autograd runs
+            through; costs a backward pass per step (counted as two window evaluations per row, phase
+            ``"guidance"``).
+        reconstruction_weight: w_r of reconstruction guidance (> 0).
+        harmonize_stride: the window stride of the harmonisation pass along the chained axis: a positive int at most
+            the window, or None: a quarter of the window (at least 1), four-fold overlap. A finer stride than the
+            plan's makes the gaps between positions alike: with two-fold overlap, a gap at a window border is inside
+            one window, every other gap inside two.
     """
 
     method: str = "cdgs"
@@ -143,6 +184,14 @@ class CDGSConfig:
     composition: str | None = None
     global_view_end: float = 0.0
     global_view_weight: float = 1.0
+    blend: str | None = None
+    resample_between: tuple[float, float] | None = None
+    harmonize_from: float | None = None
+    harmonize_resample: int = 2
+    harmonize_stride: int | None = None
+    harmonize_population: bool = True
+    held_positions: str = "replace"
+    reconstruction_weight: float = 1.0
 
     @classmethod
     def paper_panorama(cls, **overrides) -> CDGSConfig:
@@ -263,6 +312,34 @@ class CDGSConfig:
         positive_int("prune_every", self.prune_every)
         fraction("global_view_end", self.global_view_end)
         fraction("global_view_weight", self.global_view_weight, low_open=True)
+        if self.blend is not None and self.blend not in BLEND_MODES:
+            raise ValueError(f"`blend` must be None or one of {BLEND_MODES}, got {self.blend!r}.")
+        between = self.resample_between
+        if between is not None:
+            ok = isinstance(between, (tuple, list)) and len(between) == 2
+            ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in between)
+            if not (ok and 0 <= between[0] < between[1] <= 1):
+                raise ValueError(
+                    f"`resample_between` must be None or (start, end) with 0 <= start < end <= 1, got {between!r}."
+                )
+        if self.harmonize_from is not None:
+            h = self.harmonize_from
+            if not (isinstance(h, (int, float)) and not isinstance(h, bool) and 0 <= h <= 1):
+                raise ValueError(f"`harmonize_from` must be None or a number in [0, 1] (1: no pass), got {h!r}.")
+            if h < 1 and self.effective_composition != "sequential":
+                raise ValueError(
+                    f"`harmonize_from` acts on the sequential composition only; this config composes "
+                    f"{self.effective_composition!r} (method={self.method!r}): leave it None, or use "
+                    f"composition='sequential'."
+                )
+        positive_int("harmonize_resample", self.harmonize_resample)
+        if self.harmonize_stride is not None:
+            positive_int("harmonize_stride", self.harmonize_stride)
+        if self.held_positions not in HELD_POSITIONS:
+            raise ValueError(f"`held_positions` must be one of {HELD_POSITIONS}, got {self.held_positions!r}.")
+        w = self.reconstruction_weight
+        if not (isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0):
+            raise ValueError(f"`reconstruction_weight` must be a finite number > 0, got {w!r}.")
         return self
 
     @property
@@ -296,6 +373,10 @@ class CDGSConfig:
     def resample_at(self, step_index: int, num_steps: int) -> int:
         if self.method in ("multidiffusion", "spotdiffusion"):
             return 1
+        if self.resample_between is not None:
+            start, end = self.resample_between
+            if not start <= step_index / num_steps < end:
+                return 1
         return resample_count(self.resample_schedule, step_index, num_steps, self.effective_max_resample)
 
     def prunes_at(self, step_index: int, num_steps: int) -> bool:
@@ -311,6 +392,35 @@ class CDGSConfig:
         first = math.ceil(self.exploration_end * num_steps - 1e-9)
         return (step_index - first) % self.prune_every == 0
 
+    @property
+    def effective_harmonize_from(self) -> float:
+        """``harmonize_from``, or when None the method's default: 0.8 for ``cdgs`` on the sequential composition
+        (chosen on the smooth worlds, README), 1.0 (no pass) otherwise."""
+        if self.harmonize_from is not None:
+            return float(self.harmonize_from)
+        return 0.8 if self.method == "cdgs" and self.effective_composition == "sequential" else 1.0
+
+    def harmonize_level(self, num_steps: int) -> int | None:
+        """The step the harmonisation pass starts from (None: no pass); always leaves at least one step."""
+        start = self.effective_harmonize_from
+        if start >= 1:
+            return None
+        return min(round(start * num_steps), num_steps - 1)
+
+    def harmonization(self) -> CDGSConfig:
+        """The parallel composition the harmonisation pass runs: overlap averaging, U = ``harmonize_resample`` at
+        every step, no pruning (the search has chosen the layout)."""
+        return replace(
+            self,
+            method="resample",
+            composition="overlap",
+            max_resample=self.harmonize_resample,
+            resample_schedule="constant",
+            resample_between=None,
+            harmonize_from=None,
+            blend=self.blend or "feathered",
+        ).validated()
+
     def scores_final(self) -> bool:
         return self.final_scoring == "always" or (
             self.final_scoring == "auto" and self.num_candidates > self.num_outputs
@@ -321,7 +431,11 @@ class CDGSConfig:
         out = {
             f.name: (getattr(self, f.name) if not callable(getattr(self, f.name)) else "custom") for f in fields(self)
         }
-        out.update(composition=self.effective_composition, max_resample=self.effective_max_resample)
+        out.update(
+            composition=self.effective_composition,
+            max_resample=self.effective_max_resample,
+            harmonize_from=self.effective_harmonize_from,
+        )
         return out
 
 
@@ -436,7 +550,7 @@ class _Composer:
     shift at every evaluation, resampling iterations included), plus the global view while it is on."""
 
     def __init__(self, compositor: WindowCompositor, scheduler: ResamplingScheduler, config: CDGSConfig):
-        self.base = compositor
+        self.base = compositor.with_blend(config.blend or "uniform")
         self.scheduler = scheduler
         self.config = config
         self.spot = config.effective_composition == "spot"
@@ -656,86 +770,96 @@ def _search(predict, latents, scheduler, compositor, config, generator, anchors,
     """The loop of :func:`guided_search` once its inputs are checked (``pop``: this process's share, if any)."""
     if config.effective_composition == "sequential":
         return _sequential_generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
-    step_callback, guidance, interrupt = hooks.step_callback, hooks.guidance, hooks.interrupt
-    b = config.num_candidates
-    score_predict = hooks.score_predict
-    groups = latents.shape[0] // b
-    n = scheduler.num_steps
+    groups = latents.shape[0] // config.num_candidates
     x = latents
     if anchors is not None:
         x = anchors.inpaint(x, 0, scheduler, generator)
     history: list[StepRecord] | None = [] if config.return_history else None
-    progress = hooks.progress_bar
-    compose = _Composer(compositor, scheduler, config)
+    with hooks.progress_bar(scheduler.num_steps) as bar:
+        x, interrupted = _parallel_steps(
+            predict, x, 0, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+        )
+    return _finish(hooks.score_predict, x, scheduler, compositor, config, groups, history, pop, interrupted)
 
+
+def _parallel_steps(
+    predict, x, first, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, step_offset=0
+) -> tuple[torch.Tensor, bool]:
+    """Steps ``first .. T - 1`` of the parallel composition on the whole population ``x`` (at level ``first``);
+    returns the latents at the clean end (anchors held) and whether the caller's ``interrupt`` stopped it. The
+    harmonisation pass of the sequential composition runs the same steps from a late level (``step_offset``: where its
+    steps stand in the run's progress and history)."""
+    step_callback, guidance, interrupt = hooks.step_callback, hooks.guidance, hooks.interrupt
+    groups = x.shape[0] // config.num_candidates
+    n = scheduler.num_steps
+    compose = _Composer(compositor, scheduler, config)
     interrupted = False
-    with progress(n) as bar:
-        for i in range(n):
-            pop.at("step", i)
-            if pop.interrupted(interrupt):
-                interrupted = True
-                break
-            t = scheduler.timesteps[i]
-            if guidance is not None:
-                x = guidance(i, t, x)
-            resample = config.resample_at(i, n)
-            for u in range(resample):
-                model_in = scheduler.model_input(x, i)
-                out, window_out = compose(predict, model_in, t, i)
-                if u < resample - 1:
-                    x_next = scheduler.step(out, i, x, generator, eta=config.eta)
-                    if anchors is not None:
-                        x_next = anchors.inpaint(x_next, i + 1, scheduler, generator)
-                    x = scheduler.renoise(x_next, i, generator)
-                    scheduler.reset_history()
-            if hooks.estimate_callback is not None:
-                hooks.estimate_callback(i, scheduler.predict_x0(out, model_in, scheduler.abar(i)))
-            record = StepRecord(step=i, timestep=float(t), resample=resample, pruned=False)
-            copies = None
-            if config.prunes_at(i, n):
-                pop.at("prune", i)
-                x, out, copies, scores, survivors = _prune(
-                    predict,
-                    score_predict,
-                    x,
-                    out,
-                    window_out,
-                    model_in,
-                    i,
-                    t,
-                    scheduler,
-                    compositor,
-                    config,
-                    groups,
-                    pop,
-                )
-                record.pruned = True
-                record.scores, record.survivors = scores.tolist(), survivors
-                if hooks.prune_callback is not None:
-                    hooks.prune_callback(record)
-            x_next = scheduler.step(out, i, x, generator, eta=config.eta)
-            if copies is not None and copies.any():
-                # refilled copies of one elite would stay bit-identical under a noise-free step: they take the
-                # ancestral (eta = 1) step instead, which keeps the marginals and makes them diverge
-                diverged = scheduler.ancestral_step(out, i, x, generator)
-                shape = (-1,) + (1,) * (x.ndim - 1)
-                x_next = torch.where(copies.reshape(shape), diverged, x_next)
-            x = x_next
-            if anchors is not None:
-                x = anchors.inpaint(x, i + 1, scheduler, generator)
-            if step_callback is not None:
-                changed = step_callback(i, t, x)
-                if changed is not None:
-                    x = changed
-            if history is not None:
-                history.append(record)
-            bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
-            bar.update()
+    for i in range(first, n):
+        pop.at("step", step_offset + i)
+        if pop.interrupted(interrupt):
+            interrupted = True
+            break
+        t = scheduler.timesteps[i]
+        if guidance is not None:
+            x = guidance(i, t, x)
+        resample = config.resample_at(i, n)
+        for u in range(resample):
+            model_in = scheduler.model_input(x, i)
+            out, window_out = compose(predict, model_in, t, i)
+            if u < resample - 1:
+                x_next = scheduler.step(out, i, x, generator, eta=config.eta)
+                if anchors is not None:
+                    x_next = anchors.inpaint(x_next, i + 1, scheduler, generator)
+                x = scheduler.renoise(x_next, i, generator)
+                scheduler.reset_history()
+        if hooks.estimate_callback is not None:
+            hooks.estimate_callback(i, scheduler.predict_x0(out, model_in, scheduler.abar(i)))
+        record = StepRecord(step=step_offset + i, timestep=float(t), resample=resample, pruned=False)
+        copies = None
+        if config.prunes_at(i, n):
+            pop.at("prune", i)
+            x, out, copies, scores, survivors = _prune(
+                predict,
+                hooks.score_predict,
+                x,
+                out,
+                window_out,
+                model_in,
+                i,
+                t,
+                scheduler,
+                compositor,
+                config,
+                groups,
+                pop,
+            )
+            record.pruned = True
+            record.scores, record.survivors = scores.tolist(), survivors
+            if hooks.prune_callback is not None:
+                hooks.prune_callback(record)
+        x_next = scheduler.step(out, i, x, generator, eta=config.eta)
+        if copies is not None and copies.any():
+            # refilled copies of one elite would stay bit-identical under a noise-free step: they take the
+            # ancestral (eta = 1) step instead, which keeps the marginals and makes them diverge
+            diverged = scheduler.ancestral_step(out, i, x, generator)
+            shape = (-1,) + (1,) * (x.ndim - 1)
+            x_next = torch.where(copies.reshape(shape), diverged, x_next)
+        x = x_next
+        if anchors is not None:
+            x = anchors.inpaint(x, i + 1, scheduler, generator)
+        if step_callback is not None:
+            changed = step_callback(i, t, x)
+            if changed is not None:
+                x = changed
+        if history is not None:
+            history.append(record)
+        bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
+        bar.update()
     if anchors is not None and not interrupted:
         # the clean end holds the anchors themselves: a scheduler's last level may keep abar < 1 (DDIM without
         # set_alpha_to_one), and its matched noise would otherwise stay on the anchored positions
         x = anchors.hold(x)
-    return _finish(score_predict, x, scheduler, compositor, config, groups, history, pop, interrupted)
+    return x, interrupted
 
 
 def _finish(predict, x, scheduler, compositor, config, groups, history, pop, interrupted=False) -> SearchResult:
@@ -799,7 +923,8 @@ def _sequential_generation(
     progress = hooks.progress_bar
     history: list[StepRecord] | None = [] if config.return_history else None
     order = window_order(compositor, finished)
-    with progress(m_total * n) as bar:
+    harmonize_at = config.harmonize_level(n)
+    with progress(m_total * n + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
         for k, m in enumerate(order):
             rows = rows_all.select(torch.arange(batch, device=latents.device) * m_total + m)
             where = _window_index(compositor, m, latents.device)
@@ -822,7 +947,12 @@ def _sequential_generation(
                     x = guidance(i, t, x)
                 resample = config.resample_at(i, n)
                 for u in range(resample):
-                    out = compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
+                    if config.held_positions == "reconstruction":
+                        out = reconstruction_guided_output(
+                            predict, x, i, t, rows, window_anchor, scheduler, compositor, config.reconstruction_weight
+                        )
+                    else:
+                        out = compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
                     x_next = window_anchor.inpaint(
                         scheduler.step(out, i, x, generator, eta=config.eta), i + 1, scheduler, generator
                     )
@@ -866,7 +996,174 @@ def _sequential_generation(
                 changed = step_callback(k, scheduler.timesteps[-1], clean)
                 if changed is not None:
                     clean = changed
-    return _finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
+        if harmonize_at is None:
+            return _finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
+        return _harmonize_and_finish(
+            predict, clean, harmonize_at, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+        )
+
+
+def _harmonize_and_finish(
+    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+) -> SearchResult:
+    """The harmonisation pass and the final ranking, in the order ``harmonize_population`` says: every candidate
+    harmonised, then ranked (the ranking sees the pass's outcome), or the ranked outputs harmonised (each returned row
+    keeps its candidate's generator and conditioning)."""
+    groups = clean.shape[0] // config.num_candidates
+    # the step and estimate hooks keep their sequential meaning (one call per finished window); the pass's steps
+    # show on the progress bar and in the history
+    hooks = replace(hooks, step_callback=None, estimate_callback=None)
+
+    def run(pass_predict, latents, pass_generator):
+        return _harmonization_pass(
+            pass_predict,
+            latents,
+            level,
+            scheduler,
+            compositor,
+            config,
+            pass_generator,
+            anchors,
+            hooks,
+            pop,
+            bar,
+            history,
+            step_offset=compositor.num_windows * scheduler.num_steps - level,
+        )
+
+    if config.harmonize_population:
+        harmonized, interrupted = run(predict, clean, generator)
+        # after an interrupt: the composites as the sequence left them (the pass's latents are still noisy)
+        final = clean if interrupted else harmonized
+        return _finish(hooks.score_predict, final, scheduler, compositor, config, groups, history, pop, interrupted)
+    result = _finish(hooks.score_predict, clean, scheduler, compositor, config, groups, history, pop)
+    offsets = torch.arange(groups, device=result.population_index.device)[:, None] * config.num_candidates
+    picked = (result.population_index + offsets).reshape(-1)  # each returned row's population row
+    if isinstance(generator, list):
+        generator = [generator[j] for j in picked.tolist()]
+
+    def pass_predict(windows, t, window_rows):
+        # the model's conditioning is chosen by population row (prompt group = row // B): name each row's own
+        own = picked.to(windows.device)[window_rows.sample_index]
+        return predict(windows, t, replace(window_rows, sample_index=own))
+
+    latents, interrupted = run(pass_predict, result.latents, generator)
+    if interrupted:
+        return result
+    return replace(result, latents=latents, stats=pop.total(compositor.stats))
+
+
+def _harmonization_pass(
+    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, step_offset=0
+) -> tuple[torch.Tensor, bool]:
+    """Forward-noise finished latents to ``level`` with the exact kernel from the clean end (one draw at their full
+    shape), then finish them with the parallel composition of :meth:`CDGSConfig.harmonization` at
+    ``harmonize_stride``. Returns the latents and whether ``interrupt`` stopped the pass."""
+    pass_config = config.harmonization().replace(num_candidates=1, num_outputs=1)
+    pass_compositor = _harmonization_compositor(compositor, config)
+    shared = pass_compositor.share_candidates
+    if shared is not None:  # a parallel search splits these rows by row
+        pass_compositor.share_candidates = clean.shape[0]
+    scheduler.reset_history()
+    x = scheduler.add_noise(clean, level, generator)
+    try:
+        return _parallel_steps(
+            predict,
+            x,
+            level,
+            scheduler,
+            pass_compositor,
+            pass_config,
+            generator,
+            anchors,
+            hooks,
+            pop,
+            bar,
+            history,
+            step_offset=step_offset,
+        )
+    finally:
+        pass_compositor.share_candidates = shared
+
+
+def harmonize(
+    predict: WindowPredictor,
+    latents: torch.Tensor,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    config: CDGSConfig | None = None,
+    generator: Generator = None,
+    anchors: Anchors | None = None,
+) -> torch.Tensor:
+    """The harmonisation pass on its own: finished latents `(N, *S)` (clean, e.g. a composite made elsewhere) are
+    forward-noised to ``config``'s ``harmonize_from`` level and finished by the parallel composition with
+    ``harmonize_resample``, ``harmonize_stride`` and ``blend`` (see :class:`CDGSConfig`). Returns `(N, *S)` clean
+    latents. On a seamless sample the pass is a draw from (approximately) the same distribution near it; on a seamed
+    one it averages the overlaps where the seams were.
+
+    Raises:
+        ValueError: if ``config`` asks for no pass (``harmonize_from=1``).
+    """
+    config = config or CDGSConfig()
+    level = config.harmonize_level(scheduler.num_steps)
+    if level is None:
+        raise ValueError(
+            f"`harmonize_from` must be below 1 for a harmonisation pass, got {config.effective_harmonize_from!r}."
+        )
+    hooks = _Hooks(None, _default_progress, None, None, predict)
+    pop = _Population(None, latents.shape[0])
+    with _default_progress(scheduler.num_steps - level) as bar:
+        out, _ = _harmonization_pass(
+            predict, latents, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, None
+        )
+    return out
+
+
+def _harmonization_compositor(compositor: WindowCompositor, config: CDGSConfig) -> WindowCompositor:
+    """The compositor of the harmonisation pass: the plan's, or re-planned at ``harmonize_stride`` along the chain."""
+    axis = compositor.chain_axis
+    plan = compositor.plans[axis]
+    stride = config.harmonize_stride or max(1, plan.window // 4)
+    if stride == plan.stride:
+        return compositor
+    if stride > plan.window:
+        raise ValueError(f"`harmonize_stride` must be at most the window ({plan.window}), got {stride}.")
+    return compositor.with_plan(axis, plan_windows(plan.length, plan.window, stride, circular=plan.circular))
+
+
+def reconstruction_guided_output(
+    predict: WindowPredictor,
+    x: torch.Tensor,
+    i: int,
+    t: torch.Tensor,
+    rows,
+    held: Anchors,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    weight: float,
+) -> torch.Tensor:
+    """The model output at level ``i`` for windows ``x`` whose ``held`` positions are known, with reconstruction
+    guidance (Ho et al. 2022, Sec. 3.1) on the other positions: x0_b <- x0_b - (w_r sqrt(abar) / 2) grad_{x_b}
+    ||x_a - x0_a(x)||^2, the gradient taken through the model at the VP input; returned as the model output that
+    implies the guided x0, so any scheduler step takes it. Held positions keep the model's own estimate (the loop
+    replaces them by their noised values anyway)."""
+    abar = scheduler.abar(i)
+    mask = held.mask.to(x.device)
+    if not bool(mask.any()):  # nothing held (the first window): the plain model output
+        return compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
+    with torch.enable_grad():
+        model_in = scheduler.model_input(x, i).detach().requires_grad_(True)
+        out = compositor.evaluate(predict, model_in, t, rows)
+        x0 = scheduler.predict_x0(out, model_in, abar)
+        error = (x0 - held.values.to(x0)).masked_fill(~mask, 0.0).pow(2).sum()
+        (grad,) = torch.autograd.grad(error, model_in)
+    # a backward pass costs about two forward ones: counted so that cost comparisons stay honest
+    compositor.stats.add(2 * len(rows), 0, "guidance")
+    x0 = x0.detach()
+    if abar <= 0 or abar >= 1:  # zero SNR: no gradient signal (sqrt(abar) = 0); clean: nothing to guide
+        return out.detach()
+    guided = torch.where(mask, x0, x0 - weight * math.sqrt(abar) / 2 * grad)
+    return model_output_from_x0(guided, model_in.detach(), abar, scheduler.prediction_type).to(out.dtype)
 
 
 def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]:

@@ -50,7 +50,7 @@ def test_default_cdgs_is_coherent_at_twice_the_length_where_multidiffusion_is_no
     assert sum(r.coherent for r in md) == 0 and np.mean([r.switches for r in md]) >= 2
     assert all(r.coherent for r in cdgs)
     md_nfe = 30 * 15  # T x windows of 1024 px at stride 64 px
-    assert sum(out.window_evaluations.values()) / 4 < 6 * md_nfe
+    assert sum(out.window_evaluations.values()) / 4 < 10 * md_nfe  # the harmonisation pass included
 
 
 def test_pruning_after_each_window_beats_plain_sequential_at_one_resample(panorama):

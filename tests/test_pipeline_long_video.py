@@ -2,6 +2,7 @@ import pytest
 import torch
 from diffusers import CogVideoXDPMScheduler, CogVideoXPipeline, EulerDiscreteScheduler
 
+from cdgs_gen import CDGSConfig
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline, dynamic_guidance_scale
 from cdgs_gen.testing.tiny_components import tiny_cogvideox_components
 
@@ -57,8 +58,14 @@ def test_every_method_makes_a_long_video_from_overlapping_windows(pipe, method):
     )
     assert out.frames.shape == (2, 9, 4, 8, 8)
     assert out.scores.shape == (1, 2) and (out.scores[:, 1:] >= out.scores[:, :-1]).all()
-    # 4 windows (starts 0, 2, 4, 6) x 3 candidates per model pass
-    assert out.window_evaluations["sample"] % (4 * 3) == 0
+    if method != "cdgs":  # 4 windows (starts 0, 2, 4, 6) x 3 candidates per model pass
+        assert out.window_evaluations["sample"] % (4 * 3) == 0
+    else:  # the harmonisation pass on top of the sequence: 3 candidates x 7 windows at stride 1 x U = 2 per step
+        kwargs = dict(num_frames=33, **FAST, method=method, num_candidates=3, num_videos_per_prompt=2, stride=2)
+        alone = pipe("a dog runs", **kwargs, max_resample=2, generator=_gen(), search=CDGSConfig(harmonize_from=1.0))
+        steps = FAST["num_inference_steps"]
+        pass_steps = steps - round(0.8 * steps)
+        assert out.window_evaluations["sample"] - alone.window_evaluations["sample"] == 3 * 7 * 2 * pass_steps
 
 
 @pytest.mark.parametrize("style", ["5b", "1.5"])
