@@ -1,8 +1,13 @@
 """Coherence against length and cost on the synthetic worlds: every method at 1x, 2x and 4x the default length.
 
     python -m cdgs_gen.eval.benchmarks.length_bench [--seeds 20] [--paper-seeds 8] [--out runs/length] [--quick]
+        [--variants default smooth smooth-trained]
 
-Worlds and lengths (the demo models and checkers of :mod:`cdgs_gen.synthetic`, unchanged; multimodal prompts):
+Worlds and lengths (the demo models and checkers of :mod:`cdgs_gen.synthetic`; multimodal prompts), each in three
+variants: ``default`` (today's worlds and shipped closed-form models), ``smooth`` (the noise floor's variance / 100,
+the exact model of that world, built in process) and ``smooth-trained`` (networks of the real diffusers classes
+trained on the smooth worlds, shipped), so every row is measured where a seam costs little, where it costs a lot,
+and with a model that is not the exact score:
 
 * panorama: 64 x 512 / 1024 / 2048 px (7 / 15 / 31 windows of 128 px at stride 64), T = 50;
 * video: 49 / 97 / 193 frames (6 / 12 / 24 windows of 4 latent frames at stride 2), T = 30.
@@ -17,7 +22,18 @@ adds the paper's settings at eta = 1, as the synthetic benchmark runs them):
 * ``cdgs (parallel)``: the best search found that keeps every window in every model call (:func:`parallel_config`);
 * at cdgs's NFE: ``best-of-N multidiffusion`` and ``best-of-N sequential`` (N candidates ranked by the same final
   curvature score; N from the *measured* cost of one candidate, so the window count comes from the plan), and
-  ``sequential, resampled`` (one candidate, the budget spent on U = NFE ratio resampling iterations at every step).
+  ``sequential, resampled`` (one candidate, the budget spent on U = NFE ratio resampling iterations at every step);
+* ``cdgs (no harmonisation)``: the previous default (the default with ``harmonize_from=1``).
+
+Columns: ``coherent`` is the original checker (the plan's windows, 0.5 nats per value of margin); ``every offset``
+judges every crop at stride 1 against the strict threshold, the larger of the world's 0.9999 quantile and the worst
+of the same sampler's lone windows (``--lone`` of them: a composite is held to what its model does on one window);
+``seam`` is :func:`~cdgs_gen.synthetic.seam_ratio` on the decoded outputs, pooled over seeds, beside the same
+statistic of the world's lone samples (``lone seam`` in the header).
+The mechanisms table (``--no-mechanisms`` skips it) switches each seam remedy on and off at 2x length on both
+variants: the harmonisation pass (start level, U, stride, blend), reconstruction guidance instead of replacement
+for the held positions, feathered overlap weights for multidiffusion, resampling at late levels only in the
+sequential loop.
 
 The ablation tables switch each idea on and off at 2x length (``--ablation-seeds``): on the paper's parallel search
 (selection by window, the free disagreement score, short inversion, SpotDiffusion tiles, the global view, all of them)
@@ -45,11 +61,18 @@ from cdgs_gen.eval.benchmarks.synthetic_bench import WORLDS as SYNTHETIC_WORLDS
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
+    boundary_energy,
     check_coherence,
+    check_every_offset,
     load_demo_panorama,
     load_demo_video,
     nll_threshold,
+    window_gaps,
 )
+
+# World variants: today's worlds (shipped closed-form models), the smooth worlds' exact models, and networks trained
+# on the smooth worlds (a UNet2DConditionModel / CogVideoXTransformer3DModel, cdgs_gen.testing.train_demo_models).
+VARIANTS = ("default", "smooth", "smooth-trained")
 
 # The synthetic benchmark's worlds (steps, window, stride) on their multimodal prompt, and the composed axis of one
 # sample for the checker.
@@ -78,18 +101,76 @@ def length_label(world: str, mult: int) -> str:
 class Runner:
     """Loads each world's demo pipeline once and judges samples with the world's exact likelihood."""
 
-    def __init__(self, margin: float = 0.5):
+    def __init__(self, margin: float = 0.5, lone: int = 64):
         self.cache: dict = {}
         self.margin = margin
+        self.lone = lone
 
-    def world(self, name: str):
-        if name not in self.cache:
-            pipe = load_demo_panorama() if name == "panorama" else load_demo_video()
+    def world(self, name: str, variant: str = "default"):
+        """``(pipe, world, threshold, strict threshold, calibration)`` of one world variant."""
+        key = (name, variant)
+        if key not in self.cache:
+            smooth, trained = variant.startswith("smooth"), variant.endswith("trained")
+            load = load_demo_panorama if name == "panorama" else load_demo_video
+            pipe = load(world="smooth" if smooth else "default", trained=trained)
             pipe.set_progress_bar_config(disable=True)
             world = PanoramaWorld() if name == "panorama" else VideoWorld()
-            threshold = nll_threshold(world, WORLDS[name]["window"]) + self.margin
-            self.cache[name] = (pipe, world, threshold)
-        return self.cache[name]
+            world = world.smooth() if smooth else world
+            quantile = nll_threshold(world, WORLDS[name]["window"])
+            self.cache[key] = (pipe, world, quantile + self.margin, quantile, {})
+            self.cache[key] = (*self.cache[key][:3], *self._calibrate(key, quantile))
+        return self.cache[key]
+
+    def _calibrate(self, key, quantile: float) -> tuple[float, dict]:
+        """The strict threshold (the world's quantile, or the worst lone window of the same sampler if higher) and
+        the reference seam ratio of the world's lone samples (decoded, pooled)."""
+        name, variant = key
+        pipe, world = self.cache[key][:2]
+        spec = WORLDS[name]
+        one = {"height": 64, "width": 8 * spec["window"]} if name == "panorama" else {"num_frames": 13}
+        gens = [torch.Generator().manual_seed(7_000_000 + s) for s in range(self.lone)]
+        kwargs = {"max_sequence_length": 32} if name == "video" else {}
+        out = pipe(
+            [spec["prompt"]] * self.lone,
+            num_inference_steps=spec["steps"],
+            guidance_scale=1.0,
+            output_type="latent",
+            generator=gens,
+            search=single("multidiffusion"),
+            **one,
+            **kwargs,
+        )
+        lone = out.images if name == "panorama" else out.frames
+        nll = world.window_nll(lone.double().cpu(), spec["window"]).min(dim=1).values
+        strict = max(quantile, float(nll.max()))
+        gen = torch.Generator().manual_seed(1)
+        length = 4 * spec["window"]
+        scenes = [world.sample(style, length, 8, gen) for style in world.style_names()]
+        reference = self.seam(name, pipe, torch.cat(scenes).float(), spec["stride"])
+        calibration = {
+            "world_threshold": quantile,
+            "strict_threshold": strict,
+            "lone_in_distribution": float((nll <= quantile).double().mean()),
+            "lone_worst_minus_quantile": float(nll.max()) - quantile,
+            "lone_seam": reference,
+        }
+        return strict, calibration
+
+    @staticmethod
+    def seam(world_name: str, pipe, latents: torch.Tensor, stride: int) -> float:
+        """The seam ratio of decoded samples, pooled: difference energy at the plan's window boundaries over the
+        energy elsewhere (:func:`~cdgs_gen.synthetic.boundary_energy`), each summed over the samples."""
+        at = elsewhere = 0.0
+        with torch.no_grad():
+            for z in latents:
+                if world_name == "panorama":  # (3, h, w) -> (3, 8h, 8w); a latent step spreads over 8 px
+                    image = pipe.vae.decode(z[None].float()).sample[0]
+                    a, e = boundary_energy(image, 2, window_gaps(z.shape[-1], stride), band=8)
+                else:  # (F, 3, h, w) -> (3, 1 + 4 (F - 1), 8h, 8w); latent k moves over frames 4k - 3 .. 4k
+                    video = pipe.vae.decode(z.permute(1, 0, 2, 3)[None].float()).sample[0]
+                    a, e = boundary_energy(video, 1, window_gaps(z.shape[0], stride), band=4, offset=4)
+                at, elsewhere = at + a, elsewhere + e
+        return at / max(elsewhere, 1e-30)
 
     def run(
         self,
@@ -100,9 +181,10 @@ class Runner:
         stride: int | None = None,
         seed0: int = 0,
         eta: float = 0.0,
+        variant: str = "default",
     ) -> dict:
-        """One batched pipeline call for all seeds; coherence, switches, NFE and seconds per sample."""
-        pipe, world, threshold = self.world(world_name)
+        """One batched pipeline call for all seeds; coherence (both checkers), seams, NFE and seconds per sample."""
+        pipe, world, threshold, strict, calibration = self.world(world_name, variant)
         spec = WORLDS[world_name]
         b = config.num_candidates
         generators = [torch.Generator().manual_seed(100_000 * (seed0 + s) + k) for s in range(seeds) for k in range(b)]
@@ -127,15 +209,22 @@ class Runner:
             check_coherence(world, s.double().cpu(), spec["axis"], spec["window"], window_stride, threshold)
             for s in samples
         ]
+        offsets = [check_every_offset(world, s.double().cpu(), spec["axis"], spec["window"], strict) for s in samples]
         return {
             "coherence": float(np.mean([r.coherent for r in reports])),
             "switches": float(np.mean([r.switches for r in reports])),
             "worst_nll": float(np.mean([r.worst_nll for r in reports])),
+            "one_style": float(np.mean([r.switches == 0 for r in offsets])),
+            "every_offset": float(np.mean([r.coherent for r in offsets])),
+            "worst_over_strict": float(np.median([r.worst_nll - strict for r in offsets])),
+            "seam": self.seam(world_name, pipe, samples.cpu(), window_stride),
+            "lone_seam": calibration["lone_seam"],
             "nfe": sum(out.window_evaluations.values()) / seeds,
             "nfe_by_phase": {k: v / seeds for k, v in out.window_evaluations.items()},
             "seconds": seconds,
             "seeds": seeds,
             "eta": eta,
+            "variant": variant,
             "config": config.as_dict(),
         }
 
@@ -169,17 +258,22 @@ def single(method: str, **overrides) -> CDGSConfig:
     return CDGSConfig(method=method, num_candidates=1, max_resample=1, **overrides)
 
 
-def main_table(runner: Runner, world: str, mult: int, args) -> dict:
+def main_table(runner: Runner, world: str, mult: int, args, variant: str = "default") -> dict:
     rows: dict = {}
+
+    def run(*a, **k):
+        return runner.run(*a, variant=variant, **k)
+
     seeds = args.seeds
     for name in ("multidiffusion", "spotdiffusion", "sequential"):
-        rows[name] = runner.run(world, mult, single(name), seeds)
-    rows["cdgs (paper)"] = runner.run(world, mult, paper_config(world), args.paper_seeds)
+        rows[name] = run(world, mult, single(name), seeds)
+    rows["cdgs (paper)"] = run(world, mult, paper_config(world), args.paper_seeds)
     if args.paper_eta:  # the synthetic benchmark ran the paper's settings with stochastic DDIM steps
-        rows["cdgs (paper, eta=1)"] = runner.run(world, mult, paper_config(world), args.paper_seeds, eta=1.0)
+        rows["cdgs (paper, eta=1)"] = run(world, mult, paper_config(world), args.paper_seeds, eta=1.0)
     cdgs = default_config(world)
-    rows["cdgs"] = runner.run(world, mult, cdgs, seeds)
-    rows["cdgs (parallel)"] = runner.run(world, mult, parallel_config(), seeds)
+    rows["cdgs"] = run(world, mult, cdgs, seeds)
+    rows["cdgs (no harmonisation)"] = run(world, mult, cdgs.replace(harmonize_from=1.0), seeds)
+    rows["cdgs (parallel)"] = run(world, mult, parallel_config(), seeds)
     budget = rows["cdgs"]["nfe"]
     steps = WORLDS[world]["steps"]
     ranked = cdgs.num_inversion_steps(steps)  # the final curvature ranking inverts every window this many steps
@@ -193,10 +287,10 @@ def main_table(runner: Runner, world: str, mult: int, args) -> dict:
             inversion_steps=cdgs.inversion_steps,
             final_scoring="always",
         )
-        rows[name] = runner.run(world, mult, config, seeds) | {"candidates": n}
+        rows[name] = run(world, mult, config, seeds) | {"candidates": n}
     u = max(1, round(budget / rows["sequential"]["nfe"]))
     config = single("sequential").replace(max_resample=u, resample_schedule="constant")
-    rows["sequential, resampled"] = runner.run(world, mult, config, seeds) | {"max_resample": u}
+    rows["sequential, resampled"] = run(world, mult, config, seeds) | {"max_resample": u}
     base = rows["multidiffusion"]
     for r in rows.values():
         r["nfe_ratio"] = r["nfe"] / base["nfe"]
@@ -248,6 +342,45 @@ def ablation_table(runner: Runner, world: str, mult: int, seeds: int) -> dict:
     return out
 
 
+def mechanisms_table(runner: Runner, world: str, mult: int, seeds: int, variant: str) -> dict:
+    """Each seam remedy on and off, on one world variant: the harmonisation pass (its start, U, stride, blend),
+    feathered weights for multidiffusion, RePaint-style resampling at late levels only in the sequential loop."""
+    default = default_config(world)
+    plan_stride = WORLDS[world]["stride"]
+    rows = {
+        "cdgs default": default,
+        "- harmonisation (the previous default)": default.replace(harmonize_from=1.0),
+        "harmonise from 0.5": default.replace(harmonize_from=0.5),
+        "harmonise from 0.7": default.replace(harmonize_from=0.7),
+        "harmonise from 0.8": default.replace(harmonize_from=0.8),
+        "harmonise with U = 1": default.replace(harmonize_resample=1),
+        "harmonise at the plan's stride": default.replace(harmonize_stride=plan_stride),
+        "harmonise with uniform weights": default.replace(blend="uniform"),
+        "no harmonisation, reconstruction guidance (w_r = 1)": default.replace(
+            harmonize_from=1.0, held_positions="reconstruction"
+        ),
+        "no harmonisation, reconstruction guidance (w_r = 10)": default.replace(
+            harmonize_from=1.0, held_positions="reconstruction", reconstruction_weight=10.0
+        ),
+        "reconstruction guidance (w_r = 1) and harmonisation": default.replace(held_positions="reconstruction"),
+        "no harmonisation, resampling U = 3 late (from 0.7)": default.replace(
+            harmonize_from=1.0, max_resample=3, resample_schedule="constant", resample_between=(0.7, 1.0)
+        ),
+        "multidiffusion": single("multidiffusion"),
+        "multidiffusion, feathered": single("multidiffusion").replace(blend="feathered"),
+        "sequential, resampled U = 5 late (from 0.6)": single("sequential").replace(
+            max_resample=5, resample_schedule="constant", resample_between=(0.6, 1.0)
+        ),
+    }
+    out = {}
+    for name, config in tqdm(rows.items(), desc=f"{world} ({variant}) mechanisms", leave=False):
+        out[name] = runner.run(world, mult, config, seeds, variant=variant)
+    md = out["multidiffusion"]["nfe"]
+    for r in out.values():
+        r["nfe_ratio"] = r["nfe"] / md
+    return out
+
+
 def geometry_table(runner: Runner, mult: int, seeds: int) -> dict:
     """Panorama overlap: two-fold (stride = window / 2), four-fold and eight-fold (MultiDiffusion's stride 8 of 64)."""
     out = {}
@@ -285,22 +418,44 @@ def timing_table(runner: Runner, mult: int, seeds: int, worlds) -> dict:
 
 def _fmt_row(name: str, r: dict) -> str:
     return (
-        f"| {name} | {r['coherence']:.2f} | {r['switches']:.2f} | {r['nfe']:.0f} | {r['nfe_ratio']:.1f} | "
-        f"{r['seconds']:.3f} | {r.get('seconds_ratio', float('nan')):.1f} | {r['seeds']} |"
+        f"| {name} | {r['coherence']:.2f} | {r['one_style']:.2f} | {r['every_offset']:.2f} | "
+        f"{r['worst_over_strict']:+.2f} | {r['seam']:.2f} | {r['switches']:.2f} | {r['nfe']:.0f} | "
+        f"{r['nfe_ratio']:.1f} | {r['seconds']:.3f} | {r.get('seconds_ratio', float('nan')):.1f} | {r['seeds']} |"
     )
 
 
 HEADER = [
-    "| method | coherent | switches | NFE / sample | x MD | s / sample | x MD | seeds |",
-    "|---|---|---|---|---|---|---|---|",
+    "| method | coherent | one style | every offset | worst crop - strict (median, nats/value) | seam | switches | "
+    "NFE / sample | x MD | s / sample | x MD | seeds |",
+    "|---|---|---|---|---|---|---|---|---|---|---|---|",
 ]
+
+
+def world_key(world: str, variant: str) -> str:
+    return world if variant == "default" else f"{world}/{variant}"
+
+
+def base_world(key: str) -> str:
+    return key.split("/")[0]
+
+
+def _calibration_line(results: dict, key: str) -> str:
+    c = results.get("calibration", {}).get(key)
+    if not c:
+        return ""
+    return (
+        f"Lone windows of the same sampler: {c['lone_in_distribution']:.2f} under the world's 0.9999 quantile "
+        f"(worst {c['lone_worst_minus_quantile']:+.2f} nats/value from it); strict threshold "
+        f"{c['strict_threshold']:.3f}; lone samples' seam {c['lone_seam']:.2f}."
+    )
 
 
 def to_markdown(results: dict) -> str:
     lines = [f"Command: `{results['command']}`", ""]
     for world, per_length in results["main"].items():
         for mult, rows in per_length.items():
-            lines += [f"### {world} {length_label(world, int(mult))} ({mult}x)", "", *HEADER]
+            lines += [f"### {world} {length_label(base_world(world), int(mult))} ({mult}x)", ""]
+            lines += [_calibration_line(results, world), "", *HEADER]
             for name, r in rows.items():
                 label = name
                 if "candidates" in r:
@@ -323,6 +478,16 @@ def to_markdown(results: dict) -> str:
                     f"{r['nfe_ratio']:.1f} | {r['seconds']:.3f} | {r['seeds']} |"
                 )
             lines.append("")
+    for world, rows in results.get("mechanisms", {}).items():
+        lines += [
+            f"### mechanisms: {world} at {results['settings']['ablation_length']}x",
+            "",
+            _calibration_line(results, world),
+            "",
+            *HEADER,
+        ]
+        lines += [_fmt_row(name, r) for name, r in rows.items()]
+        lines.append("")
     if results.get("geometry"):
         lines += [
             f"### geometry: panorama at {results['settings']['ablation_length']}x",
@@ -354,28 +519,28 @@ def pareto_figures(results: dict, out: Path) -> list[str]:
         fig, axes = plt.subplots(1, len(per_length), figsize=(4.6 * len(per_length), 4.4), sharey=True, squeeze=False)
         for ax, (mult, rows) in zip(axes[0], per_length.items()):
             for k, (name, r) in enumerate(rows.items()):
-                ax.scatter(r["nfe_ratio"], r["coherence"], color=colours[name], s=45, zorder=3)
+                ax.scatter(r["nfe_ratio"], r["every_offset"], color=colours[name], s=45, zorder=3)
                 ax.annotate(
-                    name,
-                    (r["nfe_ratio"], r["coherence"]),
+                    f"{name} (seam {r['seam']:.2f})",
+                    (r["nfe_ratio"], r["every_offset"]),
                     fontsize=6.5,
                     xytext=(4, -9 + 5 * (k % 4)),
                     textcoords="offset points",
                     color=colours[name],
                 )
             ax.set_xscale("log")
-            ax.axvline(20, color="grey", lw=0.6, ls="--")
+            ax.axvline(10, color="grey", lw=0.6, ls="--")
             ax.axhline(0.9, color="grey", lw=0.6, ls="--")
             ax.set(
                 xlabel="NFE / multidiffusion's (log)",
-                title=f"{world} {length_label(world, int(mult))} ({mult}x)",
+                title=f"{world} {length_label(base_world(world), int(mult))} ({mult}x)",
                 ylim=(-0.05, 1.08),
                 xlim=(0.3, 400),
             )
-        axes[0][0].set_ylabel("coherence rate (checker)")
-        fig.suptitle(f"{world}: coherence against cost; dashed: the goal (>= 0.9 at <= 20x)", fontsize=9)
+        axes[0][0].set_ylabel("one style and every crop in distribution (stride 1, strict)")
+        fig.suptitle(f"{world}: seamless coherence against cost; dashed: the goal (>= 0.9 at <= 10x)", fontsize=9)
         fig.tight_layout()
-        path = out / f"pareto_{world}.png"
+        path = out / f"pareto_{world.replace('/', '_')}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(str(path))
@@ -391,30 +556,59 @@ def main(argv=None) -> dict:
     parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
     parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
     parser.add_argument("--no-ablation", action="store_true")
+    parser.add_argument("--no-mechanisms", action="store_true", help="skip the seam remedies table")
+    parser.add_argument("--only-mechanisms", action="store_true", help="only the seam remedies table")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
     parser.add_argument("--paper-eta", action="store_true", help="add the paper's settings with DDIM eta=1 (slow)")
     parser.add_argument("--out", type=Path, default=Path("runs/length"))
     parser.add_argument("--quick", action="store_true", help="2 seeds, 1x and 2x, no ablation (a smoke run)")
     parser.add_argument("--timing", action="store_true", help="only the wall-time table at 4x length (8 seeds)")
+    parser.add_argument("--seam-costs", action="store_true", help="only the table of what a seam costs per world")
+    parser.add_argument("--summarize", type=Path, nargs="+", help="print the summary tables of saved results.json")
     args = parser.parse_args(argv)
+    if args.summarize:
+        table = summary_markdown(args.summarize)
+        print(table)
+        return {"summary": table}
+    if args.seam_costs:
+        table = seam_cost_table()
+        print(table)
+        return {"seam_costs": table}
     if args.timing:
         return timing_table(Runner(), 4, 8, args.worlds)
     if args.quick:
         args.seeds = args.paper_seeds = args.ablation_seeds = 2
-        args.lengths, args.no_ablation = [1, 2], True
+        args.lengths, args.no_ablation, args.no_mechanisms, args.lone = [1, 2], True, True, 8
     for name in ("seeds", "paper_seeds", "ablation_seeds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     args.out.mkdir(parents=True, exist_ok=True)
-    runner = Runner()
+    runner = Runner(lone=args.lone)
     given = argv if argv is not None else sys.argv[1:]
     command = "python -m cdgs_gen.eval.benchmarks.length_bench " + " ".join(given)
     results: dict = {"command": command.strip(), "settings": vars(args) | {"out": str(args.out)}, "main": {}}
-    for world in args.worlds:
-        results["main"][world] = {}
-        for mult in tqdm(args.lengths, desc=world):
-            results["main"][world][str(mult)] = main_table(runner, world, mult, args)
-            _checkpoint(args.out, results)
-    if not args.no_ablation:
+    results["calibration"] = {}
+    for variant in args.variants:
+        for world in args.worlds:
+            key = world_key(world, variant)
+            results["calibration"][key] = runner.world(world, variant)[4]
+            if args.only_mechanisms:
+                continue
+            results["main"][key] = {}
+            for mult in tqdm(args.lengths, desc=key):
+                results["main"][key][str(mult)] = main_table(runner, world, mult, args, variant)
+                _checkpoint(args.out, results)
+    if not args.no_mechanisms:
+        results["mechanisms"] = {}
+        for variant in args.variants:
+            for world in args.worlds:
+                key = world_key(world, variant)
+                results["mechanisms"][key] = mechanisms_table(
+                    runner, world, args.ablation_length, args.ablation_seeds, variant
+                )
+                _checkpoint(args.out, results)
+    if not args.no_ablation and not args.only_mechanisms:
         results["ablation"] = {}
         for world in args.worlds:
             results["ablation"][world] = ablation_table(runner, world, args.ablation_length, args.ablation_seeds)
@@ -428,6 +622,76 @@ def main(argv=None) -> dict:
     print(table)
     print("wrote:", ", ".join([str(args.out / "results.json"), str(args.out / "results.md"), *results["figures"]]))
     return results
+
+
+def seam_cost_table() -> str:
+    """What a seam costs on each world: a step over half a window (:func:`~cdgs_gen.synthetic.seam_cost`)."""
+    from cdgs_gen.synthetic import seam_cost
+
+    lines = [
+        "| world | noise floor (std) | step | nats per value | nats per window | seamed windows under the 0.9999 "
+        "quantile |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, world, axis, window in (
+        ("panorama", PanoramaWorld(), 2, 16),
+        ("panorama, smooth", PanoramaWorld().smooth(), 2, 16),
+        ("video", VideoWorld(), 0, 4),
+        ("video, smooth", VideoWorld().smooth(), 0, 4),
+    ):
+        for jump in (0.01, 0.047, 0.1):
+            c = seam_cost(world, axis, window, jump)
+            lines.append(
+                f"| {name} | {world.noise_std:.3f} | {jump} | {c['nats_per_value']:.3f} | "
+                f"{c['nats_per_window']:.0f} | {c['in_distribution']:.2f} |"
+            )
+    return "\n".join(lines)
+
+
+SUMMARY_ROWS = (
+    "cdgs",
+    "cdgs (no harmonisation)",
+    "sequential, resampled",
+    "best-of-N sequential",
+    "cdgs (parallel)",
+    "cdgs (paper)",
+    "best-of-N multidiffusion",
+    "multidiffusion",
+)
+
+
+def summary_markdown(paths: list[Path]) -> str:
+    """One table per world and length from saved results (``results.json`` or ``results.partial.json``, several
+    merged): per variant, the old checker's coherence, every offset (strict) and the decoded seam ratio, and NFE."""
+    merged: dict = {"main": {}, "calibration": {}}
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        merged["main"].update(data.get("main", {}))
+        merged["calibration"].update(data.get("calibration", {}))
+    lines = []
+    for world in WORLDS:
+        keys = [world_key(world, v) for v in VARIANTS if world_key(world, v) in merged["main"]]
+        lengths = sorted({m for k in keys for m in merged["main"][k]}, key=int)
+        for mult in lengths:
+            head = " | ".join(f"{k}: coherent / every offset / seam" for k in keys)
+            lones = ", ".join(f"{k} {merged['calibration'][k]['lone_seam']:.2f}" for k in keys)
+            lines += [
+                f"**{world} {length_label(world, int(mult))}** (lone samples' seam: {lones})",
+                "",
+                f"| method | {head} | NFE x MD |",
+                "|---|" + "---|" * (len(keys) + 1),
+            ]
+            for name in SUMMARY_ROWS:
+                cells, ratio = [], None
+                for k in keys:
+                    r = merged["main"][k].get(mult, {}).get(name)
+                    cells.append(
+                        "-" if r is None else f"{r['coherence']:.2f} / {r['every_offset']:.2f} / {r['seam']:.2f}"
+                    )
+                    ratio = ratio if r is None else r["nfe_ratio"]
+                lines.append(f"| {name} | " + " | ".join(cells) + f" | {ratio:.1f} |")
+            lines.append("")
+    return "\n".join(lines)
 
 
 def _checkpoint(out: Path, results: dict) -> None:

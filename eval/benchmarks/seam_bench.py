@@ -1,0 +1,119 @@
+"""The seam measure with enough seeds to read it to a few percent: the default against the previous default (no
+harmonisation) at 2x length on the smooth worlds, exact and trained models, two independent seed sets.
+
+    python -m cdgs_gen.eval.benchmarks.seam_bench [--seeds 32] [--kinds panorama video] [--models exact trained]
+
+The seam ratio of one sample is noisy (a 1024-px panorama has 15 window boundaries), so the length benchmark's
+6-seed values move by +-0.2 between seed sets; this script pools 32 samples per seed set and prints, per row, the
+pooled ratio (difference energy at the plan's window boundaries over elsewhere, on latents: the demo VAEs are
+linear, so the decoded ratio is the same to 0.01), the per-sample median, the fraction of samples whose every crop
+(stride 1) is under the world's 0.9999 quantile, and the same statistics of the world's own samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from cdgs_gen import CDGSConfig
+from cdgs_gen.synthetic import (
+    PanoramaWorld,
+    VideoWorld,
+    boundary_energy,
+    check_every_offset,
+    load_demo_panorama,
+    load_demo_video,
+    nll_threshold,
+    window_gaps,
+)
+
+SPEC = {
+    "panorama": dict(window=16, stride=8, axis=2, steps=50, size=dict(height=64, width=1024), length=128),
+    "video": dict(window=4, stride=2, axis=0, steps=30, size=dict(num_frames=97, max_sequence_length=32), length=25),
+}
+PROMPT = {"panorama": "a wide landscape panorama", "video": "a subject moving"}
+CONFIGS = {
+    "default": CDGSConfig.panorama(),
+    "previous default (harmonize_from=1)": CDGSConfig.panorama(harmonize_from=1.0),
+}
+
+
+def seam_statistics(latents: torch.Tensor, axis: int, stride: int) -> tuple[float, float]:
+    energies = [boundary_energy(z, axis, window_gaps(z.shape[axis], stride)) for z in latents]
+    pooled = sum(a for a, _ in energies) / sum(e for _, e in energies)
+    return pooled, float(np.median([a / e for a, e in energies]))
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=32)
+    parser.add_argument("--kinds", nargs="+", default=list(SPEC), choices=list(SPEC))
+    parser.add_argument("--models", nargs="+", default=["exact", "trained"], choices=["exact", "trained"])
+    args = parser.parse_args(argv)
+    if args.seeds < 4:
+        parser.error(f"--seeds must be >= 4, got {args.seeds}")
+    rows = {}
+    print("| world | model | method | seed set | seam (pooled) | seam (median) | every offset | NFE x MD | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for kind in args.kinds:
+        spec = SPEC[kind]
+        world = (PanoramaWorld() if kind == "panorama" else VideoWorld()).smooth()
+        threshold = nll_threshold(world, spec["window"])
+        gen = torch.Generator().manual_seed(11)
+        per_style = max(1, args.seeds // len(world.style_names()))
+        lone = torch.cat([world.sample(s, spec["length"], per_style, gen) for s in world.style_names()])
+        pooled, median = seam_statistics(lone, spec["axis"], spec["stride"])
+        print(f"| {kind} | world's own samples | - | - | {pooled:.3f} | {median:.3f} | - | - | - |")
+        for model in args.models:
+            load = load_demo_panorama if kind == "panorama" else load_demo_video
+            pipe = load(world="smooth", trained=model == "trained")
+            pipe.set_progress_bar_config(disable=True)
+            md_nfe = None
+            for name, config in {
+                "multidiffusion": CDGSConfig(method="multidiffusion", num_candidates=1),
+                **CONFIGS,
+            }.items():
+                for seed_set in (0,) if name == "multidiffusion" else (0, 500_000):
+                    b = config.num_candidates
+                    gens = [
+                        torch.Generator().manual_seed(seed_set + 1000 * s + k)
+                        for s in range(args.seeds)
+                        for k in range(b)
+                    ]
+                    start = time.perf_counter()
+                    out = pipe(
+                        [PROMPT[kind]] * args.seeds,
+                        num_inference_steps=spec["steps"],
+                        guidance_scale=1.0,
+                        output_type="latent",
+                        generator=gens,
+                        search=config,
+                        **spec["size"],
+                    )
+                    seconds = time.perf_counter() - start
+                    latents = (out.images if kind == "panorama" else out.frames).double()
+                    nfe = sum(out.window_evaluations.values()) / args.seeds
+                    md_nfe = md_nfe or nfe
+                    if name == "multidiffusion":
+                        continue  # the cost reference only
+                    pooled, median = seam_statistics(latents, spec["axis"], spec["stride"])
+                    every = np.mean(
+                        [
+                            check_every_offset(world, z, spec["axis"], spec["window"], threshold).coherent
+                            for z in latents
+                        ]
+                    )
+                    rows[(kind, model, name, seed_set)] = dict(pooled=pooled, median=median, every_offset=every)
+                    print(
+                        f"| {kind} | {model} | {name} | {seed_set} | {pooled:.3f} | {median:.3f} | {every:.2f} | "
+                        f"{nfe / md_nfe:.1f} | {seconds:.0f} |",
+                        flush=True,
+                    )
+    return rows
+
+
+if __name__ == "__main__":
+    main()
