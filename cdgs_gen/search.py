@@ -87,9 +87,12 @@ class CDGSConfig:
 
     The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench``, README):
     ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a population of B = 4, the
-    K = 2 best kept after every window by the curvature of a 3-step inversion, and no resampling -- coherent on every
-    seed at 1x, 2x and 4x length for about 4.5x multidiffusion's evaluations. :meth:`paper_panorama` and
-    :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
+    K = 2 best kept after every window by the curvature of a 3-step inversion, and no resampling; then every candidate
+    is harmonised from 0.8 of the schedule by the parallel composition (four-fold overlap, feathered weights, U = 2)
+    and ranked -- coherent on every seed at 1x, 2x and 4x length on every world, exact and trained, and seamless on the
+    smooth worlds, for about 7.6x multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about
+    4.5x, with a seam at every window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's
+    settings (parallel composition, U_T = 10, P = T/2).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
