@@ -79,9 +79,8 @@ class WindowCompositor:
         max_batch: most rows per call of the callable; ``None`` sends everything at once (and halves on OOM).
         window_weights: optional per-axis `(num_windows, window)` positive weights that multiply the blend weights
             of that axis (with the default uniform blend: replace them), e.g. to trust a window less at one position
-            (the long-video pipeline down-weights the first
-            latent frame of windows that start mid-video), or a rule ``weights(plan) -> tensor`` that builds them
-            for any plan of that axis (so shifted tilings get them too).
+            (the long-video pipeline down-weights the first latent frame of windows that start mid-video), or a rule
+            ``weights(plan) -> tensor`` that builds them for any plan of that axis (so shifted tilings get them too).
     """
 
     def __init__(
