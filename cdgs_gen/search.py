@@ -499,6 +499,7 @@ class SearchResult:
 StepCallback = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor | None]
 LatentGuidance = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
 EstimateCallback = Callable[[int, torch.Tensor], None]
+ScheduleStartCallback = Callable[[int], None]
 
 
 def _default_progress(total: int):
@@ -697,6 +698,7 @@ def guided_search(
     group: SearchGroup | None = None,
     estimate_callback: EstimateCallback | None = None,
     prune_callback: Callable[[StepRecord], None] | None = None,
+    schedule_start_callback: ScheduleStartCallback | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to the window-by-window loop (``composition="sequential"``).
@@ -710,7 +712,17 @@ def guided_search(
         config: the search settings (validated here).
         generator: one ``torch.Generator`` or one per row of ``latents``; the only source of randomness.
         anchors: positions held at fixed clean values, inpainted with matched noise at every level.
-        step_callback: ``step_callback(i, t, latents)`` after each step; may return new latents.
+        step_callback: ``step_callback(i, t, latents)`` after every denoising step, as diffusers' loops call
+            ``callback_on_step_end``: ``i`` is the step's index in the schedule (``0 .. T - 1``) and ``t`` its
+            timestep; what it returns (not None) replaces ``latents``. ``latents`` is always the full population
+            `(G * B, *S)`. The parallel compositions call it once per step. The sequential composition runs the
+            schedule once per window, so it calls it at every step of every window (``i`` restarting at 0 for each
+            window; a window wholly inside the anchors is skipped, with no steps and no calls) and then at the
+            harmonisation pass's steps (``i`` from its start level to ``T - 1``). There ``latents`` is the canvas as
+            the sequence stands: finished positions clean, the window being denoised at level ``i + 1``, positions
+            still to come as their starting noise; a returned tensor is read back the same way (a change to a
+            finished position applies to the finished latents and, inside the current window, from its next
+            inpainting on).
         progress_bar: ``progress_bar(total)`` returning a tqdm-like context (default: tqdm).
         guidance: ``guidance(i, t, latents) -> latents`` applied at the start of every step, before the model is
             asked (e.g. SyncDiffusion's perceptual gradient step); None for none.
@@ -728,6 +740,11 @@ def guided_search(
             positions (``i`` = windows done). For previews of the search (``cdgs-gen app``).
         prune_callback: ``prune_callback(record)`` after each prune with its :class:`StepRecord` (every candidate's
             score, the survivors), while the search runs.
+        schedule_start_callback: ``schedule_start_callback(i)`` each time a run of the schedule starts at step
+            ``i``: once with 0 in the parallel compositions; in the sequential one before every window (0) and
+            before the harmonisation pass (its start level). The pipelines use it to give every window's schedule
+            the parent's per-step state (a CFG-cutoff callback turns guidance off at the same fraction of every
+            window's schedule).
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
@@ -752,6 +769,7 @@ def guided_search(
         score_predict or predict,
         estimate_callback,
         prune_callback,
+        schedule_start_callback,
     )
     if group is not None and not isinstance(group, SearchGroup):
         raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
@@ -779,6 +797,7 @@ def _search(predict, latents, scheduler, compositor, config, generator, anchors,
         x = anchors.inpaint(x, 0, scheduler, generator)
     history: list[StepRecord] | None = [] if config.return_history else None
     with hooks.progress_bar(scheduler.num_steps) as bar:
+        hooks.schedule_started(0)
         x, interrupted = _parallel_steps(
             predict, x, 0, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
         )
@@ -898,9 +917,9 @@ def _sequential_generation(
 
     Without anchors the windows go left to right (first frame to last). With anchors they go outward from them
     (:func:`window_order`), so every window is generated next to something already fixed, and a window lying wholly
-    inside the anchors is skipped (no model call). ``step_callback`` is called after each generated window's last
-    step with the number of windows generated before it as ``i``; ``guidance`` at every
-    step of every window, with that window's latents. After an ``interrupt`` the finished windows come back (the
+    inside the anchors is skipped (no model call). ``step_callback`` is called at every step of every generated
+    window with the step's index and the canvas (see :func:`guided_search`); ``guidance`` at every step of every
+    window, with that window's latents. After an ``interrupt`` the finished windows come back (the
     positions no window finished are zero), unranked.
     """
     step_callback, guidance, interrupt, score_predict = (
@@ -939,6 +958,7 @@ def _sequential_generation(
             window_anchor = Anchors(mask=held, values=held_values)
             x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
             scheduler.reset_history()
+            hooks.schedule_started(0)
             for i in range(n):
                 pop.at("step", k * n + i)
                 if pop.interrupted(interrupt):
@@ -963,6 +983,16 @@ def _sequential_generation(
                         x = scheduler.renoise(x_next, i, generator)
                         scheduler.reset_history()
                 x = x_next
+                if step_callback is not None:
+                    canvas = _write_window(torch.where(finished, clean, noise), torch.where(held, held_values, x), where)
+                    changed = step_callback(i, t, canvas)
+                    if changed is not None:  # read back as shown: finished -> clean, window -> x, the rest -> noise
+                        in_window = _write_window(torch.zeros_like(finished), torch.ones_like(held[:1]), where)
+                        clean = torch.where(finished, changed, clean)
+                        held_values = torch.where(held, changed[where], held_values)
+                        window_anchor = Anchors(mask=held, values=held_values)
+                        x = torch.where(held, x, changed[where])
+                        noise = torch.where(finished | in_window, noise, changed)
                 if history is not None:
                     history.append(StepRecord(step=k * n + i, timestep=float(t), resample=resample, pruned=False))
                 bar.update()
@@ -995,10 +1025,6 @@ def _sequential_generation(
                     hooks.prune_callback(record)
             if hooks.estimate_callback is not None:
                 hooks.estimate_callback(k + 1, clean)
-            if step_callback is not None:
-                changed = step_callback(k, scheduler.timesteps[-1], clean)
-                if changed is not None:
-                    clean = changed
         if harmonize_at is None:
             return _finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
         return _harmonize_and_finish(
@@ -1013,9 +1039,9 @@ def _harmonize_and_finish(
     harmonised, then ranked (the ranking sees the pass's outcome), or the ranked outputs harmonised (each returned row
     keeps its candidate's generator and conditioning)."""
     groups = clean.shape[0] // config.num_candidates
-    # the step and estimate hooks keep their sequential meaning (one call per finished window); the pass's steps
-    # show on the progress bar and in the history
-    hooks = replace(hooks, step_callback=None, estimate_callback=None)
+    # the step callback sees the pass's steps (diffusers' meaning: one call per denoising step); the estimate hook
+    # keeps its sequential meaning (one call per finished window)
+    hooks = replace(hooks, estimate_callback=None)
 
     def run(pass_predict, latents, pass_generator):
         return _harmonization_pass(
@@ -1069,6 +1095,7 @@ def _harmonization_pass(
         pass_compositor.share_candidates = clean.shape[0]
     scheduler.reset_history()
     x = scheduler.add_noise(clean, level, generator)
+    hooks.schedule_started(level)
     try:
         return _parallel_steps(
             predict,
@@ -1208,6 +1235,11 @@ class _Hooks:
     score_predict: WindowPredictor
     estimate_callback: EstimateCallback | None = None
     prune_callback: Callable[[StepRecord], None] | None = None
+    schedule_start_callback: ScheduleStartCallback | None = None
+
+    def schedule_started(self, first: int) -> None:
+        if self.schedule_start_callback is not None:
+            self.schedule_start_callback(first)
 
 
 def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:

@@ -96,10 +96,11 @@ class RowConditioning:
         return cond, uncond
 
 
-def callback_tensors(conditioning: RowConditioning, names: dict[str, str]) -> dict:
+def callback_tensors(conditioning: RowConditioning, names: dict[str, str], cfg: bool = True) -> dict:
     """The tensors a ``callback_on_step_end`` sees, in the parents' layout: ``names`` maps a callback name to a
     conditioning key; names starting with ``negative_`` are the unconditional tensor alone, the others are
-    ``cat([negative, positive])`` while classifier-free guidance runs (diffusers' loop variables), else positive."""
+    ``cat([negative, positive])`` while classifier-free guidance runs (``cfg``: diffusers' loop variables), else
+    positive (as the parent's ``prompt_embeds`` after a CFG-cutoff callback kept ``[-1:]``)."""
     out = {}
     for name, key in names.items():
         negative = None if conditioning.negative is None else conditioning.negative[key]
@@ -107,7 +108,7 @@ def callback_tensors(conditioning: RowConditioning, names: dict[str, str]) -> di
             out[name] = negative
         else:
             positive = conditioning.tensors[key]
-            out[name] = positive if negative is None else torch.cat([negative, positive])
+            out[name] = positive if negative is None or not cfg else torch.cat([negative, positive])
     return out
 
 
@@ -128,6 +129,48 @@ def read_back_callback(conditioning: RowConditioning, names: dict[str, str], out
             conditioning.negative[key], conditioning.tensors[key] = value[:rows], value[rows:]
         else:
             conditioning.tensors[key] = value
+
+
+class CallbackStepState:
+    """What a ``callback_on_step_end`` may change between steps (the conditioning tensors it is given, e.g. the
+    CFG-cutoff callbacks' ``prompt_embeds[-1:]``, and ``pipe._guidance_scale``), kept per step of the schedule so that
+    every run of the schedule sees the parent's state at its steps.
+
+    The sequential composition runs the schedule once per window and then part of it in the harmonisation pass. On
+    the parent a callback's change at step ``i`` holds for steps ``i + 1 ..``; here every window starts from the
+    call's own state (as the parent starts its one schedule) and the pass, starting at step ``s``, from the state the
+    first window had after step ``s - 1``. So diffusers' ``SDCFGCutoffCallback(cutoff_step_ratio=0.4)`` turns
+    guidance off for the last 60% of every window's schedule and for the whole pass (which starts at 0.8), and a
+    callback that adds 1 to the guidance scale per step leaves ``guidance_scale + num_timesteps`` at the end, as on
+    the parent."""
+
+    def __init__(self, pipe, conditioning: RowConditioning):
+        self.pipe, self.conditioning = pipe, conditioning
+        self.initial = self._snapshot()
+        self.after: dict[int, tuple] = {}
+
+    def _snapshot(self) -> tuple:
+        negative = self.conditioning.negative
+        return (
+            dict(self.conditioning.tensors),
+            None if negative is None else dict(negative),
+            getattr(self.pipe, "_guidance_scale", None),
+        )
+
+    def record(self, i: int) -> None:
+        """After the callback at step ``i``: the first run of the schedule to reach ``i`` sets its state."""
+        self.after.setdefault(i, self._snapshot())
+
+    def restart(self, first: int) -> None:
+        """Before a run of the schedule that starts at step ``first``."""
+        state = self.initial if first == 0 else self.after.get(first - 1)
+        if state is None:
+            return
+        tensors, negative, scale = state
+        self.conditioning.tensors = dict(tensors)
+        self.conditioning.negative = None if negative is None else dict(negative)
+        if scale is not None:
+            self.pipe._guidance_scale = scale
 
 
 def make_cfg_predictor(
@@ -447,13 +490,18 @@ class CDGSPipelineMixin:
         what it returns is read back), the pipeline's progress bar, ``pipe._interrupt`` stops the loop."""
         callback = args.callback_on_step_end
         tensor_inputs = args.callback_on_step_end_tensor_inputs
+        per_step = CallbackStepState(self, conditioning)
 
         def step_callback(i, t, current):
             if callback is None:
                 return None
-            local = {"latents": current, **callback_tensors(conditioning, callback_names)}
+            # the parent's loop variables: SD / SDXL decide CFG at every step (a cutoff callback turns it off);
+            # CogVideoX fixes it at the call's start (no negative branch in ``conditioning`` without it)
+            cfg = bool(getattr(self, "do_classifier_free_guidance", conditioning.negative is not None))
+            local = {"latents": current, **callback_tensors(conditioning, callback_names, cfg)}
             outputs = callback(self, i, t, {k: local[k] for k in tensor_inputs}) or {}
             read_back_callback(conditioning, callback_names, outputs)
+            per_step.record(i)
             return outputs.get("latents")
 
         def progress(total):
@@ -478,6 +526,7 @@ class CDGSPipelineMixin:
             group=args.search_group,
             estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
             prune_callback=None if args.callback_on_prune is None else (lambda r: args.callback_on_prune(self, r)),
+            schedule_start_callback=None if callback is None else per_step.restart,
         )
 
     def _estimates(self, args):

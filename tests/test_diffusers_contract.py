@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 import torch
 from diffusers import CogVideoXPipeline, StableDiffusionPipeline, StableDiffusionXLPipeline
+from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGCutoffCallback, SDXLCFGCutoffCallback
+
+from cdgs_gen import CDGSConfig
 
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
@@ -255,6 +258,143 @@ def test_callback_can_zero_the_latents_on_the_last_step(kind, pipe):
     )
     assert calls
     assert float(kind.images(out).abs().sum()) == 0.0
+
+
+# -- callbacks under the default search (sequential windows, then the harmonisation pass) ---------------------------
+
+
+def _schedule_runs(steps, n):
+    """Splits the step indices a callback saw into runs of the schedule (a run restarts where ``i`` does not grow)."""
+    runs = [[steps[0]]]
+    for i in steps[1:]:
+        if i == runs[-1][-1] + 1:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    return runs
+
+
+def test_callback_cfg_under_the_default_search(kind, pipe):
+    """diffusers' ``test_callback_cfg`` under ``method="cdgs"``: a callback adding 1 to the guidance scale at every
+    step leaves ``guidance_scale + num_timesteps``; it is called at every step of every window with the real ``i``
+    and ``t``, then at the harmonisation pass's steps."""
+    calls = []
+
+    def callback_increase_guidance(p, i, t, kwargs):
+        calls.append((i, float(t)))
+        p._guidance_scale += 1.0
+        return kwargs
+
+    out = pipe(
+        **kind.inputs(guidance_scale=2.0),
+        callback_on_step_end=callback_increase_guidance,
+        callback_on_step_end_tensor_inputs=pipe._callback_tensor_inputs,
+    )
+    assert kind.images(out) is not None
+    n = pipe.num_timesteps
+    assert n == len(pipe.scheduler.timesteps) == kind.inputs()["num_inference_steps"]
+    assert pipe.guidance_scale == 2.0 + n
+    runs = _schedule_runs([i for i, _ in calls], n)
+    level = CDGSConfig().harmonize_level(n)
+    assert len(runs) >= 3  # two windows at least, then the pass
+    assert all(run == list(range(n)) for run in runs[:-1])
+    assert runs[-1] == list(range(level, n))
+    timesteps = [float(t) for t in pipe.scheduler.timesteps]
+    assert [t for _, t in calls] == [timesteps[i] for i, _ in calls]
+
+
+def test_callback_zeroing_the_last_step_zeroes_the_default_output(kind, pipe):
+    """diffusers' ``test_callback_inputs`` (its last part) under ``method="cdgs"``: latents returned at
+    ``i == num_timesteps - 1`` are the output."""
+
+    def callback_inputs_change_tensor(p, i, t, kwargs):
+        if i == p.num_timesteps - 1:
+            kwargs["latents"] = torch.zeros_like(kwargs["latents"])
+        return kwargs
+
+    out = pipe(
+        **kind.inputs(output_type="latent"),
+        callback_on_step_end=callback_inputs_change_tensor,
+        callback_on_step_end_tensor_inputs=pipe._callback_tensor_inputs,
+    )
+    assert float(kind.images(out).abs().sum()) == 0.0
+
+
+def test_callback_latents_are_the_canvas_and_an_unchanged_return_changes_nothing(kind, pipe):
+    """Under the sequential composition the callback's ``latents`` is the whole canvas; returning it as given is
+    the same as no callback, bit for bit."""
+    shapes = []
+
+    def identity(p, i, t, kwargs):
+        shapes.append(tuple(kwargs["latents"].shape))
+        kwargs["latents"] = kwargs["latents"].clone()
+        return kwargs
+
+    plain = kind.images(pipe(**kind.inputs(output_type="latent")))
+    called = kind.images(pipe(**kind.inputs(output_type="latent"), callback_on_step_end=identity))
+    assert torch.equal(plain, called)
+    population = CDGSConfig().num_candidates
+    assert set(shapes) == {(population, *plain.shape[1:])}
+
+
+class _GuidanceSpy(PipelineCallback):
+    """Records, at every call, the step, the pipeline's guidance scale and the rows of ``prompt_embeds``."""
+
+    tensor_inputs = ["prompt_embeds"]
+
+    def __init__(self):
+        super().__init__(cutoff_step_ratio=1.0)
+        self.seen = []
+
+    def callback_fn(self, pipeline, step_index, timestep, callback_kwargs):
+        self.seen.append((step_index, float(pipeline._guidance_scale), callback_kwargs["prompt_embeds"].shape[0]))
+        return callback_kwargs
+
+
+def _parent(kind, tmp_path):
+    parent = kind.parent(**kind.components(tmp_path), **kind.extra)
+    parent.set_progress_bar_config(disable=True)
+    return parent
+
+
+@pytest.mark.parametrize("ratio", [0.25, 0.5])
+@pytest.mark.parametrize("name", PANORAMA)
+def test_builtin_cfg_cutoff_callbacks_do_on_every_window_what_they_do_on_the_parent(name, tmp_path, ratio):
+    """diffusers' ``SDCFGCutoffCallback`` / ``SDXLCFGCutoffCallback``: on the parent, guidance is off from step
+    ``int(T * ratio)`` on. Under the default search every window's schedule and the pass see the parent's guidance
+    scale and ``prompt_embeds`` at every step, and the model is asked without the unconditional branch there.
+    (diffusers has no CogVideoX cutoff callback: CogVideoXPipeline fixes CFG at the call's start.)"""
+    kind = KINDS[name]
+    pipe = kind.pipe(tmp_path)
+    cutoff = SDXLCFGCutoffCallback if kind.name == "sdxl" else SDCFGCutoffCallback
+    steps = 4
+    parent_spy, spy = _GuidanceSpy(), _GuidanceSpy()
+    parent = _parent(kind, tmp_path)
+    parent(
+        **{k: v for k, v in kind.inputs(num_inference_steps=steps, guidance_scale=5.0).items()},
+        callback_on_step_end=MultiPipelineCallbacks([cutoff(cutoff_step_ratio=ratio), parent_spy]),
+    )
+    on_parent = {i: (g, rows) for i, g, rows in parent_spy.seen}
+    assert sorted(on_parent) == list(range(steps))
+    assert on_parent[steps - 1][0] == 0.0 and on_parent[0][0] == 5.0  # the cutoff did happen on the parent
+
+    batches = []
+    hook = pipe.unet.register_forward_pre_hook(lambda m, args: batches.append(args[0].shape[0]))
+    try:
+        pipe(**kind.inputs(num_inference_steps=steps, guidance_scale=5.0))
+        plain_rows = sum(batches)
+        batches.clear()
+        out = pipe(
+            **kind.inputs(num_inference_steps=steps, guidance_scale=5.0),
+            callback_on_step_end=MultiPipelineCallbacks([cutoff(cutoff_step_ratio=ratio), spy]),
+        )
+        cut_rows = sum(batches)
+    finally:
+        hook.remove()
+    assert kind.images(out) is not None
+    assert len(spy.seen) > steps  # every window's steps and the pass
+    assert all((g, rows) == on_parent[i] for i, g, rows in spy.seen)
+    assert cut_rows < plain_rows  # the unconditional branch is not asked after the cutoff
 
 
 def test_callback_cfg_changes_the_guidance(kind, pipe):

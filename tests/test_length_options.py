@@ -239,7 +239,7 @@ def test_sequential_windows_continue_their_finished_neighbours(quiet):
     """What a window finishes is never changed by later windows (they hold it as anchors)."""
     snapshots = []
 
-    def record(m, t, clean):
+    def record(m, clean):
         snapshots.append(clean.clone())
 
     scheduler = make_scheduler(DDIMScheduler, steps=10)
@@ -254,7 +254,7 @@ def test_sequential_windows_continue_their_finished_neighbours(quiet):
         comp,
         CDGSConfig(method="sequential", num_candidates=1, max_resample=2),
         generator=gen,
-        step_callback=record,
+        estimate_callback=record,
         progress_bar=quiet,
     )
     assert len(snapshots) == plan.num_windows
@@ -318,7 +318,7 @@ def _sequential_snapshots(plans, shape, quiet):
         comp,
         CDGSConfig(method="sequential", num_candidates=1),
         generator=gen,
-        step_callback=lambda m, t, clean: snapshots.append(clean.clone()),
+        estimate_callback=lambda m, clean: snapshots.append(clean.clone()),
         progress_bar=quiet,
     )
     return comp, snapshots, result
@@ -342,3 +342,45 @@ def test_sequential_runs_a_grid_of_windows_in_raster_order(quiet):
     # after the first row of windows (rows 0..7, all columns) the second row holds them: they never change again
     assert torch.equal(snaps[2][..., :8, :], snaps[-1][..., :8, :])
     assert not torch.equal(snaps[2][..., 8:, :], snaps[-1][..., 8:, :])  # the rows below were still to come
+
+
+def test_sequential_step_callback_sees_every_step_of_every_window_on_the_canvas(quiet):
+    """diffusers' meaning in the sequential loop: one call per denoising step of every window, the step's own index
+    and timestep; ``latents`` is the canvas (finished positions clean, the window at its level, the rest the starting
+    noise). A change returned at a finished position is what the output holds there."""
+    scheduler = make_scheduler(DDIMScheduler, steps=5)
+    model = gaussian_denoiser(scheduler, 16 * 2)
+    plan = plan_windows(40, 16, 8)
+    comp = WindowCompositor({2: plan})
+    noise = torch.randn(1, 2, 40, generator=torch.Generator().manual_seed(3))
+    calls, finished = [], []
+
+    def record(i, t, canvas):
+        calls.append((i, float(t), canvas.clone()))
+        if len(calls) == 2 * 5:  # the last step of window 1: overwrite position 0 (finished by window 0)
+            canvas = canvas.clone()
+            canvas[..., 0] = 7.0
+            return canvas
+        return None
+
+    result = guided_search(
+        lambda w, t, rows: model(w.reshape(w.shape[0], -1), t).reshape(w.shape),
+        noise.clone(),
+        ResamplingScheduler(scheduler),
+        comp,
+        CDGSConfig(method="sequential", num_candidates=1),
+        generator=torch.Generator().manual_seed(0),
+        step_callback=record,
+        estimate_callback=lambda k, clean: finished.append(clean.clone()),
+        progress_bar=quiet,
+    )
+    timesteps = [float(t) for t in scheduler.timesteps]
+    assert [(i, t) for i, t, _ in calls] == [(i, timesteps[i]) for _ in range(plan.num_windows) for i in range(5)]
+    for k in range(plan.num_windows):
+        start = int(plan.starts[k])
+        for i in range(5):
+            canvas = calls[k * 5 + i][2]
+            assert torch.equal(canvas[..., start + 16 :], noise[..., start + 16 :])  # still to come
+            if k:
+                assert torch.equal(canvas[..., :start], finished[k - 1][..., :start])  # finished, clean
+    assert float(result.latents[..., 0].min()) == 7.0 == float(result.latents[..., 0].max())

@@ -2,12 +2,19 @@
 harmonisation) at 2x length on the smooth worlds, exact and trained models, two independent seed sets.
 
     python -m cdgs_gen.eval.benchmarks.seam_bench [--seeds 32] [--kinds panorama video] [--models exact trained]
+        [--rows default pass-grid] [--seed-sets 2]
 
 The seam ratio of one sample is noisy (a 1024-px panorama has 15 window boundaries), so the length benchmark's
 6-seed values move by +-0.2 between seed sets; this script pools 32 samples per seed set and prints, per row, the
 pooled ratio (difference energy at the plan's window boundaries over elsewhere, on latents: the demo VAEs are
 linear, so the decoded ratio is the same to 0.01), the per-sample median, the fraction of samples whose every crop
 (stride 1) is under the world's 0.9999 quantile, and the same statistics of the world's own samples.
+
+``--rows pass-grid`` adds the harmonisation pass's knobs that fit near 10x multidiffusion (U = 4, stride 2, from 0.7,
+from 0.7 with U = 3) and the same network's seamless-by-construction reference: multidiffusion with feathered weights
+at stride window / 4 (every position averaged over four windows from pure noise; incoherent, but it says what seam
+ratio the model itself reaches when no window continues another). The seam ratio is read at the plan's gaps
+(stride 8 latent px / 2 latent frames) for every row, whatever stride the row itself ran.
 """
 
 from __future__ import annotations
@@ -36,8 +43,19 @@ SPEC = {
 }
 PROMPT = {"panorama": "a wide landscape panorama", "video": "a subject moving"}
 CONFIGS = {
-    "default": CDGSConfig.panorama(),
-    "previous default (harmonize_from=1)": CDGSConfig.panorama(harmonize_from=1.0),
+    "default": (CDGSConfig.panorama(), {}),
+    "previous default (harmonize_from=1)": (CDGSConfig.panorama(harmonize_from=1.0), {}),
+}
+PASS_GRID = {
+    "pass U = 4": (CDGSConfig.panorama(harmonize_resample=4), {}),
+    "pass at stride 2": (CDGSConfig.panorama(harmonize_stride=2), {}),
+    "pass from 0.7": (CDGSConfig.panorama(harmonize_from=0.7), {}),
+    "pass from 0.7, U = 3": (CDGSConfig.panorama(harmonize_from=0.7, harmonize_resample=3), {}),
+    # the model's own seamless reference: no window continues another, each position averaged over four windows
+    "multidiffusion, feathered, stride window/4": (
+        CDGSConfig(method="multidiffusion", num_candidates=1, blend="feathered"),
+        {"stride": "quarter"},
+    ),
 }
 
 
@@ -52,6 +70,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, default=32)
     parser.add_argument("--kinds", nargs="+", default=list(SPEC), choices=list(SPEC))
     parser.add_argument("--models", nargs="+", default=["exact", "trained"], choices=["exact", "trained"])
+    parser.add_argument("--rows", nargs="+", default=["default"], choices=["default", "pass-grid"])
+    parser.add_argument("--seed-sets", type=int, default=2, choices=[1, 2])
     args = parser.parse_args(argv)
     if args.seeds < 4:
         parser.error(f"--seeds must be >= 4, got {args.seeds}")
@@ -72,11 +92,14 @@ def main(argv=None) -> dict:
             pipe = load(world="smooth", trained=model == "trained")
             pipe.set_progress_bar_config(disable=True)
             md_nfe = None
-            for name, config in {
-                "multidiffusion": CDGSConfig(method="multidiffusion", num_candidates=1),
-                **CONFIGS,
-            }.items():
-                for seed_set in (0,) if name == "multidiffusion" else (0, 500_000):
+            rows_to_run = {"multidiffusion": (CDGSConfig(method="multidiffusion", num_candidates=1), {})}
+            if "default" in args.rows:
+                rows_to_run.update(CONFIGS)
+            if "pass-grid" in args.rows:
+                rows_to_run.update(PASS_GRID)
+            for name, (config, extra) in rows_to_run.items():
+                extra = {k: spec["window"] // 4 if v == "quarter" else v for k, v in extra.items()}
+                for seed_set in (0,) if name == "multidiffusion" else (0, 500_000)[: args.seed_sets]:
                     b = config.num_candidates
                     gens = [
                         torch.Generator().manual_seed(seed_set + 1000 * s + k)
@@ -92,6 +115,7 @@ def main(argv=None) -> dict:
                         generator=gens,
                         search=config,
                         **spec["size"],
+                        **extra,
                     )
                     seconds = time.perf_counter() - start
                     latents = (out.images if kind == "panorama" else out.frames).double()
