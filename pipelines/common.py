@@ -173,12 +173,76 @@ class CallbackStepState:
             self.pipe._guidance_scale = scale
 
 
+class ModelCaches:
+    """diffusers' cache hooks (``model.enable_cache(FirstBlockCacheConfig(...))``, ``FasterCacheConfig``,
+    ``PyramidAttentionBroadcastConfig``) on a model that a composition asks for many windows.
+
+    Each hook keeps state from one model call to the next (the previous call's first-block residual, cached attention
+    outputs, an iteration count) and assumes the calls follow one latent through its schedule, as the parent's loop
+    does. A composition interleaves windows (and candidates) in one step, so here every group of window rows (the same
+    rows at every step) gets its own state: first-block cache through ``model.cache_context(key)`` (its states are
+    kept per context name), the hooks with one plain ``state`` (FasterCache, pyramid attention broadcast) by swapping
+    a state per key in around the call. Every run of the schedule (each window of the sequential composition, the
+    harmonisation pass) starts with fresh states (:meth:`restart`). Calls made with ``fresh=True`` (the curvature
+    scores, at other levels than the sampler's) get a new state each time, which every hook computes in full.
+
+    Memory: a state holds cached activations of its rows, so the parallel compositions keep one per row group (up to
+    the whole canvas's worth), the sequential one one window's.
+    """
+
+    def __init__(self, model):
+        self.model = model
+        self.enabled = bool(getattr(model, "is_cache_enabled", False))
+        self.states: dict[str, dict] = {}
+        self._fresh = 0
+
+    def _plain_state_hooks(self) -> list:
+        hooks = []
+        for module in self.model.modules():
+            registry = getattr(module, "_diffusers_hook", None)
+            if registry is None:
+                continue
+            for hook in registry.hooks.values():
+                if getattr(hook, "_is_stateful", False) and hasattr(hook, "state"):
+                    hooks.append(hook)
+        return hooks
+
+    def restart(self) -> None:
+        """Before a run of the schedule: every state starts again."""
+        if self.enabled:
+            self.states.clear()
+            self.model._reset_stateful_cache()
+
+    @contextlib.contextmanager
+    def context(self, rows: WindowRows, fresh: bool = False):
+        if not self.enabled:
+            yield
+            return
+        if fresh:
+            self._fresh += 1
+            key = f"fresh {self._fresh}"
+        else:
+            key = f"rows {rows.sample_index.tolist()} at {rows.starts.tolist()}"
+        hooks = self._plain_state_hooks()
+        saved = self.states.get(key, {})
+        for hook in hooks:
+            hook.state = saved.get(id(hook)) or type(hook.state)()
+        try:
+            with self.model.cache_context(key):
+                yield
+        finally:
+            if not fresh:
+                self.states[key] = {id(hook): hook.state for hook in hooks}
+
+
 def make_cfg_predictor(
     pipe,
     conditioning: RowConditioning,
     model_call: Callable,
     use_cfg: bool | None = None,
     guidance_scale: float | None = None,
+    caches: ModelCaches | None = None,
+    fresh_cache: bool = False,
 ):
     """The window denoiser for the core: the model on both CFG branches of every row, paired explicitly.
 
@@ -187,7 +251,10 @@ def make_cfg_predictor(
     every call, so a step-end callback or a dynamic schedule may change it; a number fixes it (the scoring predictor,
     see ``inversion_guidance_scale``). ``use_cfg`` fixes whether both branches run; by default the pipeline's
     ``do_classifier_free_guidance`` decides at every call (with a fixed scale: scale > 1 and a negative branch).
+    ``caches`` gives every call its row group's state of the model's cache hooks (:class:`ModelCaches`; a new one
+    per call with ``fresh_cache``).
     """
+    caches = caches or ModelCaches(None)
 
     def cfg_on() -> bool:
         if use_cfg is not None:
@@ -199,11 +266,11 @@ def make_cfg_predictor(
     def predict(windows: torch.Tensor, t: torch.Tensor, rows: WindowRows) -> torch.Tensor:
         cond, uncond = conditioning(rows)
         on = cfg_on()
-        if on:
+        with caches.context(rows, fresh=fresh_cache):
+            if not on:
+                return model_call(windows, t, cond)
             both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}
             out = model_call(torch.cat([windows, windows]), t, both)
-        else:
-            return model_call(windows, t, cond)
         out_uncond, out_text = out.chunk(2)
         scale = pipe.guidance_scale if guidance_scale is None else guidance_scale
         guided = out_uncond + scale * (out_text - out_uncond)
@@ -464,14 +531,21 @@ class CDGSPipelineMixin:
         """The sampling predictor and the scoring one. Scores (prunes and the final ranking) are measured at one
         guidance scale for the whole call: ``inversion_guidance_scale`` (default the call's ``guidance_scale``), so a
         dynamic CFG schedule or a step-end callback that changes the sampling scale does not change the field the
-        candidates are ranked in; ``"sampling"`` scores with whatever scale the sampler has at that moment."""
-        predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg)
+        candidates are ranked in; ``"sampling"`` scores with whatever scale the sampler has at that moment.
+        Returns ``(predict, score_predict, caches)``: the model's cache hooks (:class:`ModelCaches`) keep a state per
+        row group for sampling and compute the scores in full."""
+        caches = ModelCaches(getattr(self, "transformer", None) or getattr(self, "unet", None))
+        predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches)
         g = args.inversion_guidance_scale
         if g == "sampling":
-            return predict, predict
+            score = make_cfg_predictor(self, conditioning, model_call, use_cfg, caches=caches, fresh_cache=True)
+            return predict, score, caches
         scale = float(args.guidance_scale if g is None else g)
         score_use_cfg = None if use_cfg is None else (use_cfg and scale > 1)
-        return predict, make_cfg_predictor(self, conditioning, model_call, use_cfg=score_use_cfg, guidance_scale=scale)
+        score = make_cfg_predictor(
+            self, conditioning, model_call, score_use_cfg, scale, caches=caches, fresh_cache=True
+        )
+        return predict, score, caches
 
     def _run_search(
         self,
@@ -509,7 +583,13 @@ class CDGSPipelineMixin:
             bar.set_description(f"CDGS {args.method}")
             return bar
 
-        predict, score_predict = predictors
+        predict, score_predict, caches = predictors
+
+        def schedule_started(first):
+            caches.restart()
+            if callback is not None:
+                per_step.restart(first)
+
         return guided_search(
             predict,
             latents,
@@ -526,7 +606,7 @@ class CDGSPipelineMixin:
             group=args.search_group,
             estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
             prune_callback=None if args.callback_on_prune is None else (lambda r: args.callback_on_prune(self, r)),
-            schedule_start_callback=None if callback is None else per_step.restart,
+            schedule_start_callback=schedule_started,
         )
 
     def _estimates(self, args):

@@ -258,6 +258,9 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         )
 
         def transformer_call(model_in, t, kw):
+            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
+            # call, the curvature scores' included
+            self._current_timestep = t
             model_in = model_in.to(self.transformer.dtype)
             timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
             return self.transformer(

@@ -209,8 +209,9 @@ def cogvideox_2b_scheduler():
     )
 
 
-def tiny_cogvideox_components(seed: int = 0, style: str = "2b") -> dict:
+def tiny_cogvideox_components(seed: int = 0, style: str = "2b", num_layers: int = 1) -> dict:
     """Tiny CogVideoX: ``style="2b"`` (3-D sin-cos positions), ``"5b"`` (rotary) or ``"1.5"`` (rotary, patch_size_t=2).
+    ``num_layers`` transformer blocks (diffusers' first-block cache needs two at least).
 
     The native clip is ``sample_frames=9`` pixel frames = 3 latent frames (4 with patch_size_t=2 padding).
     """
@@ -228,7 +229,7 @@ def tiny_cogvideox_components(seed: int = 0, style: str = "2b") -> dict:
         out_channels=4,
         time_embed_dim=4,
         text_embed_dim=16,
-        num_layers=1,
+        num_layers=num_layers,
         sample_width=8,
         sample_height=8,
         sample_frames=9 if style != "1.5" else 13,
