@@ -84,8 +84,12 @@ NONNEGATIVE_FLOATS = ("guidance_scale",)
 
 
 def _crash_point(name: str) -> None:
-    """Test hook: ``CDGS_GEN_KILL_AT=<name>`` makes the process SIGKILL itself here (the kill -9 tests)."""
-    if os.environ.get("CDGS_GEN_KILL_AT") == name:
+    """Test hook: ``CDGS_GEN_KILL_AT=<name>`` makes the process SIGKILL itself here (the kill -9 tests); with
+    ``CDGS_GEN_KILL_RANK=<r>`` only process ``r`` of a group does."""
+    if os.environ.get("CDGS_GEN_KILL_AT") != name:
+        return
+    rank = os.environ.get("CDGS_GEN_KILL_RANK")
+    if rank is None or int(rank) == _rank():
         os.kill(os.getpid(), signal.SIGKILL)
 
 
@@ -344,19 +348,39 @@ def claim(out: Path, item_id: str) -> bool:
     folder.mkdir(exist_ok=True)
     path = folder / f"{item_id}.claim"
     me = json.dumps({"pid": os.getpid(), "host": socket.gethostname()})
-    for _ in range(2):
+    for _ in range(3):
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileNotFoundError:  # another process removed the (empty) claims folder as it finished
+            folder.mkdir(exist_ok=True)
+            continue
         except FileExistsError:
             if _claim_is_stale(path):
                 with contextlib.suppress(FileNotFoundError):
                     path.unlink()
                 continue
             return False
-        with os.fdopen(fd, "w") as f:
-            f.write(me)
+        except OSError as error:
+            raise CLIError(f"cannot claim {item_id} in {out}: {error.strerror or error}.") from None
+        try:
+            _write_claim(fd, me)
+        except OSError as error:  # e.g. the disk filled up between the claim's creation and its write
+            with contextlib.suppress(OSError):
+                path.unlink()
+            raise CLIError(f"cannot claim {item_id} in {out}: {error.strerror or error}.") from None
         return True
     return False
+
+
+def _write_claim(fd: int, text: str) -> None:
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
+def remove_empty_claims(out: Path) -> None:
+    """The claims folder goes once no claim is left in it (another process may still be adding one: then it stays)."""
+    with contextlib.suppress(OSError):
+        (out / CLAIMS).rmdir()
 
 
 def _claim_is_stale(path: Path) -> bool:
@@ -571,8 +595,77 @@ def anchor_kwargs(kind: str, item: Item) -> dict:
     return kw
 
 
+# Bytes per latent value the search keeps per candidate (float32 noise, clean, current and model output latents, the
+# callback's canvas, a refill draw) and per decoded value (the float32 image, its uint8 copy, the saved file's buffer).
+SEARCH_COPIES, DECODE_BYTES = 6 * 4, 4 + 1 + 1
+
+
+def memory_needed(pipe, kind: str, kw: dict) -> dict[str, int]:
+    """Bytes one item needs, estimated before any work: the search's latents (every candidate) and the decoded output
+    (one at a time). A model's own activations are not counted: they depend on the window, not on the length."""
+    if kind == "panorama":
+        factor, channels = pipe.vae_scale_factor, pipe.unet.config.in_channels
+        latent = channels * (kw["height"] // factor) * (kw["width"] // factor)
+        decoded = 3 * kw["height"] * kw["width"]
+    else:
+        spatial, temporal = pipe.vae_scale_factor_spatial, pipe.vae_scale_factor_temporal
+        channels = pipe.transformer.config.in_channels
+        height = kw.get("height") or pipe.transformer.config.sample_height * spatial
+        width = kw.get("width") or pipe.transformer.config.sample_width * spatial
+        frames = (kw["num_frames"] - 1) // temporal + 1
+        latent = channels * frames * (height // spatial) * (width // spatial)
+        decoded = 3 * kw["num_frames"] * height * width
+    return {"latents": latent * kw["num_candidates"] * SEARCH_COPIES, "decoded": decoded * DECODE_BYTES}
+
+
+def available_memory(device: str | None) -> tuple[int | None, str]:
+    """Free bytes where the latents live (a CUDA device's free memory, else this machine's available memory)."""
+    import torch
+
+    if device is not None and device.startswith("cuda") and torch.cuda.is_available():
+        return int(torch.cuda.mem_get_info(torch.device(device))[0]), f"free on {device}"
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024, "available on this machine"
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "available on this machine"
+    except (ValueError, OSError, AttributeError):
+        return None, ""
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB"
+
+
+def check_memory(pipe, kind: str, item: Item, kw: dict, device: str | None, streamed: bool = False) -> None:
+    """Refuses, in one line with the figures, an item whose latents or decoded output cannot fit (a streamed video is
+    decoded chunk by chunk: only its latents count)."""
+    need = memory_needed(pipe, kind, kw)
+    if streamed:
+        need["decoded"] = 0
+    free, where = available_memory(device)
+    host, host_where = available_memory("cpu")
+    size = f"{kw['width']} x {kw['height']} px" if kind == "panorama" else f"{kw['num_frames']} frames"
+    for part, limit, place in (("latents", free, where), ("decoded", host, host_where)):
+        if limit is not None and need[part] > limit:
+            what = (
+                f"its search latents need about {_gib(need[part])} ({kw['num_candidates']} candidates)"
+                if part == "latents"
+                else f"its decoded output needs about {_gib(need[part])}"
+            )
+            raise CLIError(
+                f"item {item.id}: a {size} {kind} does not fit: {what}, {_gib(limit)} {place}. Make it smaller "
+                f"(--width / --height / --num-frames) or use fewer --num-candidates."
+            )
+
+
 def validate(pipe, kind: str, items: list[Item], args) -> None:
-    """Runs each distinct argument set through the pipeline's own checks before any generation."""
+    """Runs each distinct argument set through the pipeline's own checks before any generation, and refuses what
+    cannot fit in memory."""
     seen = set()
     for item in items:
         kw = _call_kwargs(kind, item, args)
@@ -581,6 +674,7 @@ def validate(pipe, kind: str, items: list[Item], args) -> None:
             continue
         seen.add(key)
         streamed = {"frame_sink": _validation_sink} if kind == "video" and args.stream else {}
+        check_memory(pipe, kind, item, kw, args.device, streamed=bool(streamed))
         try:
             pipe.validate_call(
                 prompt=item.prompt, **kw, **anchor_kwargs(kind, item), **streamed, parallel=_search_parallel(args)
@@ -912,7 +1006,15 @@ def run(argv: list[str] | None = None) -> int:
         _make_out(args.out)
         clean_partials(args.out)
         clean_stale_claims(args.out)
-    state.wait_for_everyone()
+    _collective("waiting for process 0 to prepare the output folder", state.wait_for_everyone)
+    try:
+        return _run_items(pipe, kind, items, args, state, device, model_id, revision)
+    finally:
+        remove_empty_claims(args.out)
+
+
+def _run_items(pipe, kind: str, items: list[Item], args, state, device: str, model_id: str, revision) -> int:
+    """Every item not done yet: dealt to the processes (``--parallel items``) or run by all of them together."""
     ids = {item.id for item in items}
     done = finished_ids(args.out) & ids
     if done and state.is_main_process:
@@ -949,7 +1051,7 @@ def run(argv: list[str] | None = None) -> int:
 
 
 def _finish_run(state, args, ids, items) -> int:
-    state.wait_for_everyone()
+    _collective("waiting for every process to finish", state.wait_for_everyone)
     if state.is_main_process:
         count = len(finished_ids(args.out) & ids)
         print(f"cdgs-gen: {count} of {len(items)} items in {args.out / MANIFEST}")
@@ -967,23 +1069,40 @@ def _run_items_together(pipe, kind: str, todo: list[Item], args, device: str, mo
         pipe.set_progress_bar_config(disable=True)
     for item in tqdm(todo, desc=f"cdgs-gen {kind} [{args.parallel}]", unit="item", disable=not main):
         go = [None]
-        if main:
-            go[0] = claim(args.out, item.id)
-            if go[0] and item.id in finished_ids(args.out):
-                release(args.out, item.id)
-                go[0] = False
-        dist.broadcast_object_list(go, src=0)
-        if not go[0]:
-            continue
+        claimed = False
         try:
+            if main:
+                claimed = go[0] = claim(args.out, item.id)
+                if go[0] and item.id in finished_ids(args.out):
+                    go[0] = False
+            _collective(f"agreeing on item {item.id}", lambda: dist.broadcast_object_list(go, src=0))
+            if not go[0]:
+                continue
             row = generate_item(pipe, kind, item, args, device, args.out, model_id, revision)
+            _crash_point("item-generated")  # process 0 writes the manifest line while the others go on
             if main:
                 append_manifest(args.out, row)
         except OSError as error:
             raise CLIError(f"cannot write {item.id} into {args.out}: {error.strerror or error}.") from None
-        finally:
-            if main:
+        finally:  # a failed item (a lost peer included) releases its claim
+            if claimed:
                 release(args.out, item.id)
+
+
+def _collective(what: str, run):
+    """One collective of the CLI; a lost peer becomes the one-line "process group broke" error."""
+    from cdgs_gen.parallel import ProcessGroupBroke
+
+    try:
+        return run()
+    except ProcessGroupBroke:
+        raise
+    except Exception as error:  # gloo / NCCL: RuntimeError, DistBackendError, DistNetworkError
+        raise ProcessGroupBroke(
+            f"process {_rank()} of {_world_size()}: the process group broke while {what}; another process failed or "
+            f"exited: its own error is reported above by the launcher. ({type(error).__name__}: "
+            f"{str(error).splitlines()[0] if str(error) else ''})"
+        ) from None
 
 
 def _rank() -> int:
@@ -1004,6 +1123,8 @@ def main(argv: list[str] | None = None) -> int:
         from cdgs_gen.app import main as app_main
 
         return app_main(argv[1:])
+    from cdgs_gen.parallel import ProcessGroupBroke
+
     try:
         return run(argv)
     except SystemExit as exit_:  # argparse: --help (0) or a one-line usage error (2)
@@ -1011,6 +1132,9 @@ def main(argv: list[str] | None = None) -> int:
     except CLIError as error:
         print(f"cdgs-gen: error: {error}", file=sys.stderr)
         return 2
+    except ProcessGroupBroke as error:  # a lost peer, in the CLI's collectives or the search's
+        print(f"cdgs-gen: error: {error}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

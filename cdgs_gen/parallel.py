@@ -50,6 +50,11 @@ import torch
 PARALLEL_MODES = ("candidates", "windows")
 
 
+class ProcessGroupBroke(RuntimeError):
+    """A collective failed because another process of the group failed or exited (its own error is its launcher's
+    to report). The message is one line; the CLI prints it without a traceback."""
+
+
 def join_process_group(device: str = "cpu") -> tuple[int, int, str]:
     """(rank, world size, device) of this process. Under ``accelerate launch`` or torchrun (``WORLD_SIZE`` > 1 in the
     environment) it joins their process group (NCCL for CUDA, gloo for the CPU) and a ``cuda`` device becomes this
@@ -188,7 +193,7 @@ class SearchGroup:
         try:
             result = run()
         except Exception as error:  # a dead peer surfaces as RuntimeError / DistBackendError / DistNetworkError
-            raise RuntimeError(
+            raise ProcessGroupBroke(
                 f"CDGS parallel search ({self.mode}, process {self.rank} of {self.size}): the process group broke "
                 f"while {what} (phase {self.phase}, step {self.step}); another process failed or exited: its own "
                 f"error is reported above by the launcher. ({type(error).__name__}: {error})"

@@ -984,7 +984,9 @@ def _sequential_generation(
                         scheduler.reset_history()
                 x = x_next
                 if step_callback is not None:
-                    canvas = _write_window(torch.where(finished, clean, noise), torch.where(held, held_values, x), where)
+                    canvas = _write_window(
+                        torch.where(finished, clean, noise), torch.where(held, held_values, x), where
+                    )
                     changed = step_callback(i, t, canvas)
                     if changed is not None:  # read back as shown: finished -> clean, window -> x, the rest -> noise
                         in_window = _write_window(torch.zeros_like(finished), torch.ones_like(held[:1]), where)

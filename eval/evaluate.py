@@ -312,37 +312,43 @@ def evaluate_items(
     of this process (every ``world_size``-th from ``rank``). ``metrics``: method -> name -> torchmetrics object; each
     file's value is the object's ``forward`` (the batch value), which also adds the file to the method's state."""
     rows = []
-    device = settings.device
     mine = [(i, item) for i, item in enumerate(items) if i % world_size == rank]
-    progress = tqdm(total=len(mine), desc="cdgs-eval", unit="file", disable=rank > 0)
-    for index, item in enumerate(items):
-        wanted = [m for m in metrics[item.method] if _applies(m, item)]
-        if index % world_size != rank:
-            if "clip_score" in wanted:  # stay on the single-process crop stream
-                metrics[item.method]["clip_score"].skip(*_image_size(item.path))
-            continue
-        row = {"index": index, "file": str(item.path), "kind": item.kind, "method": item.method, "prompt": item.prompt}
-        if item.kind == "panorama":
-            image = load_image(item.path)[None].to(device)
-            for name in wanted:
-                metric = metrics[item.method][name]
-                row[name] = float(metric(image, [item.prompt]) if name in NEEDS_PROMPT else metric(image * 2 - 1))
-        else:
-            video = load_video(item.path).to(device)
-            row["frames"] = int(video.shape[0])
-            for name in wanted:
-                metric = metrics[item.method][name]
-                if name in NEEDS_PROMPT:
-                    value = metric(video, item.prompt)
-                elif name == "dynamic_degree":
-                    value = metric(video, video_fps(item.path))
-                else:
-                    value = metric(video)
-                row[name] = float(value)
-        rows.append(row)
-        progress.update()
-    progress.close()
+    # closed on every path: an error (a one-frame video) is printed on its own line, not glued to the bar
+    with tqdm(total=len(mine), desc="cdgs-eval", unit="file", disable=rank > 0) as progress:
+        for index, item in enumerate(items):
+            _evaluate_item(index, item, metrics, settings, rank, world_size, rows, progress)
     return rows
+
+
+def _evaluate_item(index, item, metrics, settings, rank, world_size, rows, progress) -> None:
+    """One file of :func:`evaluate_items`: its row appended to ``rows`` (another process's file only keeps the CLIP
+    crop stream in step)."""
+    device = settings.device
+    wanted = [m for m in metrics[item.method] if _applies(m, item)]
+    if index % world_size != rank:
+        if "clip_score" in wanted:  # stay on the single-process crop stream
+            metrics[item.method]["clip_score"].skip(*_image_size(item.path))
+        return
+    row = {"index": index, "file": str(item.path), "kind": item.kind, "method": item.method, "prompt": item.prompt}
+    if item.kind == "panorama":
+        image = load_image(item.path)[None].to(device)
+        for name in wanted:
+            metric = metrics[item.method][name]
+            row[name] = float(metric(image, [item.prompt]) if name in NEEDS_PROMPT else metric(image * 2 - 1))
+    else:
+        video = load_video(item.path).to(device)
+        row["frames"] = int(video.shape[0])
+        for name in wanted:
+            metric = metrics[item.method][name]
+            if name in NEEDS_PROMPT:
+                value = metric(video, item.prompt)
+            elif name == "dynamic_degree":
+                value = metric(video, video_fps(item.path))
+            else:
+                value = metric(video)
+            row[name] = float(value)
+    rows.append(row)
+    progress.update()
 
 
 def summarise(rows: list[dict], metrics, means: dict | None = None) -> dict:

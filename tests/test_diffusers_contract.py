@@ -15,7 +15,6 @@ from diffusers import CogVideoXPipeline, StableDiffusionPipeline, StableDiffusio
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGCutoffCallback, SDXLCFGCutoffCallback
 
 from cdgs_gen import CDGSConfig
-
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
