@@ -133,8 +133,30 @@ def _anchor_path(value, where: str, key: str, root: Path, allow_absolute: bool, 
     if path.suffix.lower() not in exts:
         raise CLIError(f"{where}: {key!r} file {value!r} must be one of {', '.join(exts)}.")
     if not path.is_file():
-        raise CLIError(f"{where}: {key!r} file {value!r} does not exist ({path}).")
+        raise CLIError(f"{where}: {key!r} file {value!r} {_not_a_file(path)} ({path}).")
     return str(path)
+
+
+def _not_a_file(path: Path) -> str:
+    """Why an existing-looking path is not a regular file, in the words of what it is."""
+    import stat
+
+    if path.is_symlink() and not path.exists():
+        return f"is a broken symbolic link (to {os.readlink(path)!r})"
+    if not path.exists():
+        return "does not exist"
+    mode = path.stat().st_mode
+    for test, what in (
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISFIFO, "a named pipe"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISDIR, "a directory"),
+    ):
+        if test(mode):
+            link = f" (through the symbolic link to {os.readlink(path)!r})" if path.is_symlink() else ""
+            return f"is {what}{link}, not a regular file"
+    return "is not a regular file"
 
 
 def read_image_file(path: str, where: str = "image"):
@@ -214,7 +236,7 @@ def parse_prompt_file(path: Path, kind: str, allow_absolute_paths: bool = False)
     if path.is_dir():
         raise CLIError(f"prompt file {str(path)!r} is a directory, not a file.")
     if not path.is_file():
-        raise CLIError(f"prompt file {str(path)!r} does not exist.")
+        raise CLIError(f"prompt file {str(path)!r} {_not_a_file(path)}.")
     suffix = path.suffix.lower()
     if suffix not in (".txt", ".jsonl"):
         raise CLIError(f"prompt file {str(path)!r} must be .txt or .jsonl, got {suffix or 'no suffix'}.")

@@ -97,8 +97,12 @@ def discover(root: Path) -> list[Item]:
     if manifest.is_file():
         for n, row in read_manifest(root, with_lines=True):  # torn lines skipped, an item listed twice once
             path = (root / row["file"]).resolve()
-            if root.resolve() not in path.parents or not path.is_file():
-                raise ValueError(f"{manifest}:{n}: file {row['file']!r} is not a file inside {root}.")
+            if root.resolve() not in path.parents:
+                raise ValueError(f"{manifest}:{n}: file {row['file']!r} is outside the folder {root}.")
+            if not path.exists():
+                raise ValueError(f"{manifest}:{n}: file {row['file']!r} is missing from {root}.")
+            if not path.is_file():
+                raise ValueError(f"{manifest}:{n}: file {row['file']!r} in {root} is not a regular file.")
             items.append(Item(path, _kind(path), str(row.get("method", "default")), row.get("prompt")))
     else:
         for path in sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_EXTS | VIDEO_EXTS):

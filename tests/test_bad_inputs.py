@@ -23,6 +23,8 @@ TXT = "a lake\n"
 CLI_CASES = [
     ("missing file", None, None, [], "does not exist"),
     ("directory", "dir", None, [], "is a directory"),
+    ("a device through a symlink", "dev.txt", "/dev/zero", [], "is a character device (through the symbolic link"),
+    ("a broken symlink", "gone.txt", "/nonexistent/prompts.txt", [], "is a broken symbolic link"),
     ("wrong suffix", "p.csv", b"a lake\n", [], "must be .txt or .jsonl"),
     ("empty", "p.txt", b"", [], "has no prompts"),
     ("only comments", "p.txt", b"# nothing\n\n", [], "has no prompts"),
@@ -108,6 +110,8 @@ def test_cdgs_gen_refuses(tmp_path, capsys, name, filename, content, argv, needl
     prompts = tmp_path / (filename or "missing.txt")
     if filename == "dir":
         prompts.mkdir()
+    elif "symlink" in name:
+        prompts.symlink_to(content)
     elif content is not None:
         prompts.write_bytes(content if isinstance(content, bytes) else content.encode())
     out = tmp_path / "out" / "nested"
@@ -152,7 +156,16 @@ def _png(path, size=(64, 32)):
     Image.new("RGB", size, (120, 40, 200)).save(path)
 
 
-EVAL_CASES = ["missing", "a file", "empty", "corrupt image", "truncated image", "manifest object", "outside"]
+EVAL_CASES = [
+    "missing",
+    "a file",
+    "empty",
+    "corrupt image",
+    "truncated image",
+    "manifest object",
+    "outside",
+    "manifest names a missing image",
+]
 
 
 @pytest.mark.parametrize("case", EVAL_CASES)
@@ -165,7 +178,8 @@ def test_cdgs_eval_refuses(tmp_path, capsys, case):
         "corrupt image": "not a readable image",
         "truncated image": "not a readable image",
         "manifest object": "not a manifest line",
-        "outside": "is not a file inside",
+        "outside": "is outside the folder",
+        "manifest names a missing image": "file 'gone.png' is missing from",
     }[case]
     if case == "a file":
         folder.write_text("x")
@@ -182,6 +196,8 @@ def test_cdgs_eval_refuses(tmp_path, capsys, case):
         (folder / "manifest.jsonl").write_text('{"file": "a.png"}\n42\n')
     if case == "outside":
         (folder / "manifest.jsonl").write_text('{"file": "../../etc/passwd"}\n')
+    if case == "manifest names a missing image":
+        (folder / "manifest.jsonl").write_text('{"file": "gone.png"}\n')
     argv = [str(folder), "--metrics", "intra_lpips", "--allow-random-weights", "--out", str(tmp_path / "e")]
     code = evaluate.main(argv)
     assert code == 2

@@ -210,3 +210,29 @@ def test_shipped_weights_are_what_the_fit_script_writes(tmp_path):
             return t["eigvecs"] @ torch.diag_embed(t["eigvals"]) @ t["eigvecs"].transpose(1, 2)
 
         assert torch.allclose(cov(shipped), cov(rebuilt), atol=1e-5), part
+
+
+def test_loading_the_demo_pipelines_logs_no_warning():
+    """The demo's closed-form components are not the parents' classes and it has no safety checker: diffusers' type
+    and safety warnings say nothing useful there, so loading prints none (a real checkpoint keeps them)."""
+    import logging
+
+    from cdgs_gen.synthetic import load_demo_panorama, load_demo_video
+
+    records = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            records.append(record)
+
+    handler = Keep(level=logging.WARNING)
+    root = logging.getLogger("diffusers")
+    root.addHandler(handler)
+    try:
+        load_demo_panorama()
+        load_demo_video()
+    finally:
+        root.removeHandler(handler)
+    assert [r.getMessage() for r in records if r.levelno >= logging.WARNING] == []
+    # the loggers are back at their levels: a user's own pipeline still warns
+    assert logging.getLogger("diffusers.pipelines.pipeline_utils").level != logging.ERROR

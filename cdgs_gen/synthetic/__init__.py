@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 from pathlib import Path
 
 from .worlds import (
@@ -58,9 +60,29 @@ def _load(kind: str, cls_path: str, path=None, **kwargs):
     # diffusers loads the closed-form components by module name only once that module has been imported
     importlib.import_module("cdgs_gen.synthetic.models")
     module, name = cls_path.rsplit(".", 1)
-    pipe = getattr(importlib.import_module(module), name).from_pretrained(folder, **kwargs)
+    with demo_load_quiet():
+        pipe = getattr(importlib.import_module(module), name).from_pretrained(folder, **kwargs)
     pipe.set_progress_bar_config(leave=False)
     return pipe
+
+
+# diffusers' warnings that say nothing about a demo model: its closed-form components are not the parent's classes
+# ("Expected types for text_encoder ...") and it has no safety checker. Real checkpoints keep them.
+_DEMO_NOISE = ("diffusers.pipelines.pipeline_utils", "diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion")
+
+
+@contextlib.contextmanager
+def demo_load_quiet():
+    """Raises the loggers of :data:`_DEMO_NOISE` to ERROR while a demo pipeline loads or is built."""
+    loggers = [logging.getLogger(name) for name in _DEMO_NOISE]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
 
 
 DEMO_WORLDS = ("default", "smooth")
