@@ -65,6 +65,31 @@ def _search_dirs() -> list[Path]:
     return dirs
 
 
+def local_model_dir(repo_id: str) -> Path | None:
+    """Where ``--weights-dir`` ($CDGS_EVAL_WEIGHTS) holds a Hugging Face model: ``<dir>/<repo name>`` (e.g.
+    ``clip-vit-base-patch16``, as ``huggingface-cli download <repo> --local-dir <dir>/<repo name>`` writes it)."""
+    root = os.environ.get(WEIGHTS_ENV)
+    return Path(root) / repo_id.split("/")[-1] if root else None
+
+
+def _hub_source(model_id_or_path: str) -> str:
+    """The folder to load a hub model from: ``--weights-dir``'s copy when the default id is asked and it is there."""
+    folder = (
+        local_model_dir(model_id_or_path) if "/" in model_id_or_path and not Path(model_id_or_path).exists() else None
+    )
+    return str(folder) if folder is not None and folder.is_dir() else model_id_or_path
+
+
+def _hub_missing(what: str, model_id_or_path: str, repo_id: str) -> str:
+    folder = local_model_dir(repo_id)
+    here = f"{folder}" if folder is not None else f"--weights-dir/{repo_id.split('/')[-1]}"
+    return (
+        f"{what}: {model_id_or_path!r} is not in --weights-dir ({here}) or the Hugging Face cache. Get it with "
+        f"`huggingface-cli download {repo_id} --local-dir <--weights-dir>/{repo_id.split('/')[-1]}`, or pass a local "
+        f"directory; `cdgs-eval weights` lists every weight a run needs."
+    )
+
+
 def find_weight_file(filename: str, url: str, what: str, path: str | os.PathLike | None = None) -> Path:
     """The local path of a weight file, or a MissingWeightsError that says exactly what to do."""
     candidates = [Path(path)] if path is not None else [d / filename for d in _search_dirs()]
@@ -74,7 +99,8 @@ def find_weight_file(filename: str, url: str, what: str, path: str | os.PathLike
     looked = "\n  ".join(str(c) for c in candidates)
     raise MissingWeightsError(
         f"{what}: weight file {filename!r} not found. Looked in:\n  {looked}\n"
-        f"Download it from {url} and put it in ${WEIGHTS_ENV} (or {_search_dirs()[-1]}), or pass its path."
+        f"Download it from {url} and put it in --weights-dir (${WEIGHTS_ENV}) or {_search_dirs()[-1]}, or pass its "
+        f"path; `cdgs-eval weights` lists every weight a run needs."
     )
 
 
@@ -239,7 +265,9 @@ def load_clip(name: str, path: str | None = None) -> ClipBackbone:
         except Exception as error:
             raise MissingWeightsError(
                 f"CLIP {name}: no local weights. Put the open_clip checkpoint for {CLIP_SOURCES[name]} at "
-                f"${WEIGHTS_ENV}/{filename}, or have it in the Hugging Face cache ({type(error).__name__})."
+                f"--weights-dir/{filename} (${WEIGHTS_ENV}), or fill the Hugging Face cache once with `python -c "
+                f"\"import open_clip; open_clip.create_model_and_transforms('{name}', pretrained='openai')\"` "
+                f"({type(error).__name__}); `cdgs-eval weights` lists every weight a run needs."
             ) from error
     return ClipBackbone(mark_pretrained(model.eval()), open_clip.get_tokenizer(name))
 
@@ -297,14 +325,12 @@ def load_hf_clip(model_id_or_path: str = HF_CLIP_ID) -> CLIPScoreModel:
     (offline): the model torchmetrics' CLIPScore loads for SyncDiffusion's Mean-CLIP-S."""
     from transformers import CLIPModel, CLIPProcessor
 
+    source = _hub_source(model_id_or_path)
     try:
-        model = CLIPModel.from_pretrained(model_id_or_path, local_files_only=True)
-        processor = CLIPProcessor.from_pretrained(model_id_or_path, local_files_only=True)
+        model = CLIPModel.from_pretrained(source, local_files_only=True)
+        processor = CLIPProcessor.from_pretrained(source, local_files_only=True)
     except Exception as error:
-        raise MissingWeightsError(
-            f"CLIP ViT-B/16: {model_id_or_path!r} is not a local directory or in the Hugging Face cache. Download the "
-            f"hub model {HF_CLIP_ID} (huggingface-cli download {HF_CLIP_ID}) or pass a local directory."
-        ) from error
+        raise MissingWeightsError(_hub_missing("CLIP ViT-B/16", model_id_or_path, HF_CLIP_ID)) from error
     return CLIPScoreModel(mark_pretrained(model.eval()), processor)
 
 
@@ -361,12 +387,9 @@ def load_dino(model_id_or_path: str = DINO_HUB_ID) -> nn.Module:
     from transformers import ViTModel
 
     try:
-        model = ViTModel.from_pretrained(model_id_or_path, local_files_only=True, add_pooling_layer=False)
+        model = ViTModel.from_pretrained(_hub_source(model_id_or_path), local_files_only=True, add_pooling_layer=False)
     except Exception as error:
-        raise MissingWeightsError(
-            f"DINO ViT-B/16: {model_id_or_path!r} is not a local directory or in the Hugging Face cache. Download "
-            f"the hub model {DINO_HUB_ID} (huggingface-cli download {DINO_HUB_ID}) or pass a local directory."
-        ) from error
+        raise MissingWeightsError(_hub_missing("DINO ViT-B/16", model_id_or_path, DINO_HUB_ID)) from error
     return mark_pretrained(ViTCLSFeatures(model).eval())
 
 

@@ -253,6 +253,7 @@ def build_metrics(metrics, backbones: dict, settings: EvalSettings, generator: n
             settings.clip_seed,
             generator=generator,
             allow_random_weights=random_ok,
+            sync_crops=False,  # evaluate_items keeps the stream itself: it skips every other process's file
         ),
         "subject_consistency": lambda: SubjectConsistency(backbones["dino"], allow_random_weights=random_ok),
         "background_consistency": lambda: BackgroundConsistency(backbones["clip_b32"], allow_random_weights=random_ok),
@@ -289,19 +290,41 @@ def check_panorama_sizes(items: list[Item], settings: EvalSettings) -> None:
             if h < crop or w <= crop:
                 raise ValueError(
                     f"{item.path}: clip_score's random `crop` {crop} px needs a panorama at least that high and wider "
-                    f"than it, got {h}x{w} px."
+                    f"than it, got {h}x{w} px; pass a smaller --crop (at most {min(h, w - 1)})."
                 )
         for metric, (vh, vw) in (("intra_lpips", (h, w)), ("intra_style", (crop, round(w * crop / min(h, w))))):
             if metric not in settings.metrics:
                 continue
             if h < crop or w < crop:
-                raise ValueError(f"{item.path}: {metric}'s `crop` {crop} px is larger than the panorama {h}x{w} px.")
+                raise ValueError(
+                    f"{item.path}: {metric}'s `crop` {crop} px is larger than the panorama {h}x{w} px; pass a smaller "
+                    f"--crop (and --stride), e.g. --crop {min(h, w) // 2} --stride {min(h, w) // 2}."
+                )
             if metric == "intra_style" and h > w:
                 vh, vw = round(h * crop / w), crop
             if len(crop_starts(vh, crop, stride)) * len(crop_starts(vw, crop, stride)) < 2:
                 raise ValueError(
-                    f"{item.path}: {metric} compares pairs of {crop}-px views, and a {h}x{w} panorama has one."
+                    f"{item.path}: {metric} compares pairs of {crop}-px views, and a {h}x{w} panorama has one; pass "
+                    f"a smaller --crop and --stride (e.g. --crop {min(h, w) // 2} --stride {min(h, w) // 2})."
                 )
+
+
+def check_video_sizes(items: list[Item], settings: EvalSettings) -> None:
+    """Refuses, before any backbone loads, a video whose frames torchvision's RAFT cannot run (dynamic degree)."""
+    if "dynamic_degree" not in settings.metrics:
+        return
+    import imageio.v3 as iio
+
+    from .functional.video import check_raft_size
+
+    for item in items:
+        if item.kind != "video":
+            continue
+        try:
+            h, w = iio.improps(item.path).shape[-3:-1]
+        except Exception as error:  # imageio's plugins raise assorted types for unreadable files
+            raise ValueError(f"{item.path}: not a readable video ({type(error).__name__}: {error}).") from None
+        check_raft_size(int(h), int(w), str(item.path))
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -526,8 +549,16 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
         if (m in PANORAMA_METRICS and "panorama" in kinds) or (m in VIDEO_METRICS and "video" in kinds)
     )
     check_panorama_sizes(items, settings)
+    check_video_sizes(items, settings)
     rank, world_size, settings.device = init_distributed(settings.device)
     if backbones is None:
+        if not settings.allow_random_weights:  # every missing weight named at once, before any loads
+            from .backbones import MissingWeightsError
+            from .weights import missing_weights_message
+
+            message = missing_weights_message(settings.metrics)
+            if message is not None:
+                raise MissingWeightsError(message)
         backbones = build_backbones(settings.metrics, settings.allow_random_weights, settings.device)
     else:
         from .backbones import check_backbone
@@ -562,6 +593,11 @@ class _OneLineParser(argparse.ArgumentParser):
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["weights"]:  # every weight a metric set needs (a folder named weights: cdgs-eval ./weights)
+        from .weights import main as weights_main
+
+        return weights_main(argv[1:])
     parser = _OneLineParser(
         prog="cdgs-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -607,6 +643,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not result["written"]:  # not process 0 of a distributed run: process 0 prints and writes
         return 0
+    if settings.allow_random_weights:
+        print("RANDOM backbone weights (--allow-random-weights): the numbers below mean nothing.")
     for method, stats in result["summary"]["by_method"].items():
         print(method + ": " + ", ".join(f"{k}={v['mean']:.4f}±{v['std']:.4f}" for k, v in stats.items()))
     print("wrote: " + ", ".join(Path(p).name for p in result["written"]))

@@ -76,9 +76,16 @@ class PanoramaCLIPScore(WeightedMeanMetric):
     torchmetrics, as SyncDiffusion) of one random view per panorama (SyncDiffusion's NumPy stream seeded 2023, over
     the panoramas in order), or of all views.
 
-    ``generator`` (optional) is the crop stream to draw from; a process that does not score a panorama calls
-    :meth:`skip` with its size so that every process stays on the single-process stream. ``reset()`` keeps the
-    stream where it is (torchmetrics' ``forward`` resets internally); reseed with ``metric.generator.seed(seed)``.
+    ``generator`` (optional) is the crop stream to draw from. ``reset()`` keeps the stream where it is (torchmetrics'
+    ``forward`` resets internally); reseed with ``metric.generator.seed(seed)``.
+
+    In a torch.distributed process group (``sync_crops=True``, the default) the random views are those of one process
+    going through every process's panoramas in the order a round-robin split deals them (``DistributedSampler``
+    without shuffling: process q's j-th panorama of each ``update`` comes after process q - 1's and before q + 1's):
+    every ``update`` gathers the sizes of the other processes' batches (one small all-gather) and draws their views
+    too, so ``compute()`` gives the one-process value. Every process must call ``update`` the same number of times
+    (``DistributedSampler`` pads for that). ``sync_crops=False`` leaves the stream to the caller, who calls
+    :meth:`skip` with the size of each panorama scored elsewhere (``cdgs-eval``, which knows every file, does).
     """
 
     higher_is_better = True
@@ -92,6 +99,7 @@ class PanoramaCLIPScore(WeightedMeanMetric):
         seed: int = 2023,
         generator: np.random.RandomState | None = None,
         allow_random_weights: bool = False,
+        sync_crops: bool = True,
         **kwargs,
     ):
         if views not in ("random", "all"):
@@ -100,11 +108,34 @@ class PanoramaCLIPScore(WeightedMeanMetric):
         self._backbone("clip", clip, load_hf_clip, allow_random_weights, "CLIP ViT-B/16")
         self.crop, self.views, self.seed = crop, views, seed
         self.generator = generator if generator is not None else crop_stream(seed)
+        self.sync_crops = bool(sync_crops)
 
     def update(self, images: torch.Tensor, texts: list[str]) -> None:
+        positions = self._positions_in_the_group(images) if self.views == "random" else None
         self._accumulate(
-            panorama_clip_score(images, texts, self.clip, self.crop, self.views, generator=self.generator)
+            panorama_clip_score(
+                images, texts, self.clip, self.crop, self.views, generator=self.generator, positions=positions
+            )
         )
+
+    def _positions_in_the_group(self, images: torch.Tensor) -> list[tuple[int, int]] | None:
+        """This process's views, drawn as one process would draw every process's batch (see the class doc); None
+        outside a process group (the batch draws its own)."""
+        import torch.distributed as dist
+
+        if not (self.sync_crops and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+            return None
+        size = (int(images.shape[0]), int(images.shape[-2]), int(images.shape[-1]))
+        sizes: list = [None] * dist.get_world_size()
+        dist.all_gather_object(sizes, size)
+        mine, rank = [], dist.get_rank()
+        for j in range(max(n for n, _, _ in sizes)):
+            for q, (n, h, w) in enumerate(sizes):
+                if j < n:
+                    drawn = draw_crop(self.generator, h, w, self.crop)
+                    if q == rank:
+                        mine.append(drawn)
+        return mine
 
     def skip(self, height: int, width: int) -> None:
         """Advances the crop stream past a panorama of this size without scoring it."""

@@ -47,8 +47,8 @@ class WeightedMeanMetric(Metric):
         self.last_values = values.float().cpu()
 
     def compute(self) -> torch.Tensor:
-        if float(self.weight) == 0:
-            raise ValueError(f"{type(self).__name__}.compute(): no samples were added (call update() first).")
+        # before any update torchmetrics' wrapper has already warned ("compute ... called before the update"); the
+        # value is then NaN (0 / 0), as torchmetrics' own means (MeanMetric, CLIPScore) give
         return (self.total / self.weight).float()
 
     def train(self, mode: bool = True):

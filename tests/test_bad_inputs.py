@@ -399,5 +399,4 @@ def test_a_full_disk_is_one_line_and_leaves_no_partial(tmp_path, capsys, monkeyp
     errors = [line for line in err.splitlines() if "error:" in line]
     assert len(errors) == 1 and "cannot write p0001-s0" in errors[0] and "No space left on device" in errors[0]
     assert "Traceback" not in err
-    assert [p.name for p in out.iterdir() if p.name != ".claims"] == []  # no partial file, no manifest line
-    assert list((out / ".claims").iterdir()) == []
+    assert list(out.iterdir()) == []  # no partial file, no manifest line, no claim (nor the claims folder)

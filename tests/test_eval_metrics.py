@@ -1,6 +1,7 @@
 import itertools
 import math
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -426,24 +427,25 @@ class _StubRaft(torch.nn.Module):
 
 
 def test_dynamic_degree_follows_vbench_thresholds_and_counts():
-    """64 x 60 frames at 8 fps: threshold 6 * 60 / 256 = 1.406; 16 frames need round(4 * 16 / 16) = 4 moving pairs.
-    Frames are padded to a multiple of 8 and scaled to [-1, 1]; RAFT runs 20 updates."""
+    """128 x 132 frames at 8 fps: threshold 6 * 128 / 256 = 3.0; 16 frames need round(4 * 16 / 16) = 4 moving pairs.
+    Frames are padded to a multiple of 8 (132 -> 136) and scaled to [-1, 1]; RAFT runs 20 updates."""
     from cdgs_gen.eval.functional.video import dynamic_degree
 
-    video = torch.randint(0, 256, (16, 3, 60, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
-    assert float(dynamic_degree(video, _StubRaft([1.5] * 15))) == 1.0
-    assert float(dynamic_degree(video, _StubRaft([1.3] * 15))) == 0.0
-    assert float(dynamic_degree(video, _StubRaft([1.5] * 3 + [0.0] * 12))) == 0.0  # 3 < 4 moving pairs
-    raft = _StubRaft([1.5] * 4 + [0.0] * 11)
+    video = torch.randint(0, 256, (16, 3, 128, 132), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    assert float(dynamic_degree(video, _StubRaft([3.1] * 15))) == 1.0
+    assert float(dynamic_degree(video, _StubRaft([2.9] * 15))) == 0.0
+    assert float(dynamic_degree(video, _StubRaft([3.1] * 3 + [0.0] * 12))) == 0.0  # 3 < 4 moving pairs
+    raft = _StubRaft([3.1] * 4 + [0.0] * 11)
     assert float(dynamic_degree(video, raft)) == 1.0
     assert len(raft.calls) == 4  # VBench stops at the 4th moving pair
     shape, low, high, updates = raft.calls[0]
-    assert shape == (1, 3, 64, 64) and low >= -1 and high <= 1 and updates == 20
-    # 24 fps: every 3rd frame (16 of 48), the same threshold (factor max(1, 8/24) = 1)
-    raft24 = _StubRaft([1.5] * 15)
+    assert shape == (1, 3, 128, 136) and low >= -1 and high <= 1 and updates == 20
+    # 24 fps: every 3rd frame (16 of 48), the same threshold
+    raft24 = _StubRaft([3.1] * 15)
     assert float(dynamic_degree(video.repeat(3, 1, 1, 1), raft24, fps=24.0)) == 1.0 and len(raft24.calls) == 4
-    # 4 fps: the threshold doubles (factor 8 / 4)
-    assert float(dynamic_degree(video, _StubRaft([2.5] * 15), fps=4.0)) == 0.0
+    # 4 fps: every frame and the same threshold (VBench's current code: its max(1, 8 / fps) factor was removed)
+    assert float(dynamic_degree(video, _StubRaft([3.1] * 15), fps=4.0)) == 1.0
+    assert float(dynamic_degree(video, _StubRaft([2.9] * 15), fps=4.0)) == 0.0
     with pytest.raises(ValueError, match="fps"):
         dynamic_degree(video, _StubRaft([1.0]), fps=0)
 
@@ -503,3 +505,100 @@ def test_dino_loader_reads_a_hub_layout_directory(tmp_path):
             pixel_values=frames, interpolate_pos_encoding=True
         ).last_hidden_state[:, 0]
     assert features.shape == (2, 32) and torch.allclose(features, direct, atol=1e-6)
+
+
+# -- VBench's dtype path, step by step (vbench/utils.py: load_video -> torch.Tensor(frames), float32 0..255) --------
+
+
+def _vbench_video(seed=0, shape=(3, 300, 500, 3)):
+    return np.random.default_rng(seed).integers(0, 256, shape, dtype=np.uint8)
+
+
+def _as_vbench_loads(frames):
+    """VBench's load_video: ``torch.Tensor(frames).permute(0, 3, 1, 2)``, float32 values 0..255."""
+    return torch.Tensor(frames).permute(0, 3, 1, 2)
+
+
+def test_dino_clip_and_imaging_preprocessing_equal_vbench_float_path_exactly():
+    from torchvision import transforms
+    from torchvision.transforms import InterpolationMode
+
+    from cdgs_gen.eval.functional.video import (
+        CLIP_MEAN,
+        CLIP_STD,
+        IMAGENET_MEAN,
+        IMAGENET_STD,
+        clip_preprocess,
+        dino_preprocess,
+        imaging_quality_preprocess,
+    )
+
+    frames = _vbench_video(shape=(3, 300, 700, 3))
+    uint8 = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
+    loaded = _as_vbench_loads(frames)
+    dino = transforms.Compose(
+        [
+            transforms.Resize(size=224, antialias=False),
+            transforms.Lambda(lambda x: x.float().div(255.0)),
+            transforms.Normalize(IMAGENET_MEAN, IMAGENET_STD),
+        ]
+    )
+    clip = transforms.Compose(
+        [
+            transforms.Resize(224, interpolation=InterpolationMode.BICUBIC, antialias=False),
+            transforms.CenterCrop(224),
+            transforms.Lambda(lambda x: x.float().div(255.0)),
+            transforms.Normalize(CLIP_MEAN, CLIP_STD),
+        ]
+    )
+    scale = 512.0 / 700
+    imaging = transforms.Resize(size=(int(scale * 300), int(scale * 700)), antialias=False)(loaded) / 255.0
+    for video in (uint8, uint8.float() / 255):  # float [0, 1] frames are the file's values first
+        assert float((dino_preprocess(video) - dino(loaded)).abs().max()) == 0.0
+        assert float((clip_preprocess(video) - clip(loaded)).abs().max()) == 0.0
+        assert float((imaging_quality_preprocess(video, "longer") - imaging).abs().max()) == 0.0
+    # the uint8 path (rounded, bicubic overshoot clamped) is a different number: the step this checks
+    assert float((clip_preprocess(uint8, dtype="uint8") - clip(loaded)).abs().max()) > 1e-3
+
+
+def test_overall_consistency_preprocessing_is_vbench_uint8_decord_path():
+    """Overall consistency reads frames through decord's torch bridge (uint8) and resizes those."""
+    from torchvision import transforms
+    from torchvision.transforms import InterpolationMode
+
+    from cdgs_gen.eval.functional.video import CLIP_MEAN, CLIP_STD, clip_preprocess
+
+    frames = torch.from_numpy(_vbench_video(seed=1, shape=(2, 240, 360, 3))).permute(0, 3, 1, 2).contiguous()
+    clip = transforms.Compose(
+        [
+            transforms.Resize(224, interpolation=InterpolationMode.BICUBIC, antialias=False),
+            transforms.CenterCrop(224),
+            transforms.Lambda(lambda x: x.float().div(255.0)),
+            transforms.Normalize(CLIP_MEAN, CLIP_STD),
+        ]
+    )
+    assert float((clip_preprocess(frames, dtype="uint8") - clip(frames)).abs().max()) == 0.0
+    with pytest.raises(ValueError, match="dtype"):
+        clip_preprocess(frames, dtype="float16")
+
+
+def test_dynamic_degree_refuses_frames_torchvision_raft_cannot_run():
+    from cdgs_gen.eval.functional.video import dynamic_degree
+
+    small = torch.zeros(4, 3, 64, 200, dtype=torch.uint8)
+    raft = _StubRaft([0.0] * 3)
+    with pytest.raises(ValueError, match="at least 128 px on each side for torchvision.s RAFT, got 64 x 200"):
+        dynamic_degree(small, raft)
+    assert raft.calls == []  # refused before RAFT ran
+    assert float(dynamic_degree(torch.zeros(4, 3, 121, 128, dtype=torch.uint8), _StubRaft([0.0] * 3))) == 0.0
+
+
+def test_compute_before_update_warns_and_returns_nan_as_torchmetrics_does():
+    from torchmetrics.aggregation import MeanMetric
+
+    from cdgs_gen.eval import TemporalFlickering
+
+    for metric in (TemporalFlickering(), MeanMetric()):
+        with pytest.warns(UserWarning, match="called before the ``update``"):
+            value = metric.compute()
+        assert torch.isnan(value)

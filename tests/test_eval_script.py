@@ -86,7 +86,7 @@ def _folder(tmp_path):
                 pixels[:] = pixels[:, :8].mean(axis=(0, 1)).astype(np.uint8)  # coherent: one colour everywhere
             Image.fromarray(pixels).save(root / method / f"pano_{k}.png")
             (root / method / f"pano_{k}.txt").write_text("a mountain range")
-        video = rng.integers(0, 255, (5, 16, 16, 3), dtype=np.uint8)
+        video = rng.integers(0, 255, (5, 128, 128, 3), dtype=np.uint8)
         iio.imwrite(root / method / "clip_0.gif", video)
         (root / method / "clip_0.txt").write_text("a fox running")
     return root

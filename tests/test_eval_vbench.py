@@ -339,6 +339,7 @@ def _metrics():
     ok = {"allow_random_weights": True}
     video = torch.randint(0, 256, (4, 3, 16, 16), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
     panorama = torch.rand(1, 3, 8, 32, generator=torch.Generator().manual_seed(0))
+    raft_sized = torch.randint(0, 256, (4, 3, 128, 128), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
     return [
         (IntraLPIPS(Lpips(), crop=8, stride=8, **ok), (panorama * 2 - 1,)),
         (IntraStyleLoss(Style(), crop=8, stride=8, **ok), (panorama * 2 - 1,)),
@@ -346,7 +347,7 @@ def _metrics():
         (TemporalFlickering(), (video,)),
         (SubjectConsistency(Features(), **ok), (video,)),
         (BackgroundConsistency(Clip(), **ok), (video,)),
-        (DynamicDegree(Raft(), **ok), (video,)),
+        (DynamicDegree(Raft(), **ok), (raft_sized,)),
         (AestheticQuality(Clip(), nn.Linear(3, 1), **ok), (video,)),
         (ImagingQuality(RecordingMusiq(), **ok), (video,)),
         (OverallConsistency(RecordingViclip(), **ok), (video, "a fox")),
@@ -368,8 +369,8 @@ def test_every_metric_is_a_torchmetrics_metric_with_summed_states_and_backbone_s
         assert float(metric.weight) == 2 * weight, name
         assert float(metric.compute()) == pytest.approx(float(first), abs=1e-6), name
         metric.reset()
-        with pytest.raises(ValueError, match="no samples"), pytest.warns(UserWarning, match="before the ``update``"):
-            metric.compute()
+        with pytest.warns(UserWarning, match="before the ``update``"):  # torchmetrics' warning, and NaN (0 / 0)
+            assert math.isnan(float(metric.compute())), name
         modules = [m for m in metric.children() if any(True for _ in m.parameters())]
         if name != "TemporalFlickering":
             assert modules, f"{name}: its backbone is not a submodule"
@@ -528,3 +529,48 @@ def test_every_metric_class_has_the_functional_form_of_the_same_name():
         snake = re.sub(r"(?<=[a-z])(?=[A-Z])|(?<=[A-Z])(?=[A-Z][a-z])", "_", name).lower()
         assert callable(getattr(functional, snake, None)), f"{name} has no cdgs_gen.eval.functional.{snake}"
         assert issubclass(getattr(metrics, name), Metric)
+
+
+def _clip_shard_worker(rank, world_size, port, panoramas, clip_dir, out, sync):
+    import torch.distributed as dist
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world_size)
+    metric = PanoramaCLIPScore(bb.load_hf_clip(clip_dir), crop=32, seed=2023, sync_crops=sync)
+    for panorama, text in panoramas[rank::world_size]:  # round robin, one panorama per update
+        metric.update(panorama, [text])
+    torch.save(metric.compute(), f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+def test_panorama_clip_score_in_a_process_group_is_the_one_process_value_without_skips(tmp_path):
+    """Two gloo processes, each updating with its round-robin share of panoramas of different widths: the random
+    views are those one process draws (the metric gathers the other processes' sizes), so compute() is the
+    one-process value; without the gathering (sync_crops=False, no skip() calls) it is not."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    _tiny_hf_clip(tmp_path)
+    clip = bb.load_hf_clip(str(tmp_path / "clip"))
+    gen = torch.Generator().manual_seed(3)
+    panoramas = [(torch.rand(1, 3, 32, 64 + 40 * k, generator=gen), f"a landscape {k}") for k in range(4)]
+    single = PanoramaCLIPScore(clip, crop=32, seed=2023)
+    for panorama, text in panoramas:
+        single.update(panorama, [text])
+    expected = float(single.compute())
+    values = {}
+    for sync in (True, False):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        out = tmp_path / f"value-{sync}"
+        mp.spawn(
+            _clip_shard_worker,
+            args=(2, port, panoramas, str(tmp_path / "clip"), out, sync),
+            nprocs=2,
+            join=True,
+        )
+        values[sync] = [float(torch.load(f"{out}.{rank}")) for rank in range(2)]
+    assert values[True] == [pytest.approx(expected, abs=1e-5)] * 2
+    assert abs(values[False][0] - expected) > 1e-4  # the naive split draws other views

@@ -166,10 +166,12 @@ def panorama_clip_score(
     views: str = "random",
     seed: int = 2023,
     generator: np.random.RandomState | None = None,
+    positions: list[tuple[int, int]] | None = None,
 ) -> torch.Tensor:
     """Mean-CLIP-S per panorama: CLIP score of one random `crop` x `crop` view drawn from ``generator`` (default: a new
-    :func:`crop_stream` of ``seed``, SyncDiffusion's 2023), or the mean over all non-overlapping views
-    (``views="all"``). Images in [0, 1] or uint8 -> `(N,)`."""
+    :func:`crop_stream` of ``seed``, SyncDiffusion's 2023), or at the given ``positions`` (top, left) per panorama
+    (already drawn), or the mean over all non-overlapping views (``views="all"``). Images in [0, 1] or uint8 ->
+    `(N,)`."""
     images = check_images(images, (0.0, 1.0))
     if views not in ("random", "all"):
         raise ValueError(f"`views` must be 'random' or 'all', got {views!r}.")
@@ -177,7 +179,9 @@ def panorama_clip_score(
     scores = []
     for image, text in zip(images, texts, strict=True):
         if views == "random":
-            top, left = draw_crop(generator, *image.shape[-2:], crop)
+            top, left = (
+                positions[len(scores)] if positions is not None else draw_crop(generator, *image.shape[-2:], crop)
+            )
             crops = image[None, :, top : top + crop, left : left + crop]
         else:
             crops = view_crops(image, crop, crop)

@@ -3,10 +3,14 @@ the README's protocol table): subject and background consistency, temporal flick
 imaging quality, overall consistency (ViCLIP), and the frame CLIP score. Their torchmetrics classes (same names in
 CamelCase) are in :mod:`cdgs_gen.eval.video`.
 
-Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench works on the uint8 frames it reads
-from the file, so float frames are rounded to them first. Motion smoothness is not offered: VBench measures it with
-AMT frame interpolation, which no maintained package provides, and a stand-in under its name would be a different
-number.
+Videos are `(F, 3, H, W)` tensors: uint8 in [0, 255] or float in [0, 1]; VBench reads the uint8 frames a file holds,
+so float frames are rounded to those values first. Then each dimension follows VBench's own dtype path: its
+``load_video`` returns ``torch.Tensor(frames)``, float32 0..255, so subject and background consistency, aesthetic and
+imaging quality resize the floats (no rounding, bicubic overshoot kept); overall consistency reads frames through
+decord's torch bridge, uint8, so its resize works on uint8 (rounded, clamped).
+
+Motion smoothness is not offered: VBench measures it with AMT frame interpolation, which no maintained package
+provides, and a stand-in under its name would be a different number.
 """
 
 from __future__ import annotations
@@ -52,15 +56,21 @@ def consistency_from_features(features: torch.Tensor) -> torch.Tensor:
     return ((prev + first) / 2).mean()
 
 
-def _vbench_frames(video: torch.Tensor) -> torch.Tensor:
-    """The uint8 frames VBench reads from a video file (float [0, 1] frames are rounded to them)."""
-    frames = check_video(video)
-    return frames.round().clamp(0, 255).to(torch.uint8)
+VBENCH_DTYPES = ("float32", "uint8")
+
+
+def _vbench_frames(video: torch.Tensor, dtype: str = "float32") -> torch.Tensor:
+    """The frames VBench hands its transforms: the file's uint8 values (float [0, 1] frames rounded to them), as
+    float32 (``load_video``'s ``torch.Tensor(frames)``) or uint8 (decord's torch bridge)."""
+    if dtype not in VBENCH_DTYPES:
+        raise ValueError(f"`dtype` must be one of {VBENCH_DTYPES}, got {dtype!r}.")
+    frames = check_video(video).round().clamp(0, 255)
+    return frames if dtype == "float32" else frames.to(torch.uint8)
 
 
 def dino_preprocess(video: torch.Tensor, size: int = 224) -> torch.Tensor:
-    """VBench's ``dino_transform``: torchvision ``Resize(size, antialias=False)`` (bilinear, shorter side ``size``, the
-    long side truncated as torchvision does) on uint8 frames, then /255 and ImageNet normalisation."""
+    """VBench's ``dino_transform`` on ``load_video``'s float32 frames: torchvision ``Resize(size, antialias=False)``
+    (bilinear, shorter side ``size``, the long side truncated as torchvision does), /255, ImageNet normalisation."""
     from torchvision.transforms import InterpolationMode
     from torchvision.transforms import functional as TF
 
@@ -71,13 +81,14 @@ def dino_preprocess(video: torch.Tensor, size: int = 224) -> torch.Tensor:
     return (frames - mean) / std
 
 
-def clip_preprocess(video: torch.Tensor, size: int = 224) -> torch.Tensor:
-    """VBench's ``clip_transform``: ``Resize(size, BICUBIC, antialias=False)`` on uint8 frames, ``CenterCrop(size)``,
-    /255 and CLIP's normalisation (not a squash of the whole frame to a square)."""
+def clip_preprocess(video: torch.Tensor, size: int = 224, dtype: str = "float32") -> torch.Tensor:
+    """VBench's ``clip_transform``: ``Resize(size, BICUBIC, antialias=False)``, ``CenterCrop(size)``, /255 and CLIP's
+    normalisation (not a squash of the whole frame to a square), on float32 frames (``load_video``: background
+    consistency, aesthetic quality) or uint8 ones (``dtype="uint8"``: overall consistency's decord frames)."""
     from torchvision.transforms import InterpolationMode
     from torchvision.transforms import functional as TF
 
-    frames = TF.resize(_vbench_frames(video), size, interpolation=InterpolationMode.BICUBIC, antialias=False)
+    frames = TF.resize(_vbench_frames(video, dtype), size, interpolation=InterpolationMode.BICUBIC, antialias=False)
     frames = TF.center_crop(frames, [size, size]).float() / 255
     mean = torch.tensor(CLIP_MEAN, device=frames.device).view(1, 3, 1, 1)
     std = torch.tensor(CLIP_STD, device=frames.device).view(1, 3, 1, 1)
@@ -107,19 +118,40 @@ def flow_magnitude_score(flow: torch.Tensor) -> float:
     return float(rad.sort(descending=True).values[:cut].mean())
 
 
+# torchvision's RAFT downsamples by 8 and its correlation pyramid needs feature maps of at least 16 x 16
+RAFT_MIN_SIDE = 128
+
+
+def check_raft_size(height: int, width: int, where: str = "video") -> None:
+    """Refuses frames torchvision's RAFT cannot run (under 128 px on a side once padded to a multiple of 8)."""
+    padded = (height + (-height) % 8, width + (-width) % 8)
+    if min(padded) < RAFT_MIN_SIDE:
+        raise ValueError(
+            f"{where}: dynamic_degree needs frames of at least {RAFT_MIN_SIDE} px on each side for torchvision's "
+            f"RAFT, got {height} x {width}; VBench's vendored RAFT runs smaller frames, so its number cannot be "
+            f"reproduced here: upscale the video or leave dynamic_degree out of --metrics."
+        )
+
+
 def dynamic_degree(video: torch.Tensor, raft, fps: float = 8.0) -> torch.Tensor:
     """VBench's dynamic degree of one video: 1.0 if it moves, else 0.0.
 
     Frames are taken every ``round(fps / 8)`` (about 8 fps); consecutive pairs, padded to a multiple of 8 (replicate,
     split as RAFT's InputPadder), go through RAFT (20 flow updates) on [-1, 1] pixels; a pair moves when its top-5 %
-    flow magnitude exceeds ``max(1, 8 / fps) * 6 * min(H, W) / 256``, and the video moves when at least
-    ``round(4 * n / 16)`` of its n sampled frames' pairs do (VBench's ``check_move``).
+    flow magnitude exceeds ``6 * min(H, W) / 256``, and the video moves when at least ``round(4 * n / 16)`` of its n
+    sampled frames' pairs do (VBench's ``check_move``). The threshold is VBench's current one: a ``max(1, 8 / fps)``
+    factor it added for low frame rates was removed ten days later.
+
+    Raises:
+        ValueError: if the frames, padded, are under :data:`RAFT_MIN_SIDE` px on a side (torchvision's RAFT cannot
+            build its correlation pyramid there; VBench's vendored RAFT can, so its number is not reproducible).
     """
     if not (isinstance(fps, (int, float)) and fps > 0):
         raise ValueError(f"`fps` must be a positive number, got {fps!r}.")
     frames = check_video(video).round()[:: max(1, round(fps / 8))]
     h, w = frames.shape[-2:]
-    thres = max(1.0, 8.0 / fps) * 6.0 * (min(h, w) / 256.0)
+    check_raft_size(h, w)
+    thres = 6.0 * (min(h, w) / 256.0)
     count_num = round(4 * (len(frames) / 16.0))
     pad_h, pad_w = (-h) % 8, (-w) % 8
     pad = (pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2)
@@ -203,7 +235,7 @@ def overall_consistency(video: torch.Tensor, prompt: str, viclip) -> torch.Tenso
     (``clip_transform(224)``) and its embedding of the prompt (raw cosine, about 0.2-0.3; VBench averages it over
     videos)."""
     frames = check_video(video)
-    pixels = clip_preprocess(frames[middle_frame_indices(frames.shape[0])] / 255, 224)
+    pixels = clip_preprocess(frames[middle_frame_indices(frames.shape[0])] / 255, 224, dtype="uint8")
     device = next(viclip.parameters()).device
     with torch.no_grad():
         video_features = F.normalize(viclip.encode_vision(pixels[None].to(device)).float(), dim=-1)
