@@ -104,6 +104,8 @@ class Run:
     manifest: dict  # the line cdgs-gen would append to manifest.jsonl
     history: list | None
     previews: list = field(default_factory=list)  # (step, [per-candidate preview images])
+    steps: int | None = None  # the schedule's length: a sequential run's prunes are labelled by window
+    sequential: bool = False  # windows one after another (the default cdgs): history steps are window-steps
 
 
 def _check_int(name: str, value, low: int) -> int:
@@ -149,14 +151,24 @@ def generate(
     _check_int("preview_every", settings.preview_every, 1)
     pipe, model_id = models.pipe(settings.kind)
     kw = settings.call_kwargs(models.demo[settings.kind])
-    b = pipe.validate_call(**kw).num_candidates  # every check, before any work: a ValueError names the argument
+    config = pipe.validate_call(**kw)  # every check, before any work: a ValueError names the argument
+    b = config.num_candidates
     previews: list = []
+    last: dict = {}
+
+    def show(i, x0):
+        images = _preview_images(pipe, settings.kind, x0)
+        previews.append((i, images))
+        on_preview(i, images)
 
     def estimate(p, i, x0):
-        if on_preview is not None and i % settings.preview_every == 0:
-            images = _preview_images(pipe, settings.kind, x0)
-            previews.append((i, images))
-            on_preview(i, images)
+        if on_preview is None:
+            return
+        if i % settings.preview_every == 0:
+            show(i, x0)
+            last.clear()
+        else:  # kept: the last estimate is always shown (the strip's right end after the last window)
+            last.update(i=i, x0=x0.clone())
 
     from cdgs_gen.cli import candidate_seed
 
@@ -170,6 +182,8 @@ def generate(
             callback_on_estimate=estimate,
             callback_on_prune=None if on_prune is None else (lambda p, record: on_prune(record)),
         )
+    if last:
+        show(last["i"], last["x0"])
     seconds = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"{settings.kind}-{settings.method}-s{settings.seed}"
@@ -196,7 +210,18 @@ def generate(
         "nfe_total": sum(result.window_evaluations.values()),
         "scores": None if result.scores is None else result.scores[0].tolist(),
     }
-    return Run(settings.kind, settings.method, output, file, manifest, result.history, previews)
+    sequential = config.effective_composition == "sequential"
+    return Run(
+        settings.kind,
+        settings.method,
+        output,
+        file,
+        manifest,
+        result.history,
+        previews,
+        kw.get("num_inference_steps"),
+        sequential,
+    )
 
 
 class _Reporter:
@@ -238,9 +263,18 @@ class _reporting_progress:
         return False
 
 
-def score_chart(history: list | None):
-    """The search over steps: every candidate's score at each prune (lower is better), survivors filled, the pruned
-    hollow. None when the run did not prune."""
+def prune_position(record, steps: int | None = None, sequential: bool = False) -> str:
+    """Where a prune happened, in the words of the composition: after window w (the sequential loop prunes after
+    windows; its history counts window-steps) or at step i of the schedule."""
+    if sequential and steps:
+        return f"after window {record.step // steps + 1}"
+    return f"step {record.step}"
+
+
+def score_chart(history: list | None, steps: int | None = None, sequential: bool = False):
+    """The search over its prunes: every candidate's score relative to the best of that prune (0 = the best; lower
+    is better), so the gaps between candidates show at every prune; survivors filled, the pruned hollow. The x axis
+    is the window after which it pruned (sequential) or the step. None when the run did not prune."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -249,29 +283,40 @@ def score_chart(history: list | None):
     prunes = [r for r in (history or []) if r.pruned and r.scores]
     if not prunes:
         return None
+    by_window = sequential and bool(steps)
     fig, ax = plt.subplots(figsize=(6, 3))
     for r in prunes:
         scores = r.scores[0]
+        best = min(scores)
         kept = set(r.survivors or range(len(scores)))
+        x = r.step // steps + 1 if by_window else r.step
         for j, score in enumerate(scores):
-            ax.scatter(r.step, score, s=28, color="C0", facecolors="C0" if j in kept else "none")
-    ax.set_xlabel("step")
-    ax.set_ylabel("curvature score (lower is better)")
+            ax.scatter(x, score - best, s=28, color="C0", facecolors="C0" if j in kept else "none")
+    ax.set_xlabel("window (pruned after it)" if by_window else "step")
+    ax.set_ylabel("score - best score (lower is better)")
     ax.set_title("filled: survived, hollow: pruned", fontsize=10)
     fig.tight_layout()
     return fig
 
 
-def population_strip(images: list, vertical: bool = True, gap: int = 2):
-    """The population's previews in one image: one row per candidate (panoramas) or side by side (video frames)."""
+def population_strip(images: list, vertical: bool = True, gap: int = 2, labels: list[str] | None = None):
+    """The population's previews in one image: one row per candidate (panoramas) or side by side (video frames);
+    ``labels`` (e.g. the methods of Compare) are written on each tile's top-left corner."""
     import PIL.Image
+    import PIL.ImageDraw
 
     w, h = images[0].size
     n = len(images)
     size = (w, n * h + (n - 1) * gap) if vertical else (n * w + (n - 1) * gap, h)
     strip = PIL.Image.new("RGB", size, (255, 255, 255))
+    draw = PIL.ImageDraw.Draw(strip)
     for j, image in enumerate(images):
-        strip.paste(image, (0, j * (h + gap)) if vertical else (j * (w + gap), 0))
+        corner = (0, j * (h + gap)) if vertical else (j * (w + gap), 0)
+        strip.paste(image, corner)
+        if labels is not None:
+            box = draw.textbbox((corner[0] + 3, corner[1] + 2), labels[j])
+            draw.rectangle((box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1), fill=(255, 255, 255))
+            draw.text((corner[0] + 3, corner[1] + 2), labels[j], fill=(0, 0, 0))
     return strip
 
 
@@ -288,15 +333,23 @@ def _replace(settings: Settings, **changes) -> Settings:
     return replace(settings, **changes)
 
 
-def prune_line(record) -> str:
-    """One prune as the page's search log shows it: every candidate's score, the survivors marked."""
+def prune_line(record, steps: int | None = None, sequential: bool = False) -> str:
+    """One prune as the page's search log shows it: where (after window w, or step i), every candidate's score, the
+    survivors marked."""
     scores = record.scores[0]
+    where = prune_position(record, steps, sequential)
     if record.survivors is None:  # window selection: the best spliced paths' costs, best first
-        return f"step {record.step}: spliced paths " + " ".join(f"{score:.2f}" for score in scores)
+        return f"{where}: spliced paths " + " ".join(f"{score:.2f}" for score in scores)
     kept = set(record.survivors)
     marks = ["**" if j in kept else "~~" for j in range(len(scores))]
     parts = [f"{mark}{score:.2f}{mark}" for mark, score in zip(marks, scores)]
-    return f"step {record.step}: " + " ".join(parts) + f" ({len(kept)} survive)"
+    return f"{where}: " + " ".join(parts) + f" ({len(kept)} survive)"
+
+
+def page_message(error: Exception) -> str:
+    """An error as the page shows it (plain text: Gradio's error badge shows markdown backticks literally)."""
+    message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
+    return message.replace("`", "'")
 
 
 def compare_table(runs: list[Run]) -> str:
@@ -356,6 +409,9 @@ def page_handlers(models: Models, out_dir: Path):
                 outcome["error"] = error
             updates.put(("done", None, None))
 
+        from cdgs_gen import CDGSConfig
+
+        sequential = CDGSConfig(method=settings.method).effective_composition == "sequential"
         thread = threading.Thread(target=work, daemon=True)
         thread.start()
         strip = None
@@ -365,21 +421,22 @@ def page_handlers(models: Models, out_dir: Path):
             if what == "done":
                 break
             if what == "progress":
-                progress(a / max(1, b), desc=f"search step {a} of {b}")
+                unit = "window-step" if sequential else "step"
+                progress(a / max(1, b), desc=f"{unit} {a} of {b}")
                 continue
             if what == "prune":
-                log.append(prune_line(a))
+                log.append(prune_line(a, settings.steps, sequential))
             else:
                 strip = population_strip(b, vertical=kind == "panorama")
             yield gr.update(), strip, gr.update(), gr.update(), gr.update(), "\n\n".join(log)
         thread.join()
         if "error" in outcome:
-            error = outcome["error"]
-            message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
-            raise gr.Error(message)
+            # the previous run's outputs and log go first: what stays beside the error is this run's
+            yield None, None, None, None, None, ""
+            raise gr.Error(page_message(outcome["error"]))
         run = outcome["run"]
         shown = run.output if kind == "panorama" else str(run.file)
-        chart = score_chart(run.history)
+        chart = score_chart(run.history, run.steps, run.sequential)
         yield shown, strip, str(run.file), json.dumps(run.manifest), chart, "\n\n".join(log)
 
     def run_compare(kind, prompt, methods, seed, steps):
@@ -394,12 +451,13 @@ def page_handlers(models: Models, out_dir: Path):
         try:
             runs = compare(models, settings, list(methods), out_dir)
         except Exception as error:  # the message on the page, not a traceback
-            message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
-            raise gr.Error(message) from None
+            raise gr.Error(page_message(error)) from None
+        labels = [run.method for run in runs]
         if kind == "panorama":
-            stacked = population_strip([run.output for run in runs], vertical=True, gap=6)
+            stacked = population_strip([run.output for run in runs], vertical=True, gap=6, labels=labels)
         else:  # each video's middle frame, side by side
-            stacked = population_strip([run.output[len(run.output) // 2] for run in runs], vertical=False, gap=6)
+            frames = [run.output[len(run.output) // 2] for run in runs]
+            stacked = population_strip(frames, vertical=False, gap=6, labels=labels)
         return stacked, compare_table(runs)
 
     return run_streaming, run_compare

@@ -1045,14 +1045,11 @@ def _run_items(pipe, kind: str, items: list[Item], args, state, device: str, mod
         _run_items_together(pipe, kind, [i for i in items if i.id not in done], args, device, model_id, revision)
         return _finish_run(state, args, ids, items)
     mine = [i for i in shard(items, state.process_index, state.num_processes) if i.id not in done]
-    from tqdm.auto import tqdm
-
-    for item in tqdm(
-        mine,
-        desc=f"cdgs-gen {kind} [{state.process_index}]",
-        unit="item",
-        disable=not state.is_local_main_process and state.num_processes > 1,
-    ):
+    where = f" [process {state.process_index}]" if state.num_processes > 1 else ""
+    for count, item in enumerate(mine, 1):
+        # one bar per item (windows x steps, the search's phase in its postfix), left on screen when done
+        show = state.is_local_main_process or state.num_processes == 1
+        _item_bar(pipe, f"{item.id} ({count}/{len(mine)}){where}", show)
         # claimed before it is computed, then checked again (another process may have finished it between our
         # reading the manifest and claiming): any number of processes on one folder compute each item once
         if not claim(args.out, item.id):
@@ -1072,6 +1069,15 @@ def _run_items(pipe, kind: str, items: list[Item], args, state, device: str, mod
     return _finish_run(state, args, ids, items)
 
 
+def _item_bar(pipe, label: str, show: bool) -> None:
+    """The pipeline's own progress bar is the item's bar: labelled with the item, kept on screen when it ends."""
+    config = dict(getattr(pipe, "_progress_bar_config", {}))
+    config.update(desc=label, leave=True)
+    if not show:
+        config["disable"] = True
+    pipe.set_progress_bar_config(**config)
+
+
 def _finish_run(state, args, ids, items) -> int:
     _collective("waiting for every process to finish", state.wait_for_everyone)
     if state.is_main_process:
@@ -1084,12 +1090,10 @@ def _run_items_together(pipe, kind: str, todo: list[Item], args, device: str, mo
     """``--parallel candidates|windows``: every process takes part in every item, one item at a time. Process 0
     claims each item (other jobs may share the folder), tells the others whether to run it, and writes it."""
     import torch.distributed as dist
-    from tqdm.auto import tqdm
 
     main = _rank() == 0
-    if not main:  # one progress bar per item, process 0's
-        pipe.set_progress_bar_config(disable=True)
-    for item in tqdm(todo, desc=f"cdgs-gen {kind} [{args.parallel}]", unit="item", disable=not main):
+    for count, item in enumerate(todo, 1):
+        _item_bar(pipe, f"{item.id} ({count}/{len(todo)}) [--parallel {args.parallel}]", main)  # process 0's bar
         go = [None]
         claimed = False
         try:

@@ -805,7 +805,20 @@ def _search(predict, latents, scheduler, compositor, config, generator, anchors,
 
 
 def _parallel_steps(
-    predict, x, first, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, step_offset=0
+    predict,
+    x,
+    first,
+    scheduler,
+    compositor,
+    config,
+    generator,
+    anchors,
+    hooks,
+    pop,
+    bar,
+    history,
+    step_offset=0,
+    phase="sample",
 ) -> tuple[torch.Tensor, bool]:
     """Steps ``first .. T - 1`` of the parallel composition on the whole population ``x`` (at level ``first``);
     returns the latents at the clean end (anchors held) and whether the caller's ``interrupt`` stopped it. The
@@ -875,7 +888,7 @@ def _parallel_steps(
                 x = changed
         if history is not None:
             history.append(record)
-        bar.set_postfix(U=resample, prune="yes" if record.pruned else "no", refresh=False)
+        bar.set_postfix(phase="prune" if record.pruned else phase, U=resample, refresh=False)
         bar.update()
     if anchors is not None and not interrupted:
         # the clean end holds the anchors themselves: a scheduler's last level may keep abar < 1 (DDIM without
@@ -959,6 +972,7 @@ def _sequential_generation(
             x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
             scheduler.reset_history()
             hooks.schedule_started(0)
+            bar.set_postfix(window=f"{k + 1}/{m_total}", phase="sample", refresh=False)
             for i in range(n):
                 pop.at("step", k * n + i)
                 if pop.interrupted(interrupt):
@@ -1004,6 +1018,7 @@ def _sequential_generation(
                 # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
                 # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
                 pop.at("prune", k * n + n - 1)
+                bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune", refresh=True)
                 g = _curvature(score_predict, clean[where], rows, scheduler, compositor, config, phase="prune")
                 cumulative = cumulative + pop.gather(g).double()
                 scores = cumulative.reshape(groups, b)
@@ -1028,6 +1043,7 @@ def _sequential_generation(
             if hooks.estimate_callback is not None:
                 hooks.estimate_callback(k + 1, clean)
         if harmonize_at is None:
+            bar.set_postfix(window=f"{m_total}/{m_total}", phase="rank", refresh=True)
             return _finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
         return _harmonize_and_finish(
             predict, clean, harmonize_at, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
@@ -1113,6 +1129,7 @@ def _harmonization_pass(
             bar,
             history,
             step_offset=step_offset,
+            phase="harmonise",
         )
     finally:
         pass_compositor.share_candidates = shared

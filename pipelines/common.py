@@ -580,7 +580,8 @@ class CDGSPipelineMixin:
 
         def progress(total):
             bar = self.progress_bar(total=total)
-            bar.set_description(f"CDGS {args.method}")
+            if "desc" not in getattr(self, "_progress_bar_config", {}):  # a caller's own label (the CLI's item) stays
+                bar.set_description(f"CDGS {args.method}")
             return bar
 
         predict, score_predict, caches = predictors

@@ -30,8 +30,10 @@ def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(mo
     )
     assert run.file.exists() and run.file.suffix == ".png"
     assert run.output.size == (512, 64)
-    # the sequential composition reports after each of its 7 windows: previews at windows 2, 4, 6, every candidate
-    assert [s[0] for s in seen] == [2, 4, 6] and all(n == 4 and size == (512, 64) for _, n, size in seen)
+    # the sequential composition reports after each of its 7 windows: previews at windows 2, 4, 6 and the last one
+    # (the strip's right end is filled once the last window is done), every candidate
+    assert [s[0] for s in seen] == [2, 4, 6, 7] and all(n == 4 and size == (512, 64) for _, n, size in seen)
+    assert run.sequential and run.steps == 8
     assert progress[-1][0] == progress[-1][1]  # the page's bar reaches its end
     line = run.manifest
     assert line["nfe_total"] == sum(line["nfe"].values()) > 0 and line["file"] == run.file.name
@@ -40,11 +42,19 @@ def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(mo
     prunes = [r for r in run.history if r.pruned]
     assert prunes and [r for _, r in pruned] == prunes  # every prune reported while the search ran
     assert pruned[0][0] < len(seen)  # ... before the last preview, not after the run
-    line = app.prune_line(prunes[0])
-    assert line.startswith(f"step {prunes[0].step}: ") and line.count("**") == 2 * len(set(prunes[0].survivors))
-    figure = app.score_chart(run.history)
+    # prunes are labelled by the window they follow (the history counts window-steps: window 1 ends at step 7)
+    line = app.prune_line(prunes[0], run.steps, run.sequential)
+    assert prunes[0].step == 7 and line.startswith("after window 1: ")
+    assert line.count("**") == 2 * len(set(prunes[0].survivors))
+    figure = app.score_chart(run.history, run.steps, run.sequential)
     points = sum(len(c.get_offsets()) for c in figure.axes[0].collections)
     assert points == sum(len(r.scores[0]) for r in prunes)
+    # each candidate relative to the best of its prune: 0 is the best, the gaps are what is plotted
+    offsets = [tuple(p) for c in figure.axes[0].collections for p in c.get_offsets()]
+    for w, r in enumerate(prunes, 1):
+        ys = sorted(y for x, y in offsets if x == prunes[w - 1].step // run.steps + 1)
+        assert ys[0] == 0.0 and ys == sorted(s - min(r.scores[0]) for s in r.scores[0])
+    assert figure.axes[0].get_xlabel() == "window (pruned after it)"
     hollow = sum(
         1 for c in figure.axes[0].collections if len(c.get_facecolors()) == 0 or c.get_facecolors()[0][3] == 0
     )
@@ -60,15 +70,25 @@ def test_a_video_comes_as_an_mp4_and_methods_compare_on_one_seed(models, tmp_pat
     for r in runs:  # each method's own NFE and seconds, side by side
         assert f"| {r.method} | {r.manifest['nfe_total']} |" in table
     assert runs[0].manifest["nfe_total"] < runs[1].manifest["nfe_total"]  # one candidate against a population
+    # Compare's picture names its rows: a white label box with black text in each row's corner
+    _, compare_page = app.page_handlers(models, tmp_path)
+    stacked, _ = compare_page("panorama", "a wide landscape panorama", ["multidiffusion", "cdgs"], 0, 8)
+    import numpy as np
+
+    pixels = np.asarray(stacked)
+    row_height = runs[0].output.size[1] + 6
+    for k in range(2):
+        corner = pixels[k * row_height + 1 : k * row_height + 13, 1:60].reshape(-1, 3)
+        assert (corner == 255).all(axis=1).any() and (corner < 40).all(axis=1).any()  # anti-aliased black text
 
 
 @pytest.mark.parametrize(
     "changes, match",
     [
         (dict(width=500), "divisible by 8"),
-        (dict(prompt="  "), "`prompt` is empty"),
+        (dict(prompt="  "), "prompt.? is empty"),
         (dict(elite_fraction=1.5), "elite_fraction"),
-        (dict(seed=-1), "`seed` must be an int >= 0"),
+        (dict(seed=-1), "seed.? must be an int >= 0"),
     ],
 )
 def test_bad_input_is_a_message_on_the_page_not_a_traceback(models, tmp_path, changes, match):
@@ -77,8 +97,12 @@ def test_bad_input_is_a_message_on_the_page_not_a_traceback(models, tmp_path, ch
     generate, compare = app.page_handlers(models, tmp_path)
     s = app.Settings(**changes)
     values = [s.prompt, s.method, s.seed, 8, 4, s.elite_fraction or 0.4, 1, s.width, s.height]
-    with pytest.raises(gr.Error, match=match):
-        list(generate("panorama", *values, progress=lambda *a, **k: None))
+    updates = generate("panorama", *values, progress=lambda *a, **k: None)
+    with pytest.raises(gr.Error, match=match) as raised:
+        shown = list(next(updates))  # before the error: every output and the log cleared
+        assert shown == [None, None, None, None, None, ""]
+        next(updates)
+    assert "`" not in str(raised.value)  # plain text: the page's badge shows backticks literally
     with pytest.raises(gr.Error, match="pick at least one method"):
         compare("panorama", "a landscape", [], 0, 8)
 
