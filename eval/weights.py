@@ -149,7 +149,7 @@ def missing_weights_message(metrics) -> str | None:
     missing = [r for r in weight_report(metrics) if r["found"] is None]
     if not missing:
         return None
-    names = "; ".join(f"{r['name']} ({r['what']}, for {', '.join(r['metrics'])})" for r in missing)
+    names = "; ".join(f"{r['name']} ({r['what']}, for {', '.join(r['metrics'])}; from {r['source']})" for r in missing)
     here = os.environ.get(bb.WEIGHTS_ENV)
     where = f"--weights-dir {here}" if here else "--weights-dir DIR (or $" + bb.WEIGHTS_ENV + ")"
     return (

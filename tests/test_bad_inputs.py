@@ -400,3 +400,20 @@ def test_a_full_disk_is_one_line_and_leaves_no_partial(tmp_path, capsys, monkeyp
     assert len(errors) == 1 and "cannot write p0001-s0" in errors[0] and "No space left on device" in errors[0]
     assert "Traceback" not in err
     assert list(out.iterdir()) == []  # no partial file, no manifest line, no claim (nor the claims folder)
+
+
+def test_cdgs_eval_on_a_one_frame_video_prints_its_error_on_its_own_line(tmp_path, capsys):
+    """The progress bar is closed before the error: the message starts its own line and nothing follows it."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    iio.imwrite(folder / "one.gif", np.zeros((1, 16, 16, 3), np.uint8))
+    argv = [str(folder), "--metrics", "temporal_flickering", "--out", str(tmp_path / "e")]
+    assert evaluate.main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.replace("\r", "\n").splitlines()
+    errors = [line for line in lines if "error:" in line]
+    assert len(errors) == 1 and errors[0].startswith("cdgs-eval: error:") and "F >= 2" in errors[0], err
+    assert err.rstrip().endswith(errors[0])  # the bar is not reprinted after it
