@@ -538,7 +538,8 @@ def pareto_figures(results: dict, out: Path) -> list[str]:
                 xlim=(0.3, 400),
             )
         axes[0][0].set_ylabel("one style and every crop in distribution (stride 1, strict)")
-        fig.suptitle(f"{world}: seamless coherence against cost; dashed: the goal (>= 0.9 at <= 10x)", fontsize=9)
+        # two lines: a one-length figure is narrower than the title on one line
+        fig.suptitle(f"{world}: seamless coherence against cost\ndashed: the goal (>= 0.9 at <= 10x)", fontsize=9)
         fig.tight_layout()
         path = out / f"pareto_{world.replace('/', '_')}.png"
         fig.savefig(path, dpi=110)
