@@ -193,8 +193,10 @@ class ModelCaches:
     def __init__(self, model):
         self.model = model
         self.enabled = bool(getattr(model, "is_cache_enabled", False))
-        self.states: dict[str, dict] = {}
+        self.states: dict[str, list] = {}
         self._fresh = 0
+        # found once: the hooks are fixed for the call, and walking every module per model call would be hot-path work
+        self.hooks = self._plain_state_hooks() if self.enabled else []
 
     def _plain_state_hooks(self) -> list:
         hooks = []
@@ -223,16 +225,15 @@ class ModelCaches:
             key = f"fresh {self._fresh}"
         else:
             key = f"rows {rows.sample_index.tolist()} at {rows.starts.tolist()}"
-        hooks = self._plain_state_hooks()
-        saved = self.states.get(key, {})
-        for hook in hooks:
-            hook.state = saved.get(id(hook)) or type(hook.state)()
+        saved = self.states.get(key)
+        for j, hook in enumerate(self.hooks):
+            hook.state = saved[j] if saved is not None else type(hook.state)()
         try:
             with self.model.cache_context(key):
                 yield
         finally:
             if not fresh:
-                self.states[key] = {id(hook): hook.state for hook in hooks}
+                self.states[key] = [hook.state for hook in self.hooks]
 
 
 def make_cfg_predictor(
