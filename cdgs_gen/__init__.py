@@ -6,7 +6,7 @@ transformer or text encoder.
 
 from . import _quiet  # noqa: F401  (first: before anything imports diffusers)
 from .compositor import EvaluationStats, WindowCompositor, WindowRows
-from .parallel import PARALLEL_MODES, SearchGroup, join_process_group
+from .parallel import PARALLEL_MODES, SearchGroup, join_process_group, leave_process_group
 from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
 from .resampling import (
     ResamplingScheduler,
@@ -70,6 +70,7 @@ __all__ = [
     "harmonize",
     "inversion_curvature",
     "join_process_group",
+    "leave_process_group",
     "plan_windows",
     "refill_counts",
     "refill_index",

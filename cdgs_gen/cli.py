@@ -1029,10 +1029,17 @@ def run(argv: list[str] | None = None) -> int:
         clean_partials(args.out)
         clean_stale_claims(args.out)
     _collective("waiting for process 0 to prepare the output folder", state.wait_for_everyone)
+    from cdgs_gen.parallel import leave_process_group
+
     try:
-        return _run_items(pipe, kind, items, args, state, device, model_id, revision)
+        code = _run_items(pipe, kind, items, args, state, device, model_id, revision)
+    except BaseException:
+        leave_process_group(wait=False)
+        raise
     finally:
         remove_empty_claims(args.out)
+    leave_process_group()  # after _finish_run's wait: every process leaves the group together
+    return code
 
 
 def _run_items(pipe, kind: str, items: list[Item], args, state, device: str, model_id: str, revision) -> int:

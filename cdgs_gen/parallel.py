@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import torch
 
 PARALLEL_MODES = ("candidates", "windows")
+_JOINED = False  # whether join_process_group created the default group (leave_process_group destroys only that)
 
 
 class ProcessGroupBroke(RuntimeError):
@@ -61,8 +62,10 @@ def join_process_group(device: str = "cpu") -> tuple[int, int, str]:
     process's ``cuda:<LOCAL_RANK>``; one process otherwise."""
     import torch.distributed as dist
 
+    global _JOINED
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available() and not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+        _JOINED = True
     if not (dist.is_available() and dist.is_initialized()):
         return 0, 1, device
     if device == "cuda":
@@ -70,6 +73,24 @@ def join_process_group(device: str = "cpu") -> tuple[int, int, str]:
     if device.startswith("cuda"):
         torch.cuda.set_device(torch.device(device))  # NCCL's collectives run on the current device
     return dist.get_rank(), dist.get_world_size(), device
+
+
+def leave_process_group(wait: bool = True) -> None:
+    """Leaves the group :func:`join_process_group` created (a caller's own group is left alone). With ``wait`` every
+    process first waits for the others: a process that exits while its peers still use the group (process 0
+    writing the outputs, say) can take a gloo peer down with SIGABRT. After a failure ``wait=False`` only destroys
+    this process's side, as a peer may be gone."""
+    import torch.distributed as dist
+
+    global _JOINED
+    if not (_JOINED and dist.is_available() and dist.is_initialized()):
+        return
+    try:
+        if wait:
+            dist.barrier()
+    finally:
+        dist.destroy_process_group()
+        _JOINED = False
 
 
 @dataclass

@@ -636,11 +636,18 @@ def main(argv: list[str] | None = None) -> int:
         allow_random_weights=args.allow_random_weights,
         device=args.device,
     )
+    from cdgs_gen.parallel import leave_process_group
+
     try:
         result = evaluate_folder(args.folder, args.out, settings=settings)
     except (MissingWeightsError, ValueError) as error:
+        leave_process_group(wait=False)
         print(f"cdgs-eval: error: {error}", file=sys.stderr)
         return 2
+    except BaseException:
+        leave_process_group(wait=False)
+        raise
+    leave_process_group()  # every process waits until process 0 has written, then all leave together
     if not result["written"]:  # not process 0 of a distributed run: process 0 prints and writes
         return 0
     if settings.allow_random_weights:

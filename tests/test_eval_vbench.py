@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import os
+import socket
 import subprocess
 import sys
 
@@ -405,7 +406,6 @@ def _shard_worker(rank, world_size, port, videos, features_path, out):
 def test_compute_reduces_the_states_over_processes(tmp_path):
     """Two gloo processes, each with part of the videos (of different lengths, so the frame-pair weighting matters),
     both compute the single-process value."""
-    import socket
 
     import torch.multiprocessing as mp
 
@@ -441,6 +441,12 @@ def _eval_folder(root):
             iio.imwrite(root / method / f"v{k}.gif", rng.integers(0, 255, (frames, 16, 16, 3), dtype=np.uint8))
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_path):
     root = tmp_path / "runs"
     _eval_folder(root)
@@ -470,6 +476,8 @@ def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_
             "2",
             "--num_machines",
             "1",
+            "--main_process_port",
+            str(_free_port()),  # not the default 29500, which another job on the machine may hold
             "--mixed_precision",
             "no",
             "--dynamo_backend",
@@ -485,7 +493,9 @@ def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_
         text=True,
         timeout=300,
     )
-    assert launched.returncode == 0, launched.stderr[-2000:]
+    # the processes' own errors come before the launcher's traceback: show those, without the progress bars
+    own = [line for line in launched.stderr.splitlines() if not line.startswith("cdgs-eval:")]
+    assert launched.returncode == 0, "\n".join(own)[:4000]
     one = json.loads((tmp_path / "one" / "results.json").read_text())
     two = json.loads((tmp_path / "two" / "results.json").read_text())
     assert [r["file"] for r in one["files"]] == [r["file"] for r in two["files"]]
@@ -547,7 +557,6 @@ def test_panorama_clip_score_in_a_process_group_is_the_one_process_value_without
     """Two gloo processes, each updating with its round-robin share of panoramas of different widths: the random
     views are those one process draws (the metric gathers the other processes' sizes), so compute() is the
     one-process value; without the gathering (sync_crops=False, no skip() calls) it is not."""
-    import socket
 
     import torch.multiprocessing as mp
 
