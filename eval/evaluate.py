@@ -32,7 +32,7 @@ import torch
 from PIL import Image
 from tqdm.auto import tqdm
 
-from cdgs_gen.manifest import MANIFEST, read_manifest
+from cdgs_gen.apps.manifest import MANIFEST, read_manifest
 
 from .backbones import MissingWeightsError
 from .functional.image import STYLE_AGGREGATIONS
@@ -592,11 +592,29 @@ class _OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"cdgs-eval: error: {message}\n")
 
 
+def weights_main(argv: list[str] | None = None) -> int:
+    """``cdgs-eval weights``: every weight the chosen metrics need, where it was found, how to get it."""
+    from . import backbones as bb
+    from .weights import format_report, weight_report
+
+    parser = _OneLineParser(
+        prog="cdgs-eval weights", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--metrics", nargs="+", default=list(ALL_METRICS), choices=list(ALL_METRICS))
+    parser.add_argument(
+        "--weights-dir", type=Path, default=None, help="directory of weight files (else $CDGS_EVAL_WEIGHTS)"
+    )
+    args = parser.parse_args(argv)
+    if args.weights_dir is not None:
+        os.environ[bb.WEIGHTS_ENV] = str(args.weights_dir)
+    rows = weight_report(args.metrics)
+    print(format_report(rows))
+    return 0 if all(r["found"] for r in rows) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["weights"]:  # every weight a metric set needs (a folder named weights: cdgs-eval ./weights)
-        from .weights import main as weights_main
-
         return weights_main(argv[1:])
     parser = _OneLineParser(
         prog="cdgs-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

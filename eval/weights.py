@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 from . import backbones as bb
 
@@ -171,23 +170,3 @@ def format_report(rows: list[dict]) -> str:
     missing = sum(r["found"] is None for r in rows)
     lines.append(f"{len(rows) - missing} of {len(rows)} in place" + (f"; {missing} missing." if missing else "."))
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    from .evaluate import ALL_METRICS, _OneLineParser
-
-    parser = _OneLineParser(
-        prog="cdgs-eval weights", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--metrics", nargs="+", default=list(ALL_METRICS), choices=list(ALL_METRICS))
-    parser.add_argument(
-        "--weights-dir", type=Path, default=None, help="directory of weight files (else $CDGS_EVAL_WEIGHTS)"
-    )
-    args = parser.parse_args(argv)
-    if args.weights_dir is not None:
-        os.environ[bb.WEIGHTS_ENV] = str(args.weights_dir)
-    rows = weight_report(args.metrics)
-    print(format_report(rows))
-    return 0 if all(r["found"] for r in rows) else 1

@@ -7,7 +7,7 @@ model-free metric runs here (temporal flickering); pass --all with the weights i
 import sys
 from pathlib import Path
 
-from cdgs_gen import cli
+from cdgs_gen.apps import cli
 from cdgs_gen.eval.evaluate import main as evaluate
 
 out = Path("runs/example_eval")

@@ -7,7 +7,7 @@ architecture restructure): every method on both demo pipelines, anchored, stream
 
 Not a pytest test: the recorded tensors are this machine's CPU arithmetic, and a search's discrete choices (which
 candidate a prune keeps) can flip on another CPU's last bits. Run both sides on one machine. Parallel runs are
-checked bit-identical to one process by tests/test_parallel.py.
+checked bit-identical to one process by tests/core/test_parallel.py.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
-"""The distribution installs cdgs_gen (with cdgs_gen.testing and its checkpoint configs), cdgs_gen.pipelines,
-cdgs_gen.eval and cdgs_gen.eval.benchmarks, both as a wheel and editable."""
+"""The distribution installs every package of every layer folder under its ``cdgs_gen`` name (found by walking the
+tree, as setup.py finds them), with the demo models' weights and the checkpoint configs, both as a wheel and
+editable."""
 
+import json
 import shutil
 import subprocess
 import sys
@@ -10,16 +12,36 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from setup import LAYERS  # noqa: E402  (layer folder -> installed name: the one map kept by hand)
+
+
+def tree_packages() -> dict[str, str]:
+    """Every package in the source tree (a folder with an ``__init__.py`` under a layer folder), by installed name,
+    with its folder relative to the repository: found by walking, so a new sub-folder is checked without an edit."""
+    found = {}
+    for name, folder in LAYERS.items():
+        for init in sorted((ROOT / folder).rglob("__init__.py")):
+            parts = init.parent.relative_to(ROOT / folder).parts
+            found[".".join((name, *parts))] = init.parent.relative_to(ROOT).as_posix()
+    return found
+
+
+DATA_FILES = (  # package data the demo and the checkpoint configs need
+    "panorama/unet/config.json",
+    "panorama/unet/diffusion_pytorch_model.safetensors",
+    "panorama/tokenizer/tokenizer.json",
+    "video/transformer/diffusion_pytorch_model.safetensors",
+    "video/tokenizer/tokenizer.json",
+)
 PROBE = (
-    "import json, cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval, cdgs_gen.eval.benchmarks.toy_chain, cdgs_gen.toy;"
-    "import cdgs_gen.testing, cdgs_gen.eval.functional, cdgs_gen.eval.viclip;"
+    "import importlib, json, sys;"
+    "names = json.loads(sys.argv[1]);"
     "from cdgs_gen.synthetic import DEMO_DIR;"
     "from cdgs_gen.testing import load_checkpoint_config; assert load_checkpoint_config('sd2_base')['unet'];"
-    "missing = [str(p) for p in ('panorama/unet/config.json', 'panorama/unet/diffusion_pytorch_model.safetensors',"
-    " 'panorama/tokenizer/tokenizer.json', 'video/transformer/diffusion_pytorch_model.safetensors',"
-    " 'video/tokenizer/tokenizer.json') if not (DEMO_DIR / p).is_file()];"
+    f"missing = [p for p in {DATA_FILES!r} if not (DEMO_DIR / p).is_file()];"
     "assert not missing, missing;"
-    "print(json.dumps({m.__name__: m.__file__ for m in (cdgs_gen, cdgs_gen.pipelines, cdgs_gen.eval)}))"
+    "print(json.dumps({n: importlib.import_module(n).__file__ for n in names}))"
 )
 
 
@@ -53,15 +75,15 @@ def test_install_maps_pipelines_and_eval_into_the_package(tmp_path, editable):
     cmd = [str(python), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index", "-q"]
     cmd += ["-e", str(src)] if editable else [str(src)]
     subprocess.run(cmd, check=True, cwd=tmp_path)
-    out = subprocess.run([str(python), "-c", PROBE], check=True, cwd=tmp_path, capture_output=True, text=True)
-    import json
-
+    packages = tree_packages()
+    assert {"cdgs_gen", "cdgs_gen.apps.cli", "cdgs_gen.eval.functional", "cdgs_gen.eval.benchmarks"} <= set(packages)
+    probe = [str(python), "-c", PROBE, json.dumps(sorted(packages))]
+    out = subprocess.run(probe, check=True, cwd=tmp_path, capture_output=True, text=True)
     files = {k: Path(v) for k, v in json.loads(out.stdout).items()}
-    if editable:
-        assert files["cdgs_gen"] == src / "cdgs_gen" / "__init__.py"
-        assert files["cdgs_gen.pipelines"] == src / "pipelines" / "__init__.py"
-        assert files["cdgs_gen.eval"] == src / "eval" / "__init__.py"
-    else:
-        for name, path in files.items():
-            assert env_dir in path.parents, (name, path)
-            assert path.parent.name == name.split(".")[-1]
+    assert set(files) == set(packages)
+    for name, folder in packages.items():
+        if editable:  # each package is its source folder
+            assert files[name] == src / folder / "__init__.py", name
+        else:  # each package is installed, at the place its name says
+            assert env_dir in files[name].parents, (name, files[name])
+            assert files[name].parent.as_posix().endswith("/" + name.replace(".", "/")), (name, files[name])

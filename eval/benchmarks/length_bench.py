@@ -71,7 +71,7 @@ from cdgs_gen.synthetic import (
 )
 
 # World variants: today's worlds (shipped closed-form models), the smooth worlds' exact models, and networks trained
-# on the smooth worlds (a UNet2DConditionModel / CogVideoXTransformer3DModel, cdgs_gen.testing.train_demo_models).
+# on the smooth worlds (a UNet2DConditionModel / CogVideoXTransformer3DModel, cdgs_gen.synthetic.train_demo_models).
 VARIANTS = ("default", "smooth", "smooth-trained")
 
 # The synthetic benchmark's worlds (steps, window, stride) on their multimodal prompt, and the composed axis of one

@@ -102,7 +102,7 @@ def test_sdxl_loads_as_a_custom_pipeline(pipe, tmp_path):
     from diffusers import DiffusionPipeline
 
     pipe.save_pretrained(tmp_path / "saved")
-    file = Path(__file__).resolve().parents[1] / "pipelines" / "pipeline_cdgs_panorama_xl.py"
+    file = Path(__file__).resolve().parents[2] / "pipelines" / "pipeline_cdgs_panorama_xl.py"
     loaded = DiffusionPipeline.from_pretrained(tmp_path / "saved", custom_pipeline=str(file), trust_remote_code=True)
     assert type(loaded).__name__ == "CDGSPanoramaXLPipeline"
 

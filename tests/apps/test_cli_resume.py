@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from cdgs_gen import cli
+from cdgs_gen.apps import cli
 
 FAST = ["--method", "multidiffusion", "--steps", "2", "--device", "cpu"]
 PROMPTS = "a wide landscape panorama\na panorama at sunset\n"
@@ -23,7 +23,7 @@ def _cmd(prompts: Path, out: Path, *extra) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "cdgs_gen.cli",
+        "cdgs_gen.apps.cli",
         "panorama",
         "--prompts",
         str(prompts),
@@ -65,6 +65,7 @@ def reference(tmp_path_factory):
     return prompts, _outputs(out), {(r["id"], r["key"], r["file"]) for r in _rows(out)}
 
 
+@pytest.mark.slow  # several processes
 @pytest.mark.parametrize("point", ["probe", "claimed", "partial-written", "renamed", "appended"])
 def test_kill_9_then_resume_is_byte_identical(tmp_path, reference, point, capsys):
     prompts, expected_files, expected_rows = reference
@@ -82,6 +83,7 @@ def test_kill_9_then_resume_is_byte_identical(tmp_path, reference, point, capsys
     assert "4 of 4 items" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # several processes
 @pytest.mark.parametrize("processes", [3])  # two processes: test_cli's accelerate run shares one folder too
 def test_concurrent_processes_compute_each_item_once(tmp_path, reference, processes):
     prompts, expected_files, expected_rows = reference

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cdgs_gen import cli
+from cdgs_gen.apps import cli
 
 FAST = ["--method", "multidiffusion", "--steps", "2"]
 
@@ -162,6 +162,7 @@ def test_missing_prompt_file_and_unwritable_output(tmp_path, capsys):
     assert "not writable" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # several processes
 def test_two_accelerate_processes_make_each_item_once(tmp_path):
     prompts = _write(tmp_path / "p.txt", "a wide landscape panorama\na panorama at sunset\n")
     out = tmp_path / "multi"
@@ -179,7 +180,7 @@ def test_two_accelerate_processes_make_each_item_once(tmp_path):
         "--dynamo_backend",
         "no",
         "-m",
-        "cdgs_gen.cli",
+        "cdgs_gen.apps.cli",
         "panorama",
         "--prompts",
         str(prompts),
@@ -201,7 +202,7 @@ def test_two_accelerate_processes_make_each_item_once(tmp_path):
         [
             sys.executable,
             "-m",
-            "cdgs_gen.cli",
+            "cdgs_gen.apps.cli",
             "panorama",
             "--prompts",
             str(one),
@@ -228,7 +229,7 @@ def test_scheduler_choice_builds_it_from_the_checkpoint_config_and_is_recorded(t
     and the manifest line says which scheduler ran."""
     import json
 
-    from cdgs_gen.cli import main
+    from cdgs_gen.apps.cli import main
 
     prompts = tmp_path / "p.txt"
     prompts.write_text("a panorama at sunset\n")
@@ -257,7 +258,7 @@ def test_scheduler_choice_builds_it_from_the_checkpoint_config_and_is_recorded(t
 
 def test_unknown_scheduler_choice_is_one_line_exit_2(tmp_path, capsys):
 
-    from cdgs_gen.cli import main
+    from cdgs_gen.apps.cli import main
 
     prompts = tmp_path / "p.txt"
     prompts.write_text("a panorama\n")

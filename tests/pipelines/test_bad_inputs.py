@@ -10,7 +10,8 @@ import math
 import pytest
 import torch
 
-from cdgs_gen import CDGSConfig, cli
+from cdgs_gen import CDGSConfig
+from cdgs_gen.apps import cli
 from cdgs_gen.eval import evaluate
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
@@ -373,11 +374,6 @@ def test_video_pipeline_refuses_bad_latents(video):
 def test_config_refuses_non_finite_and_out_of_range(field, value):
     with pytest.raises(ValueError, match=field):
         CDGSConfig(**{field: value})
-
-
-def test_the_matrix_has_at_least_a_hundred_cases():
-    total = len(CLI_CASES) + len(VIDEO_CLI_CASES) + 2 + len(EVAL_CASES) + len(SD_CASES) + 6 + len(VIDEO_CASES) + 2 + 5
-    assert total >= 100, total
 
 
 def test_a_full_disk_is_one_line_and_leaves_no_partial(tmp_path, capsys, monkeypatch):

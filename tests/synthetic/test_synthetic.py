@@ -181,7 +181,7 @@ def test_demo_models_are_small_enough_to_ship():
 
 
 def test_fit_script_runs_on_a_tiny_budget_and_is_reproducible(tmp_path):
-    from cdgs_gen.testing import fit_demo_models as fit
+    from cdgs_gen.synthetic import fit_demo_models as fit
 
     fit.main(["--out", str(tmp_path / "a"), "--crops", "64"])
     fit.main(["--out", str(tmp_path / "b"), "--crops", "64"])
@@ -197,7 +197,7 @@ def test_fit_script_runs_on_a_tiny_budget_and_is_reproducible(tmp_path):
 def test_shipped_weights_are_what_the_fit_script_writes(tmp_path):
     from safetensors.torch import load_file
 
-    from cdgs_gen.testing import fit_demo_models as fit
+    from cdgs_gen.synthetic import fit_demo_models as fit
 
     fit.main(["--out", str(tmp_path)])
     for part in ("panorama/unet", "video/transformer"):

@@ -95,7 +95,7 @@ def _check_world(world: str) -> None:
 
 def _exact(kind: str):
     # the smooth worlds' exact models are built from the worlds' own moments in about a second, not shipped
-    from cdgs_gen.testing import fit_demo_models
+    from cdgs_gen.synthetic import fit_demo_models
 
     if kind == "panorama":
         pipe = fit_demo_models.build_panorama_pipeline(world=PanoramaWorld().smooth(), exact=True)
@@ -121,7 +121,7 @@ def load_demo_panorama(path=None, world: str = "default", trained: bool = False,
 
     ``world="smooth"``: the exact model of :meth:`PanoramaWorld().smooth() <GaussianWorld.smooth>` (the noise floor's
     variance / 100), built in process; with ``trained=True`` a ``UNet2DConditionModel`` trained on that world
-    (``python -m cdgs_gen.testing.train_demo_models``), loaded with ``from_pretrained``."""
+    (``python -m cdgs_gen.synthetic.train_demo_models``), loaded with ``from_pretrained``."""
     folder = _pick("panorama", world, trained)
     if folder is None:
         return _exact("panorama")

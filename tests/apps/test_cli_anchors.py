@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cdgs_gen import cli
+from cdgs_gen.apps import cli
 
 
 def _setup(tmp_path):

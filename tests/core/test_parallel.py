@@ -15,9 +15,10 @@ import pytest
 import torch
 from parallel_cases import CASES, load_pipes, modes_for, run_case
 
-from cdgs_gen import SearchGroup, cli
+from cdgs_gen import SearchGroup
+from cdgs_gen.apps import cli
 
-WORKER = Path(__file__).parent / "parallel_worker.py"
+WORKER = Path(__file__).parents[1] / "parallel_worker.py"
 
 
 def _free_port() -> int:
@@ -44,6 +45,7 @@ def pipes():
     return load_pipes()
 
 
+@pytest.mark.slow  # several processes
 def test_one_generation_on_2_or_3_processes_is_bit_identical_to_one_process(tmp_path, pipes):
     done = _launch(3, "--out", tmp_path)
     assert done.returncode == 0, done.stderr[-4000:]
@@ -76,6 +78,7 @@ def test_one_generation_on_2_or_3_processes_is_bit_identical_to_one_process(tmp_
     assert checked >= 2 * len(CASES)  # every case in some mode on both group sizes, most in both modes
 
 
+@pytest.mark.slow  # several processes
 def test_a_process_failing_mid_run_stops_every_process_with_a_clear_error(tmp_path):
     # the launcher stops every process once one has failed; looking every 5 s, it lets the others meet the broken
     # group themselves first (else, on a loaded machine, some are stopped before they can say so). A hang would run
@@ -143,12 +146,13 @@ def test_guided_search_refuses_a_group_that_is_not_a_search_group():
         )
 
 
+@pytest.mark.slow  # several processes
 def test_cli_parallel_candidates_writes_what_one_process_writes(tmp_path):
     prompts = tmp_path / "prompts.txt"
     prompts.write_text("a wide landscape at sunset\n")
     flags = ["--prompts", prompts, "--steps", "8", "--width", "256", "--device", "cpu", "--seeds", "3"]
     command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2"]
-    command += ["--main_process_port", str(_free_port()), "-m", "cdgs_gen.cli", "panorama"]
+    command += ["--main_process_port", str(_free_port()), "-m", "cdgs_gen.apps.cli", "panorama"]
     command += [*map(str, flags), "--out", str(tmp_path / "group"), "--parallel", "candidates"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=_env())
     assert done.returncode == 0, done.stderr[-4000:]

@@ -93,12 +93,53 @@ def test_cfg_pairs_each_prompt_with_its_own_candidates(pipe):
         assert torch.allclose(both[2 * k : 2 * k + 2], alone, atol=1e-5)
 
 
-def test_guidance_rescale_applies(pipe):
-    base = pipe("a city", **FAST, method="multidiffusion", num_candidates=1, generator=_gen()).images
-    rescaled = pipe(
-        "a city", **FAST, method="multidiffusion", num_candidates=1, guidance_rescale=0.7, generator=_gen()
-    ).images
-    assert not torch.allclose(base, rescaled, atol=1e-4)
+def test_guidance_rescale_is_diffusers_formula_applied_by_hand(pipe):
+    """One window (128 px wide), one candidate: the first step's latents are DDIM's step from the UNet's two branches
+    combined by hand (eps = u + s (c - u), then rescaled to the text branch's std, Lin et al. eq. 15-16)."""
+    scale, phi = 5.0, 0.7
+    calls = []
+
+    def record(module, args, kwargs, output):
+        calls.append(
+            (args[0] if args else kwargs["sample"], output[0] if isinstance(output, tuple) else output.sample)
+        )
+
+    seen = {}
+
+    def first_step(p, i, t, kwargs):
+        seen.setdefault(i, kwargs["latents"].clone())
+        return kwargs
+
+    handle = pipe.unet.register_forward_hook(record, with_kwargs=True)
+    try:
+        pipe(
+            "a city",
+            height=64,
+            width=128,
+            num_inference_steps=4,
+            output_type="latent",
+            method="multidiffusion",
+            num_candidates=1,
+            guidance_scale=scale,
+            guidance_rescale=phi,
+            generator=_gen(),
+            callback_on_step_end=first_step,
+        )
+    finally:
+        handle.remove()
+    sample, out = calls[0]
+    u, c = out.float().chunk(2)
+    guided = u + scale * (c - u)
+    dims = tuple(range(1, guided.ndim))
+    rescaled = guided * c.std(dim=dims, keepdim=True) / guided.std(dim=dims, keepdim=True)
+    eps = phi * rescaled + (1 - phi) * guided
+    assert (eps - guided).abs().max() > 1e-3  # the rescale is visible here: the check below can tell them apart
+    scheduler = type(pipe.scheduler).from_config(pipe.scheduler.config)
+    scheduler.set_timesteps(4)
+    expected = scheduler.step(eps, scheduler.timesteps[0], sample.chunk(2)[0]).prev_sample
+    assert torch.allclose(seen[0], expected, atol=1e-5)
+    unrescaled = scheduler.step(guided, scheduler.timesteps[0], sample.chunk(2)[0]).prev_sample
+    assert not torch.allclose(seen[0], unrescaled, atol=1e-4)
 
 
 def test_callback_can_change_latents_and_guidance(pipe):
@@ -200,7 +241,7 @@ def test_a_shipped_pndm_scheduler_is_replaced_by_ddim_from_its_config(components
 
     from diffusers import DDIMScheduler
 
-    shipped = json.loads((Path(__file__).parent / "fixtures" / "sd15_scheduler_config.json").read_text())
+    shipped = json.loads((Path(__file__).parents[1] / "fixtures" / "sd15_scheduler_config.json").read_text())
     comps = dict(components)
     comps["scheduler"] = PNDMScheduler.from_config(shipped)
     pipe = CDGSPanoramaPipeline(**comps)
@@ -253,7 +294,7 @@ def test_loads_as_a_diffusers_custom_pipeline(pipe, tmp_path):
     from diffusers import DiffusionPipeline
 
     pipe.save_pretrained(tmp_path / "saved")
-    file = Path(__file__).resolve().parents[1] / "pipelines" / "pipeline_cdgs_panorama.py"
+    file = Path(__file__).resolve().parents[2] / "pipelines" / "pipeline_cdgs_panorama.py"
     loaded = DiffusionPipeline.from_pretrained(tmp_path / "saved", custom_pipeline=str(file), trust_remote_code=True)
     assert type(loaded).__name__ == "CDGSPanoramaPipeline"
     loaded.set_progress_bar_config(disable=True)
@@ -519,11 +560,30 @@ def test_scores_use_one_guidance_scale_whatever_the_sampler_has_at_the_end(pipe,
     assert torch.equal(plain.scores, jumped.scores) is same
 
 
-def test_a_fixed_scoring_scale_differs_from_no_guidance(pipe):
-    kwargs = dict(**FAST, method="multidiffusion", num_candidates=3, guidance_scale=3.0)
-    a = pipe("a canyon", generator=_gen(), inversion_guidance_scale=1.0, **kwargs).scores
-    b = pipe("a canyon", generator=_gen(), inversion_guidance_scale=9.0, **kwargs).scores
-    assert not torch.allclose(a, b)
+def test_the_scoring_predictor_combines_the_branches_at_its_own_scale_by_hand(pipe):
+    """The predictor the final ranking uses (``inversion_guidance_scale=s``): u + s (c - u) of the model's two
+    branches at its fixed scale, whatever scale the sampler has now; one branch when s <= 1."""
+    from cdgs_gen import WindowRows
+    from cdgs_gen.pipelines.common import RowConditioning, make_cfg_predictor
+
+    torch.manual_seed(0)
+    windows = torch.randn(2, 4, 8, 8)
+    u_out, c_out = torch.randn(2, 4, 8, 8), torch.randn(2, 4, 8, 8)
+    seen = []
+
+    def model_call(x, t, tensors):  # the uncond rows come first, as the pipelines batch them
+        seen.append(x.shape[0])
+        return torch.cat([u_out, c_out]) if x.shape[0] == 4 else c_out
+
+    conditioning = RowConditioning({"e": torch.ones(1, 3)}, {"e": torch.zeros(1, 3)}, num_candidates=2)
+    rows = WindowRows(torch.tensor([0, 1]), torch.tensor([0, 0]), torch.zeros(2, 1, dtype=torch.long))
+    pipe._guidance_scale, pipe._guidance_rescale = 3.0, 0.0
+    for s in (9.0, 2.5):
+        got = make_cfg_predictor(pipe, conditioning, model_call, guidance_scale=s)(windows, torch.tensor(10), rows)
+        assert torch.allclose(got, u_out + s * (c_out - u_out), atol=1e-6), s
+    assert seen == [4, 4]
+    got = make_cfg_predictor(pipe, conditioning, model_call, guidance_scale=1.0)(windows, torch.tensor(10), rows)
+    assert torch.equal(got, c_out) and seen[-1] == 2  # scale 1: the text branch alone, no unconditional call
 
 
 @pytest.mark.parametrize("bad", [-1.0, "dynamic", True])

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from cdgs_gen import cli
+from cdgs_gen.apps import cli
 
 FAST = ["--method", "multidiffusion", "--steps", "2", "--device", "cpu"]
 
@@ -85,6 +85,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # several processes
 def test_a_peer_killed_at_the_manifest_moment_ends_the_survivor_in_one_line_with_its_claim_released(tmp_path):
     """``--parallel candidates`` on two gloo processes: process 1 is killed (SIGKILL) right after the first item is
     generated, while process 0 writes its manifest line. Process 0 writes it, then meets the broken group at the next
@@ -93,7 +94,7 @@ def test_a_peer_killed_at_the_manifest_moment_ends_the_survivor_in_one_line_with
     out, logs = tmp_path / "out", tmp_path / "logs"
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--monitor-interval", "5"]
     command += ["--master_addr", "127.0.0.1", "--master_port", str(_free_port())]
-    command += ["--log-dir", str(logs), "--redirects", "3", "-m", "cdgs_gen.cli", "panorama"]
+    command += ["--log-dir", str(logs), "--redirects", "3", "-m", "cdgs_gen.apps.cli", "panorama"]
     command += ["--prompts", str(prompts), "--out", str(out), *FAST, "--num-candidates", "2", "--seeds", "0-1"]
     command += ["--parallel", "candidates"]
     env = {

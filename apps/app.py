@@ -2,7 +2,7 @@
 
     cdgs-gen app                                   # the bundled demo models, offline, on http://127.0.0.1:7860
     cdgs-gen app --model stabilityai/stable-diffusion-2-base --video-model zai-org/CogVideoX-2b --device cuda
-    python -m cdgs_gen.app ...                      # the same
+    python -m cdgs_gen.apps.app ...                      # the same
 
 Gradio is an optional extra (``pip install "cdgs-gen[app]"``). The page's work is done by plain functions
 (:func:`generate`, :func:`compare`, :func:`score_chart`) that the tests call without a browser; the page only wires
@@ -37,7 +37,7 @@ class Models:
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def pipe(self, kind: str):
-        from cdgs_gen.cli import load_pipeline
+        from cdgs_gen.apps.cli.loading import load_pipeline
 
         with self._lock:
             if kind not in self._pipes:
@@ -170,7 +170,7 @@ def generate(
         else:  # kept: the last estimate is always shown (the strip's right end after the last window)
             last.update(i=i, x0=x0.clone())
 
-    from cdgs_gen.cli import candidate_seed
+    from cdgs_gen.apps.cli.generate import candidate_seed
 
     generators = [torch.Generator().manual_seed(candidate_seed(settings.seed, k)) for k in range(b)]
     start = time.perf_counter()

@@ -1,5 +1,5 @@
 """The configurations of the checkpoints users load (their config.json values, as JSON fixtures in
-``cdgs_gen/testing/checkpoints``), instantiated
+``testing/checkpoints``), instantiated
 without weights on the meta device: each pipeline accepts the checkpoint's own scheduler, and the sizes the pipelines
 derive from the configs (windows, VAE factors, patch and rotary sizes) are the published ones.
 

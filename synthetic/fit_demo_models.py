@@ -1,14 +1,14 @@
 """Fits the bundled demo models to the synthetic worlds and saves them as diffusers pipelines.
 
-    python -m cdgs_gen.testing.fit_demo_models [--out cdgs_gen/synthetic/demo_models] [--crops 8000] [--seed 0]
+    python -m cdgs_gen.synthetic.fit_demo_models [--out synthetic/demo_models] [--crops 8000] [--seed 0]
 
 Closed form over training crops: for every style, ``--crops`` windows are cut at random places from long samples
 of the world (each a plausible crop of one scene of one style); the window model of that style is the Gaussian
 with their empirical mean and covariance (plus 1e-5 on the diagonal). The prompt side is a character-level
 tokenizer and a text encoder that marks the style words. Seeded: the same command writes the same weights.
 
-It lives in the eval package, not in ``cdgs_gen.synthetic``: it builds pipelines, and the core never imports its
-consumers.
+It is part of the synthetic layer (it builds the demo pipelines from the worlds); the tokenizers and schedulers come
+from :mod:`cdgs_gen.testing`, the layer below.
 """
 
 from __future__ import annotations

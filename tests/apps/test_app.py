@@ -10,7 +10,7 @@ import pytest
 
 gr = pytest.importorskip("gradio", reason="the app's tests need the app extra: pip install 'cdgs-gen[app]'")
 
-from cdgs_gen import app, cli  # noqa: E402
+from cdgs_gen.apps import app, cli  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """Trains small networks of the real diffusers classes on the smooth synthetic worlds and saves them as pipelines.
 
-    python -m cdgs_gen.testing.train_demo_models [--kinds panorama video] [--minutes 14] [--seed 0]
-        [--out cdgs_gen/synthetic/demo_models]
+    python -m cdgs_gen.synthetic.train_demo_models [--kinds panorama video] [--minutes 14] [--seed 0]
+        [--out synthetic/demo_models]
 
 The closed-form demo models are the exact score of their world; a trained network is not, and that is the point:
 every mechanism of the search is measured on both (``length_bench``). Each network is fitted to fresh samples of
@@ -30,14 +30,14 @@ from pathlib import Path
 
 import torch
 
-from cdgs_gen.synthetic.worlds import PanoramaWorld, VideoWorld, nll_threshold
-from cdgs_gen.testing.fit_demo_models import (
+from cdgs_gen.synthetic.fit_demo_models import (
     DEFAULT_OUT,
     PANORAMA_WINDOW,
     VIDEO_WINDOW_FRAMES,
     build_panorama_pipeline,
     build_video_pipeline,
 )
+from cdgs_gen.synthetic.worlds import PanoramaWorld, VideoWorld, nll_threshold
 
 TRAINED_FOLDER = {"panorama": "panorama_smooth_trained", "video": "video_smooth_trained"}
 GENERIC_PROMPT = {"panorama": "a wide landscape panorama", "video": "a subject moving"}

@@ -100,7 +100,7 @@ def test_video_seam_ratio_reads_the_causal_decode():
 
 @pytest.fixture(scope="module")
 def exact_smooth():
-    from cdgs_gen.testing.fit_demo_models import build_panorama_pipeline
+    from cdgs_gen.synthetic.fit_demo_models import build_panorama_pipeline
 
     world = PanoramaWorld().smooth()
     unet = build_panorama_pipeline(world=world, exact=True).unet

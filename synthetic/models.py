@@ -3,7 +3,7 @@
 
 * :class:`DemoPanoramaUNet` / :class:`DemoVideoTransformer` — the exact noise (or v) prediction of a mixture of
   full-covariance Gaussians over windows, one Gaussian per style, fitted in closed form to encoded training crops
-  (``python -m cdgs_gen.testing.fit_demo_models``). The prompt selects the style through the text encoder's output; a
+  (``python -m cdgs_gen.synthetic.fit_demo_models``). The prompt selects the style through the text encoder's output; a
   prompt that names no style leaves every style possible (the multimodal case).
 * :class:`DemoTextEncoder` — marks, per token position, which style word starts there (no learned weights).
 * :class:`DemoAutoencoder` / :class:`DemoVideoAutoencoder` — latent = the image at 1/8 resolution (RGB in [-1, 1]);

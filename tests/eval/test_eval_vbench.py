@@ -403,6 +403,7 @@ def _shard_worker(rank, world_size, port, videos, features_path, out):
     dist.destroy_process_group()
 
 
+@pytest.mark.slow  # several processes
 def test_compute_reduces_the_states_over_processes(tmp_path):
     """Two gloo processes, each with part of the videos (of different lengths, so the frame-pair weighting matters),
     both compute the single-process value."""
@@ -447,6 +448,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # several processes
 def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_path):
     root = tmp_path / "runs"
     _eval_folder(root)
@@ -553,6 +555,7 @@ def _clip_shard_worker(rank, world_size, port, panoramas, clip_dir, out, sync):
     dist.destroy_process_group()
 
 
+@pytest.mark.slow  # several processes
 def test_panorama_clip_score_in_a_process_group_is_the_one_process_value_without_skips(tmp_path):
     """Two gloo processes, each updating with its round-robin share of panoramas of different widths: the random
     views are those one process draws (the metric gathers the other processes' sizes), so compute() is the

@@ -3,12 +3,10 @@
 - :mod:`cdgs_gen.testing.tiny_components`: tiny random-weight Stable Diffusion, SDXL and CogVideoX components built
   from configs in-process, with locally built tokenizers (tests, examples and the cost benchmarks run on them).
 - :func:`load_checkpoint_config`: the shipped config.json values of the real checkpoints users load
-  (``cdgs_gen/testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
+  (``testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
   device.
-- :mod:`cdgs_gen.testing.fit_demo_models`: rebuilds the bundled demo models' weights
-  (``python -m cdgs_gen.testing.fit_demo_models``).
-
-Nothing in the core imports this package; it imports diffusers and transformers models.
+It sits on the pipelines (it builds diffusers and transformers models); the synthetic layer's demo models use its
+tokenizers and schedulers, and nothing in the core imports it.
 """
 
 from __future__ import annotations

@@ -1,0 +1,7 @@
+"""``python -m cdgs_gen.apps.cli``: ``cdgs-gen`` (the form ``accelerate launch -m`` needs)."""
+
+import sys
+
+from .main import main
+
+sys.exit(main())

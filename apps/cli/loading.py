@@ -1,0 +1,162 @@
+"""Loading a pipeline (the hub, a local folder or the bundled demo), choosing its scheduler, and the memory check that
+refuses a run that cannot fit."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .errors import CLIError
+from .prompts import Item
+
+
+def load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None):
+    """The pipeline, loaded quietly (no per-component progress bar, no type warnings for the demo's stand-ins):
+    what the command writes to stderr is its own one-line errors."""
+    from diffusers.utils import logging as diffusers_logging
+
+    before = diffusers_logging.get_verbosity()
+    diffusers_logging.set_verbosity_error()
+    diffusers_logging.disable_progress_bar()
+    try:
+        return _load_pipeline(kind, model, dtype, revision)
+    finally:
+        diffusers_logging.set_verbosity(before)
+        diffusers_logging.enable_progress_bar()
+
+
+def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None):
+    import torch
+
+    torch_dtype = getattr(torch, dtype)
+    if model is None:
+        from cdgs_gen.synthetic import load_demo_panorama, load_demo_video
+
+        print(f"cdgs-gen: no --model given: using the bundled demo {kind} model (synthetic world, offline).")
+        return (load_demo_panorama() if kind == "panorama" else load_demo_video()), "cdgs-gen-demo", None
+    try:
+        if kind == "video":
+            from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline as cls
+        else:
+            from diffusers import DiffusionPipeline
+
+            config = DiffusionPipeline.load_config(model, revision=revision)
+            if "XL" in config.get("_class_name", ""):
+                from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline as cls
+            else:
+                from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline as cls
+        pipe = cls.from_pretrained(model, torch_dtype=torch_dtype, revision=revision)
+    except Exception as error:
+        offline = " (offline: HF_HUB_OFFLINE is set)" if os.environ.get("HF_HUB_OFFLINE") else ""
+        first = str(error).splitlines()[0] if str(error) else ""
+        raise CLIError(f"cannot load model {model!r}{offline}: {type(error).__name__}: {first}") from None
+    return pipe, model, _resolved_revision(pipe, revision)
+
+
+def choose_scheduler(pipe, kind: str, name: str | None) -> None:
+    """``--scheduler NAME`` builds that scheduler from the loaded one's config; without it a scheduler the search
+    cannot use (the PNDM of SD 1.x / 2.x checkpoints) is converted, as the pipelines themselves do."""
+    from cdgs_gen.pipelines.common import ensure_supported_scheduler, scheduler_from_config
+
+    if name is not None:
+        pipe.scheduler = scheduler_from_config(name, pipe.scheduler.config)
+    else:
+        ensure_supported_scheduler(pipe, "ddim" if kind == "panorama" else "cogvideox-ddim")
+
+
+def _resolved_revision(pipe, revision):
+    path = str(getattr(pipe.config, "_name_or_path", "") or "")
+    parts = Path(path).parts
+    if "snapshots" in parts:  # a hub cache path: .../snapshots/<commit>
+        return parts[parts.index("snapshots") + 1]
+    return revision
+
+
+# Bytes per latent value the search keeps per candidate (float32 noise, clean, current and model output latents, the
+# callback's canvas, a refill draw) and per decoded value (the float32 image, its uint8 copy, the saved file's buffer).
+SEARCH_COPIES, DECODE_BYTES = 6 * 4, 4 + 1 + 1
+
+
+def memory_needed(pipe, kind: str, kw: dict) -> dict[str, int]:
+    """Bytes one item needs, estimated before any work: the search's latents (every candidate) and the decoded output
+    (one at a time). A model's own activations are not counted: they depend on the window, not on the length."""
+    if kind == "panorama":
+        factor, channels = pipe.vae_scale_factor, pipe.unet.config.in_channels
+        latent = channels * (kw["height"] // factor) * (kw["width"] // factor)
+        decoded = 3 * kw["height"] * kw["width"]
+    else:
+        spatial, temporal = pipe.vae_scale_factor_spatial, pipe.vae_scale_factor_temporal
+        channels = pipe.transformer.config.in_channels
+        height = kw.get("height") or pipe.transformer.config.sample_height * spatial
+        width = kw.get("width") or pipe.transformer.config.sample_width * spatial
+        frames = (kw["num_frames"] - 1) // temporal + 1
+        latent = channels * frames * (height // spatial) * (width // spatial)
+        decoded = 3 * kw["num_frames"] * height * width
+    return {"latents": latent * kw["num_candidates"] * SEARCH_COPIES, "decoded": decoded * DECODE_BYTES}
+
+
+def available_memory(device: str | None) -> tuple[int | None, str]:
+    """Free bytes where the latents live (a CUDA device's free memory, else this machine's available memory)."""
+    import torch
+
+    if device is not None and device.startswith("cuda") and torch.cuda.is_available():
+        return int(torch.cuda.mem_get_info(torch.device(device))[0]), f"free on {device}"
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024, "available on this machine"
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "available on this machine"
+    except (ValueError, OSError, AttributeError):
+        return None, ""
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB"
+
+
+def check_memory(pipe, kind: str, item: Item, kw: dict, device: str | None, streamed: bool = False) -> None:
+    """Refuses, in one line with the figures, an item whose latents or decoded output cannot fit (a streamed video is
+    decoded chunk by chunk: only its latents count)."""
+    need = memory_needed(pipe, kind, kw)
+    if streamed:
+        need["decoded"] = 0
+    free, where = available_memory(device)
+    host, host_where = available_memory("cpu")
+    size = f"{kw['width']} x {kw['height']} px" if kind == "panorama" else f"{kw['num_frames']} frames"
+    for part, limit, place in (("latents", free, where), ("decoded", host, host_where)):
+        if limit is not None and need[part] > limit:
+            what = (
+                f"its search latents need about {_gib(need[part])} ({kw['num_candidates']} candidates)"
+                if part == "latents"
+                else f"its decoded output needs about {_gib(need[part])}"
+            )
+            raise CLIError(
+                f"item {item.id}: a {size} {kind} does not fit: {what}, {_gib(limit)} {place}. Make it smaller "
+                f"(--width / --height / --num-frames) or use fewer --num-candidates."
+            )
+
+
+def check_device(device: str | None) -> None:
+    """A device the machine has, checked before the model loads."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise CLIError(f"--device must be a torch device such as cpu, cuda or cuda:1, got {device!r}.") from None
+    if parsed.type == "cpu":
+        return
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (parsed.index is not None and parsed.index >= count):
+            raise CLIError(f"--device {device!r} is not available here ({count} CUDA device(s)).")
+        return
+    backend = getattr(torch, parsed.type, None) or getattr(torch.backends, parsed.type, None)
+    if backend is None or not getattr(backend, "is_available", lambda: False)():
+        raise CLIError(f"--device {device!r} is not available here.")
