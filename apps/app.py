@@ -51,6 +51,19 @@ class Models:
         return {kind: getattr(self, kind) is None for kind in KINDS}
 
 
+def search_fields(text: str) -> dict:
+    """The page's search box: one ``key=value`` a line (blank lines skipped) -> {key: value text}."""
+    out = {}
+    for line in (text or "").splitlines():
+        if not line.strip():
+            continue
+        key, sep, value = line.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"search line {line.strip()!r} must look like key=value (a CDGSConfig field).")
+        out[key.strip()] = value.strip()
+    return out
+
+
 @dataclass
 class Settings:
     """One generation's inputs, as the page gives them (prompt lines: one per window region, left to right or in
@@ -64,6 +77,8 @@ class Settings:
     num_candidates: int | None = None  # None: the method's own (cdgs: the preset's population; baselines: 1)
     elite_fraction: float | None = None
     max_resample: int | None = None
+    preset: str | None = None  # a CDGSConfig preset for the search (None: the pipeline's own)
+    search: str = ""  # CDGSConfig fields on top, one ``key=value`` a line (values JSON), as cdgs-gen's --search
     width: int | None = 512  # panorama px (the demo's; None: the pipeline's default)
     height: int | None = 64
     num_frames: int = 49  # video
@@ -82,6 +97,11 @@ class Settings:
             elite_fraction=self.elite_fraction,
             max_resample=self.max_resample,
         )
+        pairs = search_fields(self.search)
+        if self.preset or pairs:  # every CDGSConfig field, by the resolution the CLI uses
+            from cdgs_gen import search_from_options
+
+            kw["search"] = search_from_options(self.preset or None, pairs)
         if len(lines) > 1:
             kw["prompt_layout"] = "width" if self.kind == "panorama" else "time"
         if demo:
@@ -152,7 +172,7 @@ def generate(
     pipe, model_id = models.pipe(settings.kind)
     kw = settings.call_kwargs(models.demo[settings.kind])
     config = pipe.validate_call(**kw)  # every check, before any work: a ValueError names the argument
-    b = config.num_candidates
+    b = config.population
     previews: list = []
     last: dict = {}
 
@@ -366,15 +386,26 @@ def compare_table(runs: list[Run]) -> str:
 
 def page_handlers(models: Models, out_dir: Path):
     """The page's two actions as plain functions (the tests call them without a browser): ``generate(kind,
-    prompt, method, seed, steps, candidates, elite_fraction, max_resample, size_a, size_b)``, a generator of page
-    updates (previews while the search runs, then the result), and ``compare(kind, prompt, methods, seed, steps)``.
+    prompt, method, seed, steps, candidates, elite_fraction, max_resample, size_a, size_b[, preset, search])``, a
+    generator of page updates (previews while the search runs, then the result), and ``compare(kind, prompt,
+    methods, seed, steps)``.
     Both turn any failure into ``gr.Error`` with the message (shown on the page, never a traceback)."""
     import gradio as gr
 
     demo = models.demo
 
-    def settings_from(kind, prompt, method, seed, steps, candidates, elite, resample, a, b):
+    def settings_from(kind, prompt, method, seed, steps, candidates, elite, resample, a, b, preset=None, search=""):
         size = dict(width=int(a), height=int(b)) if kind == "panorama" else dict(num_frames=int(a))
+        from cdgs_gen import resolve_search, search_from_options
+
+        try:  # a slider left at the method's own value is not a setting (a knob that cannot act would be refused)
+            own = resolve_search(search_from_options(preset or None, search_fields(search)), method=method).config
+        except ValueError:
+            own = None  # the generation reports it
+        knobs = dict(elite_fraction=float(elite), max_resample=int(resample))
+        if own is not None:
+            defaults = dict(elite_fraction=own.elite_fraction, max_resample=own.effective_max_resample)
+            knobs = {k: (None if v == defaults[k] else v) for k, v in knobs.items()}
         return Settings(
             kind=kind,
             prompt=prompt,
@@ -382,8 +413,9 @@ def page_handlers(models: Models, out_dir: Path):
             seed=int(seed),
             steps=int(steps),
             num_candidates=int(candidates),
-            elite_fraction=float(elite),
-            max_resample=int(resample),
+            preset=preset or None,
+            search=search or "",
+            **knobs,
             **size,
         )
 
@@ -409,9 +441,13 @@ def page_handlers(models: Models, out_dir: Path):
                 outcome["error"] = error
             updates.put(("done", None, None))
 
-        from cdgs_gen import CDGSConfig
+        from cdgs_gen import resolve_search
 
-        sequential = CDGSConfig(method=settings.method).effective_composition == "sequential"
+        try:  # the progress unit: the resolved composition (a preset or a search field may change it)
+            search = settings.call_kwargs(demo=True).get("search")
+            sequential = resolve_search(search, method=settings.method).config.effective_composition == "sequential"
+        except ValueError:  # the generation reports it
+            sequential = False
         thread = threading.Thread(target=work, daemon=True)
         thread.start()
         strip = None
@@ -468,7 +504,9 @@ def build(models: Models, out_dir: Path | None = None):
     import gradio as gr
 
     from cdgs_gen import CDGSConfig
-    from cdgs_gen.pipelines.common import PANORAMA_METHODS, VIDEO_METHODS
+    from cdgs_gen.config import PRESETS
+    from cdgs_gen.pipelines.panorama_body import PANORAMA_METHODS
+    from cdgs_gen.pipelines.video_body import VIDEO_METHODS
 
     out_dir = Path(out_dir or tempfile.mkdtemp(prefix="cdgs-app-"))
     demo = models.demo
@@ -495,10 +533,16 @@ def build(models: Models, out_dir: Path | None = None):
                 seed = gr.Number(label="seed", value=0, precision=0)
                 steps = gr.Slider(4, 100, value=20 if demo[kind] else 50, step=1, label="steps")
                 defaults = CDGSConfig.preset(kind)  # the search's own defaults
-                candidates = gr.Slider(1, 16, value=defaults.num_candidates, step=1, label="candidates B")
+                candidates = gr.Slider(1, 16, value=defaults.population, step=1, label="candidates B")
                 elite = gr.Slider(0.05, 1.0, value=defaults.elite_fraction, step=0.05, label="elite fraction")
                 resample = gr.Slider(
                     1, 20, value=defaults.effective_max_resample, step=1, label="max resample U (at the first step)"
+                )
+                preset = gr.Dropdown(["", *PRESETS], value="", label="search preset (blank: the pipeline's own)")
+                search = gr.Textbox(
+                    label="search fields: one key=value a line (any CDGSConfig field, values JSON)",
+                    lines=2,
+                    placeholder="composition=overlap\ninversion_steps=null",
                 )
                 button = gr.Button(f"Generate {kind}", variant="primary", elem_id=f"{kind}-generate")
             with gr.Column():
@@ -517,7 +561,7 @@ def build(models: Models, out_dir: Path | None = None):
                 manifest = gr.Code(label="manifest line", language="json")
                 chart = gr.Plot(label="scores at each prune", elem_id=f"{kind}-chart")
                 log = gr.Markdown(label="prunes (bold: survived)", elem_id=f"{kind}-prunes")
-        inputs = [gr.State(kind), prompt, method, seed, steps, candidates, elite, resample, a, b]
+        inputs = [gr.State(kind), prompt, method, seed, steps, candidates, elite, resample, a, b, preset, search]
         button.click(run_streaming, inputs, [result, previews, download, manifest, chart, log])
 
     with gr.Blocks(title="cdgs-gen") as page:

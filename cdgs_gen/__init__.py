@@ -6,8 +6,10 @@ transformer or text encoder.
 
 from . import _quiet  # noqa: F401  (first: before anything imports diffusers)
 from .compositor import EvaluationStats, WindowCompositor, WindowRows
+from .config import METHODS, CDGSConfig, ResolvedSearch, check_knobs_act, resolve_search, search_from_options
 from .parallel import PARALLEL_MODES, SearchGroup, join_process_group, leave_process_group
-from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
+from .population import Anchors, SearchHooks, SearchResult, StepRecord, score_candidates
+from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index
 from .resampling import (
     ResamplingScheduler,
     check_eta_supported,
@@ -16,16 +18,8 @@ from .resampling import (
     resample_count,
     supported_scheduler_names,
 )
-from .search import (
-    METHODS,
-    Anchors,
-    CDGSConfig,
-    SearchResult,
-    StepRecord,
-    guided_search,
-    harmonize,
-    score_candidates,
-)
+from .search import guided_search
+from .sequential import harmonize
 from .windows import WindowPlan, plan_windows
 
 __version__ = "0.1.0"
@@ -54,15 +48,18 @@ __all__ = [
     "PARALLEL_MODES",
     "Anchors",
     "CDGSConfig",
+    "ResolvedSearch",
     "EvaluationStats",
     "ResamplingScheduler",
     "SearchGroup",
+    "SearchHooks",
     "SearchResult",
     "StepRecord",
     "WindowCompositor",
     "WindowPlan",
     "WindowRows",
     "aggregate_scores",
+    "check_knobs_act",
     "check_eta_supported",
     "check_scheduler_supported",
     "convert_model_output",
@@ -75,8 +72,9 @@ __all__ = [
     "refill_counts",
     "refill_index",
     "resample_count",
+    "resolve_search",
     "score_candidates",
-    "select_elites",
+    "search_from_options",
     "supported_scheduler_names",
     "__version__",
 ]

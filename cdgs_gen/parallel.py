@@ -108,14 +108,6 @@ class CommunicationLog:
         self.bytes[phase] = self.bytes.get(phase, 0) + int(nbytes)
         self.seconds[phase] = self.seconds.get(phase, 0.0) + seconds
 
-    @property
-    def total_bytes(self) -> int:
-        return sum(self.bytes.values())
-
-    @property
-    def total_seconds(self) -> float:
-        return sum(self.seconds.values())
-
 
 def _blocks(n: int, parts: int) -> list[tuple[int, int]]:
     """Contiguous near-equal blocks of ``range(n)``, the first ``n % parts`` one longer (as ``torch.tensor_split``)."""

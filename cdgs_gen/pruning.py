@@ -88,14 +88,6 @@ def aggregate_scores(window_scores: torch.Tensor, aggregation: str = "sum") -> t
     raise ValueError(f"`score_aggregation` must be one of {SCORE_AGGREGATIONS}, got {aggregation!r}.")
 
 
-def select_elites(scores: torch.Tensor, num_elites: int) -> torch.LongTensor:
-    """`(G, B)` scores -> `(G, K)` indices of the K best (lowest) per group, best first; ties keep the lower index."""
-    if not 1 <= num_elites <= scores.shape[1]:
-        raise ValueError(f"`num_elites` must be in [1, {scores.shape[1]}], got {num_elites}.")
-    order = torch.sort(scores, dim=1, stable=True).indices
-    return order[:, :num_elites]
-
-
 def refill_counts(population: int, num_elites: int) -> list[int]:
     """Copies per elite when ``num_elites`` elites refill ``population`` slots: floor or ceil of B/K, best first."""
     base, extra = divmod(population, num_elites)
@@ -270,7 +262,8 @@ def splice(
 
 
 def distinct_elites(scores: torch.Tensor, latents: torch.Tensor, num_elites: int) -> torch.LongTensor:
-    """Like :func:`select_elites`, but a candidate bit-identical to a better one takes no elite slot while distinct
+    """`(G, B)` scores -> `(G, K)` indices of the K best (lowest) per group, best first (ties keep the lower index),
+    where a candidate bit-identical to a better one takes no elite slot while distinct
     candidates remain (copies of one elite must not crowd out the others). ``latents`` `(G * B, ...)` are the
     candidates, or any per-candidate key that is equal exactly for copies (the search passes :func:`row_digest`)."""
     groups, b = scores.shape

@@ -13,7 +13,7 @@ variance-exploding Euler family). From these, one formula serves all of them:
 * ``renoise`` draws ``x_i ~ q(x_i | x_{i+1})`` in one closed-form draw, ``x_i = sqrt(r) x_{i+1} + sqrt(1 - r) z``
   with ``r = abar_i / abar_{i+1}`` in VP space (the exact forward kernel between the two levels, not a loop over
   betas);
-* ``predict_x0`` / ``predict_eps`` convert a model output (epsilon, v or sample prediction) at a level into the
+* ``predict_x0`` converts a model output (epsilon, v or sample prediction) at a level into the
   Tweedie estimate of the clean sample (paper Eq. 2) and the noise it implies.
 
 Multistep solvers keep history from earlier steps; a resampling jump makes that history belong to another
@@ -383,21 +383,14 @@ class ResamplingScheduler:
         """Drops multistep history after a resampling jump (the next step is first order)."""
         self.adapter.reset_history()
 
-    def reindex(self, index: torch.LongTensor) -> None:
-        """Keeps per-candidate history aligned when the population is rebuilt from elites."""
-        self.adapter.remap(lambda history: history[index])
-
     def remap(self, take) -> None:
-        """Like :meth:`reindex` with the rows rebuilt by ``take(tensor) -> tensor`` (a parallel search moves the
-        survivors' history between processes)."""
+        """Keeps per-candidate history aligned when the population is rebuilt: every history tensor becomes
+        ``take(tensor)`` (the survivors' rows, indexed here or moved between processes by a parallel search)."""
         self.adapter.remap(take)
 
     def predict_x0(self, model_output: torch.Tensor, model_input: torch.Tensor, abar: float) -> torch.Tensor:
         """Tweedie estimate of the clean sample (paper Eq. 2) from a model output at VP level ``abar``."""
         return convert_model_output(model_output, model_input, abar, self.prediction_type)[0]
-
-    def predict_eps(self, model_output: torch.Tensor, model_input: torch.Tensor, abar: float) -> torch.Tensor:
-        return convert_model_output(model_output, model_input, abar, self.prediction_type)[1]
 
 
 def model_output_from_x0(

@@ -25,7 +25,7 @@ from cdgs_gen.synthetic import load_demo_panorama
 
 
 def generate(pipe, config: CDGSConfig, seed: int) -> torch.Tensor:
-    gens = [torch.Generator().manual_seed(seed * 100 + k) for k in range(config.num_candidates)]
+    gens = [torch.Generator().manual_seed(seed * 100 + k) for k in range(config.population)]
     out = pipe(
         "a wide landscape panorama",
         height=64,

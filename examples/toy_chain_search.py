@@ -13,7 +13,7 @@ CONFIGS = {
     "cdgs": CDGSConfig(),  # the default: windows in sequence, B=4, pruned after every window
 }
 for method, config in CONFIGS.items():
-    candidates = config.num_candidates
+    candidates = config.population
     scheduler = DDIMScheduler(beta_schedule="squaredcos_cap_v2", clip_sample=False)
     scheduler.set_timesteps(50)
     chain = ToyChain(horizon=10)

@@ -25,13 +25,10 @@ from diffusers import CogVideoXPipeline
 from diffusers.utils import BaseOutput
 
 from cdgs_gen import CDGSConfig, SearchGroup, WindowCompositor, plan_windows
-from cdgs_gen.pipelines.common import (
-    CDGSVideoMixin,
-    RowConditioning,
-    candidate_generators,
-    prompt_batch_size,
-    vae_tiling,
-)
+from cdgs_gen.pipelines.call import candidate_generators
+from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
+from cdgs_gen.pipelines.panorama_body import vae_tiling
+from cdgs_gen.pipelines.video_body import CDGSVideoMixin
 
 __all__ = ["CDGSLongVideoPipeline", "CDGSLongVideoPipelineOutput"]
 

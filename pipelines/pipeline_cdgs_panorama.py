@@ -3,7 +3,7 @@
 Subclasses the living ``StableDiffusionPipeline`` and inherits its prompt encoding, latent preparation, VAE,
 safety checker, LoRA / textual-inversion loaders, CPU offload and VAE slicing / tiling; only ``check_inputs`` and
 ``__call__`` are overridden. The panorama body shared with the SDXL sibling is
-:class:`~cdgs_gen.pipelines.common.CDGSPanoramaMixin`, and the denoising is the domain-agnostic core
+:class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`, and the denoising is the domain-agnostic core
 (:func:`cdgs_gen.guided_search`). Absolute imports only, so the file also loads as a diffusers ``custom_pipeline``.
 """
 
@@ -15,7 +15,8 @@ import torch
 from diffusers import StableDiffusionPipeline
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.common import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput, RowConditioning
+from cdgs_gen.pipelines.conditioning import RowConditioning
+from cdgs_gen.pipelines.panorama_body import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSPanoramaPipeline", "CDGSPanoramaPipelineOutput"]
 

@@ -3,8 +3,9 @@
 Subclasses the living ``StableDiffusionXLPipeline`` (two text encoders, pooled embeddings, LoRA loaders, CPU
 offload, VAE upcasting); only ``check_inputs`` and ``__call__`` are overridden and the panorama body is shared with
 :class:`~cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline` through
-:class:`~cdgs_gen.pipelines.common.CDGSPanoramaMixin`. Each window gets SDXL's added conditioning (pooled text embeds
-and size / crop time ids) for its own size: a window is a whole 1024-px image to the model. Absolute imports only.
+:class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`. Each window gets SDXL's added conditioning (pooled
+text embeds and size / crop time ids) for its own size: a window is a whole 1024-px image to the model. Absolute
+imports only.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import torch
 from diffusers import StableDiffusionXLPipeline
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.common import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput, RowConditioning
+from cdgs_gen.pipelines.conditioning import RowConditioning
+from cdgs_gen.pipelines.panorama_body import SYNC_DEFAULTS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSPanoramaXLPipeline", "CDGSPanoramaPipelineOutput"]
 
@@ -143,7 +145,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         and ``crops_coords_top_left`` to (0, 0): every window is conditioned as a whole, uncropped SDXL image.
 
         Returns:
-            :class:`~cdgs_gen.pipelines.common.CDGSPanoramaPipelineOutput`, or
+            :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or
             ``(images, nsfw_content_detected)`` when ``return_dict=False`` (as the parent).
         """
         args, config = self._begin_call(locals())

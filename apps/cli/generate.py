@@ -10,23 +10,70 @@ import platform
 import time
 from pathlib import Path
 
+from cdgs_gen.config import (
+    METHODS_BY_KIND,
+    SEARCH_KNOBS,
+    CDGSConfig,
+    check_knobs_act,
+    explicit_fields,
+    resolve_search,
+    search_from_options,
+)
+
 from .errors import CLIError
 from .loading import check_memory
 from .processes import crash_point, process_rank, world_size
 from .prompts import ANCHOR_KEYS, Item, anchor_kwargs
 from .store import atomic_path
 
-PANORAMA_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample", "syncdiffusion")
+PANORAMA_METHODS = METHODS_BY_KIND["panorama"]
 
 
-VIDEO_METHODS = ("cdgs", "multidiffusion", "spotdiffusion", "sequential", "resample")
+VIDEO_METHODS = METHODS_BY_KIND["video"]
 
 
-def default_candidates(method: str) -> int:
-    """The population of the default search for cdgs (``CDGSConfig.panorama()``), one candidate for the baselines."""
-    from cdgs_gen.search import CDGSConfig
+def search_pairs(pairs: list[str]) -> dict:
+    """``--search KEY=VALUE`` flags -> {key: value text} (the values are read as JSON by the resolution)."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise CLIError(f"--search must look like KEY=VALUE (a CDGSConfig field), got {pair!r}.")
+        out[key.strip()] = value.strip()
+    return out
 
-    return CDGSConfig.panorama().num_candidates if method == "cdgs" else 1
+
+def resolve_item(kind: str, item: Item) -> None:
+    """An item's method and population by the one resolution (:func:`cdgs_gen.resolve_search`, as the pipelines
+    resolve them), with its ``--preset`` / ``--search`` (or jsonl ``preset`` / ``search``) as the search; a search
+    field that would have no effect is refused, naming the item. The item keeps its search as the fields that differ
+    from the defaults, which its key and manifest line record."""
+    a = item.args
+    preset, pairs = a.get("preset"), a.get("search") or {}
+    try:
+        search = search_from_options(preset, pairs) if preset is not None or pairs else None
+        resolved = resolve_search(
+            search,
+            method=a.get("method"),
+            num_candidates=a.get("num_candidates"),
+            preset=kind,
+            methods=METHODS_BY_KIND[kind],
+        )
+        given = {k: getattr(search, k) for k in pairs if k in SEARCH_KNOBS}
+        check_knobs_act(resolved.config, given, how="--search {name}={value!r}")
+    except ValueError as error:
+        raise CLIError(f"item {item.id}: {error}") from None
+    a["method"], a["num_candidates"] = resolved.method, resolved.config.population
+    if search is not None:
+        a["search"] = explicit_fields(search)
+
+
+def call_search(kw: dict) -> dict:
+    """The pipeline's keyword arguments from an item's (JSON-able) ones: its search fields as a CDGSConfig."""
+    if "search" not in kw:
+        return kw
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in kw["search"].items()}
+    return {**kw, "search": CDGSConfig(**fields)}
 
 
 def item_key(kind: str, item: Item, kw: dict, model_id: str, revision, scheduler: str) -> str:
@@ -56,6 +103,8 @@ def _call_kwargs(kind: str, item: Item, args: argparse.Namespace) -> dict:
         kw["negative_prompt"] = a["negative_prompt"]
     if a.get("stride") is not None:
         kw["stride"] = a["stride"]
+    if a.get("search"):
+        kw["search"] = a["search"]
     if kind == "panorama":
         kw.update(height=a["height"], width=a["width"], circular_padding=args.circular)
     else:
@@ -90,7 +139,11 @@ def validate(pipe, kind: str, items: list[Item], args) -> None:
         check_memory(pipe, kind, item, kw, args.device, streamed=bool(streamed))
         try:
             pipe.validate_call(
-                prompt=item.prompt, **kw, **anchor_kwargs(kind, item), **streamed, parallel=_search_parallel(args)
+                prompt=item.prompt,
+                **call_search(kw),
+                **anchor_kwargs(kind, item),
+                **streamed,
+                parallel=_search_parallel(args),
             )
         except ValueError as error:
             raise CLIError(f"item {item.id}: {error}") from None
@@ -113,7 +166,7 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
     every process of the group makes the call and process 0 alone writes (the others return None)."""
     import torch
 
-    kw = _call_kwargs(kind, item, args)
+    kw = call_search(_call_kwargs(kind, item, args))
     parallel = _search_parallel(args)
     writes = parallel is None or process_rank() == 0
     b = kw["num_candidates"]

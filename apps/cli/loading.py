@@ -56,7 +56,7 @@ def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | Non
 def choose_scheduler(pipe, kind: str, name: str | None) -> None:
     """``--scheduler NAME`` builds that scheduler from the loaded one's config; without it a scheduler the search
     cannot use (the PNDM of SD 1.x / 2.x checkpoints) is converted, as the pipelines themselves do."""
-    from cdgs_gen.pipelines.common import ensure_supported_scheduler, scheduler_from_config
+    from cdgs_gen.pipelines.call import ensure_supported_scheduler, scheduler_from_config
 
     if name is not None:
         pipe.scheduler = scheduler_from_config(name, pipe.scheduler.config)

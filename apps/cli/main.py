@@ -8,16 +8,18 @@ import sys
 from pathlib import Path
 
 from cdgs_gen.apps.manifest import MANIFEST
+from cdgs_gen.config import PRESETS
 from cdgs_gen.resampling import SCHEDULER_CHOICES
 
 from .errors import CLIError
 from .generate import (
     PANORAMA_METHODS,
     VIDEO_METHODS,
-    default_candidates,
     generate_item,
     item_key,
     key_arguments,
+    resolve_item,
+    search_pairs,
     validate,
 )
 from .loading import check_device, choose_scheduler, load_pipeline
@@ -53,11 +55,29 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--model", default=None, help="hub id or local folder (default: the bundled demo model)")
         p.add_argument("--revision", default=None)
         p.add_argument(
-            "--method", default="cdgs", help=f"one of {PANORAMA_METHODS if kind == 'panorama' else VIDEO_METHODS}"
+            "--method",
+            default=None,
+            help=f"one of {PANORAMA_METHODS if kind == 'panorama' else VIDEO_METHODS} (default: the search's, cdgs)",
+        )
+        p.add_argument(
+            "--preset",
+            default=None,
+            choices=list(PRESETS),
+            help="the search's settings: a CDGSConfig preset (default: this package's, CDGSConfig.panorama())",
+        )
+        p.add_argument(
+            "--search",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="a CDGSConfig field on top of the preset, repeated (values are JSON: --search composition=overlap "
+            "--search inversion_steps=null); a .jsonl line may carry a 'search' object and a 'preset'",
         )
         p.add_argument("--seeds", default="0", help="e.g. 0-9, 3 or 1,4,7 (default 0)")
         p.add_argument("--out", type=Path, required=True)
-        p.add_argument("--num-candidates", type=int, default=None, help="population B (default 4 for cdgs, else 1)")
+        p.add_argument(
+            "--num-candidates", type=int, default=None, help="population B (default: the search's; 4 for cdgs, else 1)"
+        )
         p.add_argument(
             "--scheduler",
             default=None,
@@ -107,15 +127,15 @@ def _defaults(kind: str, args, demo: bool) -> dict:
     """The generation arguments of the flags (None: the default; 0 is a value, and refused like any bad one)."""
     method = args.method
     allowed = PANORAMA_METHODS if kind == "panorama" else VIDEO_METHODS
-    if method not in allowed:
+    if method is not None and method not in allowed:
         raise CLIError(f"--method must be one of {allowed}, got {method!r}.")
 
     def given(value, default):
         return default if value is None else value
 
     base = {
-        "method": method,
-        "num_candidates": given(args.num_candidates, default_candidates(method)),
+        "method": method,  # None: resolved per item (resolve_item), with the item's own search
+        "num_candidates": args.num_candidates,
         "num_inference_steps": given(args.steps, 50 if kind == "panorama" else 30),
         "guidance_scale": given(args.guidance_scale, 1.0 if demo else 7.5 if kind == "panorama" else 6.0),
         "negative_prompt": args.negative_prompt,
@@ -126,6 +146,10 @@ def _defaults(kind: str, args, demo: bool) -> dict:
         base["width"] = given(args.width, 512 if demo else 4608)
     else:
         base["num_frames"] = given(args.num_frames, 49 if demo else 349)
+    if args.preset is not None:
+        base["preset"] = args.preset
+    if args.search:
+        base["search"] = search_pairs(args.search)
     flags = {"num_inference_steps": "--steps"}
     check_generation_args(base, lambda name: flags.get(name, "--" + name.replace("_", "-")))
     for name in ("max_batch_windows", "fps"):
@@ -165,11 +189,8 @@ def run(argv: list[str] | None = None) -> int:
     base = _defaults(kind, args, demo)
     items = build_items(lines, seeds, base)
     for item in items:
-        method = item.args["method"]
-        allowed = PANORAMA_METHODS if kind == "panorama" else VIDEO_METHODS
-        if method not in allowed:
-            raise CLIError(f"item {item.id}: method must be one of {allowed}, got {method!r}.")
         check_generation_args(item.args, lambda name, item=item: f"item {item.id}: {name}")
+        resolve_item(kind, item)
     check_out(args.out)
     check_device(args.device)
     import torch

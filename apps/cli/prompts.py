@@ -25,6 +25,8 @@ OVERRIDES = {
         "num_inference_steps": int,
         "guidance_scale": float,
         "stride": int,
+        "preset": str,
+        "search": dict,
     },
     "video": {
         "negative_prompt": str,
@@ -35,6 +37,8 @@ OVERRIDES = {
         "num_inference_steps": int,
         "guidance_scale": float,
         "stride": int,
+        "preset": str,
+        "search": dict,
     },
 }
 
@@ -282,6 +286,8 @@ def build_items(lines: list[PromptLine], seeds: list[int], base_args: dict) -> l
         own = line.overrides.get("seed")
         for seed in [own] if own is not None else seeds:
             args = {**base_args, **{k: v for k, v in line.overrides.items() if k != "seed"}}
+            if "search" in line.overrides and "search" in base_args:  # a line's search fields go on top of --search
+                args["search"] = {**base_args["search"], **line.overrides["search"]}
             items.append(Item(f"p{line.line:04d}-s{seed}", line.prompt, seed, args))
     return items
 

@@ -34,7 +34,7 @@ import torch
 
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
-from cdgs_gen.pipelines.common import vae_encode
+from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import check_coherence
 
 METHODS = {
@@ -79,7 +79,7 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool) -> dict:
     spec = WORLDS["panorama"]
     styles = world.style_names()
     config = METHODS[method]("panorama")
-    b = config.num_candidates
+    b = config.population
     successes, switches, worst, exact, psnr, seam_ratio = [], [], [], [], [], []
     start = time.perf_counter()
     nfe = 0.0
@@ -144,7 +144,7 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False) -> dic
     spec = WORLDS["video"]
     subjects = world.style_names()
     config = METHODS[method]("video")
-    b = config.num_candidates
+    b = config.population
     successes, switches, worst, exact = [], [], [], []
     start = time.perf_counter()
     nfe = 0.0

@@ -6,9 +6,10 @@ uncached run, and how much attention work it skips, on the tiny CogVideoX transf
 Caches: first-block cache (``FirstBlockCacheConfig(threshold=...)``), pyramid attention broadcast (spatial attention
 recomputed every 2nd call over the whole schedule) and FasterCache (attention every 2nd call, the unconditional batch
 every 2nd call), each enabled with ``pipe.transformer.enable_cache(config)`` as diffusers documents it. Every method
-gets one cache state per group of window rows (:class:`~cdgs_gen.pipelines.common.ModelCaches`), fresh at every run
-of the schedule. Columns: ``rel. diff`` is ||cached - uncached|| / ||uncached|| on the output latents (one candidate,
-so the comparison is not a different candidate winning a ranking; ``cdgs (B = 4)`` shows the default as it runs);
+gets one cache state per group of window rows (:class:`~cdgs_gen.pipelines.conditioning.ModelCaches`), fresh at
+every run of the schedule. Columns: ``rel. diff`` is ||cached - uncached|| / ||uncached|| on the output latents (one
+candidate, so the comparison is not a different candidate winning a ranking; ``cdgs (B = 4)`` shows the default as it
+runs);
 ``attention skipped`` is 1 - (attention rows computed with the cache) / (without), counted at every block's
 attention processor, scores included.
 """

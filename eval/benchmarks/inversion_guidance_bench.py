@@ -44,7 +44,7 @@ def run(runner: Runner, mult: int, seeds: int, guidance: float, setting, inversi
     pipe, world, threshold = runner.world("video")
     spec = WORLDS["video"]
     config = CDGSConfig.video(**inversion)
-    b = config.num_candidates
+    b = config.population
     generators = [torch.Generator().manual_seed(100_000 * s + k) for s in range(seeds) for k in range(b)]
     out = pipe(
         [PROMPT] * seeds,

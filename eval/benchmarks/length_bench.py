@@ -186,7 +186,7 @@ class Runner:
         """One batched pipeline call for all seeds; coherence (both checkers), seams, NFE and seconds per sample."""
         pipe, world, threshold, strict, calibration = self.world(world_name, variant)
         spec = WORLDS[world_name]
-        b = config.num_candidates
+        b = config.population
         generators = [torch.Generator().manual_seed(100_000 * (seed0 + s) + k) for s in range(seeds) for k in range(b)]
         kwargs = dict(
             num_inference_steps=spec["steps"],
@@ -328,7 +328,7 @@ def ablation_table(runner: Runner, world: str, mult: int, seeds: int) -> dict:
         "- pruning, one candidate": default.replace(method="sequential", num_candidates=1, num_outputs=1),
         "+ resampling (U=2 at every step)": default.replace(max_resample=2, resample_schedule="constant"),
         "long inversion (P=T/2)": default.replace(inversion_steps=None, inversion_fraction=0.5),
-        "2x candidates": default.replace(num_candidates=2 * default.num_candidates),
+        "2x candidates": default.replace(num_candidates=2 * default.population),
     }
     out: dict = {"parallel": {}, "sequential": {}}
     for name, config in tqdm(parallel.items(), desc=f"{world} ablation (parallel)", leave=False):

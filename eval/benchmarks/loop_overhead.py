@@ -50,7 +50,7 @@ def measure(method: str, args) -> dict:
     else:
         b = 1 if method == "multidiffusion" else args.candidates
         config = CDGSConfig(method=method, num_candidates=b, max_resample=args.max_resample)
-    b = config.num_candidates
+    b = config.population
     model = TimedMLP(args.window, args.channels)
     gen = torch.Generator().manual_seed(0)
     latents = torch.randn(b, args.channels, length, generator=gen)

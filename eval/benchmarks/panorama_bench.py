@@ -60,7 +60,7 @@ def sd2_base_components(folder: Path) -> dict:
             pad_token_id=len(tokenizer) - 1,
         )
     )
-    from cdgs_gen.pipelines.common import scheduler_from_config
+    from cdgs_gen.pipelines.call import scheduler_from_config
 
     scheduler = scheduler_from_config("ddim", checkpoint["scheduler"])  # the shipped PNDM, as the pipeline swaps it
     return {
@@ -153,7 +153,7 @@ def count_window_evaluations(config, latent_height: int, latent_width: int, wind
     from tqdm.auto import tqdm
 
     from cdgs_gen import ResamplingScheduler, guided_search
-    from cdgs_gen.pipelines.common import panorama_compositor
+    from cdgs_gen.pipelines.panorama_body import panorama_compositor
 
     scheduler = DDIMScheduler(
         beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False, set_alpha_to_one=False
@@ -161,7 +161,7 @@ def count_window_evaluations(config, latent_height: int, latent_width: int, wind
     scheduler.set_timesteps(steps)
     compositor = panorama_compositor(latent_height, latent_width, window, stride, False, None)
     latents = torch.randn(
-        config.num_candidates, 4, latent_height, latent_width, generator=torch.Generator().manual_seed(0)
+        config.population, 4, latent_height, latent_width, generator=torch.Generator().manual_seed(0)
     )
 
     def free_model(windows, t, rows):

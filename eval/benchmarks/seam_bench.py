@@ -100,7 +100,7 @@ def main(argv=None) -> dict:
             for name, (config, extra) in rows_to_run.items():
                 extra = {k: spec["window"] // 4 if v == "quarter" else v for k, v in extra.items()}
                 for seed_set in (0,) if name == "multidiffusion" else (0, 500_000)[: args.seed_sets]:
-                    b = config.num_candidates
+                    b = config.population
                     gens = [
                         torch.Generator().manual_seed(seed_set + 1000 * s + k)
                         for s in range(args.seeds)

@@ -48,7 +48,7 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
     config = CDGSConfig.preset(overrides.pop("preset", "panorama"), **overrides)
     compositor = chain.compositor()
     generator = torch.Generator().manual_seed(seed)
-    noise = torch.randn(trials * config.num_candidates, horizon, generator=generator, dtype=torch.float64)
+    noise = torch.randn(trials * config.population, horizon, generator=generator, dtype=torch.float64)
     start = time.perf_counter()
     result = guided_search(
         chain.denoiser(scheduler.alphas_cumprod),

@@ -140,7 +140,7 @@ def _toy_search(config, eta, seed=0, horizon=8, steps=20, quiet=None):
     chain = ToyChain(horizon)
     scheduler = make_scheduler(DDIMScheduler, steps=steps, beta_schedule="squaredcos_cap_v2")
     gen = torch.Generator().manual_seed(seed)
-    noise = torch.randn(config.num_candidates, horizon, generator=gen, dtype=torch.float64)
+    noise = torch.randn(config.population, horizon, generator=gen, dtype=torch.float64)
     return guided_search(
         chain.denoiser(scheduler.alphas_cumprod),
         noise,
@@ -191,7 +191,7 @@ def _gaussian_field_search(config, quiet, length=64, window=16, stride=8):
     model = gaussian_denoiser(scheduler, window * 2)
     compositor = WindowCompositor({2: plan_windows(length, window, stride)})
     gen = torch.Generator().manual_seed(3)
-    noise = torch.randn(config.num_candidates, 2, length, generator=gen)
+    noise = torch.randn(config.population, 2, length, generator=gen)
     result = guided_search(
         lambda w, t, rows: model(w.reshape(w.shape[0], -1), t).reshape(w.shape),
         noise,
@@ -295,7 +295,7 @@ def test_inversion_never_visits_a_zero_snr_level(quiet):
     model = gaussian_denoiser(scheduler, 8)
     comp = WindowCompositor({1: plan_windows(8, 8, 4)})
     config = CDGSConfig(method="multidiffusion", num_candidates=2, inversion_steps=None, inversion_fraction=1.0)
-    from cdgs_gen.search import score_candidates
+    from cdgs_gen.population import score_candidates
 
     scores = score_candidates(lambda w, t, rows: model(w, t), torch.randn(2, 8), wrapped, comp, config)
     assert torch.isfinite(scores).all()

@@ -2,7 +2,8 @@ import pytest
 import torch
 from diffusers import DDIMScheduler
 
-from cdgs_gen import WindowRows, aggregate_scores, inversion_curvature, refill_counts, refill_index, select_elites
+from cdgs_gen import WindowRows, aggregate_scores, inversion_curvature, refill_counts, refill_index
+from cdgs_gen.pruning import distinct_elites
 from cdgs_gen.toy import GaussianMixtureDenoiser
 
 SEGMENTS = [(-1.0, -0.5), (-0.1, 0.2), (0.6, 1.0)]
@@ -63,11 +64,10 @@ def test_elites_refill_evenly_best_first(b, k, expected):
 
 def test_select_and_refill_per_group():
     scores = torch.tensor([[5.0, 1.0, 3.0, 2.0, 9.0], [0.0, 4.0, 4.0, 1.0, 2.0]])
-    elites = select_elites(scores, 2)
+    distinct = torch.arange(10.0)  # every candidate different: the K best by score
+    elites = distinct_elites(scores, distinct, 2)
     assert elites.tolist() == [[1, 3], [0, 3]]
     assert refill_index(elites, 5).tolist() == [1, 1, 1, 3, 3, 5, 5, 5, 8, 8]
-    with pytest.raises(ValueError, match="num_elites"):
-        select_elites(scores, 0)
 
 
 def test_sum_and_mean_rank_alike_max_targets_the_worst_window():

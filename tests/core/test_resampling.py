@@ -174,7 +174,7 @@ def test_multistep_history_is_reset_and_reindexed():
         x = rs.step(torch.randn(3, 4), i, x)
     assert scheduler.lower_order_nums > 0
     last = scheduler.model_outputs[-1].clone()
-    rs.reindex(torch.tensor([2, 2, 0]))
+    rs.remap(lambda history: history[torch.tensor([2, 2, 0])])
     assert torch.equal(scheduler.model_outputs[-1], last[[2, 2, 0]])
     rs.reset_history()
     assert scheduler.lower_order_nums == 0 and all(m is None for m in scheduler.model_outputs)

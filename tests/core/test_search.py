@@ -286,7 +286,7 @@ def test_nfe_matches_the_closed_form_count(quiet):
         (dict(inversion_fraction=0), "inversion_fraction"),
         (dict(score_aggregation="median"), "score_aggregation"),
         (dict(final_scoring="sometimes"), "final_scoring"),
-        (dict(num_outputs=11), "num_outputs"),
+        (dict(num_candidates=4, num_outputs=11), "num_outputs"),  # None: B grows to hold the outputs
         (dict(eta=-1.0), "eta"),
         (dict(resample_schedule="linear"), "resample_schedule"),
     ],
@@ -323,7 +323,7 @@ def test_paper_presets_follow_the_paper():
 
 
 def _order(length, window, stride, fixed_positions, circular=False):
-    from cdgs_gen.search import window_order
+    from cdgs_gen.sequential import window_order
 
     comp = WindowCompositor({1: plan_windows(length, window, stride, circular=circular)})
     fixed = torch.zeros(1, length, dtype=torch.bool)

@@ -6,7 +6,7 @@ import PIL.Image
 import pytest
 import torch
 
-from cdgs_gen.pipelines.common import vae_encode
+from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
 from cdgs_gen.synthetic import PanoramaWorld, load_demo_panorama

@@ -332,7 +332,7 @@ def test_callback_latents_are_the_canvas_and_an_unchanged_return_changes_nothing
     plain = kind.images(pipe(**kind.inputs(output_type="latent")))
     called = kind.images(pipe(**kind.inputs(output_type="latent"), callback_on_step_end=identity))
     assert torch.equal(plain, called)
-    population = CDGSConfig().num_candidates
+    population = CDGSConfig().population
     assert set(shapes) == {(population, *plain.shape[1:])}
 
 

@@ -61,8 +61,9 @@ def test_multidiffusion_matches_diffusers_panorama_pipeline_with_real_overlap(tm
 
 @pytest.mark.parametrize("method", ["multidiffusion", "resample", "cdgs"])
 def test_every_method_returns_the_requested_count_best_first(pipe, method):
+    resample = {} if method == "multidiffusion" else {"max_resample": 2}  # multidiffusion refuses it: no effect
     out = pipe(
-        "a beach", **FAST, method=method, num_candidates=3, num_images_per_prompt=2, max_resample=2, generator=_gen()
+        "a beach", **FAST, method=method, num_candidates=3, num_images_per_prompt=2, generator=_gen(), **resample
     )
     assert out.images.shape == (2, 4, 8, 48)
     assert out.scores.shape == (1, 2)
@@ -324,7 +325,7 @@ def test_width_prompts_change_only_their_region(pipe):
 
 
 def test_width_prompt_weights_interpolate_between_neighbours():
-    from cdgs_gen.pipelines.common import placed_prompt_weights
+    from cdgs_gen.pipelines.conditioning import placed_prompt_weights
 
     w = placed_prompt_weights(torch.tensor([0, 16, 40, 80]), 16, 96, 2)  # centres 8, 24, 48, 88; prompts at 24, 72
     assert torch.allclose(w, torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0]], dtype=torch.float64))
@@ -363,7 +364,8 @@ def test_syncdiffusion_moves_the_latents_only_while_syncing(pipe, random_lpips):
 def test_syncdiffusion_gradient_descends_the_lpips_to_the_anchor(pipe, random_lpips):
     """One sync step with a small weight lowers the summed LPIPS of the views to the anchor view."""
     from cdgs_gen import ResamplingScheduler
-    from cdgs_gen.pipelines.common import RowConditioning, make_cfg_predictor, panorama_compositor
+    from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
+    from cdgs_gen.pipelines.panorama_body import panorama_compositor
     from cdgs_gen.pipelines.syncdiffusion import sync_guidance
 
     pipe._guidance_scale, pipe._guidance_rescale, pipe._cross_attention_kwargs = 1.0, 0.0, None
@@ -564,7 +566,7 @@ def test_the_scoring_predictor_combines_the_branches_at_its_own_scale_by_hand(pi
     """The predictor the final ranking uses (``inversion_guidance_scale=s``): u + s (c - u) of the model's two
     branches at its fixed scale, whatever scale the sampler has now; one branch when s <= 1."""
     from cdgs_gen import WindowRows
-    from cdgs_gen.pipelines.common import RowConditioning, make_cfg_predictor
+    from cdgs_gen.pipelines.conditioning import RowConditioning, make_cfg_predictor
 
     torch.manual_seed(0)
     windows = torch.randn(2, 4, 8, 8)

@@ -28,7 +28,7 @@ def video():
 
 def _panoramas(panorama, config, seeds=4, width=1024, steps=30):
     pipe, world, threshold = panorama
-    b = config.num_candidates
+    b = config.population
     gens = [torch.Generator().manual_seed(1000 * s + k) for s in range(seeds) for k in range(b)]
     out = pipe(
         ["a wide landscape panorama"] * seeds,
@@ -90,7 +90,7 @@ def test_spotdiffusion_pipeline_uses_fewer_window_evaluations(panorama):
 
 def test_default_video_cdgs_keeps_one_subject_over_three_clips(video):
     pipe, world, threshold = video
-    b = CDGSConfig.video().num_candidates
+    b = CDGSConfig.video().population
     gens = [torch.Generator().manual_seed(1000 * s + k) for s in range(3) for k in range(b)]
     out = pipe(
         ["a subject moving"] * 3,

@@ -183,7 +183,7 @@ def test_the_default_cdgs_is_seamless_on_the_smooth_panorama_world_and_the_old_d
     threshold = nll_threshold(world, 16)
 
     def generate(config):
-        seeds, b = 3, config.num_candidates
+        seeds, b = 3, config.population
         gens = [torch.Generator().manual_seed(100 * s + k) for s in range(seeds) for k in range(b)]
         out = pipe(
             ["a wide landscape panorama"] * seeds,
@@ -249,7 +249,7 @@ def test_reconstruction_guidance_matches_the_hand_computed_gradient_on_a_gaussia
     M = sqrt(abar) S (abar S + (1 - abar) I)^-1 the model's x0 estimate is M x, so the guided estimate of the free
     position is (M x)_1 + w_r sqrt(abar) (h - (M x)_0) M_01."""
     from cdgs_gen import Anchors
-    from cdgs_gen.search import reconstruction_guided_output
+    from cdgs_gen.sequential import reconstruction_guided_output
 
     cov = torch.tensor([[1.0, 0.8], [0.8, 1.0]], dtype=torch.float64)
     sched = DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012)

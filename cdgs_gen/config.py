@@ -1,0 +1,548 @@
+"""The search's one configuration (:class:`CDGSConfig`, its presets) and its one resolution (:func:`resolve_search`):
+the pipelines, ``cdgs-gen`` and the page all turn ``method``, ``num_candidates``, ``search``, a preset and the flat
+knobs into a config here, with one precedence, and refuse a knob that would have no effect.
+
+Precedence (highest first):
+
+1. the call's own arguments: ``method``, ``num_candidates``, the flat knobs (``elite_fraction``, ``max_resample``,
+   ``exploration_end``, ``pruning_end``, ``inversion_fraction``, ``eta``, ``return_history``) and the outputs per
+   prompt (``num_images_per_prompt`` / ``num_videos_per_prompt``, when other than 1);
+2. ``search`` (a :class:`CDGSConfig`; the CLI's ``--preset`` and ``--search key=value`` build one);
+3. the pipeline's preset (``CDGSConfig.panorama()`` / ``CDGSConfig.video()``).
+
+``num_candidates`` left None everywhere is the method's default population (:attr:`CDGSConfig.population`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, fields, replace
+
+from .pruning import SCORE_AGGREGATIONS
+from .resampling import RESAMPLE_SCHEDULES, ResampleSchedule, resample_count
+from .windows import BLEND_MODES
+
+METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential", "syncdiffusion")
+# What each kind of pipeline offers: SyncDiffusion's LPIPS guidance is defined on images (panoramas only).
+METHODS_BY_KIND = {"panorama": METHODS, "video": tuple(m for m in METHODS if m != "syncdiffusion")}
+# B for ``num_candidates=None`` under ``method="cdgs"`` (grown to hold every output); one per output otherwise.
+DEFAULT_POPULATION = 4
+FINAL_SCORING = ("auto", "always", "never")
+SELECTIONS = ("candidate", "window")
+PRUNE_SCORES = ("curvature", "disagreement")
+COMPOSITIONS = ("overlap", "spot", "sequential")
+HELD_POSITIONS = ("replace", "reconstruction")
+# What the pipelines call ``num_outputs``, named in its errors so a pipeline user recognises the argument.
+_OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
+
+
+@dataclass
+class CDGSConfig:
+    """Everything that shapes the search, validated in one place.
+
+    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench``, README):
+    ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a population of B = 4, the
+    K = 2 best kept after every window by the curvature of a 3-step inversion, and no resampling; then every candidate
+    is harmonised from 0.8 of the schedule by the parallel composition (four-fold overlap, feathered weights, U = 2)
+    and ranked -- coherent on every seed at 1x, 2x and 4x length on every world, exact and trained, and seamless on the
+    smooth worlds, for about 7.6x multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about
+    4.5x, with a seam at every window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's
+    settings (parallel composition, U_T = 10, P = T/2).
+
+    Attributes:
+        method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
+            tiles), ``"sequential"`` (windows in sequence, no pruning) or ``"syncdiffusion"`` (multidiffusion whose
+            steps are guided by the caller's ``guidance`` hook: the panorama pipelines' LPIPS gradient).
+        num_candidates: population size B per prompt; None: the method's default (:attr:`population`): 4 for
+            ``cdgs`` (at least ``num_outputs``), one per output for the others, so a baseline costs the same whether
+            it is named by ``method=`` or by a config.
+        elite_fraction: K = max(1, round(elite_fraction * B)) elites survive each pruning step; in (0, 1].
+        max_resample: U_T, the most resampling iterations per step; None: 10 (the paper's) for ``resample`` and for
+            ``cdgs`` on a parallel composition, else 1.
+        resample_schedule: ``"paper"`` (U grows as ceil((T-t+1)/T * U_T)), ``"constant"`` or
+            ``callable(step_index, num_steps) -> int``.
+        exploration_end: k_e, progress fraction in [0, 1] where pruning starts.
+        pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
+        inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
+        inversion_steps: P as a count (default 3: the least noisy steps, from the clean end); overrides
+            ``inversion_fraction`` unless None.
+        score_aggregation: ``"sum"`` (paper), ``"mean"`` or ``"max"`` over a candidate's windows.
+        final_scoring: score the finished population and return the best first: ``"auto"`` when B exceeds
+            ``num_outputs``, ``"always"`` (also gives scores for a single candidate) or ``"never"``.
+        num_outputs: how many candidates per prompt to return (best first); at most B.
+        eta: DDIM-family stochasticity of the sampling step (the one setting of it: the search loop hands it to
+            every scheduler step); > 0 is refused on schedulers whose step has no eta term (e.g. CogVideoXDDIM).
+        return_history: keep per-step records (resample counts, candidate scores, survivors).
+        selection: how a prune builds the next population: ``"candidate"`` (the paper: the K best whole
+            candidates) or ``"window"`` (splice: a dynamic programme along the chain of windows picks, per window, the
+            candidate to take it from, paying each switch's overlap disagreement; the K cheapest distinct splices
+            survive; see :func:`~cdgs_gen.pruning.splice_paths`).
+        prune_score: what a prune ranks by: ``"curvature"`` (the paper's inversion curvature, P model calls per
+            window) or ``"disagreement"`` (how much neighbouring windows' Tweedie estimates disagree on their overlaps:
+            read from the step's own model outputs, no extra model call).
+        prune_every: prune on every k-th step inside [exploration_end, pruning_end).
+        composition: None (``"sequential"`` for ``cdgs``, ``"overlap"`` for the others), ``"overlap"`` (average
+            overlapping windows, MultiDiffusion), ``"spot"`` (non-overlapping
+            tiles on a grid shifted at every model evaluation, SpotDiffusion) or ``"sequential"`` (one window after
+            another, each continuing the finished ones as anchors; with ``method="cdgs"`` the population is pruned
+            after every ``prune_every``-th window by the summed curvature of its finished windows).
+        global_view_end: progress fraction until which a downsampled global window (the whole latent pooled to one
+            window, one extra model row per candidate and evaluation) sets the coarse band of the composed estimate;
+            0 turns it off (see :mod:`cdgs_gen.multiscale`).
+        global_view_weight: its weight at the first step, decaying to 0 at ``global_view_end``; in (0, 1].
+        blend: overlap weights of the parallel composition and of the harmonisation pass: ``"uniform"`` (a flat
+            average, 0.5 on a two-fold overlap: the paper's Bethe weights), ``"feathered"`` (a ramp across each
+            window, so a position's estimate moves smoothly from one window to the next instead of changing at every
+            window border, where a flat average leaves a seam on smooth content) or None: uniform for a parallel
+            composition, feathered for the harmonisation pass.
+        resample_between: None (resample at every step, as ``resample_schedule`` says) or ``(start, end)`` progress
+            fractions: U(t) iterations only at steps whose progress lies in [start, end), one elsewhere (RePaint's
+            jumps at chosen noise levels only).
+        harmonize_from: sequential composition only: a progress fraction in [0, 1], 1 (no pass) or None (the
+            method's default: 0.8 for ``cdgs``, no pass for the ``sequential`` baseline). When the sequence has fixed
+            the layout, every candidate is forward-noised to that level (one exact draw) and finished by the parallel
+            composition (then the final ranking chooses among the harmonised candidates), so every position is again
+            the average of the windows covering it and the seams the sequence left where each window met the
+            finished part are denoised away (an SDEdit of the composite). Costs (1 - harmonize_from) T x M' x
+            ``harmonize_resample`` window evaluations per candidate (M' windows at ``harmonize_stride``); with
+            ``harmonize_population=False`` per returned output.
+        harmonize_resample: resampling iterations U at every step of the harmonisation pass (>= 1).
+        harmonize_population: True (default): harmonise every candidate before the final ranking, which then sees
+            the pass's outcome and drops a candidate whose pass flipped a decision (on the toy chain a pass over the
+            outputs alone does, the ranked one does not); False: harmonise only the returned outputs, after the
+            ranking (B / num_outputs times cheaper).
+        held_positions: sequential composition: how a window continues the positions it holds (finished windows,
+            anchors): ``"replace"`` (RePaint: they are replaced by the held values forward-noised, matched noise) or
+            ``"reconstruction"`` (replaced, and the new positions' clean estimate follows the gradient of the held
+            part's reconstruction error through the model's x0 estimate: Ho et al. 2022, "Video Diffusion Models",
+            Sec. 3.1, x0_b - (w_r sqrt(abar) / 2) grad_{x_b} ||x_a - x0_a(x)||^2). Needs a model that autograd runs
+            through; costs a backward pass per step (counted as two window evaluations per row, phase
+            ``"guidance"``).
+        reconstruction_weight: w_r of reconstruction guidance (> 0).
+        harmonize_stride: the window stride of the harmonisation pass along the chained axis: a positive int at most
+            the window, or None: a quarter of the window (at least 1), four-fold overlap. A finer stride than the
+            plan's makes the gaps between positions alike: with two-fold overlap, a gap at a window border is inside
+            one window, every other gap inside two.
+    """
+
+    method: str = "cdgs"
+    num_candidates: int | None = None
+    elite_fraction: float = 0.4
+    max_resample: int | None = None
+    resample_schedule: ResampleSchedule = "paper"
+    exploration_end: float = 0.2
+    pruning_end: float = 0.5
+    inversion_fraction: float = 0.5
+    inversion_steps: int | None = 3
+    score_aggregation: str = "sum"
+    final_scoring: str = "auto"
+    num_outputs: int = 1
+    eta: float = 0.0
+    return_history: bool = False
+    selection: str = "candidate"
+    prune_score: str = "curvature"
+    prune_every: int = 1
+    composition: str | None = None
+    global_view_end: float = 0.0
+    global_view_weight: float = 1.0
+    blend: str | None = None
+    resample_between: tuple[float, float] | None = None
+    harmonize_from: float | None = None
+    harmonize_resample: int = 2
+    harmonize_stride: int | None = None
+    harmonize_population: bool = True
+    held_positions: str = "replace"
+    reconstruction_weight: float = 1.0
+
+    @classmethod
+    def paper_panorama(cls, **overrides) -> CDGSConfig:
+        """The paper's panorama settings (appendix table): B=10, U_T=10 (U grows with progress), k_e=0.2, k_p=0.5,
+        K=0.4B, P=T/2 inversion steps (T=50 on the scheduler), whole-candidate selection by inversion curvature."""
+        paper = dict(
+            method="cdgs",
+            num_candidates=10,
+            elite_fraction=0.4,
+            max_resample=10,
+            resample_schedule="paper",
+            exploration_end=0.2,
+            pruning_end=0.5,
+            inversion_fraction=0.5,
+            inversion_steps=None,
+            score_aggregation="sum",
+            selection="candidate",
+            prune_score="curvature",
+            prune_every=1,
+            composition="overlap",
+            global_view_end=0.0,
+        )
+        return cls(**{**paper, **overrides}).validated()
+
+    @classmethod
+    def paper_video(cls, **overrides) -> CDGSConfig:
+        """The paper's video settings: as :meth:`paper_panorama` with k_e=0.3, k_p=0.6 (T=30 on the scheduler)."""
+        return cls.paper_panorama(**{"exploration_end": 0.3, "pruning_end": 0.6, **overrides})
+
+    @classmethod
+    def panorama(cls, **overrides) -> CDGSConfig:
+        """This package's default panorama settings (the dataclass defaults; chosen on the synthetic worlds)."""
+        return cls(**overrides).validated()
+
+    @classmethod
+    def video(cls, **overrides) -> CDGSConfig:
+        """This package's default video settings (chosen on the synthetic worlds)."""
+        return cls(**overrides).validated()
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> CDGSConfig:
+        """A named preset: ``"panorama"``, ``"video"``, ``"paper_panorama"`` or ``"paper_video"``."""
+        presets = {
+            "panorama": cls.panorama,
+            "video": cls.video,
+            "paper_panorama": cls.paper_panorama,
+            "paper_video": cls.paper_video,
+        }
+        if name not in presets:
+            raise ValueError(f"`preset` must be one of {tuple(presets)}, got {name!r}.")
+        return presets[name](**overrides)
+
+    def __post_init__(self):
+        self.validated()  # a bad field is refused where the config is made, naming the field
+
+    def replace(self, **changes) -> CDGSConfig:
+        return replace(self, **changes).validated()
+
+    def validated(self) -> CDGSConfig:
+        """Checks every field; returns self. Raises ValueError naming the field, its value and what is allowed."""
+
+        def positive_int(name, value):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                alias = f" ({_OUTPUTS_ALIAS})" if name == "num_outputs" else ""
+                raise ValueError(f"`{name}`{alias} must be a positive int, got {value!r}.")
+
+        def fraction(name, value, low_open=False):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = ok and (0 < value <= 1 if low_open else 0 <= value <= 1)
+            if not ok:
+                allowed = "(0, 1]" if low_open else "[0, 1]"
+                raise ValueError(f"`{name}` must be a number in {allowed}, got {value!r}.")
+
+        if self.method not in METHODS:
+            raise ValueError(f"`method` must be one of {METHODS}, got {self.method!r}.")
+        if self.num_candidates is not None:
+            positive_int("num_candidates", self.num_candidates)
+        if self.max_resample is not None:
+            positive_int("max_resample", self.max_resample)
+        positive_int("num_outputs", self.num_outputs)
+        fraction("elite_fraction", self.elite_fraction, low_open=True)
+        fraction("exploration_end", self.exploration_end)
+        fraction("pruning_end", self.pruning_end)
+        fraction("inversion_fraction", self.inversion_fraction, low_open=True)
+        if self.pruning_end < self.exploration_end:
+            raise ValueError(
+                f"`pruning_end` ({self.pruning_end}) must not be before `exploration_end` ({self.exploration_end})."
+            )
+        if self.inversion_steps is not None and (
+            not isinstance(self.inversion_steps, int)
+            or isinstance(self.inversion_steps, bool)
+            or self.inversion_steps < 2
+        ):
+            raise ValueError(f"`inversion_steps` must be None or an int >= 2, got {self.inversion_steps!r}.")
+        if not (callable(self.resample_schedule) or self.resample_schedule in RESAMPLE_SCHEDULES):
+            raise ValueError(
+                f"`resample_schedule` must be one of {RESAMPLE_SCHEDULES} or a callable, "
+                f"got {self.resample_schedule!r}."
+            )
+        if self.score_aggregation not in SCORE_AGGREGATIONS:
+            raise ValueError(
+                f"`score_aggregation` must be one of {SCORE_AGGREGATIONS}, got {self.score_aggregation!r}."
+            )
+        if self.final_scoring not in FINAL_SCORING:
+            raise ValueError(f"`final_scoring` must be one of {FINAL_SCORING}, got {self.final_scoring!r}.")
+        if self.num_outputs > self.population:
+            raise ValueError(
+                f"`num_outputs` ({_OUTPUTS_ALIAS}) {self.num_outputs} must be at most `num_candidates` "
+                f"{self.population}: the outputs are the best of the population."
+            )
+        eta = self.eta
+        if not isinstance(eta, (int, float)) or isinstance(eta, bool) or not (math.isfinite(eta) and eta >= 0):
+            raise ValueError(f"`eta` must be a finite float >= 0, got {eta!r}.")
+        if self.composition is not None and self.composition not in COMPOSITIONS:
+            raise ValueError(f"`composition` must be None or one of {COMPOSITIONS}, got {self.composition!r}.")
+        for name, allowed in (("selection", SELECTIONS), ("prune_score", PRUNE_SCORES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        positive_int("prune_every", self.prune_every)
+        fraction("global_view_end", self.global_view_end)
+        fraction("global_view_weight", self.global_view_weight, low_open=True)
+        if self.blend is not None and self.blend not in BLEND_MODES:
+            raise ValueError(f"`blend` must be None or one of {BLEND_MODES}, got {self.blend!r}.")
+        between = self.resample_between
+        if between is not None:
+            ok = isinstance(between, (tuple, list)) and len(between) == 2
+            ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in between)
+            if not (ok and 0 <= between[0] < between[1] <= 1):
+                raise ValueError(
+                    f"`resample_between` must be None or (start, end) with 0 <= start < end <= 1, got {between!r}."
+                )
+        if self.harmonize_from is not None:
+            h = self.harmonize_from
+            if not (isinstance(h, (int, float)) and not isinstance(h, bool) and 0 <= h <= 1):
+                raise ValueError(f"`harmonize_from` must be None or a number in [0, 1] (1: no pass), got {h!r}.")
+            if h < 1 and self.effective_composition != "sequential":
+                raise ValueError(
+                    f"`harmonize_from` acts on the sequential composition only; this config composes "
+                    f"{self.effective_composition!r} (method={self.method!r}): leave it None, or use "
+                    f"composition='sequential'."
+                )
+        positive_int("harmonize_resample", self.harmonize_resample)
+        if self.harmonize_stride is not None:
+            positive_int("harmonize_stride", self.harmonize_stride)
+        if self.held_positions not in HELD_POSITIONS:
+            raise ValueError(f"`held_positions` must be one of {HELD_POSITIONS}, got {self.held_positions!r}.")
+        w = self.reconstruction_weight
+        if not (isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0):
+            raise ValueError(f"`reconstruction_weight` must be a finite number > 0, got {w!r}.")
+        return self
+
+    @property
+    def effective_composition(self) -> str:
+        """``method="spotdiffusion"`` composes with shifted tiles and ``method="sequential"`` window by window,
+        whatever ``composition`` says; the other methods use ``composition``."""
+        forced = {"spotdiffusion": "spot", "sequential": "sequential"}
+        if self.method in forced:
+            return forced[self.method]
+        if self.composition is not None:
+            return self.composition
+        return "sequential" if self.method == "cdgs" else "overlap"
+
+    @property
+    def effective_max_resample(self) -> int:
+        """U_T: ``max_resample``, or when None the method's default: 10 (the paper's) for ``resample`` and for
+        ``cdgs`` on a parallel composition, 1 (no resampling) for the sequential composition and the others."""
+        if self.max_resample is not None:
+            return self.max_resample
+        parallel = self.effective_composition in ("overlap", "spot")
+        return 10 if self.method == "resample" or (self.method == "cdgs" and parallel) else 1
+
+    @property
+    def population(self) -> int:
+        """B: ``num_candidates``, or when None the method's default (4 for ``cdgs``, grown to hold every output; one
+        per output for the others)."""
+        if self.num_candidates is not None:
+            return self.num_candidates
+        return max(DEFAULT_POPULATION, self.num_outputs) if self.method == "cdgs" else self.num_outputs
+
+    @property
+    def num_elites(self) -> int:
+        return max(1, round(self.elite_fraction * self.population))
+
+    def num_inversion_steps(self, num_steps: int) -> int:
+        p = self.inversion_steps if self.inversion_steps is not None else round(self.inversion_fraction * num_steps)
+        return max(2, min(int(p), num_steps))
+
+    def resample_at(self, step_index: int, num_steps: int) -> int:
+        if self.method in ("multidiffusion", "spotdiffusion", "syncdiffusion"):
+            return 1
+        if self.resample_between is not None:
+            start, end = self.resample_between
+            if not start <= step_index / num_steps < end:
+                return 1
+        return resample_count(self.resample_schedule, step_index, num_steps, self.effective_max_resample)
+
+    def prunes_at(self, step_index: int, num_steps: int) -> bool:
+        """Whether step ``step_index`` prunes. Never the last step: no noise follows it, so refilled copies could
+        not diverge (the final ranking already chooses among the finished population)."""
+        if self.method != "cdgs" or step_index >= num_steps - 1:
+            return False
+        if self.selection == "candidate" and self.num_elites >= self.population:
+            return False
+        progress = step_index / num_steps
+        if not self.exploration_end <= progress < self.pruning_end:
+            return False
+        first = math.ceil(self.exploration_end * num_steps - 1e-9)
+        return (step_index - first) % self.prune_every == 0
+
+    @property
+    def effective_harmonize_from(self) -> float:
+        """``harmonize_from``, or when None the method's default: 0.8 for ``cdgs`` on the sequential composition
+        (chosen on the smooth worlds, README), 1.0 (no pass) otherwise."""
+        if self.harmonize_from is not None:
+            return float(self.harmonize_from)
+        return 0.8 if self.method == "cdgs" and self.effective_composition == "sequential" else 1.0
+
+    def harmonize_level(self, num_steps: int) -> int | None:
+        """The step the harmonisation pass starts from (None: no pass); always leaves at least one step."""
+        start = self.effective_harmonize_from
+        if start >= 1:
+            return None
+        return min(round(start * num_steps), num_steps - 1)
+
+    def harmonization(self) -> CDGSConfig:
+        """The parallel composition the harmonisation pass runs: overlap averaging, U = ``harmonize_resample`` at
+        every step, no pruning (the search has chosen the layout)."""
+        return replace(
+            self,
+            method="resample",
+            composition="overlap",
+            max_resample=self.harmonize_resample,
+            resample_schedule="constant",
+            resample_between=None,
+            harmonize_from=None,
+            blend=self.blend or "feathered",
+        ).validated()
+
+    def scores_final(self) -> bool:
+        return self.final_scoring == "always" or (self.final_scoring == "auto" and self.population > self.num_outputs)
+
+    def as_dict(self) -> dict:
+        """Every field (a callable schedule as ``"custom"``), with ``num_candidates``, ``composition``,
+        ``max_resample`` and ``harmonize_from`` resolved."""
+        out = {
+            f.name: (getattr(self, f.name) if not callable(getattr(self, f.name)) else "custom") for f in fields(self)
+        }
+        out.update(
+            num_candidates=self.population,
+            composition=self.effective_composition,
+            max_resample=self.effective_max_resample,
+            harmonize_from=self.effective_harmonize_from,
+        )
+        return out
+
+
+# -- one resolution ---------------------------------------------------------------------------------------------------
+
+# The flat knobs every pipeline takes (diffusers style): None keeps ``search``'s value (or the preset's).
+SEARCH_KNOBS = ("elite_fraction", "max_resample", "exploration_end", "pruning_end", "inversion_fraction")
+PRESETS = ("panorama", "video", "paper_panorama", "paper_video")
+
+
+def knob_inaction(config: CDGSConfig, name: str) -> str | None:
+    """Why knob ``name`` has no effect under ``config`` and which setting would make it act; None if it acts.
+
+    | knob | acts under |
+    |---|---|
+    | ``elite_fraction`` | ``method="cdgs"`` (every composition: it sets K, the survivors of a prune) |
+    | ``exploration_end``, ``pruning_end`` | ``method="cdgs"`` on a parallel composition (``"overlap"``, ``"spot"``) |
+    | ``max_resample`` | ``"resample"``, ``"cdgs"`` and ``"sequential"`` (U per step; one for the other methods) |
+    | ``inversion_fraction`` | ``inversion_steps=None`` and a curvature score (cdgs' prunes or a final ranking) |
+    """
+    method, composition = config.method, config.effective_composition
+    if name == "elite_fraction" and method != "cdgs":
+        return f"method={method!r} never prunes; method='cdgs' prunes to K = elite_fraction x B"
+    if name in ("exploration_end", "pruning_end"):
+        if method != "cdgs":
+            return f"method={method!r} never prunes; method='cdgs' with composition='overlap' prunes in that window"
+        if composition == "sequential":
+            return (
+                "the sequential composition prunes after every prune_every-th window, not in a window of the "
+                "schedule's progress; composition='overlap' (or --preset paper_panorama) makes it act"
+            )
+    if name == "max_resample" and method in ("multidiffusion", "spotdiffusion", "syncdiffusion"):
+        return f"method={method!r} takes one step per level; method='resample' or 'cdgs' resamples"
+    if name == "inversion_fraction":
+        if config.inversion_steps is not None:
+            return (
+                f"inversion_steps={config.inversion_steps} fixes the inversion length; search=CDGSConfig("
+                "inversion_steps=None, ...) (or --search inversion_steps=null) makes inversion_fraction act"
+            )
+        curvature = (method == "cdgs" and config.prune_score == "curvature") or config.scores_final()
+        if not curvature:
+            return "nothing is scored by curvature here; method='cdgs' or more candidates than outputs scores"
+    return None
+
+
+def check_knobs_act(config: CDGSConfig, given: Mapping[str, object], how: str = "`{name}`={value!r}") -> None:
+    """A ValueError for the first knob in ``given`` (name -> value, what the caller set) that has no effect under
+    ``config``, naming it (as ``how`` formats it) and the setting that would make it act."""
+    for name, value in given.items():
+        reason = knob_inaction(config, name)
+        if reason is not None:
+            raise ValueError(f"{how.format(name=name, value=value)} has no effect: {reason}.")
+
+
+@dataclass(frozen=True)
+class ResolvedSearch:
+    """What a call runs: the config, and the method by the caller's name for it."""
+
+    method: str
+    config: CDGSConfig
+
+
+def resolve_search(
+    search: CDGSConfig | None = None,
+    *,
+    method: str | None = None,
+    num_candidates: int | None = None,
+    num_outputs: int = 1,
+    knobs: Mapping[str, object] | None = None,
+    preset: str = "panorama",
+    methods: tuple[str, ...] = METHODS,
+    outputs_name: str = "num_outputs",
+) -> ResolvedSearch:
+    """The one resolution (the module docstring has the precedence). ``knobs`` are the flat knobs the caller set
+    (None values are ignored); each must act under the resolved config. ``num_outputs`` other than 1 must agree
+    with a ``search`` that sets its own; the outputs are never overwritten silently."""
+    if search is not None and not isinstance(search, CDGSConfig):
+        raise ValueError(f"`search` must be a cdgs_gen.CDGSConfig or None, got {type(search).__name__}.")
+    base = search if search is not None else CDGSConfig.preset(preset)
+    method = method if method is not None else base.method
+    if method not in methods:
+        raise ValueError(f"`method` must be one of {methods}, got {method!r}.")
+    outputs = num_outputs
+    if search is not None and search.num_outputs != 1:
+        if num_outputs not in (1, search.num_outputs):
+            raise ValueError(
+                f"`{outputs_name}`={num_outputs!r} and `search.num_outputs`={search.num_outputs} disagree; set one."
+            )
+        outputs = search.num_outputs
+    given = {k: v for k, v in (knobs or {}).items() if v is not None}
+    changes = dict(given, method=method, num_outputs=outputs)
+    if num_candidates is not None:
+        changes["num_candidates"] = num_candidates
+    elif method != base.method and search is None:
+        changes["num_candidates"] = None  # the preset's population is cdgs'; another method takes its own default
+    config = base.replace(**changes)
+    check_knobs_act(config, {k: v for k, v in given.items() if k in SEARCH_KNOBS})
+    return ResolvedSearch(method, config)
+
+
+def _field_value(name: str, text: str):
+    """``--search key=value``'s value: JSON (numbers, true/false, null, lists, quoted strings) or a bare string."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    if name == "resample_between" and isinstance(value, list):
+        value = tuple(value)
+    return value
+
+
+def search_from_options(preset: str | None = None, fields_given: Mapping[str, object] | None = None) -> CDGSConfig:
+    """The config ``--preset NAME`` and ``--search key=value`` (or a jsonl ``search`` object) describe: the preset
+    (default: none, the dataclass defaults) with the given fields on top. Values that are strings are read as JSON
+    first (``--search inversion_steps=null``); an unknown field is a ValueError naming it and the known ones."""
+    known = {f.name: f for f in fields(CDGSConfig)}
+    given = {}
+    for name, value in (fields_given or {}).items():
+        if name not in known:
+            raise ValueError(f"`search` has no field {name!r}; the fields are {tuple(known)}.")
+        given[name] = _field_value(name, value) if isinstance(value, str) else value
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ValueError(f"`preset` must be one of {PRESETS}, got {preset!r}.")
+        return CDGSConfig.preset(preset, **given)
+    return CDGSConfig(**given)
+
+
+def explicit_fields(config: CDGSConfig) -> dict:
+    """The fields of ``config`` that differ from the dataclass defaults (a callable schedule as ``"custom"``): what
+    a manifest records of a search so that the item's key changes exactly when the search does."""
+    out = {}
+    for f in fields(config):
+        value = getattr(config, f.name)
+        default = f.default if f.default is not MISSING else None
+        if value != default:
+            out[f.name] = "custom" if callable(value) else (list(value) if isinstance(value, tuple) else value)
+    return out

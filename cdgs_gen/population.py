@@ -1,0 +1,228 @@
+"""What both compositions of the search share: the result and record types, the hooks a caller gives, this
+process's share of the population, the curvature scores and the final ranking."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from tqdm.auto import tqdm
+
+from .compositor import EvaluationStats, WindowCompositor, WindowPredictor
+from .config import COMPOSITIONS, METHODS, CDGSConfig  # noqa: F401  (re-exported: the search's names)
+from .parallel import SearchGroup
+from .pruning import (
+    aggregate_scores,
+    distinct_elites,
+    inversion_curvature,
+    row_digest,
+)
+from .resampling import (
+    Generator,
+    ResamplingScheduler,
+)
+
+
+@dataclass
+class Anchors:
+    """Fixed clean values at some positions (e.g. the start and goal of a chain), inpainted at every level.
+
+    Attributes:
+        mask: bool tensor broadcastable to the latent, True where the value is fixed.
+        values: clean values broadcastable to the latent (only read where ``mask`` is True).
+    """
+
+    mask: torch.Tensor
+    values: torch.Tensor
+
+    def hold(self, sample: torch.Tensor) -> torch.Tensor:
+        """The anchored positions set to their clean values exactly."""
+        return torch.where(self.mask.to(sample.device), self.values.to(sample).expand_as(sample), sample)
+
+    def inpaint(self, sample: torch.Tensor, level: int, scheduler: ResamplingScheduler, generator: Generator):
+        """Replaces the anchored positions by the anchors forward-noised to ``level`` (matched noise)."""
+        clean = self.values.to(sample).expand_as(sample)
+        noisy = scheduler.add_noise(clean, level, generator)
+        return torch.where(self.mask.to(sample.device), noisy, sample)
+
+
+@dataclass
+class StepRecord:
+    """What one denoising step did: its resample count and, when it pruned, the scores and survivors."""
+
+    step: int
+    timestep: float
+    resample: int
+    pruned: bool
+    scores: list[list[float]] | None = None
+    survivors: list[int] | None = None
+
+
+@dataclass
+class SearchResult:
+    """Output of :func:`guided_search`.
+
+    Attributes:
+        latents: `(G * num_outputs, *S)` final samples, per prompt group the best first.
+        scores: `(G, num_outputs)` final curvature scores (lower is better), or None when not scored.
+        population_index: `(G, num_outputs)` index of each returned candidate in its group's final population.
+        history: per-step records when ``return_history`` was set, else None.
+        stats: model evaluations (window rows and calls), total and by phase (sample, prune, final).
+    """
+
+    latents: torch.Tensor
+    scores: torch.Tensor | None
+    population_index: torch.LongTensor
+    history: list[StepRecord] | None
+    stats: EvaluationStats = field(default_factory=EvaluationStats)
+
+
+StepCallback = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor | None]
+
+
+LatentGuidance = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+EstimateCallback = Callable[[int, torch.Tensor], None]
+
+
+ScheduleStartCallback = Callable[[int], None]
+
+
+def default_progress(total: int):
+    return tqdm(total=total, desc="CDGS", leave=False)
+
+
+def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig) -> list[int]:
+    """The P sampling levels the inversion visits, from the clean end towards noise. A zero-SNR level (``abar = 0``,
+    CogVideoX's first) has no finite DDIM inversion and is never included, so P is capped below it."""
+    n = scheduler.num_steps
+    levels = [k for k in range(n - 1, n - 1 - config.num_inversion_steps(n), -1) if scheduler.abar(k) > 0]
+    if len(levels) < 2:
+        raise ValueError(
+            f"the curvature score needs 2 inversion levels with noise level abar > 0; this schedule of {n} steps has "
+            f"{len(levels)} among the last {config.num_inversion_steps(n)}: use more `num_inference_steps`."
+        )
+    return levels
+
+
+def curvature(predict, windows, rows, scheduler, compositor, config, phase: str) -> torch.Tensor:
+    """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), all in batches."""
+    levels = inversion_levels(scheduler, config)
+    abars = [scheduler.abar(k) for k in levels]
+    timesteps = [scheduler.timesteps[k] for k in levels]
+
+    def evaluate(w, t, r):
+        return compositor.evaluate(predict, w, t, r, phase=phase)
+
+    return inversion_curvature(evaluate, windows, rows, abars, timesteps, scheduler.prediction_type)
+
+
+def score_candidates(
+    predict: WindowPredictor,
+    clean: torch.Tensor,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    config: CDGSConfig,
+    phase: str = "prune",
+    per_window: bool = False,
+) -> torch.Tensor:
+    """`(N, *S)` clean samples -> `(N,)` curvature scores (lower is better; Eq. 4 summed over windows as
+    ``config.score_aggregation`` says), every window inverted in batches; ``per_window=True`` gives the `(N, M)`
+    curvature of every window instead."""
+    rows = compositor.rows(clean.shape[0], clean.device)
+    g = curvature(predict, compositor.split(clean), rows, scheduler, compositor, config, phase)
+    g = g.reshape(clean.shape[0], compositor.num_windows)
+    return g if per_window else aggregate_scores(g, config.score_aggregation)
+
+
+class Population:
+    """The search's operations across candidate rows, on one process or spread over a :class:`SearchGroup`: the
+    same calls either way, so the loop has one code path (single process: plain indexing, no communication)."""
+
+    def __init__(self, share: SearchGroup | None, num_rows: int):
+        self.share = share
+        self.num_rows = num_rows
+
+    def at(self, phase: str, step: int) -> None:
+        if self.share is not None:
+            self.share.phase, self.share.step = phase, step
+
+    def gather(self, values: torch.Tensor, per: int = 1, what: str = "gathering the scores") -> torch.Tensor:
+        """Per-candidate values (``per`` rows each) made whole: each candidate's rows from the process that owns it."""
+        if self.share is None:
+            return values
+        return self.share.gather_owned(values, self.num_rows, per=per, what=what)
+
+    def digests(self, latents: torch.Tensor) -> torch.Tensor:
+        """Per-candidate keys for the duplicate check of :func:`distinct_elites` (128-bit digests of the rows)."""
+        return self.gather(row_digest(latents), what="gathering the candidates' digests")
+
+    def take(self, values: torch.Tensor, index: torch.LongTensor) -> torch.Tensor:
+        """``values[index]`` for the rows this process keeps (survivors move between processes as needed)."""
+        return values[index] if self.share is None else self.share.take(values, index)
+
+    def everywhere(self, values: torch.Tensor, index: torch.LongTensor) -> torch.Tensor:
+        """``values[index]`` on every process (the winners)."""
+        return values[index] if self.share is None else self.share.rows_everywhere(values, index)
+
+    def interrupted(self, interrupt: Callable[[], bool] | None) -> bool:
+        flag = interrupt is not None and bool(interrupt())
+        if self.share is None or interrupt is None:
+            return flag
+        return self.share.any(flag)
+
+    def total(self, stats: EvaluationStats) -> EvaluationStats:
+        """The group's model work: every process's counts summed (one process: its own)."""
+        if self.share is None:
+            return stats
+        parts = self.share.objects((stats.window_evals, stats.model_calls, stats.by_phase), "summing the counts")
+        total = EvaluationStats()
+        for rows, calls, by_phase in parts:
+            total.window_evals += rows
+            total.model_calls += calls
+            for phase, count in by_phase.items():
+                total.by_phase[phase] = total.by_phase.get(phase, 0) + count
+        return total
+
+
+def finish(predict, x, scheduler, compositor, config, groups, history, pop, interrupted=False) -> SearchResult:
+    """Final ranking: the best ``num_outputs`` distinct candidates per group first (none after an interrupt)."""
+    b = config.population
+    scores = None
+    k = config.num_outputs
+    order = torch.arange(k, device=x.device).expand(groups, k)
+    pop.at("final", scheduler.num_steps)
+    if config.scores_final() and not interrupted:
+        all_scores = score_candidates(predict, x, scheduler, compositor, config, phase="final")
+        all_scores = pop.gather(all_scores).reshape(groups, b)
+        order = distinct_elites(all_scores, pop.digests(x), k)
+        scores = torch.gather(all_scores, 1, order)
+    flat = (order + torch.arange(groups, device=x.device)[:, None] * b).reshape(-1)
+    return SearchResult(
+        latents=pop.everywhere(x, flat),
+        scores=scores,
+        population_index=order,
+        history=history,
+        stats=pop.total(compositor.stats),
+    )
+
+
+@dataclass(frozen=True)
+class SearchHooks:
+    """The caller's hooks into one search run (see :func:`guided_search`), defaults filled in."""
+
+    step_callback: StepCallback | None
+    progress_bar: Callable[[int], contextlib.AbstractContextManager]
+    guidance: LatentGuidance | None
+    interrupt: Callable[[], bool] | None
+    score_predict: WindowPredictor
+    estimate_callback: EstimateCallback | None = None
+    prune_callback: Callable[[StepRecord], None] | None = None
+    schedule_start_callback: ScheduleStartCallback | None = None
+
+    def schedule_started(self, first: int) -> None:
+        if self.schedule_start_callback is not None:
+            self.schedule_start_callback(first)

@@ -1,0 +1,376 @@
+"""The sequential composition: the windows one after another, each continuing the finished ones held as anchors,
+the population pruned after windows, then the harmonisation pass (the parallel composition from a level) and the
+final ranking."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+from diffusers.utils.torch_utils import randn_tensor
+
+from .compositor import WindowCompositor, WindowPredictor
+from .config import COMPOSITIONS, METHODS, CDGSConfig  # noqa: F401  (re-exported: the search's names)
+from .overlap import parallel_steps
+from .population import Anchors, Population, SearchHooks, SearchResult, StepRecord, curvature, default_progress, finish
+from .pruning import (
+    distinct_elites,
+    refill_copies,
+    refill_index,
+)
+from .resampling import (
+    Generator,
+    ResamplingScheduler,
+    model_output_from_x0,
+)
+from .windows import plan_windows
+
+
+def sequential_generation(
+    predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop
+) -> SearchResult:
+    """The sequential baseline (``method="sequential"``): windows one after another (left to right, first frame to
+    last), each denoised on its own while the positions earlier windows finished are held as anchors, inpainted with
+    matched noise at every level and resampled U(t) times (RePaint), so each window continues its finished
+    neighbour. Every window starts from the caller's noise at its positions. Costs M * sum_t U(t) window evaluations
+    per candidate, i.e. MultiDiffusion's count at U = 1; B > 1 candidates are ranked at the end as usual.
+
+    Without anchors the windows go left to right (first frame to last). With anchors they go outward from them
+    (:func:`window_order`), so every window is generated next to something already fixed, and a window lying wholly
+    inside the anchors is skipped (no model call). ``step_callback`` is called at every step of every generated
+    window with the step's index and the canvas (see :func:`guided_search`); ``guidance`` at every step of every
+    window, with that window's latents. After an ``interrupt`` the finished windows come back (the
+    positions no window finished are zero), unranked.
+    """
+    step_callback, guidance, interrupt, score_predict = (
+        hooks.step_callback,
+        hooks.guidance,
+        hooks.interrupt,
+        hooks.score_predict,
+    )
+    b = config.population
+    groups = latents.shape[0] // b
+    n = scheduler.num_steps
+    batch = latents.shape[0]
+    rows_all = compositor.rows(batch, latents.device)
+    m_total = compositor.num_windows
+    noise = latents
+    cumulative = torch.zeros(batch, dtype=torch.float64, device=latents.device)
+    prunes = config.method == "cdgs" and config.num_elites < b
+    finished = torch.zeros(1, *latents.shape[1:], dtype=torch.bool, device=latents.device)
+    clean = torch.zeros_like(latents)
+    if anchors is not None:
+        finished = finished | anchors.mask.to(latents.device).expand_as(finished)
+        clean = anchors.hold(clean)
+    progress = hooks.progress_bar
+    history: list[StepRecord] | None = [] if config.return_history else None
+    order = window_order(compositor, finished)
+    harmonize_at = config.harmonize_level(n)
+    with progress(m_total * n + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
+        for k, m in enumerate(order):
+            rows = rows_all.select(torch.arange(batch, device=latents.device) * m_total + m)
+            where = _window_index(compositor, m, latents.device)
+            held = finished[where].expand(batch, *compositor.window_shape(latents.shape))
+            held_values = clean[where]
+            if bool(held.all()):  # inside the anchors: nothing to generate, no model call
+                bar.update(n)
+                continue
+            window_anchor = Anchors(mask=held, values=held_values)
+            x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
+            scheduler.reset_history()
+            hooks.schedule_started(0)
+            bar.set_postfix(window=f"{k + 1}/{m_total}", phase="sample", refresh=False)
+            for i in range(n):
+                pop.at("step", k * n + i)
+                if pop.interrupted(interrupt):
+                    return finish(
+                        score_predict, clean, scheduler, compositor, config, groups, history, pop, interrupted=True
+                    )
+                t = scheduler.timesteps[i]
+                if guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
+                    x = guidance(i, t, x)
+                resample = config.resample_at(i, n)
+                for u in range(resample):
+                    if config.held_positions == "reconstruction":
+                        out = reconstruction_guided_output(
+                            predict, x, i, t, rows, window_anchor, scheduler, compositor, config.reconstruction_weight
+                        )
+                    else:
+                        out = compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
+                    x_next = window_anchor.inpaint(
+                        scheduler.step(out, i, x, generator, eta=config.eta), i + 1, scheduler, generator
+                    )
+                    if u < resample - 1:
+                        x = scheduler.renoise(x_next, i, generator)
+                        scheduler.reset_history()
+                x = x_next
+                if step_callback is not None:
+                    canvas = _write_window(
+                        torch.where(finished, clean, noise), torch.where(held, held_values, x), where
+                    )
+                    changed = step_callback(i, t, canvas)
+                    if changed is not None:  # read back as shown: finished -> clean, window -> x, the rest -> noise
+                        in_window = _write_window(torch.zeros_like(finished), torch.ones_like(held[:1]), where)
+                        clean = torch.where(finished, changed, clean)
+                        held_values = torch.where(held, changed[where], held_values)
+                        window_anchor = Anchors(mask=held, values=held_values)
+                        x = torch.where(held, x, changed[where])
+                        noise = torch.where(finished | in_window, noise, changed)
+                if history is not None:
+                    history.append(StepRecord(step=k * n + i, timestep=float(t), resample=resample, pruned=False))
+                bar.update()
+            clean = _write_window(clean, torch.where(held, held_values.to(x), x), where)
+            finished = _write_window(finished, torch.ones_like(held[:1]), where)
+            if prunes and k < m_total - 1 and k % config.prune_every == 0:
+                # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
+                # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
+                pop.at("prune", k * n + n - 1)
+                bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune", refresh=True)
+                g = curvature(score_predict, clean[where], rows, scheduler, compositor, config, phase="prune")
+                cumulative = cumulative + pop.gather(g).double()
+                scores = cumulative.reshape(groups, b)
+                index = refill_index(distinct_elites(scores, pop.digests(clean), config.num_elites), b)
+                copies = refill_copies(b, config.num_elites, groups, latents.device)
+                copies = copies.reshape(-1, *([1] * (latents.ndim - 1)))
+                fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+                clean, cumulative = pop.take(clean, index), cumulative[index]
+                noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(noise, index))
+                record = StepRecord(
+                    step=k * n + n - 1,
+                    timestep=float(scheduler.timesteps[-1]),
+                    resample=config.resample_at(n - 1, n),
+                    pruned=True,
+                    scores=scores.tolist(),
+                    survivors=index.tolist(),
+                )
+                if history is not None:
+                    history[-1] = record
+                if hooks.prune_callback is not None:
+                    hooks.prune_callback(record)
+            if hooks.estimate_callback is not None:
+                hooks.estimate_callback(k + 1, clean)
+        if harmonize_at is None:
+            bar.set_postfix(window=f"{m_total}/{m_total}", phase="rank", refresh=True)
+            return finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
+        return _harmonize_and_finish(
+            predict, clean, harmonize_at, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+        )
+
+
+def _harmonize_and_finish(
+    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+) -> SearchResult:
+    """The harmonisation pass and the final ranking, in the order ``harmonize_population`` says: every candidate
+    harmonised, then ranked (the ranking sees the pass's outcome), or the ranked outputs harmonised (each returned row
+    keeps its candidate's generator and conditioning)."""
+    groups = clean.shape[0] // config.population
+    # the step callback sees the pass's steps (diffusers' meaning: one call per denoising step); the estimate hook
+    # keeps its sequential meaning (one call per finished window)
+    hooks = replace(hooks, estimate_callback=None)
+
+    def run(pass_predict, latents, pass_generator):
+        return harmonization_pass(
+            pass_predict,
+            latents,
+            level,
+            scheduler,
+            compositor,
+            config,
+            pass_generator,
+            anchors,
+            hooks,
+            pop,
+            bar,
+            history,
+            step_offset=compositor.num_windows * scheduler.num_steps - level,
+        )
+
+    if config.harmonize_population:
+        harmonized, interrupted = run(predict, clean, generator)
+        # after an interrupt: the composites as the sequence left them (the pass's latents are still noisy)
+        final = clean if interrupted else harmonized
+        return finish(hooks.score_predict, final, scheduler, compositor, config, groups, history, pop, interrupted)
+    result = finish(hooks.score_predict, clean, scheduler, compositor, config, groups, history, pop)
+    offsets = torch.arange(groups, device=result.population_index.device)[:, None] * config.population
+    picked = (result.population_index + offsets).reshape(-1)  # each returned row's population row
+    if isinstance(generator, list):
+        generator = [generator[j] for j in picked.tolist()]
+
+    def pass_predict(windows, t, window_rows):
+        # the model's conditioning is chosen by population row (prompt group = row // B): name each row's own
+        own = picked.to(windows.device)[window_rows.sample_index]
+        return predict(windows, t, replace(window_rows, sample_index=own))
+
+    latents, interrupted = run(pass_predict, result.latents, generator)
+    if interrupted:
+        return result
+    return replace(result, latents=latents, stats=pop.total(compositor.stats))
+
+
+def harmonization_pass(
+    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, step_offset=0
+) -> tuple[torch.Tensor, bool]:
+    """Forward-noise finished latents to ``level`` with the exact kernel from the clean end (one draw at their full
+    shape), then finish them with the parallel composition of :meth:`CDGSConfig.harmonization` at
+    ``harmonize_stride``. Returns the latents and whether ``interrupt`` stopped the pass."""
+    pass_config = config.harmonization().replace(num_candidates=1, num_outputs=1)
+    pass_compositor = _harmonization_compositor(compositor, config)
+    shared = pass_compositor.share_candidates
+    if shared is not None:  # a parallel search splits these rows by row
+        pass_compositor.share_candidates = clean.shape[0]
+    scheduler.reset_history()
+    x = scheduler.add_noise(clean, level, generator)
+    hooks.schedule_started(level)
+    try:
+        return parallel_steps(
+            predict,
+            x,
+            level,
+            scheduler,
+            pass_compositor,
+            pass_config,
+            generator,
+            anchors,
+            hooks,
+            pop,
+            bar,
+            history,
+            step_offset=step_offset,
+            phase="harmonise",
+        )
+    finally:
+        pass_compositor.share_candidates = shared
+
+
+def harmonize(
+    predict: WindowPredictor,
+    latents: torch.Tensor,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    config: CDGSConfig | None = None,
+    generator: Generator = None,
+    anchors: Anchors | None = None,
+) -> torch.Tensor:
+    """The harmonisation pass on its own: finished latents `(N, *S)` (clean, e.g. a composite made elsewhere) are
+    forward-noised to ``config``'s ``harmonize_from`` level and finished by the parallel composition with
+    ``harmonize_resample``, ``harmonize_stride`` and ``blend`` (see :class:`CDGSConfig`). Returns `(N, *S)` clean
+    latents. On a seamless sample the pass is a draw from (approximately) the same distribution near it; on a seamed
+    one it averages the overlaps where the seams were.
+
+    Raises:
+        ValueError: if ``config`` asks for no pass (``harmonize_from=1``).
+    """
+    config = config or CDGSConfig()
+    level = config.harmonize_level(scheduler.num_steps)
+    if level is None:
+        raise ValueError(
+            f"`harmonize_from` must be below 1 for a harmonisation pass, got {config.effective_harmonize_from!r}."
+        )
+    hooks = SearchHooks(None, default_progress, None, None, predict)
+    pop = Population(None, latents.shape[0])
+    with default_progress(scheduler.num_steps - level) as bar:
+        out, _ = harmonization_pass(
+            predict, latents, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, None
+        )
+    return out
+
+
+def _harmonization_compositor(compositor: WindowCompositor, config: CDGSConfig) -> WindowCompositor:
+    """The compositor of the harmonisation pass: the plan's, or re-planned at ``harmonize_stride`` along the chain."""
+    axis = compositor.chain_axis
+    plan = compositor.plans[axis]
+    stride = config.harmonize_stride or max(1, plan.window // 4)
+    if stride == plan.stride:
+        return compositor
+    if stride > plan.window:
+        raise ValueError(f"`harmonize_stride` must be at most the window ({plan.window}), got {stride}.")
+    return compositor.with_plan(axis, plan_windows(plan.length, plan.window, stride, circular=plan.circular))
+
+
+def reconstruction_guided_output(
+    predict: WindowPredictor,
+    x: torch.Tensor,
+    i: int,
+    t: torch.Tensor,
+    rows,
+    held: Anchors,
+    scheduler: ResamplingScheduler,
+    compositor: WindowCompositor,
+    weight: float,
+) -> torch.Tensor:
+    """The model output at level ``i`` for windows ``x`` whose ``held`` positions are known, with reconstruction
+    guidance (Ho et al. 2022, Sec. 3.1) on the other positions: x0_b <- x0_b - (w_r sqrt(abar) / 2) grad_{x_b}
+    ||x_a - x0_a(x)||^2, the gradient taken through the model at the VP input; returned as the model output that
+    implies the guided x0, so any scheduler step takes it. Held positions keep the model's own estimate (the loop
+    replaces them by their noised values anyway)."""
+    abar = scheduler.abar(i)
+    mask = held.mask.to(x.device)
+    if not bool(mask.any()):  # nothing held (the first window): the plain model output
+        return compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
+    with torch.enable_grad():
+        model_in = scheduler.model_input(x, i).detach().requires_grad_(True)
+        out = compositor.evaluate(predict, model_in, t, rows)
+        x0 = scheduler.predict_x0(out, model_in, abar)
+        error = (x0 - held.values.to(x0)).masked_fill(~mask, 0.0).pow(2).sum()
+        (grad,) = torch.autograd.grad(error, model_in)
+    # a backward pass costs about two forward ones: counted so that cost comparisons stay honest
+    compositor.stats.add(2 * len(rows), 0, "guidance")
+    x0 = x0.detach()
+    if abar <= 0 or abar >= 1:  # zero SNR: no gradient signal (sqrt(abar) = 0); clean: nothing to guide
+        return out.detach()
+    guided = torch.where(mask, x0, x0 - weight * math.sqrt(abar) / 2 * grad)
+    return model_output_from_x0(guided, model_in.detach(), abar, scheduler.prediction_type).to(out.dtype)
+
+
+def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]:
+    """The order in which the sequential loop generates the windows: outward from the first fixed (anchored) run of
+    positions along the chained axis, nearest first (around the circle for a 360-degree plan), ties left to right.
+    With nothing fixed, or a run at the left edge, that is left to right.
+
+    Growing from one run only means the generated part is always one piece that continues the first anchor; another
+    anchor further on is met once, by the window that bridges to it (as the right end of a chain held at both ends
+    is), never by two pieces grown towards each other. ``fixed``: a bool tensor broadcastable to one latent
+    `(1, *S)`."""
+    m_total = compositor.num_windows
+    axis = compositor.chain_axis
+    plan = compositor.plans[axis]
+    dims = [d for d in range(fixed.ndim) if d != axis]
+    anchored = torch.nonzero(fixed.any(dim=dims).reshape(-1)).flatten().cpu()
+    if anchored.numel() == 0:
+        return list(range(m_total))
+    gaps = torch.nonzero(anchored.diff() > 1).flatten()
+    anchored = anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored  # the first run
+    distance = []
+    for m in range(m_total):
+        positions = plan.index[m % plan.num_windows].cpu()  # the chain plan is the fastest-varying in m
+        gap = (positions[:, None] - anchored[None, :]).abs()
+        if plan.circular:
+            gap = torch.minimum(gap, plan.length - gap)
+        distance.append(int(gap.min()))
+    return sorted(range(m_total), key=lambda m: (distance[m], m))
+
+
+def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:
+    """An index tuple that picks window ``m``'s positions out of a full latent `(B, *S)`, giving `(B, *window)` (the
+    windowed axes stay in place: there is one of them, or they are adjacent, as a panorama's H and W)."""
+    counts = [p.num_windows for p in compositor.plans.values()]
+    per_axis = []
+    for c in reversed(counts):  # the window index is row-major over the plans, the last plan fastest
+        per_axis.append(m % c)
+        m //= c
+    per_axis.reverse()
+    last = max(compositor.plans)
+    index: list = [slice(None)] * (last + 1)
+    for k, (dim, plan) in enumerate(compositor.plans.items()):
+        shape = [1] * len(counts)
+        shape[k] = plan.window
+        index[dim] = plan.index[per_axis[k]].to(device).reshape(shape)
+    return tuple(index)
+
+
+def _write_window(full: torch.Tensor, window: torch.Tensor, index: tuple) -> torch.Tensor:
+    """Writes window values `(B, *window)` into a copy of ``full`` `(B, *S)` at ``index``."""
+    out = full.clone()
+    out[index] = window.to(out.dtype)
+    return out

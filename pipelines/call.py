@@ -1,0 +1,354 @@
+"""One call of a CDGS pipeline (:class:`CDGSPipelineMixin`): its arguments, the scheduler swap, the search's
+config by the one resolution, the generators, the checks every pipeline shares, and the core's search run with
+diffusers' callback, progress and interrupt conventions."""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import logging
+import math
+from collections.abc import Callable
+from types import SimpleNamespace
+
+import torch
+from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+
+from cdgs_gen import (
+    PARALLEL_MODES,
+    CDGSConfig,
+    ResamplingScheduler,
+    SearchGroup,
+    SearchResult,
+    WindowCompositor,
+    check_eta_supported,
+    check_scheduler_supported,
+    guided_search,
+    resolve_search,
+)
+from cdgs_gen.config import SEARCH_KNOBS
+from cdgs_gen.pipelines.conditioning import (
+    CallbackStepState,
+    ModelCaches,
+    RowConditioning,
+    callback_tensors,
+    make_cfg_predictor,
+    read_back_callback,
+)
+from cdgs_gen.resampling import SCHEDULER_CHOICES
+
+logger = logging.getLogger(__name__)
+
+
+def scheduler_from_config(name: str, config) -> object:
+    """A supported scheduler built from another scheduler's config (noise schedule, prediction type, timestep spacing
+    and offset kept). ``name`` is a key of :data:`SCHEDULER_CHOICES`. DDIM is built with ``clip_sample=False`` unless
+    the config says otherwise: the schedulers it replaces (PNDM) never clip, and latents are not in [-1, 1]."""
+    import diffusers
+
+    if name not in SCHEDULER_CHOICES:
+        raise ValueError(f"`scheduler` must be one of {tuple(SCHEDULER_CHOICES)}, got {name!r}.")
+    cls = getattr(diffusers, SCHEDULER_CHOICES[name])
+    overrides = {}
+    if name == "ddim" and "clip_sample" not in dict(config):
+        overrides["clip_sample"] = False
+    if name == "dpm++":
+        overrides["algorithm_type"] = "dpmsolver++"
+    return cls.from_config(config, **overrides)
+
+
+def ensure_supported_scheduler(pipe, fallback: str) -> None:
+    """Real checkpoints ship schedulers the core cannot resample with (Stable Diffusion 1.x / 2.x ship PNDM): replace
+    the pipeline's scheduler by ``fallback`` built from its config, and say so in one logged line. A supported
+    scheduler is left as it is."""
+    try:
+        check_scheduler_supported(pipe.scheduler)
+        return
+    except ValueError:
+        pass
+    before = type(pipe.scheduler).__name__
+    pipe.scheduler = scheduler_from_config(fallback, pipe.scheduler.config)
+    logger.warning(
+        "%s is not supported by CDGS resampling: using %s built from its config (same noise schedule, prediction "
+        "type, spacing and offset). Choose another with `pipe.scheduler = EulerDiscreteScheduler.from_config("
+        "pipe.scheduler.config)` or `cdgs-gen --scheduler {%s}`.",
+        before,
+        type(pipe.scheduler).__name__,
+        "|".join(SCHEDULER_CHOICES),
+    )
+
+
+def candidate_generators(generator, batch_size: int, num_outputs: int, num_candidates: int):
+    """Accepts diffusers' meaning of a generator list, one per output image (``batch_size * num_outputs``), as well as
+    one per candidate (``batch_size * num_candidates``) or a single generator shared by a batch, and returns what the
+    core takes (one, or one per candidate). Each output's generator seeds its share of the candidates from its own
+    stream, so the same list gives the same result, and a prompt in a batch gets what it gets alone with its
+    generator (a single generator for a single output counts as that output's)."""
+    rows, outputs = batch_size * num_candidates, batch_size * num_outputs
+    if isinstance(generator, torch.Generator) and outputs == 1:
+        generator = [generator]  # the generator of the only output: a batch of one gives what a batch of many does
+    if not isinstance(generator, list):
+        return generator
+    if len(generator) == rows:
+        return generator
+    if len(generator) != outputs:
+        raise ValueError(
+            f"`generator` is a list of {len(generator)}; pass one generator, one per output image ({outputs} = batch "
+            f"{batch_size} x {num_outputs}) or one per candidate ({rows} = batch {batch_size} x {num_candidates})."
+        )
+    derived = []
+    for group in range(batch_size):
+        sources = generator[group * num_outputs : (group + 1) * num_outputs]
+        for k in range(num_candidates):
+            source = sources[k % num_outputs]
+            seed = int(torch.randint(0, 2**62, (1,), generator=source, device=source.device).item())
+            derived.append(torch.Generator(device=source.device).manual_seed(seed))
+    return derived
+
+
+OUTPUT_TYPES = ("pil", "np", "pt", "latent")
+
+
+INVERSION_GUIDANCE_CHOICES = "None (the call's guidance_scale), 'sampling', or a number >= 0"
+
+
+def call_arguments(frame_locals: dict) -> SimpleNamespace:
+    """A call's own arguments by the names of its signature (``locals()`` at the top of ``__call__``), so that the
+    shared code reads every knob where the user set it and none is forwarded by hand."""
+    return SimpleNamespace(**{k: v for k, v in frame_locals.items() if k not in ("self", "__class__")})
+
+
+class CDGSPipelineMixin:
+    """What every CDGS pipeline adds to its diffusers parent.
+
+    A subclass sets ``_cdgs_methods`` (the ``method`` values it offers), ``_cdgs_preset`` (the
+    :meth:`CDGSConfig.preset` its defaults come from), ``_cdgs_scheduler`` (the scheduler built when the loaded one
+    cannot be resampled with) and ``_cdgs_outputs`` (the name of its outputs-per-prompt argument), and implements
+    ``_cdgs_defaults(args)`` (fills the geometry a call left None) and ``_check_cdgs(args)`` (its own checks, called
+    from its ``check_inputs``).
+    """
+
+    _cdgs_methods: tuple[str, ...] = ()
+    _cdgs_preset: str = "panorama"
+    _cdgs_scheduler: str = "ddim"
+    _cdgs_outputs: str = "num_images_per_prompt"
+
+    # -- arguments -----------------------------------------------------------------------------------------------
+    def _begin_call(self, frame_locals: dict) -> tuple[SimpleNamespace, CDGSConfig]:
+        """Everything a call does before it encodes its prompts: defaults, the scheduler swap, the search config
+        (validated once, in :class:`CDGSConfig`) and every input check (``check_inputs``, the parent's included)."""
+        args = call_arguments(frame_locals)
+        callback = args.callback_on_step_end
+        if isinstance(callback, (PipelineCallback, MultiPipelineCallbacks)):
+            args.callback_on_step_end_tensor_inputs = callback.tensor_inputs
+        args.callback_on_step_end_tensor_inputs = args.callback_on_step_end_tensor_inputs or ["latents"]
+        ensure_supported_scheduler(self, self._cdgs_scheduler)
+        self._check_call_numbers(args)
+        config = self._search_config(args)
+        self._cdgs_defaults(args)
+        names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
+        self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
+        args.search_group = self._search_group(args)
+        for name, signature in (("callback_on_estimate", "(pipe, i, x0)"), ("callback_on_prune", "(pipe, record)")):
+            hook = getattr(args, name)
+            if hook is not None and not callable(hook):
+                raise ValueError(f"`{name}` must be None or a callable {signature}, got {type(hook).__name__}.")
+        return args, config
+
+    def _search_group(self, args) -> SearchGroup | None:
+        """``parallel`` as the core's :class:`SearchGroup` (None for one process), checked before any work."""
+        parallel = args.parallel
+        if parallel is None:
+            return None
+        if isinstance(parallel, str) and parallel in PARALLEL_MODES:
+            group = SearchGroup(parallel)
+        elif isinstance(parallel, SearchGroup):
+            group = parallel
+        else:
+            raise ValueError(
+                f"`parallel` must be None, one of {PARALLEL_MODES} or a cdgs_gen.SearchGroup, got {parallel!r}."
+            )
+        if args.method == "syncdiffusion":
+            raise ValueError(
+                "`parallel` is not offered with `method='syncdiffusion'`: its LPIPS guidance back-propagates through "
+                "the UNet and the VAE outside the window composition; run it on one process per item (the CLI's "
+                "`--parallel items`)."
+            )
+        group.check_population(args.population)
+        return group
+
+    @staticmethod
+    def _decodes_here(args) -> bool:
+        """Whether this process decodes the result: always alone, process 0 only in a parallel call."""
+        return args.search_group is None or args.search_group.is_main
+
+    def validate_call(self, **kwargs) -> CDGSConfig:
+        """Runs every check a call with these keyword arguments would run, without encoding or generating anything
+        (the CLI checks a whole prompt file before its first item). Returns the call's search config."""
+        bound = inspect.signature(self.__call__).bind(**kwargs)
+        bound.apply_defaults()
+        return self._begin_call(dict(bound.arguments))[1]
+
+    def _search_config(self, args: SimpleNamespace) -> CDGSConfig:
+        """The call's config by the one resolution (:func:`cdgs_gen.resolve_search`: the call's arguments over
+        ``search`` over the pipeline's preset; a flat knob that would have no effect is refused). ``args.method`` and
+        ``args.num_candidates`` are resolved in place."""
+        g = args.inversion_guidance_scale
+        if not (g is None or g == "sampling" or (isinstance(g, (int, float)) and not isinstance(g, bool) and g >= 0)):
+            raise ValueError(f"`inversion_guidance_scale` must be {INVERSION_GUIDANCE_CHOICES}, got {g!r}.")
+        resolved = resolve_search(
+            args.search,
+            method=args.method,
+            num_candidates=args.num_candidates,
+            num_outputs=getattr(args, self._cdgs_outputs),  # validated with the rest, by CDGSConfig (num_outputs)
+            knobs={k: getattr(args, k) for k in SEARCH_KNOBS + ("eta", "return_history")},
+            preset=self._cdgs_preset,
+            methods=self._cdgs_methods,
+            outputs_name=self._cdgs_outputs,
+        )
+        config = resolved.config
+        args.method, args.num_candidates = resolved.method, config.population
+        setattr(args, self._cdgs_outputs, config.num_outputs)
+        check_eta_supported(self.scheduler, config.eta)
+        if config.scores_final() or (config.method == "cdgs" and config.prune_score == "curvature"):
+            # the curvature needs two inversion levels with abar > 0: a too-short schedule is refused here, not at
+            # the first prune (CogVideoX's zero-terminal-SNR first level does not count)
+            from cdgs_gen.population import inversion_levels
+
+            probe = copy.deepcopy(self.scheduler)
+            probe.set_timesteps(args.num_inference_steps)
+            try:
+                inversion_levels(ResamplingScheduler(probe), config)
+            except ValueError as error:
+                raise ValueError(f"`num_inference_steps`={args.num_inference_steps}: {error}") from None
+        return config
+
+    def _check_call_numbers(self, args) -> None:
+        """What every call takes: a positive step count, a finite guidance scale, a known output type."""
+        steps = args.num_inference_steps
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise ValueError(f"`num_inference_steps` must be an int >= 1, got {steps!r}.")
+        g = args.guidance_scale
+        if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g):
+            raise ValueError(f"`guidance_scale` must be a finite number, got {g!r}.")
+        if args.output_type not in OUTPUT_TYPES:
+            raise ValueError(f"`output_type` must be one of {OUTPUT_TYPES}, got {args.output_type!r}.")
+
+    def _check_latents(self, args, shape: tuple[int, ...]) -> None:
+        """Caller latents: a floating tensor of the population's shape, every value finite (checked before work)."""
+        latents = args.latents
+        if latents is None:
+            return
+        if not isinstance(latents, torch.Tensor) or not latents.is_floating_point():
+            raise ValueError(f"`latents` must be a floating-point tensor, got {type(latents).__name__}.")
+        if tuple(latents.shape) != tuple(shape):
+            raise ValueError(
+                f"`latents` must have shape {tuple(shape)} (batch x num_candidates first), got {tuple(latents.shape)}."
+            )
+        if not torch.isfinite(latents).all():
+            raise ValueError("`latents` has NaN or infinite values.")
+
+    def _check_batching_and_layout(self, args, layouts: tuple[str, str], placed_meaning: str) -> None:
+        """``max_batch_windows``, and ``prompt_layout`` among ``layouts`` (a batch, or placed prompts: then
+        ``prompt`` must be a non-empty list of str)."""
+        mbw = args.max_batch_windows
+        if mbw is not None and (not isinstance(mbw, int) or isinstance(mbw, bool) or mbw < 1):
+            raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
+        if args.prompt_layout not in layouts:
+            raise ValueError(f"`prompt_layout` must be one of {layouts}, got {args.prompt_layout!r}.")
+        prompt = args.prompt
+        if args.prompt_layout != layouts[0] and not (
+            isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)
+        ):
+            raise ValueError(
+                f"`prompt_layout={args.prompt_layout!r}` {placed_meaning}; `prompt` must be a non-empty list of str, "
+                f"got {prompt!r}."
+            )
+
+    # -- the search ----------------------------------------------------------------------------------------------
+    def _predictors(self, args, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None):
+        """The sampling predictor and the scoring one. Scores (prunes and the final ranking) are measured at one
+        guidance scale for the whole call: ``inversion_guidance_scale`` (default the call's ``guidance_scale``), so a
+        dynamic CFG schedule or a step-end callback that changes the sampling scale does not change the field the
+        candidates are ranked in; ``"sampling"`` scores with whatever scale the sampler has at that moment.
+        Returns ``(predict, score_predict, caches)``: the model's cache hooks (:class:`ModelCaches`) keep a state per
+        row group for sampling and compute the scores in full."""
+        caches = ModelCaches(getattr(self, "transformer", None) or getattr(self, "unet", None))
+        predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches)
+        g = args.inversion_guidance_scale
+        if g == "sampling":
+            score = make_cfg_predictor(self, conditioning, model_call, use_cfg, caches=caches, fresh_cache=True)
+            return predict, score, caches
+        scale = float(args.guidance_scale if g is None else g)
+        score_use_cfg = None if use_cfg is None else (use_cfg and scale > 1)
+        score = make_cfg_predictor(
+            self, conditioning, model_call, score_use_cfg, scale, caches=caches, fresh_cache=True
+        )
+        return predict, score, caches
+
+    def _run_search(
+        self,
+        args,
+        config: CDGSConfig,
+        predictors: tuple,
+        latents: torch.Tensor,
+        compositor: WindowCompositor,
+        conditioning: RowConditioning,
+        callback_names: dict[str, str],
+        generator,
+        guidance=None,
+        anchors=None,
+    ) -> SearchResult:
+        """The core's search with diffusers' conventions: ``callback_on_step_end`` sees the parent's tensors (and
+        what it returns is read back), the pipeline's progress bar, ``pipe._interrupt`` stops the loop."""
+        callback = args.callback_on_step_end
+        tensor_inputs = args.callback_on_step_end_tensor_inputs
+        per_step = CallbackStepState(self, conditioning)
+
+        def step_callback(i, t, current):
+            if callback is None:
+                return None
+            # the parent's loop variables: SD / SDXL decide CFG at every step (a cutoff callback turns it off);
+            # CogVideoX fixes it at the call's start (no negative branch in ``conditioning`` without it)
+            cfg = bool(getattr(self, "do_classifier_free_guidance", conditioning.negative is not None))
+            local = {"latents": current, **callback_tensors(conditioning, callback_names, cfg)}
+            outputs = callback(self, i, t, {k: local[k] for k in tensor_inputs}) or {}
+            read_back_callback(conditioning, callback_names, outputs)
+            per_step.record(i)
+            return outputs.get("latents")
+
+        def progress(total):
+            bar = self.progress_bar(total=total)
+            if "desc" not in getattr(self, "_progress_bar_config", {}):  # a caller's own label (the CLI's item) stays
+                bar.set_description(f"CDGS {args.method}")
+            return bar
+
+        predict, score_predict, caches = predictors
+
+        def schedule_started(first):
+            caches.restart()
+            if callback is not None:
+                per_step.restart(first)
+
+        return guided_search(
+            predict,
+            latents,
+            ResamplingScheduler(self.scheduler),
+            compositor,
+            config,
+            generator=generator,
+            anchors=anchors,
+            step_callback=step_callback,
+            progress_bar=progress,
+            guidance=guidance,
+            interrupt=lambda: bool(getattr(self, "_interrupt", False)),
+            score_predict=score_predict,
+            group=args.search_group,
+            estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
+            prune_callback=None if args.callback_on_prune is None else (lambda r: args.callback_on_prune(self, r)),
+            schedule_start_callback=schedule_started,
+        )
+
+    def _estimates(self, args):
+        """``callback_on_estimate(pipe, i, x0)`` as the core's estimate hook."""
+        return lambda i, x0: args.callback_on_estimate(self, i, x0)

@@ -1,0 +1,306 @@
+"""The long-video body (:class:`CDGSVideoMixin`): windows along the latent frames, a clip, an image or keyframes as
+anchors, and streamed generation in chunks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cdgs_gen.config import METHODS_BY_KIND
+from cdgs_gen.pipelines.call import CDGSPipelineMixin
+from cdgs_gen.pipelines.conditioning import prompt_batch_size
+from cdgs_gen.pipelines.panorama_body import image_pixels
+
+VIDEO_METHODS = METHODS_BY_KIND["video"]
+
+
+VIDEO_PROMPT_LAYOUTS = ("batch", "time")
+
+
+VIDEO_SCHEDULERS = ("CogVideoXDDIMScheduler", "CogVideoXDPMScheduler", "DDIMScheduler")
+
+
+def video_pixels(video, name: str = "video") -> torch.Tensor:
+    """Frames (a list of PIL images / `(H, W, 3)` arrays, an `(F, H, W, 3)` array, or an `(F, 3, H, W)` tensor; in
+    [0, 1], uint8 arrays in 0..255) -> `(F, 3, H, W)` float in [-1, 1]."""
+    is_stack = (isinstance(video, np.ndarray) and video.ndim == 4) or (
+        isinstance(video, torch.Tensor) and video.ndim == 4 and video.shape[1] == 3
+    )
+    if not (isinstance(video, (list, tuple)) or is_stack):
+        described = tuple(video.shape) if hasattr(video, "shape") else type(video).__name__
+        raise ValueError(
+            f"`{name}` must be a list of frames, an (F, H, W, 3) array or an (F, 3, H, W) tensor, got {described}."
+        )
+    if len(video) == 0:
+        raise ValueError(f"`{name}` has no frames.")
+    frames = [image_pixels(frame, f"{name}[{k}]") for k, frame in enumerate(video)]
+    if len({tuple(f.shape) for f in frames}) > 1:
+        raise ValueError(
+            f"`{name}`: every frame must have the same size, got {sorted({f.shape[-2:] for f in frames})}."
+        )
+    return torch.cat(frames)
+
+
+@dataclass
+class VideoAnchor:
+    """Pixel frames `(F, 3, H, W)` in [-1, 1] to encode with the causal VAE, and the latent frames they fix: the
+    encoded latents ``take`` (a slice of the encoding) go to latent positions ``start`` onwards."""
+
+    frames: torch.Tensor
+    start: int
+    take: slice
+
+
+def place_video_anchors(video, image, keyframes, num_frames: int, height: int, width: int, temporal: int):
+    """Validates ``video`` / ``image`` / ``keyframes`` against the output's frames and size; each error names the
+    argument. The causal VAE's first-latent rule: latent 0 stands for pixel frame 0 alone, latent k >= 1 for frames
+    4k-3..4k (``temporal`` = 4). So ``video`` (the frames to continue) must have 4k+1 frames and fixes latents 0..k;
+    ``image`` is a one-frame ``video``; a keyframe at frame 0 fixes latent 0, and one at frame f = 4k (k >= 1)
+    fixes latent k, encoded as the image held still over frames 4k-3..4k (a still 4k+1-frame clip whose last latent
+    is taken), so the output holds the keyframe for those four frames."""
+    if video is not None and image is not None:
+        raise ValueError("pass either `video` (frames to continue) or `image` (the first frame), not both.")
+    anchors, fixed = [], set()
+
+    def check_size(frames, name):
+        if tuple(frames.shape[-2:]) != (height, width):
+            raise ValueError(
+                f"`{name}` frames are {frames.shape[-2]}x{frames.shape[-1]} px; the video is {height}x{width} "
+                "(pass height / width to match, or resize the frames)."
+            )
+
+    if image is not None:
+        video, video_name = [image], "image"
+    else:
+        video_name = "video"
+    if video is not None:
+        frames = video_pixels(video, video_name)
+        check_size(frames, video_name)
+        count = frames.shape[0]
+        if (count - 1) % temporal:
+            trimmed = (count - 1) // temporal * temporal + 1
+            raise ValueError(
+                f"`{video_name}` has {count} frames; the causal VAE needs {temporal}k+1 (1, 5, 9, ...): frame 0 is "
+                f"one latent, every later {temporal} frames another. Trim it to {trimmed}."
+            )
+        if count > num_frames:
+            raise ValueError(f"`{video_name}` has {count} frames, more than `num_frames`={num_frames}.")
+        latents = (count - 1) // temporal + 1
+        anchors.append(VideoAnchor(frames, 0, slice(0, latents)))
+        fixed.update(range(latents))
+    if keyframes is not None:
+        if not isinstance(keyframes, dict) or not keyframes:
+            raise ValueError(
+                f"`keyframes` must be a non-empty dict of frame index -> image, got {type(keyframes).__name__}."
+            )
+        for index, frame in sorted(keyframes.items(), key=lambda kv: kv[0] if isinstance(kv[0], int) else -1):
+            if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < num_frames:
+                raise ValueError(f"`keyframes` index {index!r} must be an int frame in [0, {num_frames - 1}].")
+            if index % temporal:
+                below = index // temporal * temporal
+                raise ValueError(
+                    f"`keyframes` frame {index} is not on the latent grid: a keyframe fixes one latent, at frame 0 or "
+                    f"a multiple of {temporal} (e.g. {below} or {below + temporal})."
+                )
+            pixels = image_pixels(frame, f"keyframes[{index}]")
+            check_size(pixels, f"keyframes[{index}]")
+            k = index // temporal
+            if k in fixed:
+                raise ValueError(
+                    f"`keyframes` frame {index} (latent {k}) is already fixed by `{video_name}` or another keyframe."
+                )
+            fixed.add(k)
+            still = pixels.expand(1 + temporal if k else 1, -1, -1, -1)
+            anchors.append(VideoAnchor(still, k, slice(-1, None)))
+    return anchors
+
+
+class CDGSVideoMixin(CDGSPipelineMixin):
+    """The long-video pipeline's defaults, checks and anchors (its body is its ``__call__``)."""
+
+    _cdgs_methods = VIDEO_METHODS
+    _cdgs_preset = "video"
+    _cdgs_scheduler = "cogvideox-ddim"
+    _cdgs_outputs = "num_videos_per_prompt"
+
+    def _video_anchors(self, args, latent_shape: tuple[int, ...], device, dtype):
+        """The core's :class:`~cdgs_gen.Anchors` over the video's latent frames for ``video`` / ``image`` /
+        ``keyframes`` (None without them): each encoded by the causal VAE (the posterior's mode, times the image
+        scaling factor, as the parent's image-to-video pipeline does)."""
+        from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion_img2img import retrieve_latents
+
+        from cdgs_gen import Anchors
+
+        placed = args.video_anchors  # validated and converted once, by the call's checks
+        if not placed:
+            return None
+        _, f, c, h, w = latent_shape
+        mask = torch.zeros(1, f, 1, 1, 1, dtype=torch.bool, device=device)
+        values = torch.zeros(1, f, c, h, w, dtype=dtype, device=device)
+        for anchor in placed:
+            clip = anchor.frames.permute(1, 0, 2, 3)[None].to(self.vae.device, self.vae.dtype)  # (1, 3, F, H, W)
+            z = retrieve_latents(self.vae.encode(clip), sample_mode="argmax") * self.vae_scaling_factor_image
+            z = z.permute(0, 2, 1, 3, 4)[:, anchor.take]  # (1, F_taken, C, h, w)
+            values[:, anchor.start : anchor.start + z.shape[1]] = z.to(device, dtype)
+            mask[:, anchor.start : anchor.start + z.shape[1]] = True
+        return Anchors(mask=mask, values=values)
+
+    def _check_streaming(self, args, batch: int, placed) -> None:
+        """Streaming makes one video, chunk by chunk, from a batch prompt; each error names the argument."""
+        if not callable(args.frame_sink):
+            raise ValueError(
+                f"`frame_sink` must be callable (it receives each chunk's frames), got {args.frame_sink!r}."
+            )
+        if batch * args.num_videos_per_prompt != 1:
+            raise ValueError(
+                f"streaming makes one video: one prompt and `num_videos_per_prompt`=1, got {batch} prompt(s) x "
+                f"{args.num_videos_per_prompt}."
+            )
+        if args.prompt_layout != "batch":
+            raise ValueError("`prompt_layout`='time' is not offered when streaming (each chunk is placed on its own).")
+        if args.latents is not None:
+            raise ValueError("`latents` cannot be given when streaming: each chunk draws its own noise.")
+        if args.keyframes is not None:
+            raise ValueError("`keyframes` are not offered when streaming; `video` / `image` are.")
+        chunk = self._stream_chunk(args)
+        window = args.window_frames
+        if chunk <= window:
+            raise ValueError(
+                f"`stream_chunk_frames` must give more latent frames than one window ({window}), got {chunk}."
+            )
+        if placed and placed[0].take.stop >= chunk:
+            name = "image" if args.image is not None else "video"
+            raise ValueError(
+                f"`{name}` fills {placed[0].take.stop} latent frames, not fewer than one stream chunk ({chunk}): pass "
+                "a larger `stream_chunk_frames`."
+            )
+
+    def _stream_chunk(self, args) -> int:
+        """Latent frames per stream chunk: ``stream_chunk_frames`` (pixel frames, 4k+1) or two windows."""
+        if args.stream_chunk_frames is None:
+            return 2 * args.window_frames
+        frames, temporal = args.stream_chunk_frames, self.vae_scale_factor_temporal
+        if not isinstance(frames, int) or frames < 1 or (frames - 1) % temporal:
+            raise ValueError(f"`stream_chunk_frames` must be of the form {temporal}k+1 pixel frames, got {frames!r}.")
+        return (frames - 1) // temporal + 1
+
+    def _stream(self, args, run_chunk, decode, generator, device, dtype):
+        """Generates the video in chunks of latent frames with flat memory, handing each chunk's final frames to
+        ``args.frame_sink`` as soon as they are final.
+
+        Chunk c covers latent frames [start, start + L) and holds the frames an earlier chunk finished in that range
+        as anchors (at least the window overlap, ``window - stride``), so each chunk continues the last; only the
+        newly finished latents' frames go out. The causal VAE decodes a chunk from its first latent, and the frames
+        of the anchored latents are dropped (so each pixel frame is written once: 1 + 4 (F - 1) in all).
+        ``run_chunk(noise, anchors, length)`` runs the search on one chunk and returns the core's result;
+        ``decode(z)`` gives `(F, H, W, 3)` frames in [0, 1]. Returns the window evaluations per phase, summed."""
+        from cdgs_gen import Anchors
+
+        total = (args.num_frames - 1) // self.vae_scale_factor_temporal + 1
+        chunk = self._stream_chunk(args)
+        overlap = max(1, args.window_frames - args.stride)
+        cfg = self.transformer.config
+        carried = None  # the finished latents a next chunk may hold: (1, <= chunk, C, h, w)
+        finished, evaluations = 0, {}
+        while finished < total:
+            start = 0 if finished == 0 else max(0, min(finished - overlap, total - chunk))
+            length = min(chunk, total - start)
+            noise = self.prepare_latents(
+                args.num_candidates,
+                cfg.in_channels,
+                (length - 1) * self.vae_scale_factor_temporal + 1,
+                args.height,
+                args.width,
+                dtype,
+                device,
+                generator,
+                None,
+            )
+            anchors = None
+            held = finished - start
+            if held > 0:
+                mask = torch.zeros(1, length, 1, 1, 1, dtype=torch.bool, device=device)
+                mask[:, :held] = True
+                values = torch.zeros(1, length, *noise.shape[2:], dtype=dtype, device=device)
+                values[:, :held] = carried[:, carried.shape[1] - held :]
+                anchors = Anchors(mask=mask, values=values)
+            else:  # the caller's video / image (if any) starts the first chunk
+                anchors = self._video_anchors(args, (1, length, *noise.shape[2:]), device, dtype)
+            result = run_chunk(noise, anchors, length)
+            for phase, count in result.stats.by_phase.items():
+                evaluations[phase] = evaluations.get(phase, 0) + count
+            best = result.latents[:1].to(dtype)
+            if self._decodes_here(args):
+                frames = decode(best)  # (1 + 4 (length - 1), H, W, 3)
+                drop = 0 if held <= 0 else 1 + self.vae_scale_factor_temporal * (held - 1)
+                args.frame_sink(frames[drop:])
+            carried = best if carried is None else torch.cat([carried, best[:, held:]], dim=1)[:, -chunk:]
+            finished = start + length
+            if getattr(self, "_interrupt", False):
+                break
+        return evaluations
+
+    def native_latent_frames(self) -> int:
+        """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
+        cfg = self.transformer.config
+        frames = (cfg.sample_frames - 1) // self.vae_scale_factor_temporal + 1
+        p_t = cfg.patch_size_t
+        return frames if not p_t else -(-frames // p_t) * p_t
+
+    def _cdgs_defaults(self, args) -> None:
+        """The window is the native clip, the stride half of it (rounded up); height and width the model's."""
+        cfg = self.transformer.config
+        args.height = args.height or cfg.sample_height * self.vae_scale_factor_spatial
+        args.width = args.width or cfg.sample_width * self.vae_scale_factor_spatial
+        if args.window_frames is None:
+            args.window_frames = self.native_latent_frames()
+        if args.stride is None and isinstance(args.window_frames, int):
+            args.stride = -(-args.window_frames // 2)
+
+    def _check_cdgs(self, args) -> None:
+        """4k+1 frames, windows that fit the video and the transformer's temporal patches, layout and weights."""
+        temporal = self.vae_scale_factor_temporal
+        num_frames = args.num_frames
+        if not isinstance(num_frames, int) or num_frames < 1 or (num_frames - 1) % temporal:
+            raise ValueError(f"`num_frames` must be of the form {temporal}k+1 (e.g. 49, 97, 349), got {num_frames!r}.")
+        latent_frames = (num_frames - 1) // temporal + 1
+        window = args.window_frames
+        if not isinstance(window, int) or window < 1 or window > latent_frames:
+            raise ValueError(
+                f"`window_frames` must be an int in [1, {latent_frames}] latent frames (num_frames={num_frames} "
+                f"gives {latent_frames}), got {window!r}."
+            )
+        p_t = self.transformer.config.patch_size_t
+        if p_t and window % p_t:
+            raise ValueError(
+                f"`window_frames` must be a multiple of the transformer's patch_size_t={p_t}, got {window}."
+            )
+        if not isinstance(args.stride, int) or not 1 <= args.stride <= window:
+            raise ValueError(
+                f"`stride` must be an int in [1, window_frames={window}] latent frames, got {args.stride!r}."
+            )
+        self._check_batching_and_layout(args, VIDEO_PROMPT_LAYOUTS, "is a prompt schedule along one video")
+        w = args.first_latent_weight
+        if not isinstance(w, (int, float)) or not 0 < w <= 1:
+            raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
+        args.population = batch * args.num_candidates
+        cfg = self.transformer.config
+        f = self.vae_scale_factor_spatial
+        self._check_latents(
+            args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
+        )
+        args.video_anchors = place_video_anchors(
+            args.video, args.image, args.keyframes, num_frames, args.height, args.width, self.vae_scale_factor_temporal
+        )
+        if args.frame_sink is not None:
+            self._check_streaming(args, batch, args.video_anchors)
+        elif args.stream_chunk_frames is not None:
+            raise ValueError("`stream_chunk_frames` only applies when streaming: pass a `frame_sink` too.")
+        if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
+            raise ValueError(
+                f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
+                f"{', '.join(VIDEO_SCHEDULERS)}."
+            )
