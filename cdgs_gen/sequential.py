@@ -5,13 +5,13 @@ final ranking."""
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import torch
 from diffusers.utils.torch_utils import randn_tensor
 
-from .compositor import WindowCompositor, WindowPredictor
-from .config import COMPOSITIONS, METHODS, CDGSConfig  # noqa: F401  (re-exported: the search's names)
+from .compositor import WindowCompositor, WindowPredictor, WindowRows
+from .config import CDGSConfig
 from .overlap import parallel_steps
 from .population import Anchors, Population, SearchHooks, SearchResult, StepRecord, curvature, default_progress, finish
 from .pruning import (
@@ -25,6 +25,40 @@ from .resampling import (
     model_output_from_x0,
 )
 from .windows import plan_windows
+
+
+@dataclass
+class _Canvas:
+    """The population as the sequence builds it: ``clean`` holds the positions finished so far (``finished``, the
+    anchors included), ``noise`` the starting noise of the positions still to come, ``cumulative`` each candidate's
+    summed curvature over its finished windows."""
+
+    noise: torch.Tensor
+    clean: torch.Tensor
+    finished: torch.BoolTensor
+    cumulative: torch.Tensor
+
+    def write(self, window: _Window, x: torch.Tensor) -> None:
+        """Window ``window`` is finished with latents ``x`` (its held positions keep their values)."""
+        self.clean = _write_window(self.clean, torch.where(window.held, window.held_values.to(x), x), window.where)
+        self.finished = _write_window(self.finished, torch.ones_like(window.held[:1]), window.where)
+
+
+@dataclass
+class _Window:
+    """Window ``m``, ``k``-th in the order: its rows, the index of its positions in the full latent, which of them
+    are held (finished or anchored) and their values."""
+
+    k: int
+    m: int
+    rows: WindowRows
+    where: tuple
+    held: torch.BoolTensor
+    held_values: torch.Tensor
+
+    @property
+    def anchor(self) -> Anchors:
+        return Anchors(mask=self.held, values=self.held_values)
 
 
 def sequential_generation(
@@ -43,119 +77,159 @@ def sequential_generation(
     window, with that window's latents. After an ``interrupt`` the finished windows come back (the
     positions no window finished are zero), unranked.
     """
-    step_callback, guidance, interrupt, score_predict = (
-        hooks.step_callback,
-        hooks.guidance,
-        hooks.interrupt,
-        hooks.score_predict,
-    )
     b = config.population
-    groups = latents.shape[0] // b
-    n = scheduler.num_steps
-    batch = latents.shape[0]
+    groups, n, batch, m_total = latents.shape[0] // b, scheduler.num_steps, latents.shape[0], compositor.num_windows
     rows_all = compositor.rows(batch, latents.device)
-    m_total = compositor.num_windows
-    noise = latents
-    cumulative = torch.zeros(batch, dtype=torch.float64, device=latents.device)
-    prunes = config.method == "cdgs" and config.num_elites < b
     finished = torch.zeros(1, *latents.shape[1:], dtype=torch.bool, device=latents.device)
     clean = torch.zeros_like(latents)
     if anchors is not None:
         finished = finished | anchors.mask.to(latents.device).expand_as(finished)
         clean = anchors.hold(clean)
-    progress = hooks.progress_bar
+    canvas = _Canvas(latents, clean, finished, torch.zeros(batch, dtype=torch.float64, device=latents.device))
+    prunes = config.method == "cdgs" and config.num_elites < b
     history: list[StepRecord] | None = [] if config.return_history else None
-    order = window_order(compositor, finished)
     harmonize_at = config.harmonize_level(n)
-    with progress(m_total * n + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
-        for k, m in enumerate(order):
-            rows = rows_all.select(torch.arange(batch, device=latents.device) * m_total + m)
-            where = _window_index(compositor, m, latents.device)
-            held = finished[where].expand(batch, *compositor.window_shape(latents.shape))
-            held_values = clean[where]
-            if bool(held.all()):  # inside the anchors: nothing to generate, no model call
+    with hooks.progress_bar(m_total * n + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
+        for k, m in enumerate(window_order(compositor, canvas.finished)):
+            window = _window(compositor, canvas, rows_all, k, m, latents)
+            if bool(window.held.all()):  # inside the anchors: nothing to generate, no model call
                 bar.update(n)
                 continue
-            window_anchor = Anchors(mask=held, values=held_values)
-            x = window_anchor.inpaint(noise[where], 0, scheduler, generator)
-            scheduler.reset_history()
-            hooks.schedule_started(0)
             bar.set_postfix(window=f"{k + 1}/{m_total}", phase="sample", refresh=False)
-            for i in range(n):
-                pop.at("step", k * n + i)
-                if pop.interrupted(interrupt):
-                    return finish(
-                        score_predict, clean, scheduler, compositor, config, groups, history, pop, interrupted=True
-                    )
-                t = scheduler.timesteps[i]
-                if guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
-                    x = guidance(i, t, x)
-                resample = config.resample_at(i, n)
-                for u in range(resample):
-                    if config.held_positions == "reconstruction":
-                        out = reconstruction_guided_output(
-                            predict, x, i, t, rows, window_anchor, scheduler, compositor, config.reconstruction_weight
-                        )
-                    else:
-                        out = compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
-                    x_next = window_anchor.inpaint(
-                        scheduler.step(out, i, x, generator, eta=config.eta), i + 1, scheduler, generator
-                    )
-                    if u < resample - 1:
-                        x = scheduler.renoise(x_next, i, generator)
-                        scheduler.reset_history()
-                x = x_next
-                if step_callback is not None:
-                    canvas = _write_window(
-                        torch.where(finished, clean, noise), torch.where(held, held_values, x), where
-                    )
-                    changed = step_callback(i, t, canvas)
-                    if changed is not None:  # read back as shown: finished -> clean, window -> x, the rest -> noise
-                        in_window = _write_window(torch.zeros_like(finished), torch.ones_like(held[:1]), where)
-                        clean = torch.where(finished, changed, clean)
-                        held_values = torch.where(held, changed[where], held_values)
-                        window_anchor = Anchors(mask=held, values=held_values)
-                        x = torch.where(held, x, changed[where])
-                        noise = torch.where(finished | in_window, noise, changed)
-                if history is not None:
-                    history.append(StepRecord(step=k * n + i, timestep=float(t), resample=resample, pruned=False))
-                bar.update()
-            clean = _write_window(clean, torch.where(held, held_values.to(x), x), where)
-            finished = _write_window(finished, torch.ones_like(held[:1]), where)
-            if prunes and k < m_total - 1 and k % config.prune_every == 0:
-                # guided search over the sequence: rank by the summed curvature of the finished windows, keep the K
-                # best, refill; the copies draw fresh noise for the positions still to come, so they diverge
-                pop.at("prune", k * n + n - 1)
-                bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune", refresh=True)
-                g = curvature(score_predict, clean[where], rows, scheduler, compositor, config, phase="prune")
-                cumulative = cumulative + pop.gather(g).double()
-                scores = cumulative.reshape(groups, b)
-                index = refill_index(distinct_elites(scores, pop.digests(clean), config.num_elites), b)
-                copies = refill_copies(b, config.num_elites, groups, latents.device)
-                copies = copies.reshape(-1, *([1] * (latents.ndim - 1)))
-                fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
-                clean, cumulative = pop.take(clean, index), cumulative[index]
-                noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(noise, index))
-                record = StepRecord(
-                    step=k * n + n - 1,
-                    timestep=float(scheduler.timesteps[-1]),
-                    resample=config.resample_at(n - 1, n),
-                    pruned=True,
-                    scores=scores.tolist(),
-                    survivors=index.tolist(),
+            x = _denoise_window(
+                predict, window, canvas, scheduler, compositor, config, generator, hooks, pop, bar, history
+            )
+            if x is None:  # interrupted
+                return finish(
+                    hooks.score_predict, canvas.clean, scheduler, compositor, config, groups, history, pop, True
                 )
-                if history is not None:
-                    history[-1] = record
-                if hooks.prune_callback is not None:
-                    hooks.prune_callback(record)
+            canvas.clean = _write_window(
+                canvas.clean, torch.where(window.held, window.held_values.to(x), x), window.where
+            )
+            canvas.finished = _write_window(canvas.finished, torch.ones_like(window.held[:1]), window.where)
+            if prunes and k < m_total - 1 and k % config.prune_every == 0:
+                bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune", refresh=True)
+                _sequential_prune(canvas, window, scheduler, compositor, config, generator, hooks, pop, history)
             if hooks.estimate_callback is not None:
-                hooks.estimate_callback(k + 1, clean)
+                hooks.estimate_callback(k + 1, canvas.clean)
         if harmonize_at is None:
             bar.set_postfix(window=f"{m_total}/{m_total}", phase="rank", refresh=True)
-            return finish(score_predict, clean, scheduler, compositor, config, groups, history, pop)
+            return finish(hooks.score_predict, canvas.clean, scheduler, compositor, config, groups, history, pop)
         return _harmonize_and_finish(
-            predict, clean, harmonize_at, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+            predict,
+            canvas.clean,
+            harmonize_at,
+            scheduler,
+            compositor,
+            config,
+            generator,
+            anchors,
+            hooks,
+            pop,
+            bar,
+            history,
         )
+
+
+def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, latents) -> _Window:
+    """Window ``m`` of every candidate, with the positions the canvas holds there."""
+    batch = latents.shape[0]
+    rows = rows_all.select(torch.arange(batch, device=latents.device) * compositor.num_windows + m)
+    where = _window_index(compositor, m, latents.device)
+    held = canvas.finished[where].expand(batch, *compositor.window_shape(latents.shape))
+    return _Window(k, m, rows, where, held, canvas.clean[where])
+
+
+def _denoise_window(
+    predict, window: _Window, canvas: _Canvas, scheduler, compositor, config, generator, hooks, pop, bar, history
+) -> torch.Tensor | None:
+    """All steps of one window from its starting noise, its held positions inpainted at every level (RePaint);
+    the window's clean latents, or None when interrupted."""
+    n = scheduler.num_steps
+    x = window.anchor.inpaint(canvas.noise[window.where], 0, scheduler, generator)
+    scheduler.reset_history()
+    hooks.schedule_started(0)
+    for i in range(n):
+        pop.at("step", window.k * n + i)
+        if pop.interrupted(hooks.interrupt):
+            return None
+        t = scheduler.timesteps[i]
+        if hooks.guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
+            x = hooks.guidance(i, t, x)
+        resample = config.resample_at(i, n)
+        x = _window_step(predict, x, i, t, resample, window, scheduler, compositor, config, generator)
+        if hooks.step_callback is not None:
+            x = _show_canvas(hooks.step_callback, i, t, x, window, canvas)
+        if history is not None:
+            history.append(StepRecord(step=window.k * n + i, timestep=float(t), resample=resample, pruned=False))
+        bar.update()
+    return x
+
+
+def _window_step(predict, x, i, t, resample, window: _Window, scheduler, compositor, config, generator):
+    """Step ``i`` of one window: U(t) = ``resample`` evaluations, each followed by the step and the held positions
+    inpainted at the next level, and (but the last) a jump back to level ``i`` by the exact forward kernel."""
+    anchor = window.anchor
+    for u in range(resample):
+        if config.held_positions == "reconstruction":
+            out = reconstruction_guided_output(
+                predict, x, i, t, window.rows, anchor, scheduler, compositor, config.reconstruction_weight
+            )
+        else:
+            out = compositor.evaluate(predict, scheduler.model_input(x, i), t, window.rows)
+        x_next = anchor.inpaint(scheduler.step(out, i, x, generator, eta=config.eta), i + 1, scheduler, generator)
+        if u < resample - 1:
+            x = scheduler.renoise(x_next, i, generator)
+            scheduler.reset_history()
+    return x_next
+
+
+def _show_canvas(step_callback, i, t, x, window: _Window, canvas: _Canvas) -> torch.Tensor:
+    """The step callback sees the whole population (finished positions clean, the window at its level, the rest
+    their starting noise); what it returns is read back the same way. Returns the window's latents."""
+    shown = _write_window(
+        torch.where(canvas.finished, canvas.clean, canvas.noise),
+        torch.where(window.held, window.held_values, x),
+        window.where,
+    )
+    changed = step_callback(i, t, shown)
+    if changed is None:
+        return x
+    in_window = _write_window(torch.zeros_like(canvas.finished), torch.ones_like(window.held[:1]), window.where)
+    canvas.clean = torch.where(canvas.finished, changed, canvas.clean)
+    window.held_values = torch.where(window.held, changed[window.where], window.held_values)
+    canvas.noise = torch.where(canvas.finished | in_window, canvas.noise, changed)
+    return torch.where(window.held, x, changed[window.where])
+
+
+def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, compositor, config, generator, hooks, pop, history):
+    """Guided search over the sequence: rank by the summed curvature of the finished windows, keep the K best and
+    refill; the copies draw fresh noise for the positions still to come, so they diverge."""
+    b, n = config.population, scheduler.num_steps
+    latents = canvas.noise
+    groups = latents.shape[0] // b
+    pop.at("prune", window.k * n + n - 1)
+    g = curvature(hooks.score_predict, canvas.clean[window.where], window.rows, scheduler, compositor, config, "prune")
+    canvas.cumulative = canvas.cumulative + pop.gather(g).double()
+    scores = canvas.cumulative.reshape(groups, b)
+    index = refill_index(distinct_elites(scores, pop.digests(canvas.clean), config.num_elites), b)
+    copies = refill_copies(b, config.num_elites, groups, latents.device)
+    copies = copies.reshape(-1, *([1] * (latents.ndim - 1)))
+    fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+    canvas.clean, canvas.cumulative = pop.take(canvas.clean, index), canvas.cumulative[index]
+    canvas.noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(canvas.noise, index))
+    record = StepRecord(
+        step=window.k * n + n - 1,
+        timestep=float(scheduler.timesteps[-1]),
+        resample=config.resample_at(n - 1, n),
+        pruned=True,
+        scores=scores.tolist(),
+        survivors=index.tolist(),
+    )
+    if history is not None:
+        history[-1] = record
+    if hooks.prune_callback is not None:
+        hooks.prune_callback(record)
 
 
 def _harmonize_and_finish(

@@ -118,14 +118,24 @@ def call_arguments(frame_locals: dict) -> SimpleNamespace:
     return SimpleNamespace(**{k: v for k, v in frame_locals.items() if k not in ("self", "__class__")})
 
 
+class ResolvedCall(SimpleNamespace):
+    """A call once :meth:`CDGSPipelineMixin._begin_call` has resolved it: every argument of the signature with its
+    default filled, plus what the call derived (``population``, the anchors, ``search_group``). Read-only: the
+    bodies read it and nothing writes into it."""
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"a resolved call is read-only: `{name}` cannot be set after _begin_call")
+
+
 class CDGSPipelineMixin:
     """What every CDGS pipeline adds to its diffusers parent.
 
     A subclass sets ``_cdgs_methods`` (the ``method`` values it offers), ``_cdgs_preset`` (the
     :meth:`CDGSConfig.preset` its defaults come from), ``_cdgs_scheduler`` (the scheduler built when the loaded one
     cannot be resampled with) and ``_cdgs_outputs`` (the name of its outputs-per-prompt argument), and implements
-    ``_cdgs_defaults(args)`` (fills the geometry a call left None) and ``_check_cdgs(args)`` (its own checks, called
-    from its ``check_inputs``).
+    ``_cdgs_defaults(args)`` (fills the geometry a call left None), ``_check_cdgs(args)`` (its own checks, called
+    from its ``check_inputs``; they only read) and ``_prepare_cdgs(args) -> dict`` (what the call derives once its
+    inputs are checked: ``population`` and the anchors).
     """
 
     _cdgs_methods: tuple[str, ...] = ()
@@ -134,9 +144,11 @@ class CDGSPipelineMixin:
     _cdgs_outputs: str = "num_images_per_prompt"
 
     # -- arguments -----------------------------------------------------------------------------------------------
-    def _begin_call(self, frame_locals: dict) -> tuple[SimpleNamespace, CDGSConfig]:
-        """Everything a call does before it encodes its prompts: defaults, the scheduler swap, the search config
-        (validated once, in :class:`CDGSConfig`) and every input check (``check_inputs``, the parent's included)."""
+    def _begin_call(self, frame_locals: dict) -> tuple[ResolvedCall, CDGSConfig]:
+        """Everything a call does before it encodes its prompts, in order: the scheduler swap, the search config
+        (the one resolution), the geometry defaults, every input check (``check_inputs``, the parent's included;
+        checks only read), then the inputs prepared once (``_prepare_cdgs``: population, anchors) and the process
+        group. Returns the call, read-only, and its config."""
         args = call_arguments(frame_locals)
         callback = args.callback_on_step_end
         if isinstance(callback, (PipelineCallback, MultiPipelineCallbacks)):
@@ -148,14 +160,15 @@ class CDGSPipelineMixin:
         self._cdgs_defaults(args)
         names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
         self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
-        args.search_group = self._search_group(args)
         for name, signature in (("callback_on_estimate", "(pipe, i, x0)"), ("callback_on_prune", "(pipe, record)")):
             hook = getattr(args, name)
             if hook is not None and not callable(hook):
                 raise ValueError(f"`{name}` must be None or a callable {signature}, got {type(hook).__name__}.")
-        return args, config
+        prepared = self._prepare_cdgs(args)
+        search_group = self._search_group(args, prepared["population"])
+        return ResolvedCall(**vars(args), **prepared, search_group=search_group), config
 
-    def _search_group(self, args) -> SearchGroup | None:
+    def _search_group(self, args, population: int) -> SearchGroup | None:
         """``parallel`` as the core's :class:`SearchGroup` (None for one process), checked before any work."""
         parallel = args.parallel
         if parallel is None:
@@ -174,7 +187,7 @@ class CDGSPipelineMixin:
                 "the UNet and the VAE outside the window composition; run it on one process per item (the CLI's "
                 "`--parallel items`)."
             )
-        group.check_population(args.population)
+        group.check_population(population)
         return group
 
     @staticmethod
@@ -266,18 +279,23 @@ class CDGSPipelineMixin:
             )
 
     # -- the search ----------------------------------------------------------------------------------------------
-    def _predictors(self, args, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None):
+    def _predictors(
+        self, args, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None, scale_at=None
+    ):
         """The sampling predictor and the scoring one. Scores (prunes and the final ranking) are measured at one
         guidance scale for the whole call: ``inversion_guidance_scale`` (default the call's ``guidance_scale``), so a
         dynamic CFG schedule or a step-end callback that changes the sampling scale does not change the field the
         candidates are ranked in; ``"sampling"`` scores with whatever scale the sampler has at that moment.
         Returns ``(predict, score_predict, caches)``: the model's cache hooks (:class:`ModelCaches`) keep a state per
-        row group for sampling and compute the scores in full."""
+        row group for sampling and compute the scores in full. ``scale_at(t)``: the sampling scale by level (dynamic
+        CFG), computed in the predictor."""
         caches = ModelCaches(getattr(self, "transformer", None) or getattr(self, "unet", None))
-        predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches)
+        predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches, scale_at=scale_at)
         g = args.inversion_guidance_scale
         if g == "sampling":
-            score = make_cfg_predictor(self, conditioning, model_call, use_cfg, caches=caches, fresh_cache=True)
+            score = make_cfg_predictor(
+                self, conditioning, model_call, use_cfg, caches=caches, fresh_cache=True, scale_at=scale_at
+            )
             return predict, score, caches
         scale = float(args.guidance_scale if g is None else g)
         score_use_cfg = None if use_cfg is None else (use_cfg and scale > 1)
@@ -298,6 +316,7 @@ class CDGSPipelineMixin:
         generator,
         guidance=None,
         anchors=None,
+        step_scale=None,
     ) -> SearchResult:
         """The core's search with diffusers' conventions: ``callback_on_step_end`` sees the parent's tensors (and
         what it returns is read back), the pipeline's progress bar, ``pipe._interrupt`` stops the loop."""
@@ -308,6 +327,8 @@ class CDGSPipelineMixin:
         def step_callback(i, t, current):
             if callback is None:
                 return None
+            if step_scale is not None:  # what the parent shows its callback: the scale of this step (dynamic CFG)
+                self._guidance_scale = step_scale(i)
             # the parent's loop variables: SD / SDXL decide CFG at every step (a cutoff callback turns it off);
             # CogVideoX fixes it at the call's start (no negative branch in ``conditioning`` without it)
             cfg = bool(getattr(self, "do_classifier_free_guidance", conditioning.negative is not None))

@@ -216,6 +216,7 @@ def make_cfg_predictor(
     guidance_scale: float | None = None,
     caches: ModelCaches | None = None,
     fresh_cache: bool = False,
+    scale_at: Callable[[torch.Tensor], float] | None = None,
 ):
     """The window denoiser for the core: the model on both CFG branches of every row, paired explicitly.
 
@@ -225,7 +226,8 @@ def make_cfg_predictor(
     see ``inversion_guidance_scale``). ``use_cfg`` fixes whether both branches run; by default the pipeline's
     ``do_classifier_free_guidance`` decides at every call (with a fixed scale: scale > 1 and a negative branch).
     ``caches`` gives every call its row group's state of the model's cache hooks (:class:`ModelCaches`; a new one
-    per call with ``fresh_cache``).
+    per call with ``fresh_cache``). ``scale_at(t)`` is a scale schedule over the levels (CogVideoX's dynamic CFG),
+    used in place of the pipeline's scale when ``guidance_scale`` is None.
     """
     caches = caches or ModelCaches(None)
 
@@ -245,7 +247,10 @@ def make_cfg_predictor(
             both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}
             out = model_call(torch.cat([windows, windows]), t, both)
         out_uncond, out_text = out.chunk(2)
-        scale = pipe.guidance_scale if guidance_scale is None else guidance_scale
+        if guidance_scale is not None:
+            scale = guidance_scale
+        else:
+            scale = pipe.guidance_scale if scale_at is None else scale_at(t)
         guided = out_uncond + scale * (out_text - out_uncond)
         if getattr(pipe, "guidance_rescale", 0.0) > 0.0:
             guided = rescale_noise_cfg(guided, out_text, guidance_rescale=pipe.guidance_rescale)

@@ -299,15 +299,17 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
             raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
         check_scheduler_supported(self.scheduler)
-        # validated and converted once per call; the body reads them back
-        args.placed_images = place_images(
-            args.image, args.image_position, args.height, args.width, self.vae_scale_factor
-        )
+        place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)  # checks them
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
-        args.population = batch * args.num_candidates
         channels = self.unet.config.in_channels
         f = self.vae_scale_factor
         self._check_latents(args, (batch * args.num_candidates, channels, args.height // f, args.width // f))
+
+    def _prepare_cdgs(self, args) -> dict:
+        """The population (prompts x candidates) and the placed images (pixels and corners), once checked."""
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
+        placed = place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
+        return {"population": batch * args.num_candidates, "placed_images": placed}
 
     def _start_panorama(self, args) -> int:
         """The parent's call state (guidance, rescale, clip skip, attention kwargs) and the prompt batch size."""
@@ -329,12 +331,14 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         config: CDGSConfig,
         batch_size: int,
         conditioning: RowConditioning,
-        unet_kwargs: Callable[[dict], dict],
+        model_call: Callable,
         decode: Callable[[torch.Tensor], torch.Tensor],
         latent_dtype: torch.dtype,
         callback_names: dict[str, str],
     ):
-        """Denoise (the core's search over the panorama's windows) and decode, once the prompts are encoded."""
+        """Denoise (the core's search over the panorama's windows) and decode, once the prompts are encoded.
+        ``model_call(model_input, t, row_tensors)`` is the pipeline's UNet call on a batch of window rows (each
+        pipeline passes its own conditioning by name), ``decode`` its VAE decode."""
         device = self._execution_device
         self.scheduler.set_timesteps(args.num_inference_steps, device=device)
         self._num_timesteps = len(self.scheduler.timesteps)
@@ -359,16 +363,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
                 self.vae, args.placed_images, latents.shape, self.vae_scale_factor, device, latents.dtype
             )
 
-        def unet_call(model_in, t, kwargs):
-            return self.unet(
-                model_in,
-                t,
-                cross_attention_kwargs=self.cross_attention_kwargs,
-                return_dict=False,
-                **unet_kwargs(kwargs),
-            )[0]
-
-        predictors = self._predictors(args, conditioning, unet_call)
+        predictors = self._predictors(args, conditioning, model_call)
         guidance = None
         if args.method == "syncdiffusion":
             from cdgs_gen.pipelines.syncdiffusion import syncdiffusion_guidance

@@ -14,48 +14,21 @@ that window more there: the first latent of a window starting mid-video gets wei
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-import PIL.Image
 import torch
 from diffusers import CogVideoXPipeline
-from diffusers.utils import BaseOutput
 
-from cdgs_gen import CDGSConfig, SearchGroup, WindowCompositor, plan_windows
+from cdgs_gen import CDGSConfig, SearchGroup
 from cdgs_gen.pipelines.call import candidate_generators
-from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
-from cdgs_gen.pipelines.panorama_body import vae_tiling
-from cdgs_gen.pipelines.video_body import CDGSVideoMixin
+from cdgs_gen.pipelines.conditioning import prompt_batch_size
+from cdgs_gen.pipelines.video_body import (  # noqa: F401  (the output class and the CFG rule: public names here)
+    CDGSLongVideoPipelineOutput,
+    CDGSVideoMixin,
+    dynamic_guidance_scale,
+)
 
 __all__ = ["CDGSLongVideoPipeline", "CDGSLongVideoPipelineOutput"]
-
-
-@dataclass
-class CDGSLongVideoPipelineOutput(BaseOutput):
-    """Output of :class:`CDGSLongVideoPipeline`.
-
-    Attributes:
-        frames: `batch_size * num_videos_per_prompt` videos, per prompt the best candidate first: a list of lists of
-            PIL images, a numpy array `(N, F, H, W, 3)` in [0, 1], a tensor `(N, F, 3, H, W)`, or latents
-            `(N, F_latent, C, H / 8, W / 8)`.
-        scores: `(batch_size, num_videos_per_prompt)` final curvature scores (lower is better), or None.
-        history: per-step search records when requested.
-        window_evaluations: transformer window-evaluations per phase; a CFG pair counts once.
-    """
-
-    frames: list[list[PIL.Image.Image]] | np.ndarray | torch.Tensor
-    scores: torch.Tensor | None
-    history: list | None
-    window_evaluations: dict[str, int]
-
-
-def dynamic_guidance_scale(guidance_scale: float, step_index: int, num_steps: int) -> float:
-    """CogVideoX's dynamic CFG, computed from the step's progress (diffusers mixes in the raw timestep, #9641)."""
-    progress = step_index / num_steps
-    return 1 + guidance_scale * (1 - math.cos(math.pi * progress**5.0)) / 2
 
 
 class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
@@ -226,125 +199,4 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             device=device,
         )
 
-        self.scheduler.set_timesteps(num_inference_steps, device=device)
-        self._num_timesteps = len(self.scheduler.timesteps)
-        latent_frames = (num_frames - 1) // self.vae_scale_factor_temporal + 1
-
-        def first_latent_rule(any_plan):
-            weights = torch.ones(any_plan.num_windows, any_plan.window, dtype=torch.float64)
-            weights[[m for m, s in enumerate(any_plan.starts) if s > 0], 0] = first_latent_weight
-            return weights
-
-        def compositor_for(length: int) -> WindowCompositor:
-            return WindowCompositor(
-                {1: plan_windows(length, window, stride)},
-                max_batch=max_batch_windows,
-                window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
-            )
-
-        rotary = (
-            self._prepare_rotary_positional_embeddings(height, width, window, device)
-            if cfg.use_rotary_positional_embeddings
-            else None
-        )
-        conditioning = RowConditioning(
-            {"prompt_embeds": cond},
-            {"prompt_embeds": uncond} if do_cfg else None,
-            num_candidates,
-            placement=(window, latent_frames) if time_layout else None,
-        )
-
-        def transformer_call(model_in, t, kw):
-            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
-            # call, the curvature scores' included
-            self._current_timestep = t
-            model_in = model_in.to(self.transformer.dtype)
-            timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
-            return self.transformer(
-                hidden_states=model_in,
-                encoder_hidden_states=kw["prompt_embeds"],
-                timestep=timestep,
-                image_rotary_emb=rotary,
-                attention_kwargs=self.attention_kwargs,
-                return_dict=False,
-            )[0].float()
-
-        num_steps = self._num_timesteps
-
-        def set_guidance(i, t, current):
-            self._current_timestep = t
-            if use_dynamic_cfg:
-                self._guidance_scale = dynamic_guidance_scale(guidance_scale, i, num_steps)
-            return current
-
-        predictors = self._predictors(args, conditioning, transformer_call, use_cfg=do_cfg)
-        callback_names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
-
-        def run(noise, anchors, length):
-            return self._run_search(
-                args,
-                config,
-                predictors,
-                noise,
-                compositor_for(length),
-                conditioning,
-                callback_names,
-                generator,
-                guidance=set_guidance,
-                anchors=anchors,
-            )
-
-        if frame_sink is not None:
-
-            def decode(z):
-                decoded = self.decode_latents(z.to(self.vae.dtype))
-                return self.video_processor.postprocess_video(video=decoded, output_type="np")[0]
-
-            with vae_tiling(self.vae, vae_tiling_decode):
-                evaluations = self._stream(args, run, decode, generator, device, cond.dtype)
-            self._current_timestep = None
-            self.maybe_free_model_hooks()
-            output = CDGSLongVideoPipelineOutput(
-                frames=None, scores=None, history=None, window_evaluations=evaluations
-            )
-            return output if return_dict else (None,)
-        latents = self.prepare_latents(
-            batch_size * num_candidates,
-            cfg.in_channels,
-            num_frames,
-            height,
-            width,
-            cond.dtype,
-            device,
-            generator,
-            latents,
-        )
-        result = run(latents, self._video_anchors(args, latents.shape, device, latents.dtype), latent_frames)
-        self._current_timestep = None
-        final = result.latents.to(cond.dtype)
-        if output_type == "latent":
-            frames = final
-        elif not self._decodes_here(args):
-            frames = None
-        else:
-            # one video at a time: never hold every decoded candidate at once
-            videos = []
-            with vae_tiling(self.vae, vae_tiling_decode):
-                for k in range(final.shape[0]):
-                    decoded = self.decode_latents(final[k : k + 1].to(self.vae.dtype))
-                    videos.append(self.video_processor.postprocess_video(video=decoded, output_type=output_type))
-            if output_type == "pil":
-                frames = [v[0] for v in videos]
-            elif output_type == "np":
-                frames = np.concatenate(videos)
-            else:
-                frames = torch.cat(videos)
-        self.maybe_free_model_hooks()
-        if not return_dict:  # as CogVideoXPipeline: a one-element tuple; the scores stay on the output object
-            return (frames,)
-        return CDGSLongVideoPipelineOutput(
-            frames=frames,
-            scores=result.scores,
-            history=result.history,
-            window_evaluations=dict(result.stats.by_phase),
-        )
+        return self._generate_video(args, config, cond, uncond if do_cfg else None, generator, device)

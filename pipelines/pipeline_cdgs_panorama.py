@@ -199,12 +199,22 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
             placement=self._placement(args),
         )
         scaling = self.vae.config.scaling_factor
+
+        def unet_call(model_in, t, kw):
+            return self.unet(
+                model_in,
+                t,
+                encoder_hidden_states=kw["encoder_hidden_states"],
+                cross_attention_kwargs=self.cross_attention_kwargs,
+                return_dict=False,
+            )[0]
+
         return self._generate_panorama(
             args,
             config,
             batch_size,
             conditioning,
-            unet_kwargs=lambda kw: kw,
+            model_call=unet_call,
             decode=lambda z: self.vae.decode(z.to(self.vae.dtype) / scaling, return_dict=False)[0],
             latent_dtype=cond.dtype,
             callback_names={

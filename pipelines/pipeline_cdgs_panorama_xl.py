@@ -182,9 +182,15 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
             negative = {"prompt_embeds": uncond, "text_embeds": uncond_pooled, "time_ids": time_ids}
         conditioning = RowConditioning(positive, negative, args.num_candidates, placement=self._placement(args))
 
-        def unet_kwargs(kw):
-            added = {"text_embeds": kw["text_embeds"], "time_ids": kw["time_ids"]}
-            return {"encoder_hidden_states": kw["prompt_embeds"], "added_cond_kwargs": added}
+        def unet_call(model_in, t, kw):
+            return self.unet(
+                model_in,
+                t,
+                encoder_hidden_states=kw["prompt_embeds"],
+                added_cond_kwargs={"text_embeds": kw["text_embeds"], "time_ids": kw["time_ids"]},
+                cross_attention_kwargs=self.cross_attention_kwargs,
+                return_dict=False,
+            )[0]
 
         vae_config = self.vae.config
         mean = getattr(vae_config, "latents_mean", None)
@@ -212,7 +218,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
                 config,
                 batch_size,
                 conditioning,
-                unet_kwargs=unet_kwargs,
+                model_call=unet_call,
                 decode=decode,
                 latent_dtype=cond.dtype,
                 callback_names={

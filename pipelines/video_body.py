@@ -3,15 +3,19 @@ anchors, and streamed generation in chunks."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+import PIL.Image
 import torch
+from diffusers.utils import BaseOutput
 
+from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
 from cdgs_gen.config import METHODS_BY_KIND
 from cdgs_gen.pipelines.call import CDGSPipelineMixin
-from cdgs_gen.pipelines.conditioning import prompt_batch_size
-from cdgs_gen.pipelines.panorama_body import image_pixels
+from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
+from cdgs_gen.pipelines.panorama_body import image_pixels, vae_tiling
 
 VIDEO_METHODS = METHODS_BY_KIND["video"]
 
@@ -115,6 +119,31 @@ def place_video_anchors(video, image, keyframes, num_frames: int, height: int, w
             still = pixels.expand(1 + temporal if k else 1, -1, -1, -1)
             anchors.append(VideoAnchor(still, k, slice(-1, None)))
     return anchors
+
+
+@dataclass
+class CDGSLongVideoPipelineOutput(BaseOutput):
+    """Output of :class:`CDGSLongVideoPipeline`.
+
+    Attributes:
+        frames: `batch_size * num_videos_per_prompt` videos, per prompt the best candidate first: a list of lists of
+            PIL images, a numpy array `(N, F, H, W, 3)` in [0, 1], a tensor `(N, F, 3, H, W)`, or latents
+            `(N, F_latent, C, H / 8, W / 8)`.
+        scores: `(batch_size, num_videos_per_prompt)` final curvature scores (lower is better), or None.
+        history: per-step search records when requested.
+        window_evaluations: transformer window-evaluations per phase; a CFG pair counts once.
+    """
+
+    frames: list[list[PIL.Image.Image]] | np.ndarray | torch.Tensor
+    scores: torch.Tensor | None
+    history: list | None
+    window_evaluations: dict[str, int]
+
+
+def dynamic_guidance_scale(guidance_scale: float, step_index: int, num_steps: int) -> float:
+    """CogVideoX's dynamic CFG, computed from the step's progress (diffusers mixes in the raw timestep, #9641)."""
+    progress = step_index / num_steps
+    return 1 + guidance_scale * (1 - math.cos(math.pi * progress**5.0)) / 2
 
 
 class CDGSVideoMixin(CDGSPipelineMixin):
@@ -286,17 +315,14 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         if not isinstance(w, (int, float)) or not 0 < w <= 1:
             raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
-        args.population = batch * args.num_candidates
         cfg = self.transformer.config
         f = self.vae_scale_factor_spatial
         self._check_latents(
             args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
         )
-        args.video_anchors = place_video_anchors(
-            args.video, args.image, args.keyframes, num_frames, args.height, args.width, self.vae_scale_factor_temporal
-        )
+        anchors = self._placed_video_anchors(args)  # checks them
         if args.frame_sink is not None:
-            self._check_streaming(args, batch, args.video_anchors)
+            self._check_streaming(args, batch, anchors)
         elif args.stream_chunk_frames is not None:
             raise ValueError("`stream_chunk_frames` only applies when streaming: pass a `frame_sink` too.")
         if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
@@ -304,3 +330,162 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 f"`scheduler` {type(self.scheduler).__name__} is not supported for long videos; supported: "
                 f"{', '.join(VIDEO_SCHEDULERS)}."
             )
+
+    def _placed_video_anchors(self, args):
+        return place_video_anchors(
+            args.video,
+            args.image,
+            args.keyframes,
+            args.num_frames,
+            args.height,
+            args.width,
+            self.vae_scale_factor_temporal,
+        )
+
+    def _prepare_cdgs(self, args) -> dict:
+        """The population (prompts x candidates) and the placed anchors (clip, image, keyframes), once checked."""
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
+        return {"population": batch * args.num_candidates, "video_anchors": self._placed_video_anchors(args)}
+
+    def _generate_video(self, args, config: CDGSConfig, cond, uncond, generator, device):
+        """Denoise (the core's search over the latent frames) and decode, once the prompts are encoded: ``cond`` /
+        ``uncond`` are the prompt embeddings of the two CFG branches (``uncond`` None without CFG)."""
+        height, width, window, stride = args.height, args.width, args.window_frames, args.stride
+        num_frames, num_candidates, guidance_scale = args.num_frames, args.num_candidates, args.guidance_scale
+        num_inference_steps, max_batch_windows = args.num_inference_steps, args.max_batch_windows
+        first_latent_weight, use_dynamic_cfg, frame_sink = (
+            args.first_latent_weight,
+            args.use_dynamic_cfg,
+            args.frame_sink,
+        )
+        vae_tiling_decode, latents, output_type = args.vae_tiling_decode, args.latents, args.output_type
+        return_dict, batch_size = (
+            args.return_dict,
+            prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time"),
+        )
+        time_layout, do_cfg, cfg = args.prompt_layout == "time", uncond is not None, self.transformer.config
+        self.scheduler.set_timesteps(num_inference_steps, device=device)
+        self._num_timesteps = len(self.scheduler.timesteps)
+        latent_frames = (num_frames - 1) // self.vae_scale_factor_temporal + 1
+
+        def first_latent_rule(any_plan):
+            weights = torch.ones(any_plan.num_windows, any_plan.window, dtype=torch.float64)
+            weights[[m for m, s in enumerate(any_plan.starts) if s > 0], 0] = first_latent_weight
+            return weights
+
+        def compositor_for(length: int) -> WindowCompositor:
+            return WindowCompositor(
+                {1: plan_windows(length, window, stride)},
+                max_batch=max_batch_windows,
+                window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
+            )
+
+        rotary = (
+            self._prepare_rotary_positional_embeddings(height, width, window, device)
+            if cfg.use_rotary_positional_embeddings
+            else None
+        )
+        conditioning = RowConditioning(
+            {"prompt_embeds": cond},
+            {"prompt_embeds": uncond} if do_cfg else None,
+            num_candidates,
+            placement=(window, latent_frames) if time_layout else None,
+        )
+
+        def transformer_call(model_in, t, kw):
+            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
+            # call, the curvature scores' included
+            self._current_timestep = t
+            model_in = model_in.to(self.transformer.dtype)
+            timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
+            return self.transformer(
+                hidden_states=model_in,
+                encoder_hidden_states=kw["prompt_embeds"],
+                timestep=timestep,
+                image_rotary_emb=rotary,
+                attention_kwargs=self.attention_kwargs,
+                return_dict=False,
+            )[0].float()
+
+        num_steps = self._num_timesteps
+        step_scale = scale_at = None
+        if use_dynamic_cfg:  # CogVideoX's cosine schedule by step, computed where the branches are combined
+            index = {float(t): i for i, t in enumerate(self.scheduler.timesteps)}
+
+            def step_scale(i):
+                return dynamic_guidance_scale(guidance_scale, i, num_steps)
+
+            def scale_at(t):
+                return step_scale(index[float(t)])
+
+        predictors = self._predictors(args, conditioning, transformer_call, use_cfg=do_cfg, scale_at=scale_at)
+        callback_names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
+
+        def run(noise, anchors, length):
+            return self._run_search(
+                args,
+                config,
+                predictors,
+                noise,
+                compositor_for(length),
+                conditioning,
+                callback_names,
+                generator,
+                anchors=anchors,
+                step_scale=step_scale,
+            )
+
+        if frame_sink is not None:
+
+            def decode(z):
+                decoded = self.decode_latents(z.to(self.vae.dtype))
+                return self.video_processor.postprocess_video(video=decoded, output_type="np")[0]
+
+            with vae_tiling(self.vae, vae_tiling_decode):
+                evaluations = self._stream(args, run, decode, generator, device, cond.dtype)
+            self._current_timestep = None
+            self.maybe_free_model_hooks()
+            output = CDGSLongVideoPipelineOutput(
+                frames=None, scores=None, history=None, window_evaluations=evaluations
+            )
+            return output if return_dict else (None,)
+        latents = self.prepare_latents(
+            batch_size * num_candidates,
+            cfg.in_channels,
+            num_frames,
+            height,
+            width,
+            cond.dtype,
+            device,
+            generator,
+            latents,
+        )
+        result = run(latents, self._video_anchors(args, latents.shape, device, latents.dtype), latent_frames)
+        self._current_timestep = None
+        final = result.latents.to(cond.dtype)
+        if output_type == "latent":
+            frames = final
+        elif not self._decodes_here(args):
+            frames = None
+        else:
+            # one video at a time: never hold every decoded candidate at once
+            videos = []
+            with vae_tiling(self.vae, vae_tiling_decode):
+                for k in range(final.shape[0]):
+                    decoded = self.decode_latents(final[k : k + 1].to(self.vae.dtype))
+                    videos.append(self.video_processor.postprocess_video(video=decoded, output_type=output_type))
+            if output_type == "pil":
+                frames = [v[0] for v in videos]
+            elif output_type == "np":
+                frames = np.concatenate(videos)
+            else:
+                frames = torch.cat(videos)
+        self.maybe_free_model_hooks()
+        if not return_dict:  # as CogVideoXPipeline: a one-element tuple; the scores stay on the output object
+            return (frames,)
+        return CDGSLongVideoPipelineOutput(
+            frames=frames,
+            scores=result.scores,
+            history=result.history,
+            window_evaluations=dict(result.stats.by_phase),
+        )

@@ -56,6 +56,37 @@ def sd_ddim_scheduler(set_alpha_to_one: bool = False):
     )
 
 
+def _tiny_vae():
+    """The tiny SD / SDXL VAE: four 8-channel blocks, 4 latent channels, factor 8."""
+    return AutoencoderKL(
+        block_out_channels=(8, 8, 8, 8),
+        in_channels=3,
+        out_channels=3,
+        latent_channels=4,
+        norm_num_groups=4,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        sample_size=32,
+    )
+
+
+def _tiny_clip_config(tokenizer, **overrides):
+    """A two-layer, 16-wide CLIP text config over ``tokenizer``'s vocabulary (its last two ids as bos / eos)."""
+    return CLIPTextConfig(
+        bos_token_id=len(tokenizer) - 2,
+        eos_token_id=len(tokenizer) - 1,
+        pad_token_id=len(tokenizer) - 1,
+        hidden_size=16,
+        intermediate_size=32,
+        num_attention_heads=2,
+        num_hidden_layers=2,
+        vocab_size=len(tokenizer),
+        max_position_embeddings=16,
+        projection_dim=16,
+        **overrides,
+    )
+
+
 def tiny_sd_components(folder: Path, seed: int = 0) -> dict:
     tokenizer = build_clip_tokenizer(folder / "tokenizer")
     torch.manual_seed(seed)
@@ -71,30 +102,8 @@ def tiny_sd_components(folder: Path, seed: int = 0) -> dict:
         attention_head_dim=2,
         norm_num_groups=4,
     )
-    vae = AutoencoderKL(
-        block_out_channels=(8, 8, 8, 8),
-        in_channels=3,
-        out_channels=3,
-        latent_channels=4,
-        norm_num_groups=4,
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
-        sample_size=32,
-    )
-    text_encoder = CLIPTextModel(
-        CLIPTextConfig(
-            bos_token_id=len(tokenizer) - 2,
-            eos_token_id=len(tokenizer) - 1,
-            pad_token_id=len(tokenizer) - 1,
-            hidden_size=16,
-            intermediate_size=32,
-            num_attention_heads=2,
-            num_hidden_layers=2,
-            vocab_size=len(tokenizer),
-            max_position_embeddings=16,
-            projection_dim=16,
-        )
-    )
+    vae = _tiny_vae()
+    text_encoder = CLIPTextModel(_tiny_clip_config(tokenizer))
     scheduler = sd_ddim_scheduler()
     return {
         "unet": unet.eval(),
@@ -131,29 +140,8 @@ def tiny_sdxl_components(folder: Path, seed: int = 0) -> dict:
         cross_attention_dim=32,
         norm_num_groups=4,
     )
-    vae = AutoencoderKL(
-        block_out_channels=(8, 8, 8, 8),
-        in_channels=3,
-        out_channels=3,
-        latent_channels=4,
-        norm_num_groups=4,
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
-        sample_size=32,
-    )
-    config = CLIPTextConfig(
-        bos_token_id=len(tokenizer) - 2,
-        eos_token_id=len(tokenizer) - 1,
-        pad_token_id=len(tokenizer) - 1,
-        hidden_size=16,
-        intermediate_size=32,
-        num_attention_heads=2,
-        num_hidden_layers=2,
-        vocab_size=len(tokenizer),
-        max_position_embeddings=16,
-        projection_dim=16,
-        hidden_act="gelu",
-    )
+    vae = _tiny_vae()
+    config = _tiny_clip_config(tokenizer, hidden_act="gelu")
     scheduler = sd_ddim_scheduler()  # SDXL ships the same schedule (leading spacing, DDIM's default)
     return {
         "unet": unet.eval(),

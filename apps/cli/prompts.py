@@ -14,32 +14,20 @@ from pathlib import Path
 from .errors import CLIError
 
 # per-line overrides a .jsonl prompt file may carry, and their types
+_COMMON_OVERRIDES = {
+    "negative_prompt": str,
+    "seed": int,
+    "method": str,
+    "num_candidates": int,
+    "num_inference_steps": int,
+    "guidance_scale": float,
+    "stride": int,
+    "preset": str,
+    "search": dict,
+}
 OVERRIDES = {
-    "panorama": {
-        "negative_prompt": str,
-        "seed": int,
-        "width": int,
-        "height": int,
-        "method": str,
-        "num_candidates": int,
-        "num_inference_steps": int,
-        "guidance_scale": float,
-        "stride": int,
-        "preset": str,
-        "search": dict,
-    },
-    "video": {
-        "negative_prompt": str,
-        "seed": int,
-        "num_frames": int,
-        "method": str,
-        "num_candidates": int,
-        "num_inference_steps": int,
-        "guidance_scale": float,
-        "stride": int,
-        "preset": str,
-        "search": dict,
-    },
+    "panorama": {**_COMMON_OVERRIDES, "width": int, "height": int},
+    "video": {**_COMMON_OVERRIDES, "num_frames": int},
 }
 
 

@@ -23,7 +23,6 @@ setting. Writes results.json and results.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -33,6 +32,7 @@ import numpy as np
 import torch
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
 from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import check_coherence
@@ -93,7 +93,7 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool) -> dict:
                 other = styles[(s + 1) % len(styles)]
             images.append(_panorama_crop(pipe, world, other, s + 1000))
             positions.append("right")
-        generators = [torch.Generator().manual_seed(100_000 * s + k) for k in range(b)]
+        generators = seeded_generators(s, b)
         out = pipe(
             spec["prompt"],
             height=64,
@@ -155,7 +155,7 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False) -> dic
         if two:
             other = _video_clip(pipe, world, subjects[(s + 1) % len(subjects)], s + 1000)
             keyframes = {36 + 4 * j: other[4 * j] for j in range(4)}  # latents 9..12: the other clip's latents
-        generators = [torch.Generator().manual_seed(100_000 * s + k) for k in range(b)]
+        generators = seeded_generators(s, b)
         out = pipe(
             spec["prompt"],
             num_frames=49,
@@ -191,7 +191,7 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("runs/anchor"))
     parser.add_argument("--quick", action="store_true", help="4 seeds, for a smoke run")

@@ -16,12 +16,12 @@ attention processor, scores included.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 SETTINGS = {
     "multidiffusion": dict(method="multidiffusion", num_candidates=1),
@@ -75,7 +75,7 @@ def main(argv=None) -> dict:
     from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
     from cdgs_gen.testing.tiny_components import tiny_cogvideox_components
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--frames", type=int, default=33)
     parser.add_argument("--steps", type=int, default=12)
     parser.add_argument("--layers", type=int, default=4)

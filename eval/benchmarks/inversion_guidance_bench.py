@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import seeded_generators
 from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
 
 SETTINGS = {"sampling": "sampling", "call's guidance_scale (default)": None, "1.0 (no guidance)": 1.0}
@@ -45,7 +46,7 @@ def run(runner: Runner, mult: int, seeds: int, guidance: float, setting, inversi
     spec = WORLDS["video"]
     config = CDGSConfig.video(**inversion)
     b = config.population
-    generators = [torch.Generator().manual_seed(100_000 * s + k) for s in range(seeds) for k in range(b)]
+    generators = seeded_generators(range(seeds), b)
     out = pipe(
         [PROMPT] * seeds,
         negative_prompt=[""] * seeds,

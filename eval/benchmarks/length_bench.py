@@ -46,7 +46,6 @@ evaluations per sample (a CFG pair once), every phase included (sampling, prunin
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -57,6 +56,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, save_figure, seeded_generators
 from cdgs_gen.eval.benchmarks.synthetic_bench import WORLDS as SYNTHETIC_WORLDS
 from cdgs_gen.synthetic import (
     PanoramaWorld,
@@ -187,7 +187,7 @@ class Runner:
         pipe, world, threshold, strict, calibration = self.world(world_name, variant)
         spec = WORLDS[world_name]
         b = config.population
-        generators = [torch.Generator().manual_seed(100_000 * (seed0 + s) + k) for s in range(seeds) for k in range(b)]
+        generators = seeded_generators(range(seed0, seed0 + seeds), b)
         kwargs = dict(
             num_inference_steps=spec["steps"],
             guidance_scale=1.0,
@@ -540,16 +540,13 @@ def pareto_figures(results: dict, out: Path) -> list[str]:
         axes[0][0].set_ylabel("one style and every crop in distribution (stride 1, strict)")
         # two lines: a one-length figure is narrower than the title on one line
         fig.suptitle(f"{world}: seamless coherence against cost\ndashed: the goal (>= 0.9 at <= 10x)", fontsize=9)
-        fig.tight_layout()
         path = out / f"pareto_{world.replace('/', '_')}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(str(path))
+        written.append(save_figure(fig, path, dpi=110))
     return written
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--paper-seeds", type=int, default=8, help="seeds for the paper's (slow) settings")
     parser.add_argument("--ablation-seeds", type=int, default=8)

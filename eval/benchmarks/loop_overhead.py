@@ -10,7 +10,6 @@ ranking, refill). Prints NFE (window evaluations), model calls, seconds and the 
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
@@ -18,6 +17,7 @@ from diffusers import DDIMScheduler
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 
 class TimedMLP:
@@ -76,7 +76,7 @@ def measure(method: str, args) -> dict:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--windows", type=int, default=65)
     parser.add_argument("--window", type=int, default=16, help="positions per window (default 16)")
     parser.add_argument("--stride", type=int, default=2)

@@ -17,7 +17,6 @@ real one).
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import multiprocessing
 import resource
@@ -28,6 +27,7 @@ from pathlib import Path
 import torch
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.testing import load_checkpoint_config
 
 METHODS = ("multidiffusion", "spotdiffusion", "sequential", "syncdiffusion", "resample", "cdgs", "cdgs-paper")
@@ -242,7 +242,7 @@ def one_window(args) -> dict:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--architecture", choices=["tiny", "sd2-base"], default="tiny")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])

@@ -37,6 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
+
 MODULE = "cdgs_gen.eval.benchmarks.parallel_bench"
 GEOMETRIES = {
     # name: (latent shape without batch, windowed axis, window, stride, population, accounted bytes per element)
@@ -253,7 +255,7 @@ def report(runs: list, window_ms: dict, latency_us: float, bandwidth_gbs: float)
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--processes", default="1,2,4")
     parser.add_argument("--steps", type=int, default=4, help="denoising steps (bytes are reported per step and prune)")
     parser.add_argument("--geometry", nargs="+", default=list(GEOMETRIES), choices=list(GEOMETRIES))

@@ -11,14 +11,13 @@ with the resampling iterations spent per step, so it reads as windows of propaga
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
 from tqdm.auto import tqdm
 
 from cdgs_gen import Anchors, CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.synthetic import PanoramaWorld, check_coherence, load_demo_panorama, nll_threshold
 
 
@@ -32,7 +31,7 @@ def reach(styles: list[str], anchor: str) -> int:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--width", type=int, default=2048)
     parser.add_argument("--steps", type=int, default=50)

@@ -19,13 +19,13 @@ ratio the model itself reaches when no window continues another). The seam ratio
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -66,7 +66,7 @@ def seam_statistics(latents: torch.Tensor, axis: int, stride: int) -> tuple[floa
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=32)
     parser.add_argument("--kinds", nargs="+", default=list(SPEC), choices=list(SPEC))
     parser.add_argument("--models", nargs="+", default=["exact", "trained"], choices=["exact", "trained"])

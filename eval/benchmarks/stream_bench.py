@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
+
 
 def _child(length: int, stream: bool, steps: int, out: str) -> dict:
     import resource
@@ -80,7 +82,7 @@ def _child(length: int, stream: bool, steps: int, out: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--lengths", type=int, nargs="+", default=[49, 193, 769])
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path("runs/stream"))

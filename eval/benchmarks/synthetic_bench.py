@@ -24,7 +24,6 @@ VGG weights offline), which makes it a cost reference more than a quality one; i
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, save_figure
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -242,11 +242,8 @@ def _figures(out: Path, results: dict, samples: dict, vae) -> list[str]:
             ax.imshow(((img.permute(1, 2, 0).clamp(-1, 1) + 1) / 2).numpy())
             ax.set_title(f"{key[1]} prompt, {key[2]}", fontsize=8, loc="left")
             ax.axis("off")
-        fig.tight_layout()
         path = out / f"outputs_{world_name}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(str(path))
+        written.append(save_figure(fig, path, dpi=100))
     fig, ax = plt.subplots(figsize=(6, 4))
     for world_name, per_world in results["worlds"].items():
         rows = per_world["prompts"]["multimodal"]["methods"]
@@ -264,16 +261,13 @@ def _figures(out: Path, results: dict, samples: dict, vae) -> list[str]:
         ylim=(-0.05, 1.05),
         title="coherence vs compute (multimodal prompt)",
     )
-    fig.tight_layout()
     path = out / "coherence_vs_compute.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(str(path))
+    written.append(save_figure(fig, path, dpi=110))
     return written
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--steps", type=int, default=None, help="override T (default 50 panorama, 30 video)")
     parser.add_argument("--candidates", type=int, default=10)

@@ -10,7 +10,6 @@ ends within 0.6 of 0. Prints success, window evaluations (NFE) per plan and wall
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from diffusers import DDIMScheduler
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig, ResamplingScheduler, guided_search
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.toy import ToyChain
 
 # name -> config. "cdgs (paper)" is the paper's panorama table (k_e=0.2, k_p=0.5, U_T=10, P=T/2); "cdgs-end" the toy
@@ -72,7 +72,7 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--trials", type=int, default=100, help="chains per method and horizon (default 100)")
     parser.add_argument("--horizons", type=int, nargs="+", default=[4, 7, 10, 15, 20])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))

@@ -15,13 +15,14 @@ relative to the jump elsewhere, with first_latent_weight 1.0 (no special treatme
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import multiprocessing
 import resource
 import time
 
 import torch
+
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 
 def build_pipeline(args):
@@ -111,7 +112,7 @@ def boundary_jump_ratio(latents: torch.Tensor, window: int, stride: int) -> floa
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--architecture", choices=["tiny", "cogvideox-2b"], default="tiny")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])

@@ -64,7 +64,7 @@ def test_a_full_disk_at_the_claim_is_one_line_and_leaves_no_claim(tmp_path, caps
         os.close(fd)
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(cli, "_write_claim", full)
+    monkeypatch.setattr(cli.store, "_write_claim", full)  # the store writes the claims
     out = tmp_path / "out"
     assert cli.main(["panorama", "--prompts", str(_prompts(tmp_path)), "--out", str(out), *FAST]) == 2
     line = _one_line(capsys.readouterr().err)

@@ -54,7 +54,7 @@ CLI_CASES = [
     ("jsonl height -64", "p.jsonl", b'{"prompt": "a", "height": -64}\n', [], "height"),
     ("jsonl candidates 0", "p.jsonl", b'{"prompt": "a", "num_candidates": 0}\n', [], "num_candidates"),
     ("jsonl stride 0", "p.jsonl", b'{"prompt": "a", "stride": 0}\n', [], "stride"),
-    ("jsonl method", "p.jsonl", b'{"prompt": "a", "method": "magic"}\n', [], "method must be one of"),
+    ("jsonl method", "p.jsonl", b'{"prompt": "a", "method": "magic"}\n', [], "item p0001-s0: `method` must be one of"),
     ("jsonl width not multiple", "p.jsonl", b'{"prompt": "a", "width": 517}\n', [], "width"),
     ("jsonl stride too big", "p.jsonl", b'{"prompt": "a", "stride": 999}\n', [], "stride"),
     ("seeds huge", "p.txt", TXT, ["--seeds", "99999999999999999999"], "--seeds must be in"),

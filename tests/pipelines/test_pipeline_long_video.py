@@ -52,9 +52,9 @@ def test_every_method_makes_a_long_video_from_overlapping_windows(pipe, method):
         method=method,
         num_candidates=3,
         num_videos_per_prompt=2,
-        max_resample=2,
         stride=2,
         generator=_gen(),
+        **({} if method == "multidiffusion" else {"max_resample": 2}),  # multidiffusion refuses it: no effect
     )
     assert out.frames.shape == (2, 9, 4, 8, 8)
     assert out.scores.shape == (1, 2) and (out.scores[:, 1:] >= out.scores[:, :-1]).all()
@@ -179,6 +179,45 @@ def test_dynamic_cfg_uses_the_step_index(pipe):
         generator=_gen(),
     )
     assert seen == [dynamic_guidance_scale(6.0, i, 3) for i in range(3)]
+
+
+def test_dynamic_cfg_combines_each_step_at_its_scale_by_hand(pipe):
+    """One window: every step's latents are the scheduler's step from the transformer's two branches combined by
+    hand at that step's dynamic scale (computed in the predictor from the level)."""
+    calls, seen = [], {}
+
+    def record(module, args, kwargs, output):
+        calls.append((kwargs["hidden_states"].clone(), output[0].float()))
+
+    def callback(p, i, t, kwargs):
+        seen[i] = kwargs["latents"].clone()
+        return {}
+
+    handle = pipe.transformer.register_forward_hook(record, with_kwargs=True)
+    try:
+        pipe(
+            "a fox",
+            num_frames=9,
+            **FAST,
+            guidance_scale=6.0,
+            use_dynamic_cfg=True,
+            method="multidiffusion",
+            num_candidates=1,
+            callback_on_step_end=callback,
+            generator=_gen(),
+        )
+    finally:
+        handle.remove()
+    scheduler = type(pipe.scheduler).from_config(pipe.scheduler.config)
+    scheduler.set_timesteps(3)
+    assert len(calls) == 3
+    scales = [dynamic_guidance_scale(6.0, i, 3) for i in range(3)]
+    assert len(set(scales)) == 3  # three different scales: the check below tells them apart
+    for i, (hidden, out) in enumerate(calls):
+        u, c = out.chunk(2)
+        x = hidden.chunk(2)[0].float()
+        expected = scheduler.step(u + scales[i] * (c - u), scheduler.timesteps[i], x, return_dict=False)[0]
+        assert torch.allclose(seen[i], expected, atol=1e-5), i
 
 
 def test_cogvideox_dpm_scheduler_runs_with_resampling():

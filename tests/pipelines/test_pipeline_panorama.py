@@ -604,3 +604,34 @@ def test_search_config_eta_and_history_are_kept_when_the_flat_keywords_are_left_
     assert not torch.allclose(from_search.images, deterministic.images)
     assert from_search.history is not None and len(from_search.history) == FAST["num_inference_steps"]
     assert flat.history is None
+
+
+# -- the one resolution, through the pipeline ------------------------------------------------------------------------
+
+
+def test_a_flat_knob_with_no_effect_is_refused_naming_what_would_make_it_act(pipe):
+    for knob, value in (("exploration_end", 0.1), ("pruning_end", 0.9)):
+        with pytest.raises(ValueError, match=rf"`{knob}`={value} has no effect: .*composition='overlap'"):
+            pipe("a city", **FAST, **{knob: value})  # the default composition is sequential
+    with pytest.raises(ValueError, match=r"`inversion_fraction`=0.8 has no effect: inversion_steps=3"):
+        pipe("a city", **FAST, inversion_fraction=0.8)
+    with pytest.raises(ValueError, match=r"`max_resample`=3 has no effect: method='multidiffusion'"):
+        pipe("a city", **FAST, method="multidiffusion", max_resample=3)
+    paper = CDGSConfig.paper_panorama(num_candidates=2)  # a parallel composition: they act
+    out = pipe("a city", **FAST, search=paper, exploration_end=0.25, inversion_fraction=0.5, generator=_gen())
+    assert out.images.shape[0] == 1
+
+
+def test_a_baseline_costs_the_same_by_method_or_by_config(pipe):
+    by_name = pipe("a city", **FAST, method="multidiffusion", generator=_gen())
+    by_config = pipe("a city", **FAST, search=CDGSConfig(method="multidiffusion"), generator=_gen())
+    assert by_name.window_evaluations == by_config.window_evaluations
+    assert "final" not in by_config.window_evaluations  # one candidate: no hidden ranking of four
+    assert torch.equal(by_name.images, by_config.images)
+
+
+def test_num_outputs_in_a_search_is_honoured_or_refused(pipe):
+    out = pipe("a city", **FAST, search=CDGSConfig(method="multidiffusion", num_outputs=2), generator=_gen())
+    assert out.images.shape[0] == 2
+    with pytest.raises(ValueError, match="`num_images_per_prompt`=3 and `search.num_outputs`=2 disagree"):
+        pipe("a city", **FAST, search=CDGSConfig(num_outputs=2), num_images_per_prompt=3)

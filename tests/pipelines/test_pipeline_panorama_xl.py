@@ -50,9 +50,9 @@ def test_wide_sdxl_panorama_runs_every_method(pipe, method):
         method=method,
         num_candidates=3,
         num_images_per_prompt=2,
-        max_resample=2,
         stride=8,
         generator=_gen(),
+        **({} if method == "multidiffusion" else {"max_resample": 2}),  # multidiffusion refuses it: no effect
     )
     assert out.images.shape == (2, 4, 16, 64)  # 7 overlapping windows
     assert out.scores.shape == (1, 2) and (out.scores[:, 1:] >= out.scores[:, :-1]).all()
