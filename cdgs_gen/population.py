@@ -212,16 +212,45 @@ def finish(predict, x, scheduler, compositor, config, groups, history, pop, inte
 
 @dataclass(frozen=True)
 class SearchHooks:
-    """The caller's hooks into one search run (see :func:`guided_search`), defaults filled in."""
+    """Everything a caller hooks into one search, in one object (``guided_search(..., hooks=SearchHooks(...))``);
+    every hook is optional. A new hook is a field here and a call in the loops, nothing else.
 
-    step_callback: StepCallback | None
-    progress_bar: Callable[[int], contextlib.AbstractContextManager]
-    guidance: LatentGuidance | None
-    interrupt: Callable[[], bool] | None
-    score_predict: WindowPredictor
+    Attributes:
+        step_callback: ``step_callback(i, t, latents)`` after every denoising step, as diffusers' loops call
+            ``callback_on_step_end``: ``i`` is the step's index in the schedule (``0 .. T - 1``) and ``t`` its
+            timestep; what it returns (not None) replaces ``latents``. ``latents`` is always the full population
+            `(G * B, *S)`. The parallel compositions call it once per step. The sequential composition runs the
+            schedule once per window, so it calls it at every step of every window (``i`` restarting at 0 for each
+            window; a window wholly inside the anchors is skipped, with no steps and no calls) and then at the
+            harmonisation pass's steps (``i`` from its start level to ``T - 1``). There ``latents`` is the canvas as
+            the sequence stands: finished positions clean, the window being denoised at level ``i + 1``, positions
+            still to come as their starting noise; a returned tensor is read back the same way.
+        progress_bar: ``progress_bar(total)`` returning a tqdm-like context (None: tqdm).
+        guidance: ``guidance(i, t, latents) -> latents`` applied at the start of every step, before the model is
+            asked (e.g. SyncDiffusion's perceptual gradient step).
+        interrupt: ``interrupt() -> bool`` asked before every step (diffusers' ``pipe._interrupt``): once True, no
+            further model call is made and the latents as they are come back, unranked (``scores`` None).
+        estimate_callback: ``estimate_callback(i, x0)`` with the population's Tweedie estimate of the clean sample
+            (paper Eq. 2, from the composed output already computed: no extra model call) after the model is asked
+            at step ``i``; in the sequential composition, after each window, with the finished positions (``i`` =
+            windows done). For previews of the search (``cdgs-gen app``).
+        prune_callback: ``prune_callback(record)`` after each prune with its :class:`StepRecord` (every candidate's
+            score, the survivors), while the search runs.
+        schedule_start_callback: ``schedule_start_callback(i)`` each time a run of the schedule starts at step
+            ``i``: once with 0 in the parallel compositions; in the sequential one before every window (0) and
+            before the harmonisation pass (its start level).
+        score_predict: set by :func:`~cdgs_gen.guided_search` from its ``score_predict`` argument (the denoiser the
+            curvature scores ask); not a hook.
+    """
+
+    step_callback: StepCallback | None = None
+    progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None
+    guidance: LatentGuidance | None = None
+    interrupt: Callable[[], bool] | None = None
     estimate_callback: EstimateCallback | None = None
     prune_callback: Callable[[StepRecord], None] | None = None
     schedule_start_callback: ScheduleStartCallback | None = None
+    score_predict: WindowPredictor | None = None
 
     def schedule_started(self, first: int) -> None:
         if self.schedule_start_callback is not None:

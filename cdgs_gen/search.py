@@ -30,8 +30,7 @@ result bit for bit on CPU.
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Callable
+from dataclasses import replace
 
 import torch
 
@@ -41,14 +40,9 @@ from .overlap import parallel_generation
 from .parallel import SearchGroup
 from .population import (
     Anchors,
-    EstimateCallback,
-    LatentGuidance,
     Population,
-    ScheduleStartCallback,
     SearchHooks,
     SearchResult,
-    StepCallback,
-    StepRecord,
     default_progress,
 )
 from .resampling import (
@@ -66,15 +60,9 @@ def guided_search(
     config: CDGSConfig,
     generator: Generator = None,
     anchors: Anchors | None = None,
-    step_callback: StepCallback | None = None,
-    progress_bar: Callable[[int], contextlib.AbstractContextManager] | None = None,
-    guidance: LatentGuidance | None = None,
-    interrupt: Callable[[], bool] | None = None,
+    hooks: SearchHooks | None = None,
     score_predict: WindowPredictor | None = None,
     group: SearchGroup | None = None,
-    estimate_callback: EstimateCallback | None = None,
-    prune_callback: Callable[[StepRecord], None] | None = None,
-    schedule_start_callback: ScheduleStartCallback | None = None,
 ) -> SearchResult:
     """Denoises a population of composed latents with resampling and pruning (the parallel compositions), or hands
     the sequential composition to the window-by-window loop (``composition="sequential"``).
@@ -88,46 +76,24 @@ def guided_search(
         config: the search settings (validated here).
         generator: one ``torch.Generator`` or one per row of ``latents``; the only source of randomness.
         anchors: positions held at fixed clean values, inpainted with matched noise at every level.
-        step_callback: ``step_callback(i, t, latents)`` after every denoising step, as diffusers' loops call
-            ``callback_on_step_end``: ``i`` is the step's index in the schedule (``0 .. T - 1``) and ``t`` its
-            timestep; what it returns (not None) replaces ``latents``. ``latents`` is always the full population
-            `(G * B, *S)`. The parallel compositions call it once per step. The sequential composition runs the
-            schedule once per window, so it calls it at every step of every window (``i`` restarting at 0 for each
-            window; a window wholly inside the anchors is skipped, with no steps and no calls) and then at the
-            harmonisation pass's steps (``i`` from its start level to ``T - 1``). There ``latents`` is the canvas as
-            the sequence stands: finished positions clean, the window being denoised at level ``i + 1``, positions
-            still to come as their starting noise; a returned tensor is read back the same way (a change to a
-            finished position applies to the finished latents and, inside the current window, from its next
-            inpainting on).
-        progress_bar: ``progress_bar(total)`` returning a tqdm-like context (default: tqdm).
-        guidance: ``guidance(i, t, latents) -> latents`` applied at the start of every step, before the model is
-            asked (e.g. SyncDiffusion's perceptual gradient step); None for none.
-        interrupt: ``interrupt() -> bool`` asked before every step (diffusers' ``pipe._interrupt``): once True, no
-            further model call is made and the latents as they are come back, unranked (``scores`` None).
+        hooks: the caller's hooks (:class:`~cdgs_gen.SearchHooks`: step and estimate callbacks, prune records,
+            progress bar, interrupt, latent guidance, schedule starts); None for none.
         score_predict: the denoiser the curvature scores ask (prunes and the final ranking); default ``predict``.
             The pipelines pass one at a fixed guidance scale, so that under a dynamic CFG schedule every score of a
             call is measured in the same field.
         group: a :class:`~cdgs_gen.parallel.SearchGroup` to spread this one search over the processes of a
             torch.distributed group (candidate or window parallelism; every process makes the same call and gets
             the same result); None for one process.
-        estimate_callback: ``estimate_callback(i, x0)`` with the population's Tweedie estimate of the clean sample
-            `(G * B, *S)` (paper Eq. 2, from the composed output already computed: no extra model call) after the
-            model is asked at step ``i``; in the sequential composition, after each window, with the finished
-            positions (``i`` = windows done). For previews of the search (``cdgs-gen app``).
-        prune_callback: ``prune_callback(record)`` after each prune with its :class:`StepRecord` (every candidate's
-            score, the survivors), while the search runs.
-        schedule_start_callback: ``schedule_start_callback(i)`` each time a run of the schedule starts at step
-            ``i``: once with 0 in the parallel compositions; in the sequential one before every window (0) and
-            before the harmonisation pass (its start level). The pipelines use it to give every window's schedule
-            the parent's per-step state (a CFG-cutoff callback turns guidance off at the same fraction of every
-            window's schedule).
 
     Returns:
         A :class:`SearchResult` with the best ``num_outputs`` per group first.
     """
     config.validated()
     scheduler.check_eta(config.eta)
-    if config.method == "syncdiffusion" and guidance is None:
+    hooks = hooks or SearchHooks()
+    if hooks is not None and not isinstance(hooks, SearchHooks):
+        raise ValueError(f"`hooks` must be a cdgs_gen.SearchHooks or None, got {type(hooks).__name__}.")
+    if config.method == "syncdiffusion" and hooks.guidance is None:
         raise ValueError(
             "`method='syncdiffusion'` steers every step by the `guidance` hook (its LPIPS gradient on decoded "
             "windows); "
@@ -143,16 +109,7 @@ def guided_search(
             f"`generator` is a list of {len(generator)}; pass one generator or one per candidate row "
             f"({latents.shape[0]})."
         )
-    hooks = SearchHooks(
-        step_callback,
-        progress_bar or default_progress,
-        guidance,
-        interrupt,
-        score_predict or predict,
-        estimate_callback,
-        prune_callback,
-        schedule_start_callback,
-    )
+    hooks = replace(hooks, progress_bar=hooks.progress_bar or default_progress, score_predict=score_predict or predict)
     if group is not None and not isinstance(group, SearchGroup):
         raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
     pop = Population(group, latents.shape[0])

@@ -341,7 +341,7 @@ def harmonize(
         raise ValueError(
             f"`harmonize_from` must be below 1 for a harmonisation pass, got {config.effective_harmonize_from!r}."
         )
-    hooks = SearchHooks(None, default_progress, None, None, predict)
+    hooks = SearchHooks(progress_bar=default_progress, score_predict=predict)
     pop = Population(None, latents.shape[0])
     with default_progress(scheduler.num_steps - level) as bar:
         out, _ = harmonization_pass(

@@ -19,6 +19,7 @@ from cdgs_gen import (
     CDGSConfig,
     ResamplingScheduler,
     SearchGroup,
+    SearchHooks,
     SearchResult,
     WindowCompositor,
     check_eta_supported,
@@ -359,15 +360,17 @@ class CDGSPipelineMixin:
             config,
             generator=generator,
             anchors=anchors,
-            step_callback=step_callback,
-            progress_bar=progress,
-            guidance=guidance,
-            interrupt=lambda: bool(getattr(self, "_interrupt", False)),
             score_predict=score_predict,
             group=args.search_group,
-            estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
-            prune_callback=None if args.callback_on_prune is None else (lambda r: args.callback_on_prune(self, r)),
-            schedule_start_callback=schedule_started,
+            hooks=SearchHooks(
+                step_callback=step_callback,
+                progress_bar=progress,
+                guidance=guidance,
+                interrupt=lambda: bool(getattr(self, "_interrupt", False)),
+                estimate_callback=None if args.callback_on_estimate is None else self._estimates(args),
+                prune_callback=None if args.callback_on_prune is None else (lambda r: args.callback_on_prune(self, r)),
+                schedule_start_callback=schedule_started,
+            ),
         )
 
     def _estimates(self, args):

@@ -175,9 +175,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
         """
         args, config = self._begin_call(locals())
-        height, width, window, stride = args.height, args.width, args.window_frames, args.stride
         num_candidates = args.num_candidates
-        cfg = self.transformer.config
         self._guidance_scale = guidance_scale
         self._attention_kwargs = attention_kwargs
         self._current_timestep = None
@@ -198,5 +196,4 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             max_sequence_length=max_sequence_length,
             device=device,
         )
-
         return self._generate_video(args, config, cond, uncond if do_cfg else None, generator, device)

@@ -45,3 +45,13 @@ def gaussian_denoiser(scheduler, dim, mean=0.5, std=0.3, prediction_type=None):
         scheduler.alphas_cumprod,
         prediction_type=prediction_type or scheduler.config.prediction_type,
     )
+
+
+def free_port() -> int:
+    """A TCP port free on this machine now (for a process group or a page under test; never the default 29500,
+    which another job on the machine may hold)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]

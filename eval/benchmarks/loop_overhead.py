@@ -16,7 +16,7 @@ import torch
 from diffusers import DDIMScheduler
 from tqdm.auto import tqdm
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, WindowCompositor, guided_search, plan_windows
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 
@@ -62,7 +62,7 @@ def measure(method: str, args) -> dict:
         compositor,
         config,
         generator=gen,
-        progress_bar=lambda n: tqdm(total=n, disable=True),
+        hooks=SearchHooks(progress_bar=lambda n: tqdm(total=n, disable=True)),
     )
     total = time.perf_counter() - start
     return {

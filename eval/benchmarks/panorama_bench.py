@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from cdgs_gen import CDGSConfig
+from cdgs_gen import CDGSConfig, SearchHooks
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.testing import load_checkpoint_config
 
@@ -174,7 +174,7 @@ def count_window_evaluations(config, latent_height: int, latent_width: int, wind
         compositor,
         config,
         generator=torch.Generator().manual_seed(1),
-        progress_bar=lambda total: tqdm(total=total, disable=True),
+        hooks=SearchHooks(progress_bar=lambda total: tqdm(total=total, disable=True)),
     )
     return compositor.num_windows, dict(compositor.stats.by_phase)
 

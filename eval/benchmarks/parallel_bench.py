@@ -37,6 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from cdgs_gen import SearchHooks
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 MODULE = "cdgs_gen.eval.benchmarks.parallel_bench"
@@ -97,8 +98,8 @@ def _run_case(geometry: str, case: tuple, steps: int, group) -> dict:
         compositor,
         config,
         generator=generators,
-        progress_bar=lambda total: _Silent(),
         group=group,
+        hooks=SearchHooks(progress_bar=lambda total: _Silent()),
     )
     wall = time.perf_counter() - start
     log = group.log if group is not None else None

@@ -16,7 +16,15 @@ import torch
 from diffusers import DDIMScheduler
 from tqdm.auto import tqdm
 
-from cdgs_gen import Anchors, CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen import (
+    Anchors,
+    CDGSConfig,
+    ResamplingScheduler,
+    SearchHooks,
+    WindowCompositor,
+    guided_search,
+    plan_windows,
+)
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.synthetic import PanoramaWorld, check_coherence, load_demo_panorama, nll_threshold
 
@@ -85,7 +93,7 @@ def main(argv=None) -> dict:
                 config,
                 generator=gen,
                 anchors=Anchors(mask=mask, values=values),
-                progress_bar=lambda total: tqdm(total=total, disable=True),
+                hooks=SearchHooks(progress_bar=lambda total: tqdm(total=total, disable=True)),
             )
             report = check_coherence(world, result.latents[0].double(), 2, 16, 8, threshold)
             reaches.append(reach(report.styles, args.style))

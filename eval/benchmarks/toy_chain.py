@@ -18,7 +18,7 @@ import torch
 from diffusers import DDIMScheduler
 from tqdm.auto import tqdm
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, guided_search
+from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, guided_search
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.toy import ToyChain
 
@@ -58,7 +58,7 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
         config.replace(eta=1.0),
         generator=generator,
         anchors=chain.anchors(),
-        progress_bar=_quiet,
+        hooks=SearchHooks(progress_bar=_quiet),
     )
     seconds = time.perf_counter() - start
     success = chain.success(result.latents)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import shutil
-import socket
 import sys
 
 import pytest
 
 gr = pytest.importorskip("gradio", reason="the app's tests need the app extra: pip install 'cdgs-gen[app]'")
+
+from helpers import free_port  # noqa: E402
 
 from cdgs_gen.apps import app, cli  # noqa: E402
 
@@ -118,12 +119,6 @@ def test_cdgs_gen_app_without_gradio_says_how_to_install_it(monkeypatch, capsys)
     assert 'pip install "cdgs-gen[app]"' in capsys.readouterr().err
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 
@@ -138,7 +133,7 @@ def test_the_real_page_in_headless_chromium(models, tmp_path):
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
 
-    port = _free_port()
+    port = free_port()
     page = app.build(models, tmp_path / "out")
     page.launch(server_name="127.0.0.1", server_port=port, prevent_thread_lock=True, quiet=True)
     options = webdriver.ChromeOptions()

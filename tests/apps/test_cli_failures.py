@@ -7,12 +7,12 @@ from __future__ import annotations
 import errno
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers import free_port
 
 from cdgs_gen.apps import cli
 
@@ -79,12 +79,6 @@ def test_a_finished_run_leaves_no_claims_folder(tmp_path):
     assert not (out / cli.CLAIMS).exists()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow  # several processes
 def test_a_peer_killed_at_the_manifest_moment_ends_the_survivor_in_one_line_with_its_claim_released(tmp_path):
     """``--parallel candidates`` on two gloo processes: process 1 is killed (SIGKILL) right after the first item is
@@ -93,7 +87,7 @@ def test_a_peer_killed_at_the_manifest_moment_ends_the_survivor_in_one_line_with
     prompts = _prompts(tmp_path)
     out, logs = tmp_path / "out", tmp_path / "logs"
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--monitor-interval", "5"]
-    command += ["--master_addr", "127.0.0.1", "--master_port", str(_free_port())]
+    command += ["--master_addr", "127.0.0.1", "--master_port", str(free_port())]
     command += ["--log-dir", str(logs), "--redirects", "3", "-m", "cdgs_gen.apps.cli", "panorama"]
     command += ["--prompts", str(prompts), "--out", str(out), *FAST, "--num-candidates", "2", "--seeds", "0-1"]
     command += ["--parallel", "candidates"]

@@ -8,7 +8,7 @@ from diffusers import DDIMScheduler
 from helpers import make_scheduler
 from tqdm.auto import tqdm
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, WindowCompositor, guided_search, plan_windows
 from cdgs_gen.config import SEARCH_KNOBS, explicit_fields, knob_inaction, resolve_search, search_from_options
 from cdgs_gen.toy import ToyChain
 
@@ -97,7 +97,7 @@ def _toy(config: CDGSConfig) -> torch.Tensor:
         WindowCompositor({1: plan_windows(12, 2, 1)}),
         config,
         generator=torch.Generator().manual_seed(5),
-        progress_bar=lambda total: tqdm(total=total, disable=True),
+        hooks=SearchHooks(progress_bar=lambda total: tqdm(total=total, disable=True)),
     )
     return result.latents
 

@@ -12,7 +12,7 @@ import torch
 from diffusers import DDIMScheduler
 from helpers import gaussian_denoiser, make_scheduler
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows
+from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, WindowCompositor, guided_search, plan_windows
 from cdgs_gen.multiscale import pool_to_window, upsample_to_latent
 from cdgs_gen.pruning import (
     distinct_elites,
@@ -149,7 +149,7 @@ def _toy_search(config, eta, seed=0, horizon=8, steps=20, quiet=None):
         config.replace(eta=eta),
         generator=gen,
         anchors=chain.anchors(),
-        progress_bar=quiet,
+        hooks=SearchHooks(progress_bar=quiet),
     )
 
 
@@ -199,7 +199,7 @@ def _gaussian_field_search(config, quiet, length=64, window=16, stride=8):
         compositor,
         config,
         generator=gen,
-        progress_bar=quiet,
+        hooks=SearchHooks(progress_bar=quiet),
     )
     return result
 
@@ -254,8 +254,7 @@ def test_sequential_windows_continue_their_finished_neighbours(quiet):
         comp,
         CDGSConfig(method="sequential", num_candidates=1, max_resample=2),
         generator=gen,
-        estimate_callback=record,
-        progress_bar=quiet,
+        hooks=SearchHooks(estimate_callback=record, progress_bar=quiet),
     )
     assert len(snapshots) == plan.num_windows
     for m in range(1, plan.num_windows):
@@ -318,8 +317,7 @@ def _sequential_snapshots(plans, shape, quiet):
         comp,
         CDGSConfig(method="sequential", num_candidates=1),
         generator=gen,
-        estimate_callback=lambda m, clean: snapshots.append(clean.clone()),
-        progress_bar=quiet,
+        hooks=SearchHooks(estimate_callback=lambda m, clean: snapshots.append(clean.clone()), progress_bar=quiet),
     )
     return comp, snapshots, result
 
@@ -370,9 +368,9 @@ def test_sequential_step_callback_sees_every_step_of_every_window_on_the_canvas(
         comp,
         CDGSConfig(method="sequential", num_candidates=1),
         generator=torch.Generator().manual_seed(0),
-        step_callback=record,
-        estimate_callback=lambda k, clean: finished.append(clean.clone()),
-        progress_bar=quiet,
+        hooks=SearchHooks(
+            step_callback=record, estimate_callback=lambda k, clean: finished.append(clean.clone()), progress_bar=quiet
+        ),
     )
     timesteps = [float(t) for t in scheduler.timesteps]
     assert [(i, t) for i, t, _ in calls] == [(i, timesteps[i]) for _ in range(plan.num_windows) for i in range(5)]

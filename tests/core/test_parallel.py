@@ -6,25 +6,19 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from helpers import free_port
 from parallel_cases import CASES, load_pipes, modes_for, run_case
 
 from cdgs_gen import SearchGroup
 from cdgs_gen.apps import cli
 
 WORKER = Path(__file__).parents[1] / "parallel_worker.py"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _env() -> dict:
@@ -36,7 +30,7 @@ def _launch(processes: int, *args, timeout: int = 300, monitor: float | None = N
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes)]
     if monitor is not None:  # how often the launcher looks at its processes (it stops them all once one fails)
         command += ["--monitor-interval", str(monitor)]
-    command += ["--master_addr", "127.0.0.1", "--master_port", str(_free_port()), str(WORKER), *map(str, args)]
+    command += ["--master_addr", "127.0.0.1", "--master_port", str(free_port()), str(WORKER), *map(str, args)]
     return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=_env())
 
 
@@ -115,7 +109,7 @@ def group_of_one():
     """A gloo process group of one process in this process (torch.distributed initialised, nothing to split)."""
     import torch.distributed as dist
 
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{_free_port()}", rank=0, world_size=1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{free_port()}", rank=0, world_size=1)
     yield
     dist.destroy_process_group()
 
@@ -152,7 +146,7 @@ def test_cli_parallel_candidates_writes_what_one_process_writes(tmp_path):
     prompts.write_text("a wide landscape at sunset\n")
     flags = ["--prompts", prompts, "--steps", "8", "--width", "256", "--device", "cpu", "--seeds", "3"]
     command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2"]
-    command += ["--main_process_port", str(_free_port()), "-m", "cdgs_gen.apps.cli", "panorama"]
+    command += ["--main_process_port", str(free_port()), "-m", "cdgs_gen.apps.cli", "panorama"]
     command += [*map(str, flags), "--out", str(tmp_path / "group"), "--parallel", "candidates"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=_env())
     assert done.returncode == 0, done.stderr[-4000:]

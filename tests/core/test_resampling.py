@@ -18,7 +18,7 @@ from diffusers import (
 )
 from helpers import ALL_SUPPORTED, make_scheduler
 
-from cdgs_gen import ResamplingScheduler, convert_model_output, resample_count, supported_scheduler_names
+from cdgs_gen import ResamplingScheduler, SearchHooks, convert_model_output, resample_count, supported_scheduler_names
 
 
 @pytest.mark.parametrize(
@@ -88,7 +88,7 @@ def test_config_eta_is_the_eta_the_step_uses(quiet):
             WindowCompositor({1: plan_windows(4, 4, 4)}),
             config,
             generator=torch.Generator().manual_seed(3),
-            progress_bar=quiet,
+            hooks=SearchHooks(progress_bar=quiet),
         ).latents
 
     plain = make_scheduler(DDIMScheduler, steps=6)

@@ -8,7 +8,15 @@ from diffusers import (
 )
 from helpers import ALL_SUPPORTED, gaussian_denoiser, make_scheduler
 
-from cdgs_gen import CDGSConfig, ResamplingScheduler, WindowCompositor, guided_search, plan_windows, score_candidates
+from cdgs_gen import (
+    CDGSConfig,
+    ResamplingScheduler,
+    SearchHooks,
+    WindowCompositor,
+    guided_search,
+    plan_windows,
+    score_candidates,
+)
 from cdgs_gen.toy import ToyChain
 
 
@@ -37,7 +45,7 @@ def _search(
         config.replace(eta=eta),
         generator=gen,
         anchors=anchors,
-        progress_bar=quiet,
+        hooks=SearchHooks(progress_bar=quiet),
     )
     return result, comp
 
@@ -71,7 +79,7 @@ def test_one_window_covering_everything_equals_plain_sampling(cls, eta, quiet):
         comp,
         CDGSConfig(method="multidiffusion", num_candidates=3, num_outputs=3, final_scoring="never", eta=eta),
         generator=gen2,
-        progress_bar=quiet,
+        hooks=SearchHooks(progress_bar=quiet),
     )
     assert torch.equal(result.latents, plain)
 
@@ -230,7 +238,13 @@ def test_history_records_pruning_in_the_configured_window_and_outputs_best_first
     model = chain.denoiser(scheduler.alphas_cumprod)
     rs = ResamplingScheduler(scheduler)
     res = guided_search(
-        model, x, rs, comp, cfg.replace(eta=1.0), generator=torch.Generator().manual_seed(0), progress_bar=quiet
+        model,
+        x,
+        rs,
+        comp,
+        cfg.replace(eta=1.0),
+        generator=torch.Generator().manual_seed(0),
+        hooks=SearchHooks(progress_bar=quiet),
     )
     pruned = [r.step for r in res.history if r.pruned]
     assert pruned == [2, 3, 4]  # 0.2 <= i / 10 < 0.5
@@ -305,7 +319,7 @@ def test_population_must_divide_into_groups(quiet):
             ResamplingScheduler(scheduler),
             WindowCompositor({1: plan_windows(4, 4, 1)}),
             CDGSConfig(num_candidates=2),
-            progress_bar=quiet,
+            hooks=SearchHooks(progress_bar=quiet),
         )
 
 

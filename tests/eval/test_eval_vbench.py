@@ -14,6 +14,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from helpers import free_port
 from PIL import Image
 from torch import nn
 from torchmetrics import Metric
@@ -442,12 +443,6 @@ def _eval_folder(root):
             iio.imwrite(root / method / f"v{k}.gif", rng.integers(0, 255, (frames, 16, 16, 3), dtype=np.uint8))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow  # several processes
 def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_path):
     root = tmp_path / "runs"
@@ -479,7 +474,7 @@ def test_cdgs_eval_under_accelerate_launch_gives_the_single_process_numbers(tmp_
             "--num_machines",
             "1",
             "--main_process_port",
-            str(_free_port()),  # not the default 29500, which another job on the machine may hold
+            str(free_port()),  # not the default 29500, which another job on the machine may hold
             "--mixed_precision",
             "no",
             "--dynamo_backend",
