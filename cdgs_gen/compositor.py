@@ -15,6 +15,7 @@ a Python loop per window. On a CUDA out-of-memory error the budget is halved and
 
 from __future__ import annotations
 
+import copy
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -126,6 +127,15 @@ class WindowCompositor:
         # set by a parallel search for its duration (cdgs_gen.parallel.SearchGroup): which rows this process evaluates
         self.share = None
         self.share_candidates: int | None = None
+
+    def for_run(self, share=None, share_candidates: int | None = None) -> WindowCompositor:
+        """This compositor for one search run: the same plans, weights and batching budget, its own statistics (a
+        reused compositor does not report cumulative counts), its own batch halving after an out-of-memory error,
+        and the run's process group; the caller's compositor is left as it was."""
+        other = copy.copy(self)
+        other.stats = EvaluationStats()
+        other.share, other.share_candidates = share, share_candidates
+        return other
 
     def with_blend(self, blend: str) -> WindowCompositor:
         """This compositor with other blend weights (sharing its statistics and batching budget); itself if equal."""

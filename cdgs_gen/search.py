@@ -116,13 +116,10 @@ def guided_search(
     # one loop per composition: every window at every step, or the windows in sequence (then the harmonisation pass)
     generation = sequential_generation if config.effective_composition == "sequential" else parallel_generation
     if group is None:
-        return generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
+        # a run of its own: fresh statistics, nothing written onto the caller's compositor
+        return generation(predict, latents, scheduler, compositor.for_run(), config, generator, anchors, hooks, pop)
     group.check_population(latents.shape[0])
     group.phase, group.step, group.device = "setup", -1, latents.device
     group.check_same(latents, "latents")
-    compositor.share = group
-    compositor.share_candidates = latents.shape[0] if group.mode == "candidates" else None
-    try:
-        return generation(predict, latents, scheduler, compositor, config, generator, anchors, hooks, pop)
-    finally:
-        compositor.share, compositor.share_candidates = None, None
+    run = compositor.for_run(group, latents.shape[0] if group.mode == "candidates" else None)
+    return generation(predict, latents, scheduler, run, config, generator, anchors, hooks, pop)

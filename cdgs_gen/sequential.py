@@ -343,9 +343,10 @@ def harmonize(
         )
     hooks = SearchHooks(progress_bar=default_progress, score_predict=predict)
     pop = Population(None, latents.shape[0])
+    run = compositor.for_run()  # the caller's compositor is left as it was
     with default_progress(scheduler.num_steps - level) as bar:
         out, _ = harmonization_pass(
-            predict, latents, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, None
+            predict, latents, level, scheduler, run, config, generator, anchors, hooks, pop, bar, None
         )
     return out
 

@@ -404,7 +404,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             scores=result.scores,
             nsfw_content_detected=has_nsfw,
             history=result.history,
-            window_evaluations=dict(result.stats.by_phase),
+            # the search counts its own run; SyncDiffusion's guidance counts its gradient passes on ``compositor``
+            window_evaluations={**result.stats.by_phase, **compositor.stats.by_phase},
         )
 
 

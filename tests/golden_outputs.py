@@ -5,9 +5,12 @@ architecture restructure): every method on both demo pipelines, anchored, stream
     python tests/golden_outputs.py --check tests/golden/outputs.pt      # after it: one line per call, exit 1 if any
                                                                         # output moved by more than --atol
 
+    python tests/golden_outputs.py --check tests/golden/outputs.pt --parallel   # also: the cdgs calls on two gloo
+                                                                        # processes, in both modes, against the
+                                                                        # recorded one-process outputs
+
 Not a pytest test: the recorded tensors are this machine's CPU arithmetic, and a search's discrete choices (which
-candidate a prune keeps) can flip on another CPU's last bits. Run both sides on one machine. Parallel runs are
-checked bit-identical to one process by tests/core/test_parallel.py.
+candidate a prune keeps) can flip on another CPU's last bits. Run both sides on one machine.
 """
 
 from __future__ import annotations
@@ -74,12 +77,56 @@ def run_all() -> dict[str, torch.Tensor]:
     return outputs
 
 
+# the calls run again on two processes (their populations of 4 split in both modes)
+PARALLEL_CALLS = ("panorama/cdgs", "panorama/cdgs-parallel", "video/cdgs")
+
+
+def _parallel_worker(rank: int, world: int, port: int, out: str) -> None:
+    import torch.distributed as dist
+
+    from cdgs_gen.synthetic import load_demo_panorama, load_demo_video
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    calls = {**_panorama_calls(), **_video_calls()}
+    pipes = {"panorama": load_demo_panorama(), "video": load_demo_video()}
+    results = {}
+    for name in PARALLEL_CALLS:
+        kind = name.split("/")[0]
+        pipe = pipes[kind]
+        pipe.set_progress_bar_config(disable=True)
+        for mode in ("candidates", "windows"):
+            out_ = pipe(**calls[name], generator=torch.Generator().manual_seed(7), parallel=mode)
+            if rank == 0:
+                results[f"{name}@{mode}"] = getattr(out_, "images" if kind == "panorama" else "frames").float().cpu()
+    if rank == 0:
+        torch.save(results, out)
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def run_parallel() -> dict[str, torch.Tensor]:
+    import socket
+    import tempfile
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = str(Path(tmp) / "parallel.pt")
+        mp.spawn(_parallel_worker, args=(2, port, out), nprocs=2, join=True)
+        return torch.load(out)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--record", type=Path)
     what.add_argument("--check", type=Path)
     parser.add_argument("--atol", type=float, default=1e-5)
+    parser.add_argument("--parallel", action="store_true", help="with --check: the cdgs calls on two gloo processes")
     args = parser.parse_args(argv)
     outputs = run_all()
     if args.record:
@@ -104,6 +151,15 @@ def main(argv=None) -> int:
         moved += not ok
         print(f"{name}: max |difference| {diff:.3g} {'ok' if ok else 'MOVED'}")
     print(f"{len(outputs) - moved} of {len(outputs)} unchanged")
+    if args.parallel:
+        parallel = run_parallel()
+        off = 0
+        for name, value in sorted(parallel.items()):
+            diff = float((recorded[name.split("@")[0]].double() - value.double()).abs().max())
+            off += diff > args.atol
+            print(f"{name}: max |difference| from the recorded one-process output {diff:.3g}")
+        print(f"{len(parallel) - off} of {len(parallel)} parallel runs give the recorded output")
+        moved += off
     return 1 if moved else 0
 
 

@@ -55,7 +55,7 @@ def measure(method: str, args) -> dict:
     gen = torch.Generator().manual_seed(0)
     latents = torch.randn(b, args.channels, length, generator=gen)
     start = time.perf_counter()
-    guided_search(
+    result = guided_search(
         model,
         latents,
         ResamplingScheduler(scheduler),
@@ -66,9 +66,9 @@ def measure(method: str, args) -> dict:
     )
     total = time.perf_counter() - start
     return {
-        "nfe": compositor.stats.window_evals,
-        "calls": compositor.stats.model_calls,
-        "by_phase": dict(compositor.stats.by_phase),
+        "nfe": result.stats.window_evals,
+        "calls": result.stats.model_calls,
+        "by_phase": dict(result.stats.by_phase),
         "seconds": total,
         "model_seconds": model.seconds,
         "overhead": 1 - model.seconds / total,

@@ -167,7 +167,7 @@ def count_window_evaluations(config, latent_height: int, latent_width: int, wind
     def free_model(windows, t, rows):
         return 0.1 * windows
 
-    guided_search(
+    result = guided_search(
         free_model,
         latents,
         ResamplingScheduler(scheduler),
@@ -176,7 +176,7 @@ def count_window_evaluations(config, latent_height: int, latent_width: int, wind
         generator=torch.Generator().manual_seed(1),
         hooks=SearchHooks(progress_bar=lambda total: tqdm(total=total, disable=True)),
     )
-    return compositor.num_windows, dict(compositor.stats.by_phase)
+    return compositor.num_windows, dict(result.stats.by_phase)
 
 
 def count_only(args) -> dict:

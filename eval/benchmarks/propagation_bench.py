@@ -98,7 +98,7 @@ def main(argv=None) -> dict:
             report = check_coherence(world, result.latents[0].double(), 2, 16, 8, threshold)
             reaches.append(reach(report.styles, args.style))
             coherent.append(report.coherent)
-            nfe = compositor.stats.window_evals
+            nfe = result.stats.window_evals
         u = config.effective_max_resample
         rows[name] = {"reach": float(np.mean(reaches)), "coherent": float(np.mean(coherent)), "u": u, "nfe": nfe}
     print(

@@ -64,7 +64,7 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
     success = chain.success(result.latents)
     return {
         "success_rate": success.float().mean().item(),
-        "nfe_per_plan": compositor.stats.window_evals / trials,
+        "nfe_per_plan": result.stats.window_evals / trials,
         "seconds_per_plan": seconds / trials,
         "seconds_total": seconds,
         "plans": result.latents[:8].tolist(),

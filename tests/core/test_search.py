@@ -110,7 +110,7 @@ def test_u_equal_one_is_no_resampling(quiet):
         quiet=quiet,
     )
     assert torch.equal(md.latents, rs.latents)
-    assert comp.stats.window_evals == 20 * 4 * 7
+    assert rs.stats.window_evals == 20 * 4 * 7
 
 
 def test_ddim_step_on_averaged_eps_equals_average_of_window_steps():
@@ -150,11 +150,11 @@ def test_max_batch_does_not_change_the_result(quiet):
     x = torch.randn(6, 9, dtype=torch.float64)
     cfg = CDGSConfig(method="cdgs", num_candidates=3, max_resample=2)
     args = (lambda s: chain.denoiser(s.alphas_cumprod), x, DDIMScheduler, cfg, 0, {1: plan_windows(9, 2, 1)})
-    full, comp_full = _search(*args, eta=1.0, quiet=quiet)
-    chunked, comp_chunked = _search(*args, eta=1.0, quiet=quiet, max_batch=5)
+    full, _ = _search(*args, eta=1.0, quiet=quiet)
+    chunked, _ = _search(*args, eta=1.0, quiet=quiet, max_batch=5)
     assert torch.equal(full.latents, chunked.latents)
-    assert comp_chunked.stats.model_calls > comp_full.stats.model_calls
-    assert comp_chunked.stats.window_evals == comp_full.stats.window_evals
+    assert chunked.stats.model_calls > full.stats.model_calls
+    assert chunked.stats.window_evals == full.stats.window_evals
 
 
 @pytest.mark.parametrize("cls", ALL_SUPPORTED)
@@ -256,9 +256,11 @@ def test_history_records_pruning_in_the_configured_window_and_outputs_best_first
         assert first.survivors[5 * g : 5 * g + 5] == [best[0] + 5 * g] * 3 + [best[1] + 5 * g] * 2
     assert res.latents.shape == (2 * 3, 6)
     assert (res.scores[:, 1:] >= res.scores[:, :-1]).all()
+    assert set(res.stats.by_phase) == {"sample", "prune", "final"}
+    assert comp.stats.window_evals == 0  # the run counted on its own copy: the caller's compositor is untouched
     again = score_candidates(model, res.latents, rs, comp, cfg).reshape(2, 3)
     assert torch.allclose(again, res.scores)
-    assert set(comp.stats.by_phase) == {"sample", "prune", "final"}
+    assert set(comp.stats.by_phase) == {"prune"}  # the scoring called here (its default phase), on this compositor
 
 
 def test_nfe_matches_the_closed_form_count(quiet):
@@ -283,7 +285,7 @@ def test_nfe_matches_the_closed_form_count(quiet):
     sampling = sum(resample_count("paper", i, steps, 3) for i in range(steps)) * b * m
     pruning = 3 * b * m * 3  # steps 2, 3, 4 prune with P = 3
     final = b * m * 3
-    assert comp.stats.by_phase == {"sample": sampling, "prune": pruning, "final": final}
+    assert res.stats.by_phase == {"sample": sampling, "prune": pruning, "final": final}
 
 
 @pytest.mark.parametrize(
@@ -409,7 +411,7 @@ def test_a_window_wholly_inside_the_anchors_makes_no_model_call(quiet):
         quiet=quiet,
         anchors=anchors,
     )
-    assert comp.stats.by_phase["sample"] == 2 * 2 * 10  # two candidates x two windows x ten steps
+    assert res.stats.by_phase["sample"] == 2 * 2 * 10  # two candidates x two windows x ten steps
     assert torch.equal(res.latents[:, :2], torch.full((2, 2), 0.3, dtype=torch.float64))
 
 
