@@ -38,6 +38,16 @@ class _Canvas:
     finished: torch.BoolTensor
     cumulative: torch.Tensor
 
+    @classmethod
+    def start(cls, latents: torch.Tensor, anchors: Anchors | None) -> _Canvas:
+        """Nothing finished but the anchors; every other position holds its starting noise (``latents``)."""
+        finished = torch.zeros(1, *latents.shape[1:], dtype=torch.bool, device=latents.device)
+        clean = torch.zeros_like(latents)
+        if anchors is not None:
+            finished = finished | anchors.mask.to(latents.device).expand_as(finished)
+            clean = anchors.hold(clean)
+        return cls(latents, clean, finished, torch.zeros(latents.shape[0], dtype=torch.float64, device=latents.device))
+
     def write(self, window: _Window, x: torch.Tensor) -> None:
         """Window ``window`` is finished with latents ``x`` (its held positions keep their values)."""
         self.clean = _write_window(self.clean, torch.where(window.held, window.held_values.to(x), x), window.where)
@@ -77,15 +87,10 @@ def sequential_generation(
     window, with that window's latents. After an ``interrupt`` the finished windows come back (the
     positions no window finished are zero), unranked.
     """
-    b = config.population
-    groups, n, batch, m_total = latents.shape[0] // b, scheduler.num_steps, latents.shape[0], compositor.num_windows
-    rows_all = compositor.rows(batch, latents.device)
-    finished = torch.zeros(1, *latents.shape[1:], dtype=torch.bool, device=latents.device)
-    clean = torch.zeros_like(latents)
-    if anchors is not None:
-        finished = finished | anchors.mask.to(latents.device).expand_as(finished)
-        clean = anchors.hold(clean)
-    canvas = _Canvas(latents, clean, finished, torch.zeros(batch, dtype=torch.float64, device=latents.device))
+    b, n, m_total = config.population, scheduler.num_steps, compositor.num_windows
+    groups = latents.shape[0] // b
+    rows_all = compositor.rows(latents.shape[0], latents.device)
+    canvas = _Canvas.start(latents, anchors)
     prunes = config.method == "cdgs" and config.num_elites < b
     history: list[StepRecord] | None = [] if config.return_history else None
     harmonize_at = config.harmonize_level(n)
@@ -99,14 +104,10 @@ def sequential_generation(
             x = _denoise_window(
                 predict, window, canvas, scheduler, compositor, config, generator, hooks, pop, bar, history
             )
-            if x is None:  # interrupted
-                return finish(
-                    hooks.score_predict, canvas.clean, scheduler, compositor, config, groups, history, pop, True
-                )
-            canvas.clean = _write_window(
-                canvas.clean, torch.where(window.held, window.held_values.to(x), x), window.where
-            )
-            canvas.finished = _write_window(canvas.finished, torch.ones_like(window.held[:1]), window.where)
+            if x is None:  # interrupted: the finished windows come back, unranked
+                score = hooks.score_predict
+                return finish(score, canvas.clean, scheduler, compositor, config, groups, history, pop, True)
+            canvas.write(window, x)
             if prunes and k < m_total - 1 and k % config.prune_every == 0:
                 bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune", refresh=True)
                 _sequential_prune(canvas, window, scheduler, compositor, config, generator, hooks, pop, history)
@@ -115,20 +116,8 @@ def sequential_generation(
         if harmonize_at is None:
             bar.set_postfix(window=f"{m_total}/{m_total}", phase="rank", refresh=True)
             return finish(hooks.score_predict, canvas.clean, scheduler, compositor, config, groups, history, pop)
-        return _harmonize_and_finish(
-            predict,
-            canvas.clean,
-            harmonize_at,
-            scheduler,
-            compositor,
-            config,
-            generator,
-            anchors,
-            hooks,
-            pop,
-            bar,
-            history,
-        )
+        tail = (scheduler, compositor, config, generator, anchors, hooks, pop, bar, history)
+        return _harmonize_and_finish(predict, canvas.clean, harmonize_at, *tail)
 
 
 def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, latents) -> _Window:
