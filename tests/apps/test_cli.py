@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import free_port
 from PIL import Image
 
 from cdgs_gen.apps import cli
@@ -175,6 +176,8 @@ def test_two_accelerate_processes_make_each_item_once(tmp_path):
         "--cpu",
         "--num_machines",
         "1",
+        "--main_process_port",
+        str(free_port()),
         "--mixed_precision",
         "no",
         "--dynamo_backend",
