@@ -501,8 +501,6 @@ def resolve_search(
     changes = dict(given, method=method, num_outputs=outputs)
     if num_candidates is not None:
         changes["num_candidates"] = num_candidates
-    elif method != base.method and search is None:
-        changes["num_candidates"] = None  # the preset's population is cdgs'; another method takes its own default
     config = base.replace(**changes)
     check_knobs_act(config, {k: v for k, v in given.items() if k in SEARCH_KNOBS})
     return ResolvedSearch(method, config)

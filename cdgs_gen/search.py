@@ -90,9 +90,9 @@ def guided_search(
     """
     config.validated()
     scheduler.check_eta(config.eta)
-    hooks = hooks or SearchHooks()
     if hooks is not None and not isinstance(hooks, SearchHooks):
         raise ValueError(f"`hooks` must be a cdgs_gen.SearchHooks or None, got {type(hooks).__name__}.")
+    hooks = hooks or SearchHooks()
     if config.method == "syncdiffusion" and hooks.guidance is None:
         raise ValueError(
             "`method='syncdiffusion'` steers every step by the `guidance` hook (its LPIPS gradient on decoded "

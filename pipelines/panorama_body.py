@@ -299,14 +299,14 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
             raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
         check_scheduler_supported(self.scheduler)
-        place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)  # checks them
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
         channels = self.unet.config.in_channels
         f = self.vae_scale_factor
         self._check_latents(args, (batch * args.num_candidates, channels, args.height // f, args.width // f))
 
     def _prepare_cdgs(self, args) -> dict:
-        """The population (prompts x candidates) and the placed images (pixels and corners), once checked."""
+        """The population (prompts x candidates) and the placed images (pixels and corners), converted once: a bad
+        image or position is refused here, still before any model work."""
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
         placed = place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
         return {"population": batch * args.num_candidates, "placed_images": placed}

@@ -320,10 +320,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         self._check_latents(
             args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
         )
-        anchors = self._placed_video_anchors(args)  # checks them
-        if args.frame_sink is not None:
-            self._check_streaming(args, batch, anchors)
-        elif args.stream_chunk_frames is not None:
+        if args.frame_sink is None and args.stream_chunk_frames is not None:
             raise ValueError("`stream_chunk_frames` only applies when streaming: pass a `frame_sink` too.")
         if type(self.scheduler).__name__ not in VIDEO_SCHEDULERS:
             raise ValueError(
@@ -331,8 +328,11 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 f"{', '.join(VIDEO_SCHEDULERS)}."
             )
 
-    def _placed_video_anchors(self, args):
-        return place_video_anchors(
+    def _prepare_cdgs(self, args) -> dict:
+        """The population (prompts x candidates) and the placed anchors (clip, image, keyframes), converted once:
+        a bad anchor, or one streaming cannot hold, is refused here, still before any model work."""
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
+        anchors = place_video_anchors(
             args.video,
             args.image,
             args.keyframes,
@@ -341,11 +341,9 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             args.width,
             self.vae_scale_factor_temporal,
         )
-
-    def _prepare_cdgs(self, args) -> dict:
-        """The population (prompts x candidates) and the placed anchors (clip, image, keyframes), once checked."""
-        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
-        return {"population": batch * args.num_candidates, "video_anchors": self._placed_video_anchors(args)}
+        if args.frame_sink is not None:
+            self._check_streaming(args, batch, anchors)
+        return {"population": batch * args.num_candidates, "video_anchors": anchors}
 
     def _generate_video(self, args, config: CDGSConfig, cond, uncond, generator, device):
         """Denoise (the core's search over the latent frames) and decode, once the prompts are encoded: ``cond`` /
