@@ -220,6 +220,23 @@ def test_dynamic_cfg_combines_each_step_at_its_scale_by_hand(pipe):
         assert torch.allclose(seen[i], expected, atol=1e-5), i
 
 
+def test_dynamic_cfg_under_the_default_search_follows_every_window_s_steps(pipe):
+    """The default (sequential cdgs, harmonisation pass): the callback sees each step's dynamic scale at every step
+    of every window and of the pass, and the output differs from the fixed scale's."""
+    seen = []
+
+    def callback(p, i, t, kwargs):
+        seen.append((i, p.guidance_scale))
+        return {}
+
+    kwargs = dict(num_frames=33, **FAST, guidance_scale=6.0, stride=2, generator=None)
+    dynamic = pipe("a fox", **{**kwargs, "generator": _gen()}, use_dynamic_cfg=True, callback_on_step_end=callback)
+    fixed = pipe("a fox", **{**kwargs, "generator": _gen()})
+    assert len(seen) > 3 and len({i for i, _ in seen}) == 3  # several windows' schedules, steps 0..2 each
+    assert all(scale == dynamic_guidance_scale(6.0, i, 3) for i, scale in seen)
+    assert not torch.allclose(dynamic.frames, fixed.frames)
+
+
 def test_cogvideox_dpm_scheduler_runs_with_resampling():
     pipe = _pipe(scheduler=CogVideoXDPMScheduler)
     out = pipe("a tree", num_frames=17, **FAST, method="cdgs", num_candidates=2, max_resample=2, generator=_gen())
