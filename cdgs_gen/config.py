@@ -125,6 +125,11 @@ class CDGSConfig:
             the window, or None: a quarter of the window (at least 1), four-fold overlap. A finer stride than the
             plan's makes the gaps between positions alike: with two-fold overlap, a gap at a window border is inside
             one window, every other gap inside two.
+        moving_windows: overlap composition: move the window grid at every model evaluation by an offset in
+            ``[0, stride)`` (a Weyl sequence, no draw from the caller's generator), so window borders, where a
+            network trained on whole windows is least accurate, fall on every position in turn instead of on the
+            plan's gaps at every step (see :func:`cdgs_gen.windows.moved_overlap`). None: the method's default (off
+            for a parallel composition, on for the harmonisation pass).
     """
 
     method: str = "cdgs"
@@ -153,6 +158,7 @@ class CDGSConfig:
     harmonize_resample: int = 2
     harmonize_stride: int | None = None
     harmonize_population: bool = True
+    moving_windows: bool | None = None
     held_positions: str = "replace"
     reconstruction_weight: float = 1.0
 
@@ -299,6 +305,14 @@ class CDGSConfig:
         positive_int("harmonize_resample", self.harmonize_resample)
         if self.harmonize_stride is not None:
             positive_int("harmonize_stride", self.harmonize_stride)
+        if self.moving_windows is not None:
+            if not isinstance(self.moving_windows, bool):
+                raise ValueError(f"`moving_windows` must be None or a bool, got {self.moving_windows!r}.")
+            if self.moving_windows and self.effective_composition == "spot":
+                raise ValueError(
+                    "`moving_windows` moves an overlapping plan; method='spotdiffusion' (composition='spot') already "
+                    "shifts its tiles at every evaluation: leave it None."
+                )
         if self.held_positions not in HELD_POSITIONS:
             raise ValueError(f"`held_positions` must be one of {HELD_POSITIONS}, got {self.held_positions!r}.")
         w = self.reconstruction_weight
@@ -391,6 +405,7 @@ class CDGSConfig:
             resample_between=None,
             harmonize_from=None,
             blend=self.blend or "feathered",
+            moving_windows=True if self.moving_windows is None else self.moving_windows,
         ).validated()
 
     def scores_final(self) -> bool:

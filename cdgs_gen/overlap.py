@@ -24,7 +24,7 @@ from .pruning import (
 from .resampling import (
     ResamplingScheduler,
 )
-from .windows import owner_windows, shifted_tiling
+from .windows import moved_overlap, owner_windows, plan_windows, shifted_tiling
 
 # Weyl sequence step for SpotDiffusion shifts: equidistributed over [0, 1) and reproducible without drawing randomness
 # from the caller's generator (which would change every other method's noise stream).
@@ -40,10 +40,34 @@ class _Composer:
         self.scheduler = scheduler
         self.config = config
         self.spot = config.effective_composition == "spot"
+        self.moving = bool(config.moving_windows) and not self.spot
         self.count = 0
         self._tilings: dict[int, WindowCompositor] = {}
 
-    def __call__(self, predict, model_in, t, i: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _moved(self, final: bool) -> WindowCompositor:
+        """The overlapping grid moved by a new offset in [0, stride) at every evaluation; the step's last evaluation
+        of the run composes every offset at once (the stride-1 plan). The clean output is that evaluation's estimate
+        almost alone (an earlier step's error is mostly denoised away by the later ones), so one moved grid there
+        would still imprint its borders on the output, at a pseudo-random phase; every offset leaves none."""
+        axis = self.base.chain_axis
+        plan = self.base.plans[axis]
+        if final:
+            shift = -1
+        else:
+            shift = int((self.count * _GOLDEN) % 1.0 * plan.stride)
+            self.count += 1
+        if shift not in self._tilings:
+            if final:
+                moved = plan_windows(plan.length, plan.window, 1, circular=plan.circular)
+            else:
+                moved = moved_overlap(plan.length, plan.window, plan.stride, shift, circular=plan.circular)
+            self._tilings[shift] = self.base.with_plan(axis, moved)
+        return self._tilings[shift]
+
+    def __call__(
+        self, predict, model_in, t, i: int, final: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``final``: this is the run's last evaluation (the last resampling iteration of the last step)."""
         window_out = None
         if self.spot:
             axis = self.base.chain_axis
@@ -54,6 +78,8 @@ class _Composer:
                 tiling = shifted_tiling(plan.length, plan.window, shift, circular=plan.circular)
                 self._tilings[shift] = self.base.with_plan(axis, tiling)
             out = self._tilings[shift].compose(predict, model_in, t)[0]
+        elif self.moving:
+            out = self._moved(final).compose(predict, model_in, t)[0]  # a prune scores on the fixed plan
         else:
             out, window_out = self.base.compose(predict, model_in, t)
         c = self.config
@@ -70,7 +96,7 @@ def _prune(predict, score_predict, x, out, window_out, model_in, i, t, scheduler
     b = config.population
     abar = scheduler.abar(i)
     need_windows = config.selection == "window" or config.prune_score == "disagreement"
-    if need_windows and window_out is None:  # spot composition: score on the overlapping plan (counted as prune)
+    if need_windows and window_out is None:  # spot or moved grid: score on the fixed overlapping plan (prune)
         window_out = compositor.compose(predict, model_in, t, phase="prune")[1]
     costs = None
     if need_windows:
@@ -150,7 +176,7 @@ def parallel_steps(
         resample = config.resample_at(i, n)
         for u in range(resample):
             model_in = scheduler.model_input(x, i)
-            out, window_out = compose(predict, model_in, t, i)
+            out, window_out = compose(predict, model_in, t, i, final=i == n - 1 and u == resample - 1)
             if u < resample - 1:
                 x_next = scheduler.step(out, i, x, generator, eta=config.eta)
                 if anchors is not None:

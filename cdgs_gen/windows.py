@@ -138,6 +138,34 @@ def shifted_tiling(length: int, window: int, shift: int, circular: bool = False)
     return WindowPlan(length=length, window=window, stride=window, circular=bool(circular), starts=tuple(starts))
 
 
+def moved_overlap(length: int, window: int, stride: int, shift: int, circular: bool = False) -> WindowPlan:
+    """Overlapping windows at ``stride`` whose grid is moved by ``shift`` (the harmonisation pass with
+    ``moving_windows``: a new shift at every evaluation).
+
+    The windows start at ``shift + k * stride``; without wrap-around one window flush with each end covers what the
+    moved grid leaves out there. A fixed grid puts every window's border, where a network trained on whole windows
+    is least accurate, at the same positions at every step, and those are the plan's seams; a moving grid spreads
+    the borders over every position, so no position is a border at more than its share of the steps.
+
+    Args:
+        length: positions along the axis.
+        window: positions per window (at most ``length``).
+        stride: distance between window starts, in ``[1, window]``.
+        shift: offset of the grid, in ``[0, stride)``.
+        circular: wrap around the end of the axis.
+    """
+    base = plan_windows(length, window, stride, circular=circular)  # validates length, window and stride
+    if not isinstance(shift, int) or isinstance(shift, bool) or not 0 <= shift < stride:
+        raise ValueError(f"`shift` must be an int in [0, stride={stride}), got {shift!r}.")
+    if shift == 0 or window == length:
+        return base
+    if circular:
+        starts = sorted({(shift + k * stride) % length for k in range(-(-length // stride))})
+    else:
+        starts = sorted({0, length - window, *range(shift, length - window + 1, stride)})
+    return WindowPlan(length=length, window=window, stride=stride, circular=bool(circular), starts=tuple(starts))
+
+
 def owner_windows(plan: WindowPlan) -> torch.LongTensor:
     """`(length,)` the window each position belongs to when a sample is cut into one segment per window.
 

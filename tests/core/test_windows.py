@@ -54,3 +54,17 @@ def test_plan_rejects_bad_arguments(kwargs, match):
 def test_unknown_blend_is_rejected():
     with pytest.raises(ValueError, match="blend"):
         plan_windows(10, 4, 2).weights("gaussian")
+
+
+def test_moved_overlap_moves_every_interior_window_and_still_covers_every_position():
+    from cdgs_gen.windows import moved_overlap
+
+    moved = moved_overlap(64, 16, 4, 3)
+    assert moved.starts == (0, 3, 7, 11, 15, 19, 23, 27, 31, 35, 39, 43, 47, 48)  # flush windows at both ends
+    assert bool((moved.coverage() >= 1).all())
+    assert moved_overlap(64, 16, 4, 0) == plan_windows(64, 16, 4)
+    ring = moved_overlap(64, 16, 8, 5, circular=True)
+    assert ring.starts == tuple(range(5, 64, 8)) and bool((ring.coverage() == 2).all())
+    for bad in (4, -1, 1.5, True):
+        with pytest.raises(ValueError, match="shift"):
+            moved_overlap(64, 16, 4, bad)

@@ -448,7 +448,8 @@ def test_history_records_pruning_steps(pipe):
 def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
     """The default search: windows in sequence (stride = window / 2: 5 windows over 48 latent columns), B=4, K=2,
     pruned after each of the first four windows by 3-step inversions of the finished window, then every candidate
-    harmonised from 0.8 of the schedule (the last of 6 steps) at stride window / 4 (9 windows) with U = 2."""
+    harmonised from 0.8 of the schedule (the last of 6 steps) at stride window / 4 (9 windows, the grid moved at
+    every evaluation) with U = 2, its last evaluation composing every offset (stride 1: 33 windows)."""
     out = pipe(
         "a bay",
         height=64,
@@ -461,8 +462,8 @@ def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
     assert out.images.shape == (1, 4, 8, 48)
     pruned = [r for r in out.history if r.pruned]
     assert len(pruned) == 4 and all(len(r.scores[0]) == 4 for r in pruned)
-    # B x windows x steps, no resampling; + the pass: B x 9 windows x U=2 x 1 step
-    assert out.window_evaluations["sample"] == 4 * 5 * 6 + 4 * 9 * 2 * 1
+    # B x windows x steps, no resampling; + the pass's one step: B x (9 windows, then every offset's 33)
+    assert out.window_evaluations["sample"] == 4 * 5 * 6 + 4 * (9 + 33)
     assert len(out.history) == 5 * 6 + 1  # every window's steps, then the pass's step
     assert out.window_evaluations["prune"] == 4 * 4 * 3  # 4 prunes x B x P=3
     assert out.window_evaluations["final"] == 4 * 5 * 3

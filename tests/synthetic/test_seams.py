@@ -163,8 +163,9 @@ def test_harmonisation_removes_a_constructed_seam(exact_smooth, smooth_scenes):
     gaps = window_gaps(128, 8)
     pooled = [sum(boundary_energy(s, 2, gaps)[i] for s in out) for i in (0, 1)]
     assert pooled[0] / pooled[1] < 1.3
-    # a flat (uniform) average at the plan's stride does not: a border is shared by one window, others by two
-    flat = CDGSConfig(blend="uniform", harmonize_stride=8, harmonize_resample=1)
+    # a flat (uniform) average on the plan's own fixed windows does not: a border is shared by one window, others
+    # by two
+    flat = CDGSConfig(blend="uniform", harmonize_stride=8, harmonize_resample=1, moving_windows=False)
     out_flat = harmonize(predict, seamed, scheduler, compositor, flat, torch.Generator().manual_seed(0))
     flat_pooled = [sum(boundary_energy(s, 2, gaps)[i] for s in out_flat) for i in (0, 1)]
     assert flat_pooled[0] / flat_pooled[1] > pooled[0] / pooled[1] + 0.3
@@ -340,3 +341,41 @@ def test_the_trained_demo_networks_load_with_from_pretrained_and_keep_the_styles
     assert 0 <= report["lone_in_distribution"] <= 1 and report["training"]["steps"] > 1000
     with pytest.raises(ValueError, match="trained"):
         load(world="default", trained=True)
+
+
+def test_a_moving_grid_leaves_no_imprint_of_window_borders_where_a_fixed_grid_does(exact_smooth, smooth_scenes):
+    """A model that is wrong at its window borders (as a conv net trained on whole windows is: zero padding) leaves
+    its error where the pass's window borders fall: with a fixed grid at stride 4, the same positions at every step,
+    so the output's deviation from the unbiased pass is periodic in 4 (every plan gap is one of those positions).
+    The moving grid (a new offset at every evaluation, every offset at the last one) leaves almost no periodic part,
+    and a smaller deviation overall."""
+    world, predict, scheduler, compositor = exact_smooth
+
+    def border_biased(windows, t, rows):
+        out = predict(windows, t, rows).clone()
+        out[..., :2] += 2.0  # an epsilon error in the first and last two columns of every window
+        out[..., -2:] -= 2.0
+        return out
+
+    scenes = smooth_scenes[1].float()
+
+    def deviation(moving):
+        """The periodic part (rms of its 4 phase means) and the rms of the interior deviation profile."""
+        config = CDGSConfig(moving_windows=moving)
+        runs = [
+            harmonize(model, scenes, scheduler, compositor, config, torch.Generator().manual_seed(0))
+            for model in (predict, border_biased)
+        ]
+        d = (runs[1] - runs[0])[..., 16:112].double().mean((0, 1, 2))  # away from the flush end windows
+        d = d - d.mean()
+        return d.reshape(-1, 4).mean(0).pow(2).mean().sqrt(), d.pow(2).mean().sqrt()
+
+    (fixed_periodic, fixed_rms), (moving_periodic, moving_rms) = deviation(False), deviation(True)
+    assert fixed_periodic > 0.95 * fixed_rms  # a fixed grid: all of it periodic
+    assert moving_periodic < fixed_periodic / 20 and moving_rms < fixed_rms / 3
+    assert CDGSConfig().harmonization().moving_windows is True  # the default pass moves its grid
+    assert CDGSConfig(method="multidiffusion").moving_windows is None  # the baselines keep the fixed plan
+    with pytest.raises(ValueError, match="moving_windows"):
+        CDGSConfig(moving_windows="yes")
+    with pytest.raises(ValueError, match="moving_windows"):
+        CDGSConfig(method="spotdiffusion", moving_windows=True)
