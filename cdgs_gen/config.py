@@ -128,8 +128,10 @@ class CDGSConfig:
         moving_windows: overlap composition: move the window grid at every model evaluation by an offset in
             ``[0, stride)`` (a Weyl sequence, no draw from the caller's generator), so window borders, where a
             network trained on whole windows is least accurate, fall on every position in turn instead of on the
-            plan's gaps at every step (see :func:`cdgs_gen.windows.moved_overlap`). None: the method's default (off
-            for a parallel composition, on for the harmonisation pass).
+            plan's gaps at every step (see :func:`cdgs_gen.windows.moved_overlap`); the run's last evaluation, whose
+            estimate is almost all of the clean output, composes at sixteen-fold overlap (stride window / 16, at
+            least 1: with the pass's default stride, four offsets at once). None: the method's default (off for a
+            parallel composition, on for the harmonisation pass).
     """
 
     method: str = "cdgs"

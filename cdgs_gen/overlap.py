@@ -29,6 +29,8 @@ from .windows import moved_overlap, owner_windows, plan_windows, shifted_tiling
 # Weyl sequence step for SpotDiffusion shifts: equidistributed over [0, 1) and reproducible without drawing randomness
 # from the caller's generator (which would change every other method's noise stream).
 _GOLDEN = 0.6180339887498949
+# the overlap of a moving grid's last evaluation (windows per position): see _Composer._moved
+FINAL_OVERLAP = 16
 
 
 class _Composer:
@@ -45,10 +47,13 @@ class _Composer:
         self._tilings: dict[int, WindowCompositor] = {}
 
     def _moved(self, final: bool) -> WindowCompositor:
-        """The overlapping grid moved by a new offset in [0, stride) at every evaluation; the step's last evaluation
-        of the run composes every offset at once (the stride-1 plan). The clean output is that evaluation's estimate
-        almost alone (an earlier step's error is mostly denoised away by the later ones), so one moved grid there
-        would still imprint its borders on the output, at a pseudo-random phase; every offset leaves none."""
+        """The overlapping grid moved by a new offset in [0, stride) at every evaluation; the run's last evaluation
+        composes at sixteen-fold overlap (stride window / 16, at least 1, never coarser than the grid: with the
+        default stride window / 4 that is four offsets at once, every offset of a window up to 16 wide). The clean
+        output is that evaluation's estimate almost alone (an earlier step's error is mostly denoised away by the
+        later ones), so one moved grid there would still imprint its borders on the output, at whatever phase it
+        ended on; a fixed fraction of the window keeps the last evaluation's cost a fixed multiple of one grid's
+        (about 4x) at any window size."""
         axis = self.base.chain_axis
         plan = self.base.plans[axis]
         if final:
@@ -58,7 +63,8 @@ class _Composer:
             self.count += 1
         if shift not in self._tilings:
             if final:
-                moved = plan_windows(plan.length, plan.window, 1, circular=plan.circular)
+                fine = max(1, min(plan.stride, plan.window // FINAL_OVERLAP))
+                moved = plan_windows(plan.length, plan.window, fine, circular=plan.circular)
             else:
                 moved = moved_overlap(plan.length, plan.window, plan.stride, shift, circular=plan.circular)
             self._tilings[shift] = self.base.with_plan(axis, moved)
