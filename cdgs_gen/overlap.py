@@ -70,9 +70,7 @@ class _Composer:
             self._tilings[shift] = self.base.with_plan(axis, moved)
         return self._tilings[shift]
 
-    def __call__(
-        self, predict, model_in, t, i: int, final: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def __call__(self, predict, model_in, t, i: int, final: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``final``: this is the run's last evaluation (the last resampling iteration of the last step)."""
         window_out = None
         if self.spot:

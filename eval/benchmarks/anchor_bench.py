@@ -1,6 +1,7 @@
 """Anchored generation on the synthetic worlds (ground truth): is the rest generated in the anchor's style?
 
     python -m cdgs_gen.eval.benchmarks.anchor_bench [--seeds 20] [--out runs/anchor] [--quick]
+        [--variants default smooth smooth-trained]
 
 Through the real pipelines and the demo models, with the multimodal prompt (it names no style, so only the anchor
 can choose one), the defaults of each method, and the world's exact likelihood as the judge:
@@ -15,7 +16,14 @@ can choose one), the defaults of each method, and the world's exact likelihood a
   and the worst window's NLL are reported beside it.
 * the anchored region itself: the maximum latent difference to the encoded image (0 = exact), the PSNR of the
   decoded region against ``vae.decode(vae.encode(image))``, and the seam: the mean absolute jump between the pixel
-  columns across the anchor's border against the mean jump between neighbouring columns elsewhere.
+  columns across the anchor's border against the mean jump between neighbouring columns elsewhere; and the length
+  benchmark's seam measure at the anchor's border (decoded difference energy at that one gap over elsewhere, pooled
+  over the seeds, :meth:`~cdgs_gen.eval.benchmarks.length_bench.Runner.seam`), beside the same measure on the
+  world's own samples at the same gap (about 1): panorama and video alike.
+
+``--variants`` runs the worlds the length benchmark runs: today's (``default``), the smooth worlds' exact models
+(``smooth``) and the networks trained on the smooth worlds (``smooth-trained``), where a seam at the border is
+costliest and a trained network's continuation least exact.
 
 Methods: ``cdgs`` (the package default), ``multidiffusion`` and ``sequential``, one batched call per method and
 setting. Writes results.json and results.md.
@@ -33,7 +41,7 @@ import torch
 
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
-from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
+from cdgs_gen.eval.benchmarks.length_bench import VARIANTS, WORLDS, Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import check_coherence
 
@@ -74,13 +82,28 @@ def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
     return math.inf if mse == 0 else 10 * math.log10(1 / mse)
 
 
-def run_panorama(runner: Runner, method: str, seeds: int, two: bool) -> dict:
-    pipe, world, threshold = runner.world("panorama")
+def anchor_seam(runner: Runner, name: str, variant: str, latents: list[torch.Tensor], gap: int) -> dict:
+    """The seam measure at the anchor's border (latent position ``gap``) on the outputs, and on as many of the
+    world's own samples of the same length (the reference, about 1)."""
+    pipe, world = runner.world(name, variant)[:2]
+    stride = WORLDS[name]["stride"]
+    length = latents[0].shape[-1] if name == "panorama" else latents[0].shape[0]
+    gen = torch.Generator().manual_seed(3)
+    styles = world.style_names()
+    own = torch.cat([world.sample(styles[k % len(styles)], length, 1, gen) for k in range(len(latents))]).float()
+    return {
+        "anchor_seam": runner.seam(name, pipe, torch.stack(latents), stride, gaps=[gap]),
+        "anchor_seam_world": runner.seam(name, pipe, own, stride, gaps=[gap]),
+    }
+
+
+def run_panorama(runner: Runner, method: str, seeds: int, two: bool, variant: str = "default") -> dict:
+    pipe, world, threshold = runner.world("panorama", variant)[:3]
     spec = WORLDS["panorama"]
     styles = world.style_names()
     config = METHODS[method]("panorama")
     b = config.population
-    successes, switches, worst, exact, psnr, seam_ratio = [], [], [], [], [], []
+    successes, switches, worst, exact, psnr, seam_ratio, latents = [], [], [], [], [], [], []
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
@@ -108,6 +131,7 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool) -> dict:
         )
         nfe += sum(out.window_evaluations.values())
         latent = out.images[0].double().cpu()
+        latents.append(latent)
         report = check_coherence(world, latent, 2, spec["window"], spec["stride"], threshold)
         in_dist = not any(report.out_of_distribution)
         if two:
@@ -133,19 +157,20 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool) -> dict:
         "anchor_max_latent_error": float(np.max(exact)),
         "anchor_psnr_db": float(np.mean(psnr)),
         "seam_jump_ratio": float(np.mean(seam_ratio)),
+        **anchor_seam(runner, "panorama", variant, latents, spec["window"]),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
     }
 
 
-def run_video(runner: Runner, method: str, seeds: int, two: bool = False) -> dict:
-    pipe, world, threshold = runner.world("video")
+def run_video(runner: Runner, method: str, seeds: int, two: bool = False, variant: str = "default") -> dict:
+    pipe, world, threshold = runner.world("video", variant)[:3]
     spec = WORLDS["video"]
     subjects = world.style_names()
     config = METHODS[method]("video")
     b = config.population
-    successes, switches, worst, exact = [], [], [], []
+    successes, switches, worst, exact, latents = [], [], [], [], []
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
@@ -170,6 +195,7 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False) -> dic
         )
         nfe += sum(out.window_evaluations.values())
         latent = out.frames[0].double().cpu()
+        latents.append(latent)
         report = check_coherence(world, latent, 0, spec["window"], spec["stride"], threshold)
         if two:
             successes.append(_one_transition(report, spec["window"], spec["stride"]))
@@ -184,6 +210,7 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False) -> dic
         "switches": float(np.mean(switches)),
         "worst_nll": float(np.mean(worst)),
         "anchor_max_latent_error": float(np.max(exact)),
+        **anchor_seam(runner, "video", variant, latents, spec["window"]),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
@@ -195,36 +222,42 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("runs/anchor"))
     parser.add_argument("--quick", action="store_true", help="4 seeds, for a smoke run")
+    parser.add_argument("--variants", nargs="+", default=["default"], choices=list(VARIANTS))
     args = parser.parse_args(argv)
     seeds = 4 if args.quick else args.seeds
     runner = Runner()
-    results: dict = {
-        "panorama: one anchor (left)": {},
-        "panorama: two anchors (both ends)": {},
-        "video: first clip": {},
-        "video: first clip and last clip": {},
-    }
-    for method in METHODS:
-        results["panorama: one anchor (left)"][method] = run_panorama(runner, method, seeds, two=False)
-        results["panorama: two anchors (both ends)"][method] = run_panorama(runner, method, seeds, two=True)
-        results["video: first clip"][method] = run_video(runner, method, seeds)
-        results["video: first clip and last clip"][method] = run_video(runner, method, seeds, two=True)
-        print(method, "done", flush=True)
-    lines = [f"Command: `python -m cdgs_gen.eval.benchmarks.anchor_bench --seeds {seeds}`", ""]
+    results: dict = {}
+    for variant in args.variants:
+        prefix = "" if variant == "default" else f"{variant} world, "
+        settings = {
+            "panorama: one anchor (left)": lambda m: run_panorama(runner, m, seeds, two=False, variant=variant),
+            "panorama: two anchors (both ends)": lambda m: run_panorama(runner, m, seeds, two=True, variant=variant),
+            "video: first clip": lambda m: run_video(runner, m, seeds, variant=variant),
+            "video: first clip and last clip": lambda m: run_video(runner, m, seeds, two=True, variant=variant),
+        }
+        for setting, run in settings.items():
+            results[prefix + setting] = {method: run(method) for method in METHODS}
+        print(variant, "done", flush=True)
+    variants = "" if args.variants == ["default"] else " --variants " + " ".join(args.variants)
+    lines = [f"Command: `python -m cdgs_gen.eval.benchmarks.anchor_bench --seeds {seeds}{variants}`", ""]
     for setting, rows in results.items():
+        first = next(iter(rows.values()))
         lines += [
             f"### {setting}",
             "",
+            f"The world's own samples' seam at the same gap: {first['anchor_seam_world']:.2f}.",
+            "",
             "| method | success | switches | worst NLL | anchor max latent error | anchor PSNR (dB) | seam jump ratio "
-            "| NFE | s / sample |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| seam at the border | NFE | s / sample |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for method, r in rows.items():
             psnr = f"{r['anchor_psnr_db']:.1f}" if "anchor_psnr_db" in r else "-"
             seam = f"{r['seam_jump_ratio']:.2f}" if "seam_jump_ratio" in r else "-"
             lines.append(
                 f"| {method} | {r['success']:.2f} | {r['switches']:.2f} | {r['worst_nll']:.2f} | "
-                f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['nfe']:.0f} | {r['seconds']:.2f} |"
+                f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['anchor_seam']:.2f} | {r['nfe']:.0f} | "
+                f"{r['seconds']:.2f} |"
             )
         lines.append("")
     text = "\n".join(lines)

@@ -157,18 +157,19 @@ class Runner:
         return strict, calibration
 
     @staticmethod
-    def seam(world_name: str, pipe, latents: torch.Tensor, stride: int) -> float:
-        """The seam ratio of decoded samples, pooled: difference energy at the plan's window boundaries over the
-        energy elsewhere (:func:`~cdgs_gen.synthetic.boundary_energy`), each summed over the samples."""
+    def seam(world_name: str, pipe, latents: torch.Tensor, stride: int, gaps: list[int] | None = None) -> float:
+        """The seam ratio of decoded samples, pooled: difference energy at the plan's window boundaries (or at
+        ``gaps``, latent positions: e.g. an anchor's border) over the energy elsewhere
+        (:func:`~cdgs_gen.synthetic.boundary_energy`), each summed over the samples."""
         at = elsewhere = 0.0
         with torch.no_grad():
             for z in latents:
                 if world_name == "panorama":  # (3, h, w) -> (3, 8h, 8w); a latent step spreads over 8 px
                     image = pipe.vae.decode(z[None].float()).sample[0]
-                    a, e = boundary_energy(image, 2, window_gaps(z.shape[-1], stride), band=8)
+                    a, e = boundary_energy(image, 2, gaps or window_gaps(z.shape[-1], stride), band=8)
                 else:  # (F, 3, h, w) -> (3, 1 + 4 (F - 1), 8h, 8w); latent k moves over frames 4k - 3 .. 4k
                     video = pipe.vae.decode(z.permute(1, 0, 2, 3)[None].float()).sample[0]
-                    a, e = boundary_energy(video, 1, window_gaps(z.shape[0], stride), band=4, offset=4)
+                    a, e = boundary_energy(video, 1, gaps or window_gaps(z.shape[0], stride), band=4, offset=4)
                 at, elsewhere = at + a, elsewhere + e
         return at / max(elsewhere, 1e-30)
 
@@ -258,6 +259,20 @@ def single(method: str, **overrides) -> CDGSConfig:
     return CDGSConfig(method=method, num_candidates=1, max_resample=1, **overrides)
 
 
+MAIN_ROWS = (
+    "multidiffusion",
+    "spotdiffusion",
+    "sequential",
+    "cdgs (paper)",
+    "cdgs",
+    "cdgs (no harmonisation)",
+    "cdgs (parallel)",
+    "best-of-N multidiffusion",
+    "best-of-N sequential",
+    "sequential, resampled",
+)
+
+
 def main_table(runner: Runner, world: str, mult: int, args, variant: str = "default") -> dict:
     rows: dict = {}
 
@@ -265,19 +280,32 @@ def main_table(runner: Runner, world: str, mult: int, args, variant: str = "defa
         return runner.run(*a, variant=variant, **k)
 
     seeds = args.seeds
+    wanted = set(MAIN_ROWS if getattr(args, "methods", None) is None else args.methods)
+    # what a wanted row needs: multidiffusion is every row's cost unit; the budgeted baselines need the default's
+    # cost and the single baseline they repeat
+    if wanted & {"best-of-N multidiffusion", "best-of-N sequential", "sequential, resampled"}:
+        wanted |= {"cdgs", "sequential"}
+    wanted.add("multidiffusion")
     for name in ("multidiffusion", "spotdiffusion", "sequential"):
-        rows[name] = run(world, mult, single(name), seeds)
-    rows["cdgs (paper)"] = run(world, mult, paper_config(world), args.paper_seeds)
+        if name in wanted:
+            rows[name] = run(world, mult, single(name), seeds)
+    if "cdgs (paper)" in wanted:
+        rows["cdgs (paper)"] = run(world, mult, paper_config(world), args.paper_seeds)
     if args.paper_eta:  # the synthetic benchmark ran the paper's settings with stochastic DDIM steps
         rows["cdgs (paper, eta=1)"] = run(world, mult, paper_config(world), args.paper_seeds, eta=1.0)
     cdgs = default_config(world)
-    rows["cdgs"] = run(world, mult, cdgs, seeds)
-    rows["cdgs (no harmonisation)"] = run(world, mult, cdgs.replace(harmonize_from=1.0), seeds)
-    rows["cdgs (parallel)"] = run(world, mult, parallel_config(), seeds)
-    budget = rows["cdgs"]["nfe"]
+    if "cdgs" in wanted:
+        rows["cdgs"] = run(world, mult, cdgs, seeds)
+    if "cdgs (no harmonisation)" in wanted:
+        rows["cdgs (no harmonisation)"] = run(world, mult, cdgs.replace(harmonize_from=1.0), seeds)
+    if "cdgs (parallel)" in wanted:
+        rows["cdgs (parallel)"] = run(world, mult, parallel_config(), seeds)
     steps = WORLDS[world]["steps"]
     ranked = cdgs.num_inversion_steps(steps)  # the final curvature ranking inverts every window this many steps
     for name, method in (("best-of-N multidiffusion", "multidiffusion"), ("best-of-N sequential", "sequential")):
+        if name not in wanted:
+            continue
+        budget = rows["cdgs"]["nfe"]
         one = rows[method]["nfe"] * (1 + ranked / steps)  # one ranked candidate: sampling + its final score
         n = max(2, round(budget / one))
         config = CDGSConfig(
@@ -288,9 +316,10 @@ def main_table(runner: Runner, world: str, mult: int, args, variant: str = "defa
             final_scoring="always",
         )
         rows[name] = run(world, mult, config, seeds) | {"candidates": n}
-    u = max(1, round(budget / rows["sequential"]["nfe"]))
-    config = single("sequential").replace(max_resample=u, resample_schedule="constant")
-    rows["sequential, resampled"] = run(world, mult, config, seeds) | {"max_resample": u}
+    if "sequential, resampled" in wanted:
+        u = max(1, round(rows["cdgs"]["nfe"] / rows["sequential"]["nfe"]))
+        config = single("sequential").replace(max_resample=u, resample_schedule="constant")
+        rows["sequential, resampled"] = run(world, mult, config, seeds) | {"max_resample": u}
     base = rows["multidiffusion"]
     for r in rows.values():
         r["nfe_ratio"] = r["nfe"] / base["nfe"]
@@ -556,6 +585,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-ablation", action="store_true")
     parser.add_argument("--no-mechanisms", action="store_true", help="skip the seam remedies table")
     parser.add_argument("--only-mechanisms", action="store_true", help="only the seam remedies table")
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        choices=MAIN_ROWS,
+        help="only these rows of the main tables (and what they need: multidiffusion, the cost unit, always)",
+    )
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
     parser.add_argument("--paper-eta", action="store_true", help="add the paper's settings with DDIM eta=1 (slow)")

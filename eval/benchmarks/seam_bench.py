@@ -2,7 +2,7 @@
 harmonisation) at 2x length on the smooth worlds, exact and trained models, two independent seed sets.
 
     python -m cdgs_gen.eval.benchmarks.seam_bench [--seeds 32] [--kinds panorama video] [--models exact trained]
-        [--rows default pass-grid] [--seed-sets 2]
+        [--rows default pass-grid] [--seed-sets 2] [--first-seed-set 0]
 
 The seam ratio of one sample is noisy (a 1024-px panorama has 15 window boundaries), so the length benchmark's
 6-seed values move by +-0.2 between seed sets; this script pools 32 samples per seed set and prints, per row, the
@@ -72,6 +72,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--models", nargs="+", default=["exact", "trained"], choices=["exact", "trained"])
     parser.add_argument("--rows", nargs="+", default=["default"], choices=["default", "pass-grid"])
     parser.add_argument("--seed-sets", type=int, default=2, choices=[1, 2])
+    parser.add_argument("--first-seed-set", type=int, default=0, choices=[0, 1], help="1: start at the second set")
     args = parser.parse_args(argv)
     if args.seeds < 4:
         parser.error(f"--seeds must be >= 4, got {args.seeds}")
@@ -99,7 +100,8 @@ def main(argv=None) -> dict:
                 rows_to_run.update(PASS_GRID)
             for name, (config, extra) in rows_to_run.items():
                 extra = {k: spec["window"] // 4 if v == "quarter" else v for k, v in extra.items()}
-                for seed_set in (0,) if name == "multidiffusion" else (0, 500_000)[: args.seed_sets]:
+                sets = (0, 500_000)[args.first_seed_set : args.first_seed_set + args.seed_sets]
+                for seed_set in (0,) if name == "multidiffusion" else sets:
                     b = config.population
                     gens = [
                         torch.Generator().manual_seed(seed_set + 1000 * s + k)
