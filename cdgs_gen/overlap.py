@@ -34,8 +34,9 @@ FINAL_OVERLAP = 16
 
 
 class _Composer:
-    """The composed model output of one evaluation: overlapping windows, or SpotDiffusion's shifted tiles (a new
-    shift at every evaluation, resampling iterations included), plus the global view while it is on."""
+    """The composed model output of one evaluation: overlapping windows, SpotDiffusion's shifted tiles (a new shift
+    at every evaluation, resampling iterations included) or, with ``moving_windows``, the overlapping grid moved at
+    every evaluation; plus the global view while it is on."""
 
     def __init__(self, compositor: WindowCompositor, scheduler: ResamplingScheduler, config: CDGSConfig):
         self.base = compositor.with_blend(config.blend or "uniform")
@@ -44,7 +45,20 @@ class _Composer:
         self.spot = config.effective_composition == "spot"
         self.moving = bool(config.moving_windows) and not self.spot
         self.count = 0
-        self._tilings: dict[int, WindowCompositor] = {}
+        self._replanned: dict[tuple, WindowCompositor] = {}  # one compositor per plan used (shifts repeat)
+
+    def _next_shift(self, span: int) -> int:
+        """The next offset in [0, span) of the Weyl sequence (one per evaluation that moves its grid)."""
+        shift = int((self.count * _GOLDEN) % 1.0 * span)
+        self.count += 1
+        return shift
+
+    def _replan(self, key: tuple, build) -> WindowCompositor:
+        """The base compositor re-planned along the chain axis by ``build(plan)``, built once per ``key``."""
+        if key not in self._replanned:
+            axis = self.base.chain_axis
+            self._replanned[key] = self.base.with_plan(axis, build(self.base.plans[axis]))
+        return self._replanned[key]
 
     def _moved(self, final: bool) -> WindowCompositor:
         """The overlapping grid moved by a new offset in [0, stride) at every evaluation; the run's last evaluation
@@ -54,34 +68,27 @@ class _Composer:
         later ones), so one moved grid there would still imprint its borders on the output, at whatever phase it
         ended on; a fixed fraction of the window keeps the last evaluation's cost a fixed multiple of one grid's
         (about 4x) at any window size."""
-        axis = self.base.chain_axis
-        plan = self.base.plans[axis]
         if final:
-            shift = -1
-        else:
-            shift = int((self.count * _GOLDEN) % 1.0 * plan.stride)
-            self.count += 1
-        if shift not in self._tilings:
-            if final:
-                fine = max(1, min(plan.stride, plan.window // FINAL_OVERLAP))
-                moved = plan_windows(plan.length, plan.window, fine, circular=plan.circular)
-            else:
-                moved = moved_overlap(plan.length, plan.window, plan.stride, shift, circular=plan.circular)
-            self._tilings[shift] = self.base.with_plan(axis, moved)
-        return self._tilings[shift]
+            return self._replan(
+                ("final",),
+                lambda p: plan_windows(
+                    p.length, p.window, max(1, min(p.stride, p.window // FINAL_OVERLAP)), circular=p.circular
+                ),
+            )
+        shift = self._next_shift(self.base.plans[self.base.chain_axis].stride)
+        return self._replan(
+            ("moved", shift), lambda p: moved_overlap(p.length, p.window, p.stride, shift, circular=p.circular)
+        )
 
     def __call__(self, predict, model_in, t, i: int, final: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``final``: this is the run's last evaluation (the last resampling iteration of the last step)."""
         window_out = None
         if self.spot:
-            axis = self.base.chain_axis
-            plan = self.base.plans[axis]
-            shift = int((self.count * _GOLDEN) % 1.0 * plan.window)
-            self.count += 1
-            if shift not in self._tilings:
-                tiling = shifted_tiling(plan.length, plan.window, shift, circular=plan.circular)
-                self._tilings[shift] = self.base.with_plan(axis, tiling)
-            out = self._tilings[shift].compose(predict, model_in, t)[0]
+            shift = self._next_shift(self.base.plans[self.base.chain_axis].window)
+            tiles = self._replan(
+                ("spot", shift), lambda p: shifted_tiling(p.length, p.window, shift, circular=p.circular)
+            )
+            out = tiles.compose(predict, model_in, t)[0]
         elif self.moving:
             out = self._moved(final).compose(predict, model_in, t)[0]  # a prune scores on the fixed plan
         else:
