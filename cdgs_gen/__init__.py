@@ -15,6 +15,8 @@ from .resampling import (
     check_eta_supported,
     check_scheduler_supported,
     convert_model_output,
+    flow_sigma,
+    model_input_scale,
     resample_count,
     supported_scheduler_names,
 )
@@ -63,6 +65,8 @@ __all__ = [
     "check_eta_supported",
     "check_scheduler_supported",
     "convert_model_output",
+    "flow_sigma",
+    "model_input_scale",
     "guided_search",
     "harmonize",
     "inversion_curvature",

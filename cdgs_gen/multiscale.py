@@ -10,7 +10,8 @@ makes one decision for the whole latent).
 Pooling f values averages their noise: for a VP sample ``x = sqrt(a) x0 + sqrt(1 - a) eps``,
 ``pool(x) = sqrt(a) pool(x0) + sqrt((1 - a) / f) eps'``. Rescaled by ``c = 1 / sqrt(a + (1 - a) / f)`` it is a VP
 sample of the pooled content at the *lower* noise level ``a' = c^2 a``, which the model is asked at (the training
-timestep whose ``alphas_cumprod`` is nearest to ``a'``). The composed estimate then becomes::
+timestep whose ``alphas_cumprod`` is nearest to ``a'``; a flow-matching model is asked at ``a'`` itself, its input the
+flow sample of that VP sample). The composed estimate then becomes::
 
     x0 = x0_local + w_i * (up(x0_global) - up(pool(x0_local)))
 
@@ -27,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from .compositor import WindowCompositor, WindowPredictor, WindowRows
-from .resampling import ResamplingScheduler, convert_model_output
+from .resampling import ResamplingScheduler, convert_model_output, model_input_scale, model_output_from_x0
 
 
 def _resize_axes(x: torch.Tensor, compositor: WindowCompositor, to_window: bool) -> torch.Tensor:
@@ -62,18 +63,6 @@ def pooling_factor(compositor: WindowCompositor) -> float:
     return math.prod(plan.length / plan.window for plan in compositor.plans.values())
 
 
-def output_from_x0(x0: torch.Tensor, model_input: torch.Tensor, abar: float, prediction_type: str) -> torch.Tensor:
-    """The model output (epsilon, v or sample) that implies Tweedie estimate ``x0`` at VP level ``abar`` (< 1)."""
-    a, s = math.sqrt(abar), math.sqrt(max(1.0 - abar, 1e-12))
-    if prediction_type == "epsilon":
-        return (model_input - a * x0) / s
-    if prediction_type == "v_prediction":
-        return (a * model_input - x0) / s
-    if prediction_type == "sample":
-        return x0
-    raise ValueError(f"`prediction_type` must be one of epsilon, v_prediction, sample; got {prediction_type!r}.")
-
-
 def global_view_weight(step_index: int, num_steps: int, weight: float, end: float) -> float:
     """``weight * (1 + cos(pi * progress / end)) / 2`` while ``progress = step / T`` is below ``end``, else 0."""
     progress = step_index / num_steps
@@ -97,10 +86,13 @@ def apply_global_view(
     a per-window conditioning sees the middle of the latent.
     """
     abar = scheduler.abar(step_index)
+    kind = scheduler.prediction_type
     f = pooling_factor(compositor)
     c = 1.0 / math.sqrt(abar + (1.0 - abar) / f)
-    pooled = pool_to_window(model_input.double(), compositor) * c
+    vp_input = model_input.double() / model_input_scale(abar, kind)
+    pooled_vp = pool_to_window(vp_input, compositor) * c
     level, timestep = scheduler.nearest_level(c * c * abar)
+    pooled = pooled_vp * model_input_scale(level, kind)
     batch = model_input.shape[0]
     starts = torch.tensor(
         [(plan.length - plan.window) // 2 for plan in compositor.plans.values()], device=model_input.device
@@ -111,9 +103,8 @@ def apply_global_view(
         starts=starts.expand(batch, -1),
     )
     out_global = compositor.evaluate(predict, pooled.to(model_input.dtype), timestep, rows, phase="global")
-    kind = scheduler.prediction_type
     x0_global = convert_model_output(out_global.double(), pooled, level, kind)[0]
     x0_local = convert_model_output(composed.double(), model_input.double(), abar, kind)[0]
     low_local = upsample_to_latent(pool_to_window(x0_local, compositor), compositor)
     x0 = x0_local + weight * (upsample_to_latent(x0_global, compositor) - low_local)
-    return output_from_x0(x0, model_input.double(), abar, kind).to(composed.dtype)
+    return model_output_from_x0(x0, model_input.double(), abar, kind).to(composed.dtype)

@@ -6,11 +6,15 @@ A candidate's Tweedie estimate x0 is cut into windows; each window is inverted w
     x_k / sqrt(abar_k) = x_{k-1} / sqrt(abar_{k-1}) + (delta_k - delta_{k-1}) * eps_theta(x_{k-1}, tau_k),
     delta = sqrt((1 - abar) / abar),
 
-over the sampling scheduler's own noise levels, from the clean end upwards (``abar_0 = 1``). A window near a mode of
-the window distribution follows a smooth path; a window that averages modes needs sharp turns to be pulled back into
-the distribution, so its curvature ``g = sum_k ||eps_k - eps_{k-1}||_2`` is high (Eq. 4). Only the first P steps are
-taken: the turns happen early and the path settles once the noise dominates (paper appendix: P = T/2, or the first
-20% of a 100-step inversion).
+over the sampling scheduler's own noise levels, from the clean end upwards (``abar_0 = 1``). On a flow-matching
+schedule this is the inversion along the deterministic flow: one Euler step of the flow,
+``x_s' = x_s + (s' - s) v = (1 - s') x0 + s' eps``, is the same step written in the flow's scale, so the path is
+taken in VP coordinates and each model input is scaled to the flow sample (:func:`model_input_scale`).
+
+A window near a mode of the window distribution follows a smooth path; a window that averages modes needs sharp
+turns to be pulled back into the distribution, so its curvature ``g = sum_k ||eps_k - eps_{k-1}||_2`` is high
+(Eq. 4). Only the first P steps are taken: the turns happen early and the path settles once the noise dominates
+(paper appendix: P = T/2, or the first 20% of a 100-step inversion).
 
 A candidate's score aggregates its windows' g; lower is better. ``"sum"`` is the paper's ``-log prod_m exp(-g_m)``;
 ``"mean"`` ranks identically within a population (all candidates have the same windows) but keeps numbers
@@ -25,7 +29,7 @@ from collections.abc import Callable, Sequence
 import torch
 
 from .compositor import WindowRows
-from .resampling import convert_model_output
+from .resampling import convert_model_output, model_input_scale
 from .windows import WindowPlan, chain_overlaps
 
 SCORE_AGGREGATIONS = ("sum", "mean", "max")
@@ -50,7 +54,7 @@ def inversion_curvature(
         rows: identity of the N rows (passed through to the model).
         abars: VP noise levels of the P inversion steps, increasing noise (``abar`` decreasing), all in (0, 1).
         timesteps: the model timesteps of those levels, same length.
-        prediction_type: the model's output type (``epsilon``, ``v_prediction`` or ``sample``).
+        prediction_type: the model's output type (``epsilon``, ``v_prediction``, ``sample`` or ``flow_prediction``).
 
     Returns:
         `(N,)` float32 curvature ``sum_{k>=2} ||eps_k - eps_{k-1}||_2`` (Eq. 4), one model call batch per step.
@@ -66,8 +70,9 @@ def inversion_curvature(
     curvature = torch.zeros(x.shape[0], dtype=torch.float32, device=x.device)
     for abar, t in zip(abars, timesteps):
         abar = float(abar)
-        out = evaluate(x.to(model_dtype), t, rows).float()
-        eps = convert_model_output(out, x, abar, prediction_type)[1]
+        model_in = x * model_input_scale(abar, prediction_type)
+        out = evaluate(model_in.to(model_dtype), t, rows).float()
+        eps = convert_model_output(out, model_in, abar, prediction_type)[1]
         if prev_eps is not None:
             curvature += (eps - prev_eps).flatten(1).norm(dim=1)
         delta = math.sqrt((1 - abar) / abar)

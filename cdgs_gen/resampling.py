@@ -8,17 +8,23 @@ last step). Noise levels are read from the scheduler object itself (``alphas_cum
 
 Every family is described by the variance-preserving (VP) noise level ``abar`` at each level and the factor that
 takes a VP sample to the scheduler's own sample space (1 for VP schedulers, ``sqrt(1 + sigma^2)`` for the
-variance-exploding Euler family). From these, one formula serves all of them:
+variance-exploding Euler family, ``k = sqrt((1 - s)^2 + s^2)`` for rectified-flow samples ``x_s = (1 - s) x0 + s eps``,
+whose VP form ``x_s / k`` has ``sqrt(abar) = (1 - s) / k``). From these, one formula serves all of them:
 
 * ``renoise`` draws ``x_i ~ q(x_i | x_{i+1})`` in one closed-form draw, ``x_i = sqrt(r) x_{i+1} + sqrt(1 - r) z``
   with ``r = abar_i / abar_{i+1}`` in VP space (the exact forward kernel between the two levels, not a loop over
-  betas);
-* ``predict_x0`` converts a model output (epsilon, v or sample prediction) at a level into the
-  Tweedie estimate of the clean sample (paper Eq. 2) and the noise it implies.
+  betas). On flow samples it is the flow's exact kernel from ``s`` to a noisier ``s'``:
+  ``x_s' = a x_s + b z`` with ``a = (1 - s') / (1 - s)``, ``b^2 = s'^2 - a^2 s^2``;
+* ``predict_x0`` converts a model output (epsilon, v, sample or flow-velocity prediction) at a level into the
+  Tweedie estimate of the clean sample (paper Eq. 2) and the noise it implies; a velocity ``v = eps - x0`` gives
+  ``x0 = x_s - s v``.
+
+The model's input is the scheduler's ``scale_model_input`` of the sample: the VP sample for the DDPM and Euler
+families, the flow sample itself for flow matching (:func:`model_input_scale` is the factor from one to the other).
 
 Multistep solvers keep history from earlier steps; a resampling jump makes that history belong to another
 trajectory, so :meth:`ResamplingScheduler.reset_history` drops it and the next step is first order (DPM-Solver
-multistep, CogVideoXDPM). Second-order single-step and flow-matching schedulers are refused.
+multistep, UniPC, CogVideoXDPM). Second-order single-step schedulers are refused.
 """
 
 from __future__ import annotations
@@ -35,13 +41,47 @@ from diffusers import (
     DPMSolverMultistepScheduler,
     EulerAncestralDiscreteScheduler,
     EulerDiscreteScheduler,
+    FlowMatchEulerDiscreteScheduler,
+    UniPCMultistepScheduler,
 )
 from diffusers.utils.torch_utils import randn_tensor
 
 Generator = torch.Generator | list[torch.Generator] | None
 ResampleSchedule = str | Callable[[int, int], int]
 RESAMPLE_SCHEDULES = ("paper", "constant")
-PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+FLOW_PREDICTION = "flow_prediction"
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample", FLOW_PREDICTION)
+
+
+def flow_abar(sigma: torch.Tensor | float) -> torch.Tensor | float:
+    """The VP level of flow level ``s``: ``x_s / k`` with ``k = sqrt((1 - s)^2 + s^2)`` has
+    ``abar = (1 - s)^2 / k^2``."""
+    return (1 - sigma) ** 2 / ((1 - sigma) ** 2 + sigma**2)
+
+
+def flow_sigma(abar: float) -> float:
+    """The flow level ``s`` of VP level ``abar`` (the inverse of :func:`flow_abar`):
+    ``s / (1 - s) = sqrt((1 - abar) / abar)``."""
+    a, b = math.sqrt(abar), math.sqrt(max(1.0 - abar, 0.0))
+    return b / (a + b)
+
+
+def model_input_scale(abar: float, prediction_type: str) -> float:
+    """The factor from a VP sample at level ``abar`` to the model's input there: 1 for the VP and Euler families
+    (their ``scale_model_input`` is the VP sample), ``k = 1 / (sqrt(abar) + sqrt(1 - abar))`` for a flow-matching
+    model, which takes ``x_s = k x_vp`` (the only family that predicts ``flow_prediction``)."""
+    if prediction_type != FLOW_PREDICTION:
+        return 1.0
+    return 1.0 / (math.sqrt(abar) + math.sqrt(max(1.0 - abar, 0.0)))
+
+
+def _flow_levels(sigmas: torch.Tensor, num_steps: int):
+    """Per-level tables of a rectified-flow schedule from its ``sigmas`` (``num_steps + 1`` values, the last the
+    terminal level)."""
+    s = sigmas.to(torch.float64)
+    abar = flow_abar(s)
+    scale = ((1 - s) ** 2 + s**2).sqrt()
+    return abar[:num_steps], abar[1 : num_steps + 1], scale[:num_steps], scale[1 : num_steps + 1]
 
 
 def resample_count(schedule: ResampleSchedule, step_index: int, num_steps: int, max_resample: int) -> int:
@@ -70,6 +110,8 @@ class _Adapter:
 
     # whether the family's step reads ``eta`` (DDIM-style stochasticity); the others refuse eta > 0
     takes_eta = False
+    # whether its samples are rectified-flow samples (the model predicts a velocity)
+    flow = False
 
     def __init__(self, scheduler):
         self.scheduler = scheduler
@@ -211,6 +253,54 @@ class _DPMSolverMultistepAdapter(_SigmaAdapter):
         s.model_outputs = [None if m is None else take(m) for m in s.model_outputs]
 
 
+class _FlowMatchAdapter(_Adapter):
+    """FlowMatchEuler (FLUX, SD3, Wan, LTX): rectified-flow samples at ``sigmas``; the model takes the sample as is
+    (the scheduler has no ``scale_model_input``) and predicts the velocity ``eps - x0``."""
+
+    flow = True
+
+    def _levels(self):
+        return _flow_levels(self.scheduler.sigmas, self.num_steps)
+
+    def model_input(self, sample, i):
+        return sample
+
+    def step(self, model_output, i, sample, generator, eta):
+        # the scheduler advances its own step index on every step; resampling steps the same level again
+        self.scheduler._step_index = i
+        return self.scheduler.step(model_output, self.timesteps[i], sample, generator=generator, return_dict=False)[0]
+
+
+class _UniPCAdapter(_DPMSolverMultistepAdapter):
+    """UniPC multistep (Wan's default): VP samples at ``sigmas``, or flow samples with ``use_flow_sigmas``. Its history
+    is the predictor's past outputs and the corrector's last sample."""
+
+    def __init__(self, scheduler):
+        self.flow = bool(scheduler.config.use_flow_sigmas)
+        super().__init__(scheduler)
+
+    def _levels(self):
+        if self.flow:
+            return _flow_levels(self.scheduler.sigmas, self.num_steps)
+        return super()._levels()
+
+    def step(self, model_output, i, sample, generator, eta):
+        self._set_index(i)  # deterministic: its step takes no generator
+        return self.scheduler.step(model_output, self.timesteps[i], sample, return_dict=False)[0]
+
+    def reset_history(self):
+        super().reset_history()
+        s = self.scheduler
+        s.timestep_list = [None] * s.config.solver_order
+        s.last_sample = None  # no corrector on the first step after a jump
+
+    def remap(self, take):
+        super().remap(take)
+        s = self.scheduler
+        if s.last_sample is not None:
+            s.last_sample = take(s.last_sample)
+
+
 # Order matters only for subclasses; the families are matched by isinstance.
 SUPPORTED_SCHEDULERS: dict[type, type[_Adapter]] = {
     DDIMScheduler: _DiscreteVPAdapter,
@@ -220,6 +310,8 @@ SUPPORTED_SCHEDULERS: dict[type, type[_Adapter]] = {
     EulerDiscreteScheduler: _SigmaAdapter,
     EulerAncestralDiscreteScheduler: _SigmaAdapter,
     DPMSolverMultistepScheduler: _DPMSolverMultistepAdapter,
+    FlowMatchEulerDiscreteScheduler: _FlowMatchAdapter,
+    UniPCMultistepScheduler: _UniPCAdapter,
 }
 
 
@@ -232,6 +324,8 @@ SCHEDULER_CHOICES = {
     "dpm++": "DPMSolverMultistepScheduler",
     "cogvideox-ddim": "CogVideoXDDIMScheduler",
     "cogvideox-dpm": "CogVideoXDPMScheduler",
+    "flow-euler": "FlowMatchEulerDiscreteScheduler",
+    "unipc": "UniPCMultistepScheduler",
 }
 
 
@@ -260,10 +354,22 @@ def check_scheduler_supported(scheduler) -> None:
     if not any(isinstance(scheduler, cls) for cls in SUPPORTED_SCHEDULERS):
         raise ValueError(
             f"`scheduler` {type(scheduler).__name__} is not supported by CDGS resampling; supported: "
-            f"{', '.join(supported_scheduler_names())}. Second-order single-step (Heun, DPM-Solver single-step, "
-            "KDPM2) and flow-matching schedulers have no exact one-step forward kernel to resample with. "
+            f"{', '.join(supported_scheduler_names())}. Second-order single-step schedulers (Heun, DPM-Solver "
+            "single-step, KDPM2) keep an intermediate sample a resampling jump cannot follow. "
             "Swap it with e.g. `pipe.scheduler = DDIMScheduler.from_config(pipe.scheduler.config)`."
         )
+    if isinstance(scheduler, FlowMatchEulerDiscreteScheduler) and scheduler.config.invert_sigmas:
+        raise ValueError(
+            "FlowMatchEulerDiscreteScheduler with invert_sigmas=True (Mochi's reversed schedule) is not supported."
+        )
+    if isinstance(scheduler, UniPCMultistepScheduler):
+        flow_sigmas = bool(scheduler.config.use_flow_sigmas)
+        if flow_sigmas != (scheduler.config.prediction_type == FLOW_PREDICTION):
+            raise ValueError(
+                "UniPCMultistepScheduler needs use_flow_sigmas=True together with prediction_type='flow_prediction' "
+                f"(a flow-matching model) or neither; got use_flow_sigmas={flow_sigmas} and prediction_type="
+                f"{scheduler.config.prediction_type!r}."
+            )
     if isinstance(scheduler, DPMSolverMultistepScheduler):
         if scheduler.config.algorithm_type not in ("dpmsolver++", "sde-dpmsolver++", "dpmsolver", "sde-dpmsolver"):
             raise ValueError(
@@ -292,7 +398,8 @@ class ResamplingScheduler:
         check_scheduler_supported(scheduler)
         if getattr(scheduler, "timesteps", None) is None or getattr(scheduler, "num_inference_steps", None) is None:
             raise ValueError("call `scheduler.set_timesteps(num_inference_steps)` before wrapping it.")
-        self.prediction_type = scheduler.config.prediction_type
+        # flow matching's Euler has no prediction_type: its model always predicts the velocity
+        self.prediction_type = getattr(scheduler.config, "prediction_type", None) or FLOW_PREDICTION
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(
                 f"scheduler prediction_type {self.prediction_type!r} is not supported; use one of {PREDICTION_TYPES}."
@@ -300,6 +407,11 @@ class ResamplingScheduler:
         self.scheduler = scheduler
         adapter_cls = next(a for cls, a in SUPPORTED_SCHEDULERS.items() if isinstance(scheduler, cls))
         self.adapter = adapter_cls(scheduler)
+        if self.adapter.flow != (self.prediction_type == FLOW_PREDICTION):
+            raise ValueError(
+                f"prediction_type {self.prediction_type!r} does not match {type(scheduler).__name__}'s samples "
+                f"({'flow' if self.adapter.flow else 'diffusion'}): 'flow_prediction' goes with flow samples only."
+            )
 
     @property
     def timesteps(self) -> torch.Tensor:
@@ -310,8 +422,24 @@ class ResamplingScheduler:
         return self.adapter.num_steps
 
     @property
+    def flow(self) -> bool:
+        """Whether the samples are rectified-flow samples ``(1 - s) x0 + s eps`` (the model predicts a velocity)."""
+        return self.adapter.flow
+
+    def sigma(self, i: int) -> float:
+        """The flow level ``s`` of level ``i`` (flow schedulers only; the timestep the model sees is ``s`` times the
+        number of training timesteps)."""
+        if not self.flow:
+            raise ValueError(f"{type(self.scheduler).__name__} has no flow levels.")
+        return flow_sigma(self.abar(i))
+
+    @property
     def init_noise_scale(self) -> float:
-        """The factor from unit Gaussian noise to a sample at the first level (``init_noise_sigma``)."""
+        """The factor from unit Gaussian noise to a sample at the first level (``init_noise_sigma``; for flow samples,
+        which the scheduler does not scale, ``k = sqrt((1 - s)^2 + s^2)`` of the first level: 1 when it starts at
+        ``s = 1``, as FLUX, SD3 and Wan do)."""
+        if self.flow:
+            return float(self.adapter.scale_at[0])
         return float(getattr(self.scheduler, "init_noise_sigma", 1.0))
 
     def abar(self, i: int) -> float:
@@ -364,8 +492,8 @@ class ResamplingScheduler:
         """
         ad = self.adapter
         abar_i, abar_n = float(ad.abar_at[i]), float(ad.abar_to[i])
-        vp = sample.double() / float(ad.scale_at[i])
-        x0, eps = convert_model_output(model_output.double(), vp, abar_i, self.prediction_type)
+        model_in = sample.double() / float(ad.scale_at[i]) * model_input_scale(abar_i, self.prediction_type)
+        x0, eps = convert_model_output(model_output.double(), model_in, abar_i, self.prediction_type)
         var = 0.0 if abar_i >= 1 else (1 - abar_n) / (1 - abar_i) * max(0.0, 1 - abar_i / abar_n)
         noise = randn_tensor(sample.shape, generator=generator, device=sample.device, dtype=sample.dtype).double()
         vp_next = math.sqrt(abar_n) * x0 + math.sqrt(max(0.0, 1 - abar_n - var)) * eps + math.sqrt(var) * noise
@@ -373,7 +501,12 @@ class ResamplingScheduler:
 
     def nearest_level(self, abar: float) -> tuple[float, torch.Tensor]:
         """The training timestep whose noise level is nearest to VP level ``abar``, as ``(its abar, timestep)``, the
-        timestep in the dtype and device of the scheduler's timesteps (for model calls off the sampling grid)."""
+        timestep in the dtype and device of the scheduler's timesteps (for model calls off the sampling grid). A
+        flow-matching model is trained on continuous levels: there the level is ``abar`` itself, at timestep
+        ``s * num_train_timesteps``."""
+        if self.flow:
+            value = flow_sigma(abar) * self.scheduler.config.num_train_timesteps
+            return abar, torch.tensor(value, device=self.timesteps.device).to(self.timesteps.dtype)
         table = self.scheduler.alphas_cumprod.to(torch.float64)
         index = int((table - abar).abs().argmin())
         timestep = torch.tensor(index, device=self.timesteps.device).to(self.timesteps.dtype)
@@ -398,9 +531,11 @@ def model_output_from_x0(
 ) -> torch.Tensor:
     """The model output (in ``prediction_type``) that implies the clean estimate ``x0`` at VP input ``model_input`` and
     level ``abar`` < 1: the inverse of :func:`convert_model_output` (eps = (x - sqrt(abar) x0) / sqrt(1 - abar);
-    v = sqrt(abar) eps - sqrt(1 - abar) x0)."""
+    v = sqrt(abar) eps - sqrt(1 - abar) x0; a flow velocity at flow input x_s is (x_s - x0) / s)."""
     if not abar < 1:
         raise ValueError(f"`abar` must be below 1 (a noisy level) to express x0 as a model output, got {abar!r}.")
+    if prediction_type == FLOW_PREDICTION:
+        return (model_input - x0) / flow_sigma(abar)
     a, s = math.sqrt(abar), math.sqrt(1.0 - abar)
     eps = (model_input - a * x0) / s
     if prediction_type == "epsilon":
@@ -415,11 +550,17 @@ def model_output_from_x0(
 def convert_model_output(
     model_output: torch.Tensor, model_input: torch.Tensor, abar: float, prediction_type: str
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(x0, eps) implied by a model output at VP level ``abar`` for VP input ``x = sqrt(abar) x0 + sqrt(1-abar) eps``.
+    """(x0, eps) implied by a model output at VP level ``abar`` for the model's input ``x``: the VP sample
+    ``sqrt(abar) x0 + sqrt(1-abar) eps``, or for ``flow_prediction`` the flow sample ``(1 - s) x0 + s eps`` at the flow
+    level ``s`` of ``abar`` (:func:`flow_sigma`).
 
     Epsilon: x0 = (x - sqrt(1-abar) eps) / sqrt(abar). v: x0 = sqrt(abar) x - sqrt(1-abar) v,
-    eps = sqrt(abar) v + sqrt(1-abar) x. Sample: eps = (x - sqrt(abar) x0) / sqrt(1-abar).
+    eps = sqrt(abar) v + sqrt(1-abar) x. Sample: eps = (x - sqrt(abar) x0) / sqrt(1-abar). Flow velocity
+    v = eps - x0: x0 = x - s v, eps = x + (1 - s) v.
     """
+    if prediction_type == FLOW_PREDICTION:
+        sigma = flow_sigma(abar)
+        return model_input - sigma * model_output, model_input + (1 - sigma) * model_output
     a, s = math.sqrt(abar), math.sqrt(max(1.0 - abar, 0.0))
     if prediction_type == "epsilon":
         return (model_input - s * model_output) / a, model_output

@@ -22,6 +22,7 @@ from .pruning import (
 from .resampling import (
     Generator,
     ResamplingScheduler,
+    model_input_scale,
     model_output_from_x0,
 )
 from .windows import plan_windows
@@ -383,6 +384,8 @@ def reconstruction_guided_output(
     x0 = x0.detach()
     if abar <= 0 or abar >= 1:  # zero SNR: no gradient signal (sqrt(abar) = 0); clean: nothing to guide
         return out.detach()
+    # the formula's gradient is taken at the VP input; a flow model's input is k times it (d/dx_vp = k d/dx_s)
+    grad = grad * model_input_scale(abar, scheduler.prediction_type)
     guided = torch.where(mask, x0, x0 - weight * math.sqrt(abar) / 2 * grad)
     return model_output_from_x0(guided, model_in.detach(), abar, scheduler.prediction_type).to(out.dtype)
 

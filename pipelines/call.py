@@ -41,16 +41,41 @@ from cdgs_gen.resampling import SCHEDULER_CHOICES
 logger = logging.getLogger(__name__)
 
 
+# The choices that keep a flow-matching model's parameterisation (its model predicts a velocity on flow samples).
+FLOW_SCHEDULER_CHOICES = ("flow-euler", "unipc")
+
+
+def is_flow_config(config) -> bool:
+    """Whether a scheduler config is a flow-matching one: FlowMatchEuler's (a ``shift``, no beta schedule) or a
+    multistep solver on flow sigmas (Wan's UniPC)."""
+    config = dict(config)
+    return bool(config.get("use_flow_sigmas")) or ("shift" in config and "beta_start" not in config)
+
+
 def scheduler_from_config(name: str, config) -> object:
     """A supported scheduler built from another scheduler's config (noise schedule, prediction type, timestep spacing
     and offset kept). ``name`` is a key of :data:`SCHEDULER_CHOICES`. DDIM is built with ``clip_sample=False`` unless
-    the config says otherwise: the schedulers it replaces (PNDM) never clip, and latents are not in [-1, 1]."""
+    the config says otherwise: the schedulers it replaces (PNDM) never clip, and latents are not in [-1, 1]. A
+    flow-matching config becomes ``flow-euler`` or ``unipc`` (on flow sigmas, the shift carried over) only; a diffusion
+    config anything but ``flow-euler``."""
     import diffusers
 
     if name not in SCHEDULER_CHOICES:
         raise ValueError(f"`scheduler` must be one of {tuple(SCHEDULER_CHOICES)}, got {name!r}.")
     cls = getattr(diffusers, SCHEDULER_CHOICES[name])
     overrides = {}
+    flow = is_flow_config(config)
+    if (flow and name not in FLOW_SCHEDULER_CHOICES) or (not flow and name == "flow-euler"):
+        family = "a flow-matching" if flow else "a diffusion (noise-prediction)"
+        allowed = FLOW_SCHEDULER_CHOICES if flow else tuple(k for k in SCHEDULER_CHOICES if k != "flow-euler")
+        raise ValueError(
+            f"`scheduler` {name!r} does not fit {family} model's scheduler config: choose one of {allowed}."
+        )
+    if flow and name == "unipc":  # Wan's form: UniPC on flow sigmas, the model predicting the velocity
+        shift = dict(config).get("shift", dict(config).get("flow_shift", 1.0))
+        overrides.update(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=shift)
+    if flow and name == "flow-euler":
+        overrides["shift"] = dict(config).get("flow_shift", dict(config).get("shift", 1.0))
     if name == "ddim" and "clip_sample" not in dict(config):
         overrides["clip_sample"] = False
     if name == "dpm++":

@@ -9,6 +9,8 @@ from diffusers import (
     DPMSolverMultistepScheduler,
     EulerAncestralDiscreteScheduler,
     EulerDiscreteScheduler,
+    FlowMatchEulerDiscreteScheduler,
+    UniPCMultistepScheduler,
 )
 
 from cdgs_gen.toy import GaussianMixtureDenoiser
@@ -24,6 +26,22 @@ def make_scheduler(cls, steps=20, **config):
     return scheduler
 
 
+def unipc_flow(**config):
+    """Wan's scheduler: UniPC on flow sigmas with a flow-velocity model (its shipped shift for 480p)."""
+    config = {"prediction_type": "flow_prediction", "use_flow_sigmas": True, "flow_shift": 3.0, **config}
+    return UniPCMultistepScheduler(**config)
+
+
+def flow_euler(**config):
+    """FLUX / SD3's scheduler with SD3's static shift."""
+    return FlowMatchEulerDiscreteScheduler(**{"shift": 3.0, **config})
+
+
+unipc_flow.__name__ = "UniPCMultistepScheduler(flow)"
+flow_euler.__name__ = "FlowMatchEulerDiscreteScheduler(shift=3)"
+
+FLOW_SCHEDULERS = [flow_euler, FlowMatchEulerDiscreteScheduler, unipc_flow]
+
 ALL_SUPPORTED = [
     DDIMScheduler,
     DDPMScheduler,
@@ -32,19 +50,26 @@ ALL_SUPPORTED = [
     DPMSolverMultistepScheduler,
     CogVideoXDDIMScheduler,
     CogVideoXDPMScheduler,
+    UniPCMultistepScheduler,
+    *FLOW_SCHEDULERS,
 ]
+
+
+def model_levels(scheduler):
+    """``(alphas_cumprod, prediction_type)`` for a closed-form model of ``scheduler``'s family: a flow-matching model
+    has no alphas_cumprod table (its timestep is its flow level x 1000) and predicts the velocity."""
+    if isinstance(scheduler, FlowMatchEulerDiscreteScheduler):
+        return None, "flow_prediction"
+    if scheduler.config.prediction_type == "flow_prediction":
+        return None, "flow_prediction"
+    return scheduler.alphas_cumprod, scheduler.config.prediction_type
 
 
 def gaussian_denoiser(scheduler, dim, mean=0.5, std=0.3, prediction_type=None):
     """One Gaussian over `dim`-value windows: the exact model of N(mean, std^2) data."""
     means = torch.full((1, dim), mean)
-    return GaussianMixtureDenoiser(
-        means,
-        std,
-        None,
-        scheduler.alphas_cumprod,
-        prediction_type=prediction_type or scheduler.config.prediction_type,
-    )
+    table, kind = model_levels(scheduler)
+    return GaussianMixtureDenoiser(means, std, None, table, prediction_type=prediction_type or kind)
 
 
 def free_port() -> int:

@@ -40,7 +40,9 @@ class ToyChain:
         if not isinstance(self.horizon, int) or self.horizon < 3:
             raise ValueError(f"`horizon` must be an int >= 3, got {self.horizon!r}.")
 
-    def denoiser(self, alphas_cumprod: torch.Tensor, prediction_type: str = "epsilon") -> GaussianMixtureDenoiser:
+    def denoiser(
+        self, alphas_cumprod: torch.Tensor | None, prediction_type: str = "epsilon"
+    ) -> GaussianMixtureDenoiser:
         m, s, e = self.mode, self.mode_std, self.end_std
         means = torch.tensor(
             [

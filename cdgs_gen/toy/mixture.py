@@ -10,6 +10,10 @@ is known in closed form::
 with responsibilities ``r_k``. A smoothed empirical distribution (one narrow component per training window) is the
 special case ``from_samples``. Each window position may have its own mixture (``window_factor``), which is how a
 chain with distinct first, middle and last factors is expressed.
+
+Asked as a flow-matching model (``prediction_type="flow_prediction"``), the timestep is ``s * num_train_timesteps``
+for the flow sample ``x_s = (1 - s) y + s eps`` (its VP form ``x_s / k`` at ``abar = (1 - s)^2 / k^2``,
+``k = sqrt((1 - s)^2 + s^2)``) and the answer is the velocity ``eps* - E[y | x]``.
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ import math
 import torch
 
 from ..compositor import WindowRows
+from ..resampling import flow_abar
+
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample", "flow_prediction")
 
 
 def abar_at_timestep(alphas_cumprod: torch.Tensor, t: torch.Tensor | float) -> torch.Tensor:
@@ -40,9 +47,11 @@ class GaussianMixtureDenoiser:
         means: `(F, K, D)` component means for F factors (or `(K, D)` for one factor shared by all windows).
         stds: same shape as ``means`` (or broadcastable): component standard deviations, positive.
         weights: `(F, K)` (or `(K,)`) mixture weights, positive (normalised here).
-        alphas_cumprod: `(num_train_timesteps,)` of the sampling scheduler (its own, e.g. after an SNR shift).
+        alphas_cumprod: `(num_train_timesteps,)` of the sampling scheduler (its own, e.g. after an SNR shift); None
+            for a flow-matching model, whose timestep is its flow level times ``num_train_timesteps``.
         window_factor: `(M,)` long, the factor each window index uses; None means factor 0 for every window.
-        prediction_type: ``"epsilon"``, ``"v_prediction"`` or ``"sample"`` output.
+        prediction_type: ``"epsilon"``, ``"v_prediction"``, ``"sample"`` or ``"flow_prediction"`` output.
+        num_train_timesteps: the flow model's timestep scale (flow_prediction only).
 
     Calling it with `(N, *W)` windows (prod(W) == D), a timestep and :class:`WindowRows` returns `(N, *W)`.
     """
@@ -52,9 +61,10 @@ class GaussianMixtureDenoiser:
         means: torch.Tensor,
         stds: torch.Tensor | float,
         weights: torch.Tensor | None,
-        alphas_cumprod: torch.Tensor,
+        alphas_cumprod: torch.Tensor | None,
         window_factor: torch.Tensor | None = None,
         prediction_type: str = "epsilon",
+        num_train_timesteps: int = 1000,
     ):
         means = torch.as_tensor(means, dtype=torch.float64)
         if means.ndim == 2:
@@ -72,11 +82,18 @@ class GaussianMixtureDenoiser:
         weights = weights.expand(means.shape[:2])
         if (weights <= 0).any():
             raise ValueError("`weights` must be positive.")
-        if prediction_type not in ("epsilon", "v_prediction", "sample"):
-            raise ValueError(f"`prediction_type` must be epsilon, v_prediction or sample, got {prediction_type!r}.")
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")
+        if (alphas_cumprod is None) != (prediction_type == "flow_prediction"):
+            raise ValueError(
+                "`alphas_cumprod` must be given for a diffusion model and None for a flow-matching model "
+                f"(prediction_type='flow_prediction'); got prediction_type={prediction_type!r} and alphas_cumprod "
+                f"{'None' if alphas_cumprod is None else 'given'}."
+            )
         self.means, self.stds = means, stds
         self.log_weights = (weights / weights.sum(dim=1, keepdim=True)).log()
-        self.alphas_cumprod = torch.as_tensor(alphas_cumprod, dtype=torch.float64)
+        self.alphas_cumprod = None if alphas_cumprod is None else torch.as_tensor(alphas_cumprod, dtype=torch.float64)
+        self.num_train_timesteps = num_train_timesteps
         self.window_factor = None if window_factor is None else torch.as_tensor(window_factor, dtype=torch.long)
         self.prediction_type = prediction_type
         self.calls = 0
@@ -108,6 +125,20 @@ class GaussianMixtureDenoiser:
         score = -(resp[..., None] * (x[:, None, :] - mu) / var).sum(1)
         return -(1 - abar).sqrt() * score
 
+    def posterior_mean(self, x: torch.Tensor, abar: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+        """E[y | x] at VP level ``abar``: ``sum_k r_k (mu_k + sqrt(abar) s_k^2 (x - sqrt(abar) mu_k) / var_k)`` (no
+        division by sqrt(abar), so exact at zero SNR too)."""
+        resp, mu, var = self.posterior(x, abar, factor)
+        stds2 = self.stds.to(x.device)[factor] ** 2
+        means = self.means.to(x.device)[factor]
+        return (resp[..., None] * (means + abar.sqrt() * stds2 * (x[:, None, :] - mu) / var)).sum(1)
+
+    def _velocity(self, x: torch.Tensor, t, factor: torch.Tensor) -> torch.Tensor:
+        sigma = (torch.as_tensor(t, dtype=torch.float64).cpu() / self.num_train_timesteps).clamp(0, 1).to(x.device)
+        abar = flow_abar(sigma)
+        vp = x / ((1 - sigma) ** 2 + sigma**2).sqrt()
+        return self.eps(vp, abar, factor) - self.posterior_mean(vp, abar, factor)
+
     def __call__(self, windows: torch.Tensor, t, rows: WindowRows | None = None) -> torch.Tensor:
         self.calls += 1
         shape, dtype = windows.shape, windows.dtype
@@ -116,8 +147,11 @@ class GaussianMixtureDenoiser:
             raise ValueError(
                 f"windows have {x.shape[1]} values each, the mixture has dimension {self.means.shape[2]}."
             )
+        factor = self._factor(rows, x.shape[0], x.device)
+        if self.prediction_type == "flow_prediction":
+            return self._velocity(x, t, factor).reshape(shape).to(dtype)
         abar = abar_at_timestep(self.alphas_cumprod, torch.as_tensor(t, dtype=torch.float64).cpu()).to(x.device)
-        eps = self.eps(x, abar, self._factor(rows, x.shape[0], x.device))
+        eps = self.eps(x, abar, factor)
         if self.prediction_type == "epsilon":
             out = eps
         elif self.prediction_type == "sample":

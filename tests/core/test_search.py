@@ -6,7 +6,7 @@ from diffusers import (
     DPMSolverMultistepScheduler,
     EulerAncestralDiscreteScheduler,
 )
-from helpers import ALL_SUPPORTED, gaussian_denoiser, make_scheduler
+from helpers import ALL_SUPPORTED, gaussian_denoiser, make_scheduler, model_levels
 
 from cdgs_gen import (
     CDGSConfig,
@@ -163,9 +163,9 @@ def test_every_supported_scheduler_finds_coherent_chains(cls, quiet):
     trials, b = 12, 6
     cfg = CDGSConfig(method="cdgs", num_candidates=b, max_resample=4, pruning_end=1.0, inversion_steps=4)
     scheduler = make_scheduler(cls, steps=20)
-    x = torch.randn(trials * b, 6, dtype=torch.float64) * scheduler.init_noise_sigma
+    x = torch.randn(trials * b, 6, dtype=torch.float64) * ResamplingScheduler(scheduler).init_noise_scale
     result, _ = _search(
-        lambda s: chain.denoiser(s.alphas_cumprod, s.config.prediction_type),
+        lambda s: chain.denoiser(*model_levels(s)),
         x,
         cls,
         cfg,
