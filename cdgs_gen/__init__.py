@@ -30,6 +30,7 @@ __version__ = "0.1.0"
 _PIPELINES = {
     "CDGSPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama",
     "CDGSPanoramaXLPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama_xl",
+    "CDGSFluxPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_flux_panorama",
     "CDGSLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_long_video",
 }
 
@@ -43,6 +44,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "CDGSFluxPanoramaPipeline",
     "CDGSLongVideoPipeline",
     "CDGSPanoramaPipeline",
     "CDGSPanoramaXLPipeline",

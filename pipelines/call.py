@@ -104,6 +104,15 @@ def ensure_supported_scheduler(pipe, fallback: str) -> None:
     )
 
 
+def noise_scale_for_parent(scheduler) -> None:
+    """The SD and CogVideoX parents' ``prepare_latents`` multiply the noise by ``scheduler.init_noise_sigma``, which
+    FlowMatchEuler does not have (its own pipelines draw the noise unscaled): give it the core's scale of its first
+    level (:attr:`ResamplingScheduler.init_noise_scale`, 1 when the schedule starts at ``s = 1``). Call after
+    ``set_timesteps``; a scheduler that has the attribute keeps it."""
+    if not hasattr(scheduler, "init_noise_sigma"):
+        scheduler.init_noise_sigma = ResamplingScheduler(scheduler).init_noise_scale
+
+
 def candidate_generators(generator, batch_size: int, num_outputs: int, num_candidates: int):
     """Accepts diffusers' meaning of a generator list, one per output image (``batch_size * num_outputs``), as well as
     one per candidate (``batch_size * num_candidates``) or a single generator shared by a batch, and returns what the
@@ -255,12 +264,17 @@ class CDGSPipelineMixin:
             from cdgs_gen.population import inversion_levels
 
             probe = copy.deepcopy(self.scheduler)
-            probe.set_timesteps(args.num_inference_steps)
+            self._set_schedule(probe, args.num_inference_steps, args)
             try:
                 inversion_levels(ResamplingScheduler(probe), config)
             except ValueError as error:
                 raise ValueError(f"`num_inference_steps`={args.num_inference_steps}: {error}") from None
         return config
+
+    def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
+        """Sets ``scheduler``'s timesteps as the parent does (a pipeline whose schedule depends on the call, such as
+        a flow backbone's shift for the window's length, overrides this)."""
+        scheduler.set_timesteps(num_inference_steps, device=device)
 
     def _check_call_numbers(self, args) -> None:
         """What every call takes: a positive step count, a finite guidance scale, a known output type."""
@@ -306,7 +320,13 @@ class CDGSPipelineMixin:
 
     # -- the search ----------------------------------------------------------------------------------------------
     def _predictors(
-        self, args, conditioning: RowConditioning, model_call: Callable, use_cfg: bool | None = None, scale_at=None
+        self,
+        args,
+        conditioning: RowConditioning,
+        model_call: Callable,
+        use_cfg: bool | None = None,
+        scale_at=None,
+        score_scale: float | None = None,
     ):
         """The sampling predictor and the scoring one. Scores (prunes and the final ranking) are measured at one
         guidance scale for the whole call: ``inversion_guidance_scale`` (default the call's ``guidance_scale``), so a
@@ -314,7 +334,8 @@ class CDGSPipelineMixin:
         candidates are ranked in; ``"sampling"`` scores with whatever scale the sampler has at that moment.
         Returns ``(predict, score_predict, caches)``: the model's cache hooks (:class:`ModelCaches`) keep a state per
         row group for sampling and compute the scores in full. ``scale_at(t)``: the sampling scale by level (dynamic
-        CFG), computed in the predictor."""
+        CFG), computed in the predictor. ``score_scale``: the scores' scale when ``inversion_guidance_scale`` is None
+        (default the call's ``guidance_scale``)."""
         caches = ModelCaches(getattr(self, "transformer", None) or getattr(self, "unet", None))
         predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches, scale_at=scale_at)
         g = args.inversion_guidance_scale
@@ -323,7 +344,8 @@ class CDGSPipelineMixin:
                 self, conditioning, model_call, use_cfg, caches=caches, fresh_cache=True, scale_at=scale_at
             )
             return predict, score, caches
-        scale = float(args.guidance_scale if g is None else g)
+        default = args.guidance_scale if score_scale is None else score_scale
+        scale = float(default if g is None else g)
         score_use_cfg = None if use_cfg is None else (use_cfg and scale > 1)
         score = make_cfg_predictor(
             self, conditioning, model_call, score_use_cfg, scale, caches=caches, fresh_cache=True

@@ -20,7 +20,7 @@ from cdgs_gen import (
     plan_windows,
 )
 from cdgs_gen.config import METHODS_BY_KIND
-from cdgs_gen.pipelines.call import CDGSPipelineMixin, candidate_generators
+from cdgs_gen.pipelines.call import CDGSPipelineMixin, candidate_generators, noise_scale_for_parent
 from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
 
 PANORAMA_METHODS = METHODS_BY_KIND["panorama"]
@@ -139,7 +139,8 @@ def image_pixels(image, name: str = "image") -> torch.Tensor:
 
 def vae_encode(vae, pixels: torch.Tensor) -> torch.Tensor:
     """`(N, 3, H, W)` pixels in [-1, 1] -> the latents the UNet sees: the posterior's mode, scaled (and, for VAEs with
-    ``latents_mean`` / ``latents_std``, normalised) exactly as the pipelines' decode undoes it."""
+    ``latents_mean`` / ``latents_std``, normalised; with a ``shift_factor``, shifted) exactly as the pipelines' decode
+    undoes it."""
     from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion_img2img import retrieve_latents
 
     z = retrieve_latents(vae.encode(pixels.to(vae.device, vae.dtype)), sample_mode="argmax")
@@ -149,6 +150,9 @@ def vae_encode(vae, pixels: torch.Tensor) -> torch.Tensor:
         m = torch.tensor(mean).view(1, -1, 1, 1).to(z)
         s = torch.tensor(std).view(1, -1, 1, 1).to(z)
         return (z - m) * cfg.scaling_factor / s
+    shift = getattr(cfg, "shift_factor", None)  # FLUX / SD3: decode is z / scaling + shift
+    if shift is not None:
+        return (z - shift) * cfg.scaling_factor
     return z * cfg.scaling_factor
 
 
@@ -248,13 +252,44 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     _cdgs_preset = "panorama"
     _cdgs_scheduler = "ddim"  # e.g. for the PNDM that SD 1.x / 2.x checkpoints ship
     _cdgs_outputs = "num_images_per_prompt"
+    # windows (and the panorama's latent height) are multiples of this many latent px: 2 where the transformer packs
+    # 2 x 2 latent patches into one token (FLUX)
+    _latent_multiple = 1
+    # ``return_dict=False`` gives the parent's tuple: ``(images, nsfw_content_detected)`` for SD / SDXL
+    _tuple_has_nsfw = True
+
+    # -- what a backbone changes (the SD / SDXL UNet's by default) ------------------------------------------------
+    def _window_model(self):
+        """The window denoiser: the UNet, or the transformer of a transformer backbone."""
+        return self.unet
+
+    def _default_window(self) -> int:
+        """The window in latent px when the call gives none: the model's own image size."""
+        return default_window_size(self.unet)
+
+    def _latent_channels(self) -> int:
+        return self.unet.config.in_channels
+
+    def _initial_latents(self, args, population: int, dtype, device, generator) -> torch.Tensor:
+        """`(population, C, H / f, W / f)` starting noise (or the caller's ``latents``), as the parent draws it."""
+        noise_scale_for_parent(self.scheduler)
+        return self.prepare_latents(
+            population,
+            self._latent_channels(),
+            args.height,
+            args.width,
+            dtype,
+            device,
+            generator,
+            args.latents,
+        )
 
     def _cdgs_defaults(self, args) -> None:
         """The window is the UNet's sample size, the stride half of it; height and width default to one window high
         and four wide (the model's own image size, and a panorama of it)."""
-        refuse_ip_adapter(self.unet, args.ip_adapter_image, args.ip_adapter_image_embeds)
+        refuse_ip_adapter(self._window_model(), args.ip_adapter_image, args.ip_adapter_image_embeds)
         if args.window_size is None:
-            args.window_size = default_window_size(self.unet)
+            args.window_size = self._default_window()
         if args.stride is None and isinstance(args.window_size, int):
             args.stride = default_stride(args.window_size)
         if args.height is None and isinstance(args.window_size, int):
@@ -265,16 +300,16 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     def _check_cdgs(self, args) -> None:
         """The checks both panorama pipelines add to their parent's; each error names the argument and what is
         allowed (the search knobs are checked once, by :class:`CDGSConfig`)."""
+        grid = self.vae_scale_factor * self._latent_multiple
+        what = "the VAE scale factor" if self._latent_multiple == 1 else "the VAE scale factor x the patch size"
         for name in ("height", "width"):
             value = getattr(args, name)
-            if not isinstance(value, int) or value <= 0 or value % self.vae_scale_factor:
-                raise ValueError(
-                    f"`{name}` must be a positive multiple of the VAE scale factor {self.vae_scale_factor}, got "
-                    f"{value!r}."
-                )
+            if not isinstance(value, int) or value <= 0 or value % grid:
+                raise ValueError(f"`{name}` must be a positive multiple of {what} {grid}, got {value!r}.")
         window, stride = args.window_size, args.stride
-        if not isinstance(window, int) or window < 1:
-            raise ValueError(f"`window_size` must be a positive int (latent pixels), got {window!r}.")
+        if not isinstance(window, int) or window < 1 or window % self._latent_multiple:
+            multiple = "" if self._latent_multiple == 1 else f", a multiple of {self._latent_multiple}"
+            raise ValueError(f"`window_size` must be a positive int (latent pixels{multiple}), got {window!r}.")
         latent_width = args.width // self.vae_scale_factor
         if window > latent_width:
             raise ValueError(
@@ -286,10 +321,22 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         self._check_batching_and_layout(
             args, PROMPT_LAYOUTS, "places a list of prompts left to right along one panorama"
         )
-        if not isinstance(args.guidance_rescale, (int, float)) or not 0 <= args.guidance_rescale <= 1:
-            raise ValueError(f"`guidance_rescale` must be in [0, 1], got {args.guidance_rescale!r}.")
+        rescale = getattr(args, "guidance_rescale", 0.0)  # SD / SDXL's; the flow pipelines have none
+        if not isinstance(rescale, (int, float)) or not 0 <= rescale <= 1:
+            raise ValueError(f"`guidance_rescale` must be in [0, 1], got {rescale!r}.")
         if args.decode_mode not in DECODE_MODES:
             raise ValueError(f"`decode_mode` must be one of {DECODE_MODES}, got {args.decode_mode!r}.")
+        if "syncdiffusion" in self._cdgs_methods:
+            self._check_sync(args)
+        check_scheduler_supported(self.scheduler)
+        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
+        channels = self._latent_channels()
+        f = self.vae_scale_factor
+        self._check_latents(args, (batch * args.num_candidates, channels, args.height // f, args.width // f))
+
+    @staticmethod
+    def _check_sync(args) -> None:
+        """SyncDiffusion's settings (the pipelines that offer it)."""
         if not isinstance(args.sync_weight, (int, float)) or not (
             math.isfinite(args.sync_weight) and args.sync_weight >= 0
         ):
@@ -298,11 +345,6 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             raise ValueError(f"`sync_decay` must be in (0, 1], got {args.sync_decay!r}.")
         if not isinstance(args.sync_steps, int) or args.sync_steps < 0:
             raise ValueError(f"`sync_steps` must be an int >= 0, got {args.sync_steps!r}.")
-        check_scheduler_supported(self.scheduler)
-        batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
-        channels = self.unet.config.in_channels
-        f = self.vae_scale_factor
-        self._check_latents(args, (batch * args.num_candidates, channels, args.height // f, args.width // f))
 
     def _prepare_cdgs(self, args) -> dict:
         """The population (prompts x candidates) and the placed images (pixels and corners), converted once: a bad
@@ -314,9 +356,9 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     def _start_panorama(self, args) -> int:
         """The parent's call state (guidance, rescale, clip skip, attention kwargs) and the prompt batch size."""
         self._guidance_scale = args.guidance_scale
-        self._guidance_rescale = args.guidance_rescale
-        self._clip_skip = args.clip_skip
-        self._cross_attention_kwargs = args.cross_attention_kwargs
+        self._guidance_rescale = getattr(args, "guidance_rescale", 0.0)
+        self._clip_skip = getattr(args, "clip_skip", None)
+        self._cross_attention_kwargs = getattr(args, "cross_attention_kwargs", None)
         self._denoising_end = None  # SDXL's; not offered (every window denoises to the end)
         self._interrupt = False
         return prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
@@ -335,24 +377,19 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         decode: Callable[[torch.Tensor], torch.Tensor],
         latent_dtype: torch.dtype,
         callback_names: dict[str, str],
+        use_cfg: bool | None = None,
+        cfg_scale: float | None = None,
     ):
         """Denoise (the core's search over the panorama's windows) and decode, once the prompts are encoded.
         ``model_call(model_input, t, row_tensors)`` is the pipeline's UNet call on a batch of window rows (each
-        pipeline passes its own conditioning by name), ``decode`` its VAE decode."""
+        pipeline passes its own conditioning by name), ``decode`` its VAE decode. ``use_cfg`` / ``cfg_scale`` fix
+        classifier-free guidance for the call (FLUX's true CFG) instead of the parent's ``do_classifier_free_guidance``
+        and ``guidance_scale`` (which FLUX spends on its guidance embedding)."""
         device = self._execution_device
-        self.scheduler.set_timesteps(args.num_inference_steps, device=device)
+        self._set_schedule(self.scheduler, args.num_inference_steps, args, device)
         self._num_timesteps = len(self.scheduler.timesteps)
         generator = candidate_generators(args.generator, batch_size, args.num_images_per_prompt, args.num_candidates)
-        latents = self.prepare_latents(
-            batch_size * args.num_candidates,
-            self.unet.config.in_channels,
-            args.height,
-            args.width,
-            latent_dtype,
-            device,
-            generator,
-            args.latents,
-        )
+        latents = self._initial_latents(args, batch_size * args.num_candidates, latent_dtype, device, generator)
         window = args.window_size
         compositor = panorama_compositor(
             latents.shape[-2], latents.shape[-1], window, args.stride, args.circular_padding, args.max_batch_windows
@@ -363,7 +400,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
                 self.vae, args.placed_images, latents.shape, self.vae_scale_factor, device, latents.dtype
             )
 
-        predictors = self._predictors(args, conditioning, model_call)
+        scale_at = None if cfg_scale is None else (lambda t: cfg_scale)
+        predictors = self._predictors(args, conditioning, model_call, use_cfg, scale_at, score_scale=cfg_scale)
         guidance = None
         if args.method == "syncdiffusion":
             from cdgs_gen.pipelines.syncdiffusion import syncdiffusion_guidance
@@ -397,8 +435,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
                 image, output_type=args.output_type, do_denormalize=do_denormalize
             )
         self.maybe_free_model_hooks()
-        if not args.return_dict:  # as the parents: (images, nsfw_content_detected); scores stay on the output object
-            return image, has_nsfw
+        if not args.return_dict:  # as the parents; the scores stay on the output object
+            return (image, has_nsfw) if self._tuple_has_nsfw else (image,)
         return CDGSPanoramaPipelineOutput(
             images=image,
             scores=result.scores,

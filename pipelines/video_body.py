@@ -13,7 +13,7 @@ from diffusers.utils import BaseOutput
 
 from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
 from cdgs_gen.config import METHODS_BY_KIND
-from cdgs_gen.pipelines.call import CDGSPipelineMixin
+from cdgs_gen.pipelines.call import CDGSPipelineMixin, noise_scale_for_parent
 from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
 from cdgs_gen.pipelines.panorama_body import image_pixels, vae_tiling
 
@@ -23,7 +23,13 @@ VIDEO_METHODS = METHODS_BY_KIND["video"]
 VIDEO_PROMPT_LAYOUTS = ("batch", "time")
 
 
-VIDEO_SCHEDULERS = ("CogVideoXDDIMScheduler", "CogVideoXDPMScheduler", "DDIMScheduler")
+VIDEO_SCHEDULERS = (
+    "CogVideoXDDIMScheduler",
+    "CogVideoXDPMScheduler",
+    "DDIMScheduler",
+    "FlowMatchEulerDiscreteScheduler",  # a flow-matching model (the demo worlds' flow form; Wan / LTX)
+    "UniPCMultistepScheduler",
+)
 
 
 def video_pixels(video, name: str = "video") -> torch.Tensor:
@@ -236,6 +242,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         while finished < total:
             start = 0 if finished == 0 else max(0, min(finished - overlap, total - chunk))
             length = min(chunk, total - start)
+            noise_scale_for_parent(self.scheduler)
             noise = self.prepare_latents(
                 args.num_candidates,
                 cfg.in_channels,
@@ -447,6 +454,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 frames=None, scores=None, history=None, window_evaluations=evaluations
             )
             return output if return_dict else (None,)
+        noise_scale_for_parent(self.scheduler)
         latents = self.prepare_latents(
             batch_size * num_candidates,
             cfg.in_channels,

@@ -115,25 +115,68 @@ def _pick(kind: str, world: str, trained: bool) -> str | None:
     return None if world == "smooth" else kind
 
 
-def load_demo_panorama(path=None, world: str = "default", trained: bool = False, **kwargs):
+DEMO_SCHEDULES = ("diffusion", "flow")
+FLOW_SHIFT = 3.0  # SD3's and Wan 480p's static shift
+
+
+def as_flow_matching(pipe, shift: float = FLOW_SHIFT):
+    """The same demo pipeline as a flow-matching one: its closed-form model answers with the velocity of the same
+    mixture (``prediction_type="flow_prediction"``) and the scheduler becomes ``FlowMatchEulerDiscreteScheduler``
+    with a static ``shift``, as SD3 and Wan configure it. The trained networks predict epsilon / v and are refused."""
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    from .models import _WindowGaussianMixture
+
+    model = pipe.unet if hasattr(pipe, "unet") else pipe.transformer
+    if not isinstance(model, _WindowGaussianMixture):
+        raise ValueError(
+            f"`schedule='flow'` needs a closed-form demo model; {type(model).__name__} was trained to predict "
+            f"{model.config.get('prediction_type', 'epsilon') if hasattr(model.config, 'get') else 'epsilon'}."
+        )
+    model.register_to_config(prediction_type="flow_prediction")
+    pipe.scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=model.config.num_train_timesteps, shift=shift)
+    return pipe
+
+
+def _check_schedule(schedule: str, trained: bool) -> None:
+    if schedule not in DEMO_SCHEDULES:
+        raise ValueError(f"`schedule` must be one of {DEMO_SCHEDULES}, got {schedule!r}.")
+    if schedule == "flow" and trained:
+        raise ValueError(
+            "`schedule='flow'` with `trained=True` is not shipped: the trained demo networks predict epsilon "
+            "(panorama) and v (video); the flow worlds' models are the exact ones (world='default' or 'smooth')."
+        )
+
+
+def load_demo_panorama(
+    path=None, world: str = "default", trained: bool = False, schedule: str = "diffusion", **kwargs
+):
     """The bundled demo panorama pipeline (a ``CDGSPanoramaPipeline``): 64-px-high scenes in four styles
     (day, sunset, night, desert); windows 128 px wide. Use ``guidance_scale=1.0`` (the model is exact).
 
     ``world="smooth"``: the exact model of :meth:`PanoramaWorld().smooth() <GaussianWorld.smooth>` (the noise floor's
     variance / 100), built in process; with ``trained=True`` a ``UNet2DConditionModel`` trained on that world
-    (``python -m cdgs_gen.synthetic.train_demo_models``), loaded with ``from_pretrained``."""
+    (``python -m cdgs_gen.synthetic.train_demo_models``), loaded with ``from_pretrained``.
+
+    ``schedule="flow"``: the same world's exact model as a flow-matching model on ``FlowMatchEulerDiscreteScheduler``
+    (:func:`as_flow_matching`)."""
+    _check_schedule(schedule, trained)
     folder = _pick("panorama", world, trained)
     if folder is None:
-        return _exact("panorama")
-    cls = "cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline"
-    return _load(folder, cls, path, **kwargs)
+        pipe = _exact("panorama")
+    else:
+        pipe = _load(folder, "cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline", path, **kwargs)
+    return as_flow_matching(pipe) if schedule == "flow" else pipe
 
 
-def load_demo_video(path=None, world: str = "default", trained: bool = False, **kwargs):
+def load_demo_video(path=None, world: str = "default", trained: bool = False, schedule: str = "diffusion", **kwargs):
     """The bundled demo video pipeline (a ``CDGSLongVideoPipeline``): 64 x 64 clips of a red, green, blue or yellow
     subject; native clip 13 frames. Use ``guidance_scale=1.0``. ``world`` and ``trained`` as in
-    :func:`load_demo_panorama` (the trained model is a ``CogVideoXTransformer3DModel``)."""
+    :func:`load_demo_panorama` (the trained model is a ``CogVideoXTransformer3DModel``), and so is ``schedule``."""
+    _check_schedule(schedule, trained)
     folder = _pick("video", world, trained)
     if folder is None:
-        return _exact("video")
-    return _load(folder, "cdgs_gen.pipelines.pipeline_cdgs_long_video.CDGSLongVideoPipeline", path, **kwargs)
+        pipe = _exact("video")
+    else:
+        pipe = _load(folder, "cdgs_gen.pipelines.pipeline_cdgs_long_video.CDGSLongVideoPipeline", path, **kwargs)
+    return as_flow_matching(pipe) if schedule == "flow" else pipe

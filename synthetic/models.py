@@ -3,8 +3,10 @@
 
 * :class:`DemoPanoramaUNet` / :class:`DemoVideoTransformer` — the exact noise (or v) prediction of a mixture of
   full-covariance Gaussians over windows, one Gaussian per style, fitted in closed form to encoded training crops
-  (``python -m cdgs_gen.synthetic.fit_demo_models``). The prompt selects the style through the text encoder's output; a
-  prompt that names no style leaves every style possible (the multimodal case).
+  (``python -m cdgs_gen.synthetic.fit_demo_models``); with ``prediction_type="flow_prediction"`` the same mixture
+  answers as a flow-matching model (the velocity at flow level ``timestep / num_train_timesteps``). The prompt
+  selects the style through the text encoder's output; a prompt that names no style leaves every style possible
+  (the multimodal case).
 * :class:`DemoTextEncoder` — marks, per token position, which style word starts there (no learned weights).
 * :class:`DemoAutoencoder` / :class:`DemoVideoAutoencoder` — latent = the image at 1/8 resolution (RGB in [-1, 1]);
   decoding upsamples (bilinear), and for video is causal as CogVideoX's VAE: latent frame 0 is one pixel frame,
@@ -137,6 +139,14 @@ class _WindowGaussianMixture(ModelMixin, ConfigMixin):
             )
         t = torch.as_tensor(timestep, device=x.device).float().reshape(-1)
         t = t.expand(n) if t.numel() == 1 else t
+        log_prior = self.style_log_prior(encoder_hidden_states, n, x.device).double()
+        if self.config.prediction_type == "flow_prediction":
+            # a flow-matching model of the same mixture: timestep s * T on the flow sample (1 - s) x0 + s eps, whose
+            # VP form x_s / k sits at abar = (1 - s)^2 / k^2; the answer is the velocity eps - x0
+            sigma = (t.double() / self.config.num_train_timesteps).clamp(0, 1)[:, None]
+            k = ((1 - sigma) ** 2 + sigma**2).sqrt()
+            eps, x0 = self._blocked_posterior(flat / k, (1 - sigma) ** 2 / k**2, log_prior)
+            return (eps - x0).reshape(x.shape).to(x.dtype)
         ac = self.alphas_cumprod.double()
         lo = t.floor().long().clamp(0, len(ac) - 1)
         hi = (lo + 1).clamp(max=len(ac) - 1)
@@ -146,7 +156,6 @@ class _WindowGaussianMixture(ModelMixin, ConfigMixin):
         sig_hi = ((1 - ac[hi]) / ac[hi].clamp(min=1e-20)).sqrt()
         between = 1 / (1 + (sig_lo * (1 - frac) + sig_hi * frac) ** 2)
         abar = torch.where(frac > 0, between, ac[lo])[:, None]
-        log_prior = self.style_log_prior(encoder_hidden_states, n, x.device).double()
         eps, x0 = self._blocked_posterior(flat, abar, log_prior)
         if self.config.prediction_type == "v_prediction":
             out = abar.sqrt() * eps - (1 - abar).sqrt() * x0

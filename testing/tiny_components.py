@@ -262,3 +262,81 @@ def tiny_cogvideox_components(seed: int = 0, style: str = "2b", num_layers: int 
         "tokenizer": build_t5_tokenizer(),
         "scheduler": scheduler,
     }
+
+
+def _tiny_t5_encoder(d_model: int = 16):
+    from transformers import T5Config, T5EncoderModel
+
+    return T5EncoderModel(
+        T5Config(
+            vocab_size=128,
+            d_model=d_model,
+            d_kv=8,
+            d_ff=32,
+            num_layers=1,
+            num_heads=2,
+            relative_attention_num_buckets=8,
+            decoder_start_token_id=0,
+            pad_token_id=0,
+            eos_token_id=1,
+        )
+    ).eval()
+
+
+def _tiny_flow_vae(latent_channels: int = 4):
+    """A tiny FLUX / SD3-style VAE: factor 8, no quant convs, FLUX.1's shift and scaling factors."""
+    return AutoencoderKL(
+        block_out_channels=(8, 8, 8, 8),
+        in_channels=3,
+        out_channels=3,
+        latent_channels=latent_channels,
+        norm_num_groups=4,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        sample_size=32,
+        use_quant_conv=False,
+        use_post_quant_conv=False,
+        shift_factor=0.1159,
+        scaling_factor=0.3611,
+    ).eval()
+
+
+def tiny_flux_components(folder: Path, seed: int = 0, guidance_embeds: bool = True) -> dict:
+    """Tiny FLUX.1: a one-double-block, one-single-block ``FluxTransformer2DModel`` on 4 latent channels (16 per
+    packed 2 x 2 token), a CLIP text model (pooled projections) and a T5 encoder, tokenizers built locally, FLUX.1's
+    ``FlowMatchEulerDiscreteScheduler`` (dynamic shift). ``guidance_embeds``: dev (True) or schnell (False)."""
+    from diffusers import FlowMatchEulerDiscreteScheduler, FluxTransformer2DModel
+
+    tokenizer = build_clip_tokenizer(folder / "tokenizer")
+    torch.manual_seed(seed)
+    transformer = FluxTransformer2DModel(
+        patch_size=1,
+        in_channels=16,
+        num_layers=1,
+        num_single_layers=1,
+        attention_head_dim=16,
+        num_attention_heads=2,
+        joint_attention_dim=16,
+        pooled_projection_dim=16,
+        guidance_embeds=guidance_embeds,
+        axes_dims_rope=(4, 4, 8),
+    )
+    scheduler = FlowMatchEulerDiscreteScheduler(
+        shift=3.0,
+        use_dynamic_shifting=True,
+        base_shift=0.5,
+        max_shift=1.15,
+        base_image_seq_len=256,
+        max_image_seq_len=4096,
+    )
+    return {
+        "transformer": transformer.eval(),
+        "vae": _tiny_flow_vae(4),
+        "text_encoder": CLIPTextModel(_tiny_clip_config(tokenizer)).eval(),
+        "tokenizer": tokenizer,
+        "text_encoder_2": _tiny_t5_encoder(16),
+        "tokenizer_2": build_t5_tokenizer(16),
+        "scheduler": scheduler,
+        "image_encoder": None,
+        "feature_extractor": None,
+    }

@@ -1,5 +1,5 @@
 """The project's own equivalents of diffusers' pipeline tester mixins (PipelineTesterMixin, PipelineLatentTesterMixin,
-PipelineFromPipeTesterMixin, SDFunctionTesterMixin), run on all three CDGS pipelines with tiny random components.
+PipelineFromPipeTesterMixin, SDFunctionTesterMixin), run on every CDGS pipeline with tiny random components.
 
 Each check states the behaviour diffusers' mixin pins down and asserts it on our pipelines, under ``method="cdgs"``
 (the default) unless the check is about something else.
@@ -11,14 +11,20 @@ import io
 import numpy as np
 import pytest
 import torch
-from diffusers import CogVideoXPipeline, StableDiffusionPipeline, StableDiffusionXLPipeline
+from diffusers import CogVideoXPipeline, FluxPipeline, StableDiffusionPipeline, StableDiffusionXLPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGCutoffCallback, SDXLCFGCutoffCallback
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
-from cdgs_gen.testing.tiny_components import tiny_cogvideox_components, tiny_sd_components, tiny_sdxl_components
+from cdgs_gen.testing.tiny_components import (
+    tiny_cogvideox_components,
+    tiny_flux_components,
+    tiny_sd_components,
+    tiny_sdxl_components,
+)
 
 
 class Kind:
@@ -60,6 +66,10 @@ def _video(tmp):
     return tiny_cogvideox_components()
 
 
+def _flux(tmp):
+    return tiny_flux_components(tmp)
+
+
 KINDS = {
     "sd": Kind(
         "sd",
@@ -96,6 +106,23 @@ KINDS = {
         ),
         "frames",
         "num_videos_per_prompt",
+    ),
+    "flux": Kind(
+        "flux",
+        CDGSFluxPanoramaPipeline,
+        FluxPipeline,
+        _flux,
+        dict(
+            prompt="a canyon",
+            height=32,
+            width=128,
+            window_size=8,
+            num_inference_steps=4,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
     ),
 }
 PANORAMA = ("sd", "sdxl")
@@ -186,7 +213,8 @@ def test_save_load_optional_components(kind, pipe, tmp_path):
 
 
 def test_dict_tuple_outputs_equivalent(kind, pipe):
-    """``return_dict=False`` gives the parent's tuple; its first element equals the output object's images."""
+    """``return_dict=False`` gives the parent's tuple (SD / SDXL: images and NSFW flags; FLUX, CogVideoX: the images
+    alone); its first element equals the output object's images."""
     out = pipe(**kind.inputs())
     tup = pipe(**kind.inputs(), return_dict=False)
     assert isinstance(tup, tuple)
@@ -503,7 +531,8 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
         noise = torch.randn(shape, generator=g) * pipe.scheduler.init_noise_sigma
     else:
         h, w = kind._inputs["height"] // 8, kind._inputs["width"] // 8
-        noise = torch.randn((1, 4, h, w), generator=g) * pipe.scheduler.init_noise_sigma
+        # FlowMatchEuler has no init_noise_sigma: its pipelines draw unscaled noise (the flow starts at s = 1)
+        noise = torch.randn((1, 4, h, w), generator=g) * getattr(pipe.scheduler, "init_noise_sigma", 1.0)
     given = kind.images(
         pipe(**kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1), latents=noise)
     )
@@ -529,7 +558,7 @@ def test_from_pipe_shares_components_both_ways(kind, tmp_path):
     assert _max_diff(kind.images(ours(**kind.inputs())), kind.images(direct(**kind.inputs()))) == 0
     back = kind.parent.from_pipe(ours)
     assert type(back) is kind.parent
-    call = {k: v for k, v in kind.inputs(output_type="latent").items()}
+    call = {k: v for k, v in kind.inputs(output_type="latent").items() if k != "window_size"}
     if kind.name == "video":
         call["num_frames"] = 9
     else:

@@ -236,3 +236,51 @@ def test_loading_the_demo_pipelines_logs_no_warning():
     assert [r.getMessage() for r in records if r.levelno >= logging.WARNING] == []
     # the loggers are back at their levels: a user's own pipeline still warns
     assert logging.getLogger("diffusers.pipelines.pipeline_utils").level != logging.ERROR
+
+
+@pytest.mark.parametrize("kind", ["panorama", "video"])
+def test_the_flow_form_of_a_demo_model_is_the_same_mixture(kind):
+    """At a level both forms reach exactly (an integer timestep of the diffusion table), the flow form's velocity on
+    the flow sample k x_vp implies the same Tweedie estimate as the diffusion form's epsilon / v on x_vp."""
+    from cdgs_gen.resampling import convert_model_output, flow_sigma
+
+    load = load_demo_panorama if kind == "panorama" else load_demo_video
+    diffusion, flow = load(), load(schedule="flow")
+    assert type(flow.scheduler).__name__ == "FlowMatchEulerDiscreteScheduler"
+    model_d = diffusion.unet if kind == "panorama" else diffusion.transformer
+    model_f = flow.unet if kind == "panorama" else flow.transformer
+    shape = (3, 3, 8, 16) if kind == "panorama" else (3, 4, 3, 8, 8)
+    x_vp = torch.randn(shape, generator=torch.Generator().manual_seed(0))
+    for t in (40, 400, 900):
+        abar = float(model_d.alphas_cumprod[t])
+        s = flow_sigma(abar)
+        k = math.hypot(1 - s, s)
+        kind_d = model_d.config.prediction_type
+        out_d = model_d.predict(x_vp.double(), t, None).double()
+        out_f = model_f.predict(k * x_vp.double(), s * 1000, None).double()
+        x0_d = convert_model_output(out_d, x_vp.double(), abar, kind_d)[0]
+        x0_f = convert_model_output(out_f, k * x_vp.double(), abar, "flow_prediction")[0]
+        assert torch.allclose(x0_f, x0_d, atol=1e-4), (t, (x0_f - x0_d).abs().max())
+    with pytest.raises(ValueError, match="`schedule` must be one of"):
+        load(schedule="rectified")
+    with pytest.raises(ValueError, match="`schedule='flow'` with `trained=True` is not shipped"):
+        load(world="smooth", trained=True, schedule="flow")
+
+
+def test_the_flow_demo_panorama_follows_the_prompt_and_cdgs_keeps_one_style(panorama_world):
+    world, threshold = panorama_world
+    pipe = load_demo_panorama(schedule="flow")
+    pipe.set_progress_bar_config(disable=True)
+    out = pipe(
+        ["a panorama at night", "a landscape"],
+        height=64,
+        width=256,
+        num_inference_steps=20,
+        guidance_scale=1.0,
+        num_candidates=4,
+        output_type="latent",
+        generator=[torch.Generator().manual_seed(s) for s in range(2)],
+    )
+    reports = [check_coherence(world, z.double(), 2, 16, 8, threshold) for z in out.images]
+    assert set(reports[0].styles) == {"night"} and reports[0].coherent
+    assert reports[1].coherent  # the multimodal prompt: one style throughout, whichever

@@ -1,0 +1,291 @@
+"""CDGSFluxPanoramaPipeline: coherent wide panoramas from FLUX.1 checkpoints by guided compositional search.
+
+Subclasses the living ``FluxPipeline`` (CLIP + T5 prompt encoding, LoRA loaders, CPU offload, VAE slicing / tiling);
+only ``check_inputs`` and ``__call__`` are overridden and the panorama body is the one the Stable Diffusion pipelines
+share (:class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`). The differences FLUX needs live in a few hooks:
+
+* the core composes the *unpacked* latent `(B, 16, H / 8, W / 8)`; each window is packed into FLUX's 2 x 2-patch
+  token sequence only for its model call, with window-local ``img_ids`` (rows and columns counted from the window's
+  corner), so every window is a whole image to the model, as a 1024-px FLUX image is;
+* the schedule is FluxPipeline's (sigmas ``linspace(1, 1 / T, T)`` on ``FlowMatchEulerDiscreteScheduler``) with the
+  dynamic shift ``mu`` computed for one *window's* sequence length, the length the model is asked at (the
+  panorama's would shift the schedule for a sequence no model call ever sees);
+* FLUX.1-dev's distilled guidance is the ``guidance`` embedding (``guidance_scale``, no CFG batch); schnell has none;
+  ``true_cfg_scale > 1`` with a ``negative_prompt`` runs true classifier-free guidance, as the parent does;
+* the decode is FLUX's ``z / scaling_factor + shift_factor``.
+
+Absolute imports only, so the file also loads as a diffusers ``custom_pipeline``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from diffusers import FluxPipeline
+from diffusers.pipelines.flux.pipeline_flux import calculate_shift, retrieve_timesteps
+from diffusers.utils.torch_utils import randn_tensor
+
+from cdgs_gen import CDGSConfig, SearchGroup
+from cdgs_gen.pipelines.conditioning import RowConditioning
+from cdgs_gen.pipelines.panorama_body import PANORAMA_METHODS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput
+
+__all__ = ["CDGSFluxPanoramaPipeline", "CDGSPanoramaPipelineOutput", "FLOW_PANORAMA_METHODS"]
+
+# SyncDiffusion back-propagates an LPIPS loss through the SD VAE's decode; not offered on the flow backbones
+FLOW_PANORAMA_METHODS = tuple(m for m in PANORAMA_METHODS if m != "syncdiffusion")
+
+
+def window_schedule(pipe, scheduler, num_inference_steps: int, sequence_length: int, device=None) -> None:
+    """FluxPipeline's schedule for a ``sequence_length``-token image: sigmas ``linspace(1, 1 / T, T)`` (None on a
+    flow-sigma UniPC, which makes its own), the dynamic shift ``mu`` of that length (ignored by a static shift)."""
+    sigmas = np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)
+    if getattr(scheduler.config, "use_flow_sigmas", False):
+        sigmas = None
+    mu = calculate_shift(
+        sequence_length,
+        scheduler.config.get("base_image_seq_len", 256),
+        scheduler.config.get("max_image_seq_len", 4096),
+        scheduler.config.get("base_shift", 0.5),
+        scheduler.config.get("max_shift", 1.15),
+    )
+    retrieve_timesteps(scheduler, num_inference_steps, device, sigmas=sigmas, mu=mu)
+
+
+class CDGSFluxPanoramaPipeline(CDGSPanoramaMixin, FluxPipeline):
+    r"""Panoramas of any width from a FLUX.1 checkpoint (dev or schnell) by Compositional Diffusion with Guided Search.
+
+    Example:
+        ```py
+        >>> pipe = CDGSFluxPanoramaPipeline.from_pretrained("black-forest-labs/FLUX.1-dev", torch_dtype=torch.bfloat16)
+        >>> pipe.enable_model_cpu_offload()
+        >>> out = pipe("a photo of a mountain range at twilight", height=1024, width=4096, method="cdgs")
+        >>> out.images[0].save("pano.png")
+        ```
+    """
+
+    _cdgs_methods = FLOW_PANORAMA_METHODS
+    _cdgs_scheduler = "flow-euler"
+    _latent_multiple = 2  # 2 x 2 latent patches per token
+    _tuple_has_nsfw = False  # FluxPipeline returns (images,)
+
+    def _window_model(self):
+        return self.transformer
+
+    def _default_window(self) -> int:
+        return self.default_sample_size  # 128 latent px: FLUX's 1024-px image
+
+    def _latent_channels(self) -> int:
+        return self.transformer.config.in_channels // 4  # the packed token holds 2 x 2 latent pixels
+
+    def _window_tokens(self, args) -> int:
+        """Tokens in one window: the sequence length every model call sees (the shift is computed for it)."""
+        window = args.window_size if isinstance(args.window_size, int) else self.default_sample_size
+        height = args.height // self.vae_scale_factor if isinstance(args.height, int) else window
+        return (min(window, height) // 2) * (window // 2)
+
+    def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
+        window_schedule(self, scheduler, num_inference_steps, self._window_tokens(args), device)
+
+    def _initial_latents(self, args, population: int, dtype, device, generator) -> torch.Tensor:
+        if args.latents is not None:
+            return args.latents.to(device=device, dtype=dtype)
+        f = self.vae_scale_factor
+        shape = (population, self._latent_channels(), args.height // f, args.width // f)
+        # the parent draws the same unpacked noise and packs it; the flow starts at s = 1 (pure noise, unscaled)
+        return randn_tensor(shape, generator=generator, device=device, dtype=dtype)
+
+    def check_inputs(
+        self,
+        prompt,
+        prompt_2,
+        height,
+        width,
+        negative_prompt=None,
+        negative_prompt_2=None,
+        prompt_embeds=None,
+        negative_prompt_embeds=None,
+        pooled_prompt_embeds=None,
+        negative_pooled_prompt_embeds=None,
+        callback_on_step_end_tensor_inputs=None,
+        max_sequence_length=None,
+        cdgs=None,
+    ):
+        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's shared ones, ``prompt_2``'s
+        placement and ``true_cfg_scale``."""
+        super().check_inputs(
+            prompt,
+            prompt_2,
+            height,
+            width,
+            negative_prompt,
+            negative_prompt_2,
+            prompt_embeds,
+            negative_prompt_embeds,
+            pooled_prompt_embeds,
+            negative_pooled_prompt_embeds,
+            callback_on_step_end_tensor_inputs,
+            max_sequence_length,
+        )
+        if cdgs is None:
+            return
+        scale = cdgs.true_cfg_scale
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not np.isfinite(scale) or scale < 1:
+            raise ValueError(f"`true_cfg_scale` must be a finite number >= 1, got {scale!r}.")
+        if (
+            cdgs.prompt_layout == "width"
+            and prompt_2 is not None
+            and not (isinstance(prompt_2, list) and isinstance(prompt, list) and len(prompt_2) == len(prompt))
+        ):
+            raise ValueError("with `prompt_layout='width'`, `prompt_2` must be None or a list as long as `prompt`.")
+        self._check_cdgs(cdgs)
+
+    @torch.no_grad()
+    def __call__(
+        self,
+        prompt: str | list[str] | None = None,
+        prompt_2: str | list[str] | None = None,
+        negative_prompt: str | list[str] | None = None,
+        negative_prompt_2: str | list[str] | None = None,
+        true_cfg_scale: float = 1.0,
+        height: int | None = 1024,
+        width: int | None = 4096,
+        num_inference_steps: int = 28,
+        guidance_scale: float = 3.5,
+        num_images_per_prompt: int = 1,
+        eta: float | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
+        latents: torch.Tensor | None = None,
+        prompt_embeds: torch.Tensor | None = None,
+        pooled_prompt_embeds: torch.Tensor | None = None,
+        negative_prompt_embeds: torch.Tensor | None = None,
+        negative_pooled_prompt_embeds: torch.Tensor | None = None,
+        output_type: str = "pil",
+        return_dict: bool = True,
+        joint_attention_kwargs: dict[str, Any] | None = None,
+        callback_on_step_end=None,
+        callback_on_step_end_tensor_inputs: list[str] | None = None,
+        max_sequence_length: int = 512,
+        window_size: int | None = None,
+        stride: int | None = None,
+        circular_padding: bool = False,
+        method: str | None = None,
+        num_candidates: int | None = None,
+        elite_fraction: float | None = None,
+        max_resample: int | None = None,
+        exploration_end: float | None = None,
+        pruning_end: float | None = None,
+        inversion_fraction: float | None = None,
+        max_batch_windows: int | None = None,
+        return_history: bool | None = None,
+        prompt_layout: str = "batch",
+        decode_mode: str = "auto",
+        ip_adapter_image=None,
+        ip_adapter_image_embeds=None,
+        search: CDGSConfig | None = None,
+        inversion_guidance_scale: float | str | None = None,
+        image=None,
+        image_position: int | str | list | None = None,
+        parallel: str | SearchGroup | None = None,
+        callback_on_estimate=None,
+        callback_on_prune=None,
+    ):
+        r"""Generates FLUX panoramas (around ``image`` when given, as ``CDGSPanoramaPipeline``).
+
+        Arguments are those of ``FluxPipeline`` (``sigmas`` and the IP adapters are not offered) plus the panorama
+        ones of ``CDGSPanoramaPipeline.__call__`` (``method``: every one but ``"syncdiffusion"``). Differences:
+
+        * ``height`` / ``width`` are multiples of 16 px (a token is 2 x 2 latent px) and ``window_size`` an even
+          number of latent px, default 128 (1024 px, FLUX's own size), stride 64; a 1024x4096 panorama has 7 windows;
+        * ``guidance_scale`` is FLUX.1-dev's guidance embedding (ignored by schnell, which has none); true CFG
+          (``negative_prompt`` and ``true_cfg_scale > 1``) doubles the model calls, as in the parent;
+        * ``latents`` and the latents a step-end callback sees are the *unpacked* panorama latent
+          `(batch * num_candidates, 16, H / 8, W / 8)` (a panorama has no one token sequence);
+        * ``inversion_guidance_scale`` defaults to ``true_cfg_scale`` under true CFG (the scale of the CFG pair the
+          scores are measured with), else it has nothing to set (the guidance embedding is the sampler's).
+
+        Returns:
+            :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or ``(images,)`` when
+            ``return_dict=False`` (as the parent).
+        """
+        args, config = self._begin_call(locals())
+        batch_size = self._start_panorama(args)
+        self._joint_attention_kwargs = joint_attention_kwargs or {}
+        self._current_timestep = None
+        device = self._execution_device
+        lora_scale = self._joint_attention_kwargs.get("scale", None)
+        has_negative = negative_prompt is not None or (
+            negative_prompt_embeds is not None and negative_pooled_prompt_embeds is not None
+        )
+        true_cfg = true_cfg_scale > 1 and has_negative
+        cond, pooled, text_ids = self.encode_prompt(
+            prompt=prompt,
+            prompt_2=prompt_2,
+            prompt_embeds=prompt_embeds,
+            pooled_prompt_embeds=pooled_prompt_embeds,
+            device=device,
+            num_images_per_prompt=1,
+            max_sequence_length=max_sequence_length,
+            lora_scale=lora_scale,
+        )
+        positive = {"prompt_embeds": cond, "pooled_projections": pooled}
+        negative = None
+        if true_cfg:
+            uncond, uncond_pooled, _ = self.encode_prompt(
+                prompt=negative_prompt,
+                prompt_2=negative_prompt_2,
+                prompt_embeds=negative_prompt_embeds,
+                pooled_prompt_embeds=negative_pooled_prompt_embeds,
+                device=device,
+                num_images_per_prompt=1,
+                max_sequence_length=max_sequence_length,
+                lora_scale=lora_scale,
+            )
+            if uncond.shape[0] != cond.shape[0]:  # one negative prompt for a batch of prompts
+                uncond, uncond_pooled = (t.expand(cond.shape[0], *t.shape[1:]) for t in (uncond, uncond_pooled))
+            negative = {"prompt_embeds": uncond, "pooled_projections": uncond_pooled}
+        conditioning = RowConditioning(positive, negative, args.num_candidates, placement=self._placement(args))
+        embeds_guidance = bool(self.transformer.config.guidance_embeds)
+
+        def transformer_call(model_in, t, kw):
+            n, c, h, w = model_in.shape
+            packed = self._pack_latents(model_in, n, c, h, w)
+            # window-local positions: the window is a whole image to the model
+            img_ids = self._prepare_latent_image_ids(n, h // 2, w // 2, model_in.device, model_in.dtype)
+            guidance = None
+            if embeds_guidance:
+                guidance = torch.full((n,), float(self._guidance_scale), device=model_in.device, dtype=torch.float32)
+            timestep = torch.as_tensor(t, device=model_in.device).expand(n).to(model_in.dtype)
+            out = self.transformer(
+                hidden_states=packed,
+                timestep=timestep / 1000,
+                guidance=guidance,
+                pooled_projections=kw["pooled_projections"],
+                encoder_hidden_states=kw["prompt_embeds"],
+                txt_ids=text_ids,
+                img_ids=img_ids,
+                joint_attention_kwargs=self._joint_attention_kwargs,
+                return_dict=False,
+            )[0]
+            f = self.vae_scale_factor
+            return self._unpack_latents(out, h * f, w * f, f)
+
+        vae_config = self.vae.config
+
+        def decode(z):
+            z = z.to(self.vae.dtype) / vae_config.scaling_factor + (vae_config.shift_factor or 0.0)
+            return self.vae.decode(z, return_dict=False)[0]
+
+        return self._generate_panorama(
+            args,
+            config,
+            batch_size,
+            conditioning,
+            model_call=transformer_call,
+            decode=decode,
+            latent_dtype=cond.dtype,
+            callback_names={"prompt_embeds": "prompt_embeds"},
+            use_cfg=true_cfg,
+            cfg_scale=float(true_cfg_scale) if true_cfg else None,
+        )
