@@ -31,6 +31,7 @@ _PIPELINES = {
     "CDGSPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama",
     "CDGSPanoramaXLPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama_xl",
     "CDGSFluxPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_flux_panorama",
+    "CDGSSD3PanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama",
     "CDGSLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_long_video",
 }
 
@@ -48,6 +49,7 @@ __all__ = [
     "CDGSLongVideoPipeline",
     "CDGSPanoramaPipeline",
     "CDGSPanoramaXLPipeline",
+    "CDGSSD3PanoramaPipeline",
     "METHODS",
     "PARALLEL_MODES",
     "Anchors",

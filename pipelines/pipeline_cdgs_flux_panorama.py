@@ -24,36 +24,17 @@ from typing import Any
 import numpy as np
 import torch
 from diffusers import FluxPipeline
-from diffusers.pipelines.flux.pipeline_flux import calculate_shift, retrieve_timesteps
 from diffusers.utils.torch_utils import randn_tensor
 
 from cdgs_gen import CDGSConfig, SearchGroup
 from cdgs_gen.pipelines.conditioning import RowConditioning
-from cdgs_gen.pipelines.panorama_body import PANORAMA_METHODS, CDGSPanoramaMixin, CDGSPanoramaPipelineOutput
+from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS, FlowPanoramaMixin
+from cdgs_gen.pipelines.panorama_body import CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSFluxPanoramaPipeline", "CDGSPanoramaPipelineOutput", "FLOW_PANORAMA_METHODS"]
 
-# SyncDiffusion back-propagates an LPIPS loss through the SD VAE's decode; not offered on the flow backbones
-FLOW_PANORAMA_METHODS = tuple(m for m in PANORAMA_METHODS if m != "syncdiffusion")
 
-
-def window_schedule(pipe, scheduler, num_inference_steps: int, sequence_length: int, device=None) -> None:
-    """FluxPipeline's schedule for a ``sequence_length``-token image: sigmas ``linspace(1, 1 / T, T)`` (None on a
-    flow-sigma UniPC, which makes its own), the dynamic shift ``mu`` of that length (ignored by a static shift)."""
-    sigmas = np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)
-    if getattr(scheduler.config, "use_flow_sigmas", False):
-        sigmas = None
-    mu = calculate_shift(
-        sequence_length,
-        scheduler.config.get("base_image_seq_len", 256),
-        scheduler.config.get("max_image_seq_len", 4096),
-        scheduler.config.get("base_shift", 0.5),
-        scheduler.config.get("max_shift", 1.15),
-    )
-    retrieve_timesteps(scheduler, num_inference_steps, device, sigmas=sigmas, mu=mu)
-
-
-class CDGSFluxPanoramaPipeline(CDGSPanoramaMixin, FluxPipeline):
+class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
     r"""Panoramas of any width from a FLUX.1 checkpoint (dev or schnell) by Compositional Diffusion with Guided Search.
 
     Example:
@@ -65,28 +46,13 @@ class CDGSFluxPanoramaPipeline(CDGSPanoramaMixin, FluxPipeline):
         ```
     """
 
-    _cdgs_methods = FLOW_PANORAMA_METHODS
-    _cdgs_scheduler = "flow-euler"
-    _latent_multiple = 2  # 2 x 2 latent patches per token
-    _tuple_has_nsfw = False  # FluxPipeline returns (images,)
-
-    def _window_model(self):
-        return self.transformer
-
-    def _default_window(self) -> int:
-        return self.default_sample_size  # 128 latent px: FLUX's 1024-px image
+    _latent_multiple = 2  # 2 x 2 latent pixels packed per token
 
     def _latent_channels(self) -> int:
         return self.transformer.config.in_channels // 4  # the packed token holds 2 x 2 latent pixels
 
-    def _window_tokens(self, args) -> int:
-        """Tokens in one window: the sequence length every model call sees (the shift is computed for it)."""
-        window = args.window_size if isinstance(args.window_size, int) else self.default_sample_size
-        height = args.height // self.vae_scale_factor if isinstance(args.height, int) else window
-        return (min(window, height) // 2) * (window // 2)
-
-    def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
-        window_schedule(self, scheduler, num_inference_steps, self._window_tokens(args), device)
+    def _schedule_sigmas(self, num_inference_steps: int):
+        return np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)  # FluxPipeline's
 
     def _initial_latents(self, args, population: int, dtype, device, generator) -> torch.Tensor:
         if args.latents is not None:
@@ -271,19 +237,13 @@ class CDGSFluxPanoramaPipeline(CDGSPanoramaMixin, FluxPipeline):
             f = self.vae_scale_factor
             return self._unpack_latents(out, h * f, w * f, f)
 
-        vae_config = self.vae.config
-
-        def decode(z):
-            z = z.to(self.vae.dtype) / vae_config.scaling_factor + (vae_config.shift_factor or 0.0)
-            return self.vae.decode(z, return_dict=False)[0]
-
         return self._generate_panorama(
             args,
             config,
             batch_size,
             conditioning,
             model_call=transformer_call,
-            decode=decode,
+            decode=self._flow_decode,
             latent_dtype=cond.dtype,
             callback_names={"prompt_embeds": "prompt_embeds"},
             use_cfg=true_cfg,

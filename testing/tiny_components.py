@@ -340,3 +340,40 @@ def tiny_flux_components(folder: Path, seed: int = 0, guidance_embeds: bool = Tr
         "image_encoder": None,
         "feature_extractor": None,
     }
+
+
+def tiny_sd3_components(folder: Path, seed: int = 0) -> dict:
+    """Tiny SD3: a one-layer ``SD3Transformer2DModel`` (patch size 2, 4 latent channels), two CLIP text models with
+    projection (pooled 16 + 16) and a T5 encoder, tokenizers built locally, SD3's static-shift
+    ``FlowMatchEulerDiscreteScheduler`` (shift 3)."""
+    from diffusers import FlowMatchEulerDiscreteScheduler, SD3Transformer2DModel
+    from transformers import CLIPTextModelWithProjection
+
+    tokenizer = build_clip_tokenizer(folder / "tokenizer")
+    torch.manual_seed(seed)
+    transformer = SD3Transformer2DModel(
+        sample_size=32,
+        patch_size=2,
+        in_channels=4,
+        num_layers=1,
+        attention_head_dim=8,
+        num_attention_heads=2,
+        caption_projection_dim=16,
+        joint_attention_dim=32,
+        pooled_projection_dim=32,
+        out_channels=4,
+        pos_embed_max_size=32,
+    )
+    return {
+        "transformer": transformer.eval(),
+        "vae": _tiny_flow_vae(4),
+        "text_encoder": CLIPTextModelWithProjection(_tiny_clip_config(tokenizer)).eval(),
+        "tokenizer": tokenizer,
+        "text_encoder_2": CLIPTextModelWithProjection(_tiny_clip_config(tokenizer)).eval(),
+        "tokenizer_2": tokenizer,
+        "text_encoder_3": _tiny_t5_encoder(32),
+        "tokenizer_3": build_t5_tokenizer(16),
+        "scheduler": FlowMatchEulerDiscreteScheduler(shift=3.0),
+        "image_encoder": None,
+        "feature_extractor": None,
+    }

@@ -251,3 +251,54 @@ def test_parent_properties_and_scheduler_internals_exist():
     ddim = DDIMScheduler()
     ddim.set_timesteps(4)
     assert hasattr(ddim, "final_alpha_cumprod") and hasattr(ddim, "alphas_cumprod")
+
+
+def test_flow_parents_and_schedulers_have_what_the_flow_pipelines_use():
+    """FluxPipeline's packing helpers and encode_prompt / check_inputs, StableDiffusion3Pipeline's, the transformers'
+    keywords, and the flow schedulers' internals the resampling adapters set or reset."""
+    from diffusers import (
+        FlowMatchEulerDiscreteScheduler,
+        FluxPipeline,
+        FluxTransformer2DModel,
+        SD3Transformer2DModel,
+        StableDiffusion3Pipeline,
+        UniPCMultistepScheduler,
+    )
+
+    for name in ("_pack_latents", "_unpack_latents", "_prepare_latent_image_ids"):
+        assert isinstance(inspect.getattr_static(FluxPipeline, name), staticmethod), name
+    assert _params(FluxPipeline.encode_prompt)[:8] == [
+        "self",
+        "prompt",
+        "prompt_2",
+        "device",
+        "num_images_per_prompt",
+        "prompt_embeds",
+        "pooled_prompt_embeds",
+        "max_sequence_length",
+    ]
+    assert _params(FluxPipeline.check_inputs)[-1] == "max_sequence_length"
+    assert _params(StableDiffusion3Pipeline.check_inputs)[-1] == "max_sequence_length"
+    assert {"do_classifier_free_guidance", "clip_skip", "joint_attention_kwargs"} <= {
+        n
+        for n in dir(StableDiffusion3Pipeline)
+        if isinstance(inspect.getattr_static(StableDiffusion3Pipeline, n), property)
+    }
+    flux = set(_params(FluxTransformer2DModel.forward))
+    assert {"hidden_states", "timestep", "guidance", "pooled_projections", "encoder_hidden_states", "txt_ids",
+            "img_ids", "joint_attention_kwargs", "return_dict"} <= flux  # fmt: skip
+    sd3 = set(_params(SD3Transformer2DModel.forward))
+    assert {
+        "hidden_states",
+        "timestep",
+        "encoder_hidden_states",
+        "pooled_projections",
+        "joint_attention_kwargs",
+    } <= sd3
+    euler = FlowMatchEulerDiscreteScheduler()
+    euler.set_timesteps(4)
+    assert hasattr(euler, "_step_index") and len(euler.sigmas) == 5 and float(euler.sigmas[-1]) == 0.0
+    unipc = UniPCMultistepScheduler(use_flow_sigmas=True, prediction_type="flow_prediction")
+    unipc.set_timesteps(4)
+    for attr in ("_step_index", "model_outputs", "timestep_list", "lower_order_nums", "last_sample", "sigmas"):
+        assert hasattr(unipc, attr), attr

@@ -11,7 +11,13 @@ import io
 import numpy as np
 import pytest
 import torch
-from diffusers import CogVideoXPipeline, FluxPipeline, StableDiffusionPipeline, StableDiffusionXLPipeline
+from diffusers import (
+    CogVideoXPipeline,
+    FluxPipeline,
+    StableDiffusion3Pipeline,
+    StableDiffusionPipeline,
+    StableDiffusionXLPipeline,
+)
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGCutoffCallback, SDXLCFGCutoffCallback
 
 from cdgs_gen import CDGSConfig
@@ -19,9 +25,11 @@ from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipel
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama import CDGSSD3PanoramaPipeline
 from cdgs_gen.testing.tiny_components import (
     tiny_cogvideox_components,
     tiny_flux_components,
+    tiny_sd3_components,
     tiny_sd_components,
     tiny_sdxl_components,
 )
@@ -70,6 +78,10 @@ def _flux(tmp):
     return tiny_flux_components(tmp)
 
 
+def _sd3(tmp):
+    return tiny_sd3_components(tmp)
+
+
 KINDS = {
     "sd": Kind(
         "sd",
@@ -112,6 +124,23 @@ KINDS = {
         CDGSFluxPanoramaPipeline,
         FluxPipeline,
         _flux,
+        dict(
+            prompt="a canyon",
+            height=32,
+            width=128,
+            window_size=8,
+            num_inference_steps=4,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
+    ),
+    "sd3": Kind(
+        "sd3",
+        CDGSSD3PanoramaPipeline,
+        StableDiffusion3Pipeline,
+        _sd3,
         dict(
             prompt="a canyon",
             height=32,
