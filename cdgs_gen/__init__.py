@@ -32,6 +32,7 @@ _PIPELINES = {
     "CDGSPanoramaXLPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama_xl",
     "CDGSFluxPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_flux_panorama",
     "CDGSSD3PanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama",
+    "CDGSWanLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_wan_long_video",
     "CDGSLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_long_video",
 }
 
@@ -50,6 +51,7 @@ __all__ = [
     "CDGSPanoramaPipeline",
     "CDGSPanoramaXLPipeline",
     "CDGSSD3PanoramaPipeline",
+    "CDGSWanLongVideoPipeline",
     "METHODS",
     "PARALLEL_MODES",
     "Anchors",

@@ -196,4 +196,46 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             max_sequence_length=max_sequence_length,
             device=device,
         )
-        return self._generate_video(args, config, cond, uncond if do_cfg else None, generator, device)
+        window, cfg = args.window_frames, self.transformer.config
+        rotary = (
+            self._prepare_rotary_positional_embeddings(args.height, args.width, window, device)
+            if cfg.use_rotary_positional_embeddings
+            else None
+        )
+
+        def transformer_call(model_in, t, kw):
+            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
+            # call, the curvature scores' included
+            self._current_timestep = t
+            model_in = model_in.to(self.transformer.dtype)
+            timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
+            return self.transformer(
+                hidden_states=model_in,
+                encoder_hidden_states=kw["prompt_embeds"],
+                timestep=timestep,
+                image_rotary_emb=rotary,
+                attention_kwargs=self.attention_kwargs,
+                return_dict=False,
+            )[0].float()
+
+        step_scale = scale_at = None
+        if use_dynamic_cfg:  # CogVideoX's cosine schedule by step, computed where the branches are combined
+
+            def step_scale(i):  # the body has set the schedule by the time the search asks
+                return dynamic_guidance_scale(guidance_scale, i, len(self.scheduler.timesteps))
+
+            def scale_at(t):
+                index = {float(level): i for i, level in enumerate(self.scheduler.timesteps)}
+                return step_scale(index[float(t)])
+
+        return self._generate_video(
+            args,
+            config,
+            cond,
+            uncond if do_cfg else None,
+            generator,
+            device,
+            model_call=transformer_call,
+            scale_at=scale_at,
+            step_scale=step_scale,
+        )

@@ -160,6 +160,38 @@ class CDGSVideoMixin(CDGSPipelineMixin):
     _cdgs_scheduler = "cogvideox-ddim"
     _cdgs_outputs = "num_videos_per_prompt"
 
+    # -- what a backbone changes (CogVideoX's by default) -----------------------------------------------------------
+    # The body keeps latents as `(B, F, C, h, w)`, CogVideoX's layout; a backbone with another layout (Wan's
+    # `(B, C, F, h, w)`) converts at its model call, its noise and its VAE.
+    def _encode_clip(self, clip: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The VAE posterior's mode ``z`` `(1, C, F, h, w)` of ``clip`` as the latents the model sees (CogVideoX:
+        times the image scaling factor, as its image-to-video pipeline does)."""
+        return z * self.vae_scaling_factor_image
+
+    def _decode_video(self, z: torch.Tensor) -> torch.Tensor:
+        """`(B, F, C, h, w)` latents -> `(B, 3, F_px, H, W)` decoded frames in [-1, 1]."""
+        return self.decode_latents(z.to(self.vae.dtype))
+
+    def _latent_channels(self) -> int:
+        return self.transformer.config.in_channels
+
+    def _temporal_patch(self) -> int | None:
+        """Latent frames per temporal patch of the transformer (windows are multiples of it); None for 1."""
+        return self.transformer.config.patch_size_t
+
+    def _default_size(self) -> tuple[int, int]:
+        """The model's own frame size in px (height, width)."""
+        cfg = self.transformer.config
+        return cfg.sample_height * self.vae_scale_factor_spatial, cfg.sample_width * self.vae_scale_factor_spatial
+
+    def _initial_latents(self, population: int, num_frames: int, args, dtype, device, generator, latents=None):
+        """`(population, F, C, h, w)` starting noise for ``num_frames`` pixel frames (or the caller's ``latents``), as
+        the parent draws it."""
+        noise_scale_for_parent(self.scheduler)
+        return self.prepare_latents(
+            population, self._latent_channels(), num_frames, args.height, args.width, dtype, device, generator, latents
+        )
+
     def _video_anchors(self, args, latent_shape: tuple[int, ...], device, dtype):
         """The core's :class:`~cdgs_gen.Anchors` over the video's latent frames for ``video`` / ``image`` /
         ``keyframes`` (None without them): each encoded by the causal VAE (the posterior's mode, times the image
@@ -176,7 +208,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         values = torch.zeros(1, f, c, h, w, dtype=dtype, device=device)
         for anchor in placed:
             clip = anchor.frames.permute(1, 0, 2, 3)[None].to(self.vae.device, self.vae.dtype)  # (1, 3, F, H, W)
-            z = retrieve_latents(self.vae.encode(clip), sample_mode="argmax") * self.vae_scaling_factor_image
+            z = self._encode_clip(clip, retrieve_latents(self.vae.encode(clip), sample_mode="argmax"))
             z = z.permute(0, 2, 1, 3, 4)[:, anchor.take]  # (1, F_taken, C, h, w)
             values[:, anchor.start : anchor.start + z.shape[1]] = z.to(device, dtype)
             mask[:, anchor.start : anchor.start + z.shape[1]] = True
@@ -236,24 +268,13 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         total = (args.num_frames - 1) // self.vae_scale_factor_temporal + 1
         chunk = self._stream_chunk(args)
         overlap = max(1, args.window_frames - args.stride)
-        cfg = self.transformer.config
         carried = None  # the finished latents a next chunk may hold: (1, <= chunk, C, h, w)
         finished, evaluations = 0, {}
         while finished < total:
             start = 0 if finished == 0 else max(0, min(finished - overlap, total - chunk))
             length = min(chunk, total - start)
-            noise_scale_for_parent(self.scheduler)
-            noise = self.prepare_latents(
-                args.num_candidates,
-                cfg.in_channels,
-                (length - 1) * self.vae_scale_factor_temporal + 1,
-                args.height,
-                args.width,
-                dtype,
-                device,
-                generator,
-                None,
-            )
+            frames_px = (length - 1) * self.vae_scale_factor_temporal + 1
+            noise = self._initial_latents(args.num_candidates, frames_px, args, dtype, device, generator)
             anchors = None
             held = finished - start
             if held > 0:
@@ -287,9 +308,9 @@ class CDGSVideoMixin(CDGSPipelineMixin):
 
     def _cdgs_defaults(self, args) -> None:
         """The window is the native clip, the stride half of it (rounded up); height and width the model's."""
-        cfg = self.transformer.config
-        args.height = args.height or cfg.sample_height * self.vae_scale_factor_spatial
-        args.width = args.width or cfg.sample_width * self.vae_scale_factor_spatial
+        default_height, default_width = self._default_size()
+        args.height = args.height or default_height
+        args.width = args.width or default_width
         if args.window_frames is None:
             args.window_frames = self.native_latent_frames()
         if args.stride is None and isinstance(args.window_frames, int):
@@ -308,7 +329,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 f"`window_frames` must be an int in [1, {latent_frames}] latent frames (num_frames={num_frames} "
                 f"gives {latent_frames}), got {window!r}."
             )
-        p_t = self.transformer.config.patch_size_t
+        p_t = self._temporal_patch()
         if p_t and window % p_t:
             raise ValueError(
                 f"`window_frames` must be a multiple of the transformer's patch_size_t={p_t}, got {window}."
@@ -322,10 +343,10 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         if not isinstance(w, (int, float)) or not 0 < w <= 1:
             raise ValueError(f"`first_latent_weight` must be in (0, 1], got {w!r}.")
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time")
-        cfg = self.transformer.config
         f = self.vae_scale_factor_spatial
+        channels = self._latent_channels()
         self._check_latents(
-            args, (batch * args.num_candidates, latent_frames, cfg.in_channels, args.height // f, args.width // f)
+            args, (batch * args.num_candidates, latent_frames, channels, args.height // f, args.width // f)
         )
         if args.frame_sink is None and args.stream_chunk_frames is not None:
             raise ValueError("`stream_chunk_frames` only applies when streaming: pass a `frame_sink` too.")
@@ -352,24 +373,25 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             self._check_streaming(args, batch, anchors)
         return {"population": batch * args.num_candidates, "video_anchors": anchors}
 
-    def _generate_video(self, args, config: CDGSConfig, cond, uncond, generator, device):
+    def _generate_video(
+        self, args, config: CDGSConfig, cond, uncond, generator, device, model_call, scale_at=None, step_scale=None
+    ):
         """Denoise (the core's search over the latent frames) and decode, once the prompts are encoded: ``cond`` /
-        ``uncond`` are the prompt embeddings of the two CFG branches (``uncond`` None without CFG)."""
-        height, width, window, stride = args.height, args.width, args.window_frames, args.stride
-        num_frames, num_candidates, guidance_scale = args.num_frames, args.num_candidates, args.guidance_scale
+        ``uncond`` are the prompt embeddings of the two CFG branches (``uncond`` None without CFG);
+        ``model_call(model_input, t, row_tensors)`` the pipeline's transformer call on `(N, F, C, h, w)` window rows;
+        ``scale_at(t)`` a CFG scale by level (None: the pipeline's ``guidance_scale``) and ``step_scale(i)`` the
+        scale a step-end callback is shown."""
+        window, stride = args.window_frames, args.stride
+        num_frames, num_candidates = args.num_frames, args.num_candidates
         num_inference_steps, max_batch_windows = args.num_inference_steps, args.max_batch_windows
-        first_latent_weight, use_dynamic_cfg, frame_sink = (
-            args.first_latent_weight,
-            args.use_dynamic_cfg,
-            args.frame_sink,
-        )
+        first_latent_weight, frame_sink = args.first_latent_weight, args.frame_sink
         vae_tiling_decode, latents, output_type = args.vae_tiling_decode, args.latents, args.output_type
         return_dict, batch_size = (
             args.return_dict,
             prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time"),
         )
-        time_layout, do_cfg, cfg = args.prompt_layout == "time", uncond is not None, self.transformer.config
-        self.scheduler.set_timesteps(num_inference_steps, device=device)
+        time_layout, do_cfg = args.prompt_layout == "time", uncond is not None
+        self._set_schedule(self.scheduler, num_inference_steps, args, device)
         self._num_timesteps = len(self.scheduler.timesteps)
         latent_frames = (num_frames - 1) // self.vae_scale_factor_temporal + 1
 
@@ -385,11 +407,6 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
             )
 
-        rotary = (
-            self._prepare_rotary_positional_embeddings(height, width, window, device)
-            if cfg.use_rotary_positional_embeddings
-            else None
-        )
         conditioning = RowConditioning(
             {"prompt_embeds": cond},
             {"prompt_embeds": uncond} if do_cfg else None,
@@ -397,33 +414,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             placement=(window, latent_frames) if time_layout else None,
         )
 
-        def transformer_call(model_in, t, kw):
-            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
-            # call, the curvature scores' included
-            self._current_timestep = t
-            model_in = model_in.to(self.transformer.dtype)
-            timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
-            return self.transformer(
-                hidden_states=model_in,
-                encoder_hidden_states=kw["prompt_embeds"],
-                timestep=timestep,
-                image_rotary_emb=rotary,
-                attention_kwargs=self.attention_kwargs,
-                return_dict=False,
-            )[0].float()
-
-        num_steps = self._num_timesteps
-        step_scale = scale_at = None
-        if use_dynamic_cfg:  # CogVideoX's cosine schedule by step, computed where the branches are combined
-            index = {float(t): i for i, t in enumerate(self.scheduler.timesteps)}
-
-            def step_scale(i):
-                return dynamic_guidance_scale(guidance_scale, i, num_steps)
-
-            def scale_at(t):
-                return step_scale(index[float(t)])
-
-        predictors = self._predictors(args, conditioning, transformer_call, use_cfg=do_cfg, scale_at=scale_at)
+        predictors = self._predictors(args, conditioning, model_call, use_cfg=do_cfg, scale_at=scale_at)
         callback_names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
 
         def run(noise, anchors, length):
@@ -443,7 +434,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         if frame_sink is not None:
 
             def decode(z):
-                decoded = self.decode_latents(z.to(self.vae.dtype))
+                decoded = self._decode_video(z)
                 return self.video_processor.postprocess_video(video=decoded, output_type="np")[0]
 
             with vae_tiling(self.vae, vae_tiling_decode):
@@ -454,18 +445,8 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 frames=None, scores=None, history=None, window_evaluations=evaluations
             )
             return output if return_dict else (None,)
-        noise_scale_for_parent(self.scheduler)
-        latents = self.prepare_latents(
-            batch_size * num_candidates,
-            cfg.in_channels,
-            num_frames,
-            height,
-            width,
-            cond.dtype,
-            device,
-            generator,
-            latents,
-        )
+        population = batch_size * num_candidates
+        latents = self._initial_latents(population, num_frames, args, cond.dtype, device, generator, latents)
         result = run(latents, self._video_anchors(args, latents.shape, device, latents.dtype), latent_frames)
         self._current_timestep = None
         final = result.latents.to(cond.dtype)
@@ -478,7 +459,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             videos = []
             with vae_tiling(self.vae, vae_tiling_decode):
                 for k in range(final.shape[0]):
-                    decoded = self.decode_latents(final[k : k + 1].to(self.vae.dtype))
+                    decoded = self._decode_video(final[k : k + 1])
                     videos.append(self.video_processor.postprocess_video(video=decoded, output_type=output_type))
             if output_type == "pil":
                 frames = [v[0] for v in videos]

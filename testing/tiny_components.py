@@ -377,3 +377,66 @@ def tiny_sd3_components(folder: Path, seed: int = 0) -> dict:
         "image_encoder": None,
         "feature_extractor": None,
     }
+
+
+def wan_unipc_scheduler(flow_shift: float = 3.0):
+    """Wan 2.1 / 2.2's shipped scheduler: UniPC on flow sigmas with a flow-velocity model (shift 3 at 480p, 5 at
+    720p)."""
+    from diffusers import UniPCMultistepScheduler
+
+    return UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=flow_shift)
+
+
+def tiny_wan_components(seed: int = 0, experts: int = 1, boundary_ratio: float | None = None) -> dict:
+    """Tiny Wan: a two-layer ``WanTransformer3DModel`` (patch 1 x 2 x 2, 16 latent channels), the causal
+    ``AutoencoderKLWan`` at its smallest (4x temporal, 8x spatial), a UMT5 encoder and a locally built T5 tokenizer,
+    Wan's UniPC scheduler. ``experts=2`` adds ``transformer_2`` (Wan 2.2 A14B's low-noise expert) and
+    ``boundary_ratio``."""
+    from diffusers import AutoencoderKLWan, WanTransformer3DModel
+    from transformers import UMT5Config, UMT5EncoderModel
+
+    torch.manual_seed(seed)
+
+    def transformer():
+        return WanTransformer3DModel(
+            patch_size=(1, 2, 2),
+            num_attention_heads=2,
+            attention_head_dim=12,
+            in_channels=16,
+            out_channels=16,
+            text_dim=16,
+            freq_dim=256,
+            ffn_dim=32,
+            num_layers=2,
+            cross_attn_norm=True,
+            qk_norm="rms_norm_across_heads",
+            rope_max_seq_len=32,
+        ).eval()
+
+    vae = AutoencoderKLWan(
+        base_dim=3, z_dim=16, dim_mult=[1, 1, 1, 1], num_res_blocks=1, temperal_downsample=[False, True, True]
+    ).eval()
+    text_encoder = UMT5EncoderModel(
+        UMT5Config(
+            vocab_size=128,
+            d_model=16,
+            d_kv=8,
+            d_ff=32,
+            num_layers=1,
+            num_heads=2,
+            relative_attention_num_buckets=8,
+            decoder_start_token_id=0,
+            pad_token_id=0,
+            eos_token_id=1,
+        )
+    ).eval()
+    config = {} if boundary_ratio is None else {"boundary_ratio": boundary_ratio}  # a config value, not a module
+    return {
+        "transformer": transformer(),
+        "transformer_2": transformer() if experts == 2 else None,
+        **config,
+        "vae": vae,
+        "text_encoder": text_encoder,
+        "tokenizer": build_t5_tokenizer(16),
+        "scheduler": wan_unipc_scheduler(),
+    }

@@ -17,6 +17,7 @@ from diffusers import (
     StableDiffusion3Pipeline,
     StableDiffusionPipeline,
     StableDiffusionXLPipeline,
+    WanPipeline,
 )
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGCutoffCallback, SDXLCFGCutoffCallback
 
@@ -26,12 +27,14 @@ from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama import CDGSSD3PanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_wan_long_video import CDGSWanLongVideoPipeline
 from cdgs_gen.testing.tiny_components import (
     tiny_cogvideox_components,
     tiny_flux_components,
     tiny_sd3_components,
     tiny_sd_components,
     tiny_sdxl_components,
+    tiny_wan_components,
 )
 
 
@@ -80,6 +83,10 @@ def _flux(tmp):
 
 def _sd3(tmp):
     return tiny_sd3_components(tmp)
+
+
+def _wan(tmp):
+    return tiny_wan_components()
 
 
 KINDS = {
@@ -135,6 +142,24 @@ KINDS = {
         ),
         "images",
         "num_images_per_prompt",
+    ),
+    "wan": Kind(
+        "wan",
+        CDGSWanLongVideoPipeline,
+        WanPipeline,
+        _wan,
+        dict(
+            prompt="a fox",
+            height=16,
+            width=16,
+            num_frames=17,
+            window_frames=3,
+            num_inference_steps=3,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
     ),
     "sd3": Kind(
         "sd3",
@@ -227,7 +252,9 @@ def test_save_load_optional_components(kind, pipe, tmp_path):
     optional = [
         name
         for name in pipe._optional_components
-        if getattr(pipe, name, None) is not None and not name.startswith(("text_encoder", "tokenizer"))
+        if getattr(pipe, name, None) is not None
+        and not name.startswith(("text_encoder", "tokenizer"))
+        and name != "transformer"  # WanPipeline's: optional there (a low-noise-only pair), needed here
     ]
     for name in optional:
         setattr(pipe, name, None)
@@ -534,7 +561,7 @@ def test_output_types_are_one_result(kind, pipe):
     np_out = _as_array(kind.images(pipe(**kind.inputs(output_type="np"))))
     pt_out = kind.images(pipe(**kind.inputs(output_type="pt")))
     pil_out = kind.images(pipe(**kind.inputs(output_type="pil")))
-    if kind.name == "video":
+    if kind.output == "frames":
         pt_np = _as_array(pt_out.permute(0, 1, 3, 4, 2))
         pil_np = np.stack([np.stack([np.asarray(f) for f in video]) for video in pil_out]) / 255.0
     else:
@@ -558,6 +585,8 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
     if kind.name == "video":
         shape = (1, 5, pipe.transformer.config.in_channels, 8, 8)
         noise = torch.randn(shape, generator=g) * pipe.scheduler.init_noise_sigma
+    elif kind.name == "wan":  # Wan draws (B, C, F, h, w); the long-video latents are (B, F, C, h, w)
+        noise = torch.randn((1, pipe.transformer.config.in_channels, 5, 2, 2), generator=g).permute(0, 2, 1, 3, 4)
     else:
         h, w = kind._inputs["height"] // 8, kind._inputs["width"] // 8
         # FlowMatchEuler has no init_noise_sigma: its pipelines draw unscaled noise (the flow starts at s = 1)
@@ -587,14 +616,14 @@ def test_from_pipe_shares_components_both_ways(kind, tmp_path):
     assert _max_diff(kind.images(ours(**kind.inputs())), kind.images(direct(**kind.inputs()))) == 0
     back = kind.parent.from_pipe(ours)
     assert type(back) is kind.parent
-    call = {k: v for k, v in kind.inputs(output_type="latent").items() if k != "window_size"}
-    if kind.name == "video":
+    call = {k: v for k, v in kind.inputs(output_type="latent").items() if k not in ("window_size", "window_frames")}
+    if kind.output == "frames":
         call["num_frames"] = 9
     else:
         call["width"] = call["height"]
     before = parent(**call)
     after = back(**{**call, "generator": torch.Generator().manual_seed(0)})
-    key = "frames" if kind.name == "video" else "images"
+    key = kind.output
     assert _max_diff(getattr(after, key), getattr(before, key)) == 0
 
 
