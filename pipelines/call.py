@@ -233,9 +233,14 @@ class CDGSPipelineMixin:
     def validate_call(self, **kwargs) -> CDGSConfig:
         """Runs every check a call with these keyword arguments would run, without encoding or generating anything
         (the CLI checks a whole prompt file before its first item). Returns the call's search config."""
+        return self.resolve_call(**kwargs)[1]
+
+    def resolve_call(self, **kwargs) -> tuple[ResolvedCall, CDGSConfig]:
+        """As :meth:`validate_call`, returning the resolved call too (every argument with its default and the
+        geometry filled in: window, stride, size), e.g. to print the window plan of a call before making it."""
         bound = inspect.signature(self.__call__).bind(**kwargs)
         bound.apply_defaults()
-        return self._begin_call(dict(bound.arguments))[1]
+        return self._begin_call(dict(bound.arguments))
 
     def _search_config(self, args: SimpleNamespace) -> CDGSConfig:
         """The call's config by the one resolution (:func:`cdgs_gen.resolve_search`: the call's arguments over

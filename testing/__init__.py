@@ -4,6 +4,7 @@
   from configs in-process, with locally built tokenizers (tests, examples and the cost benchmarks run on them).
 - :func:`load_checkpoint_config`: the shipped config.json values of the real checkpoints users load
   (``testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
+  device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, SD3.5, Wan) from one, on the meta
   device.
 It sits on the pipelines (it builds diffusers and transformers models); the synthetic layer's demo models use its
 tokenizers and schedulers, and nothing in the core imports it.
@@ -31,4 +32,51 @@ def load_checkpoint_config(name: str) -> dict:
     return json.loads(path.read_text())
 
 
-__all__ = ["CHECKPOINTS", "checkpoint_names", "load_checkpoint_config"]
+# the flow-matching families' fixtures -> the CDGS pipeline each loads into (module, class)
+FLOW_PIPELINES = {
+    "flux": ("cdgs_gen.pipelines.pipeline_cdgs_flux_panorama", "CDGSFluxPanoramaPipeline"),
+    "sd3": ("cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama", "CDGSSD3PanoramaPipeline"),
+    "wan": ("cdgs_gen.pipelines.pipeline_cdgs_wan_long_video", "CDGSWanLongVideoPipeline"),
+}
+
+
+def _build(config: dict, meta: bool):
+    import diffusers
+    import torch
+
+    config = dict(config)
+    cls = getattr(diffusers, config.pop("_class_name"))
+    if not meta:
+        return cls.from_config(config)
+    with torch.device("meta"):
+        return cls.from_config(config)
+
+
+def meta_pipeline(name: str):
+    """A flow-family checkpoint's CDGS pipeline with its real transformer(s) and VAE on the meta device (no memory, no
+    weights) and its real scheduler; no text encoders. For plans, checks and parameter counts at the real sizes
+    (``validate_call`` runs every check a call would)."""
+    import importlib
+
+    ck = load_checkpoint_config(name)
+    if ck["pipeline"] not in FLOW_PIPELINES:
+        raise ValueError(
+            f"`name` {name!r} is a {ck['pipeline']!r} checkpoint; meta_pipeline builds {tuple(FLOW_PIPELINES)}."
+        )
+    module, cls_name = FLOW_PIPELINES[ck["pipeline"]]
+    cls = getattr(importlib.import_module(module), cls_name)
+    parts = {
+        "scheduler": _build(ck["scheduler"], meta=False),
+        "vae": _build(ck["vae"], meta=True),
+        "transformer": _build(ck["transformer"], meta=True),
+    }
+    if ck["pipeline"] == "wan":
+        transformer_2 = _build(ck["transformer_2"], meta=True) if "transformer_2" in ck else None
+        return cls(**parts, transformer_2=transformer_2, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
+    encoders = {"text_encoder": None, "tokenizer": None, "text_encoder_2": None, "tokenizer_2": None}
+    if ck["pipeline"] == "sd3":
+        encoders.update(text_encoder_3=None, tokenizer_3=None)
+    return cls(**parts, **encoders)
+
+
+__all__ = ["CHECKPOINTS", "FLOW_PIPELINES", "checkpoint_names", "load_checkpoint_config", "meta_pipeline"]

@@ -4,7 +4,7 @@
     python -m cdgs_gen.eval.benchmarks.panorama_bench --architecture sd2-base --device cuda --dtype float16 \\
         --height 512 --width 4608 --steps 50 --candidates 10   # SD 2 base architecture, random weights, on a GPU
     python -m cdgs_gen.eval.benchmarks.panorama_bench --count-only
-        # window evaluations at 512x4608 with SD 2 base windows
+        # window evaluations at 512x4608 with SD 2 base windows, then FLUX.1 / SD3.5 plans at 1024x4096
     python -m cdgs_gen.eval.benchmarks.panorama_bench --one-window
         # one full-size SD 2 base window, timed; table priced
 
@@ -275,7 +275,11 @@ def main(argv=None):
     if args.count_only:
         if argv is None or "--width" not in argv:
             args.height, args.width, args.steps = 512, 4608, 50
-        return count_only(args)
+        counted = count_only(args)
+        from cdgs_gen.eval.benchmarks.family_plans import panorama_plans, print_plans
+
+        print_plans(panorama_plans(), "Flow-matching panoramas at their real default sizes (window evaluations)")
+        return counted
     rows = {}
     for method in args.methods:
         if args.device == "cpu":  # a fresh process per method, so its peak RSS is its own

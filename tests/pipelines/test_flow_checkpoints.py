@@ -1,0 +1,71 @@
+"""The flow-matching families as they ship (config JSON fixtures in ``testing/checkpoints``, values from the
+checkpoints' config.json and diffusers' conversion scripts), built on the meta device: parameter counts pin each
+fixture to its real architecture, and every pipeline's checks pass at the family's real default size with the
+window plan the family should get."""
+
+import pytest
+
+from cdgs_gen.eval.benchmarks.family_plans import panorama_plans, video_plans
+from cdgs_gen.testing import meta_pipeline
+
+
+def _params(model) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+# (fixture, transformer parameters: exact, from the fixture's architecture; the published size it matches)
+COUNTS = [
+    ("flux1_dev", 11_901_408_320, 12e9),  # FLUX.1's "12B"; 11,901,408,320 is the count diffusers' dev model reports
+    ("flux1_schnell", 11_891_178_560, 12e9),  # no guidance embedder
+    ("sd35_large", 8_056_627_520, 8.1e9),
+    ("sd35_medium", 2_243_171_520, 2.5e9),  # the card's 2.5B counts more than the MMDiT-X transformer
+    ("wan21_t2v_1_3b", 1_418_996_800, 1.3e9),
+    ("wan21_t2v_14b", 14_288_491_584, 14e9),
+    ("wan22_ti2v_5b", 4_999_787_712, 5e9),
+    ("wan22_t2v_a14b", 14_288_491_584, 14e9),  # each of the two experts
+]
+
+
+@pytest.mark.parametrize("name,exact,published", COUNTS)
+def test_fixtures_build_the_real_architectures(name, exact, published):
+    pipe = meta_pipeline(name)
+    count = _params(pipe.transformer)
+    assert count == exact
+    assert abs(count / published - 1) < 0.12  # the family's advertised size
+    if name == "wan22_t2v_a14b":
+        assert _params(pipe.transformer_2) == exact and pipe.config.boundary_ratio == 0.875
+    if name == "wan22_ti2v_5b":
+        assert pipe.config.expand_timesteps and pipe.vae_scale_factor_spatial == 16 and pipe.vae.config.z_dim == 48
+
+
+def test_the_panorama_families_plan_seven_1024px_windows_at_1024x4096():
+    rows = {(r["checkpoint"], r["method"]): r for r in panorama_plans()}
+    for name in ("flux1_dev", "flux1_schnell", "sd35_large", "sd35_medium"):
+        cdgs = rows[(name, "cdgs")]
+        assert (cdgs["window"], cdgs["stride"], cdgs["windows"]) == (128, 64, 7)
+        assert cdgs["tokens per window"] == 4096  # 64 x 64 tokens: FLUX's and SD3's own 1024-px image
+        md = rows[(name, "multidiffusion")]
+        assert sum(md["evaluations"].values()) == 7 * md["steps"]
+    # the default search within 10x MultiDiffusion's evaluations at the families' usual step counts
+    for name in ("flux1_dev", "sd35_large", "sd35_medium"):
+        cdgs, md = (sum(rows[(name, m)]["evaluations"].values()) for m in ("cdgs", "multidiffusion"))
+        assert cdgs / md < 10
+
+
+def test_the_wan_families_plan_native_clip_windows_from_81_to_321_frames():
+    rows = {(r["checkpoint"], r["method"], r["size"].split()[0]): r for r in video_plans()}
+    for name in ("wan21_t2v_1_3b", "wan21_t2v_14b", "wan22_ti2v_5b", "wan22_t2v_a14b"):
+        one, four = rows[(name, "cdgs", "81")], rows[(name, "cdgs", "321")]
+        assert (one["window"], one["windows"]) == (21, 1)  # 81 frames: one native clip
+        assert (four["window"], four["stride"], four["windows"]) == (21, 11, 7)  # 321 frames: 81 latent frames
+    assert rows[("wan22_ti2v_5b", "cdgs", "321")]["latent"] == "81x30x52"  # its 16x spatial VAE
+
+
+@pytest.mark.parametrize("name", ["flux1_dev", "sd35_large"])
+def test_real_size_checks_refuse_what_the_real_model_cannot_take(name):
+    pipe = meta_pipeline(name)
+    # FLUX's message is ours (multiples of 16 px); SD3's parent refuses first, in its own words
+    with pytest.raises(ValueError, match="`width` must be a positive multiple of|divisible by 16"):
+        pipe.validate_call(prompt="x", height=1024, width=4100)
+    with pytest.raises(ValueError, match="`window_size` 600 latent px is wider than the panorama"):
+        pipe.validate_call(prompt="x", height=1024, width=4096, window_size=600)
