@@ -109,6 +109,7 @@ def _call_kwargs(kind: str, item: Item, args: argparse.Namespace) -> dict:
         kw.update(height=a["height"], width=a["width"], circular_padding=args.circular)
     else:
         kw.update(num_frames=a["num_frames"])
+        kw.update({k: a[k] for k in ("height", "width") if a.get(k) is not None})
     return kw
 
 

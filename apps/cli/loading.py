@@ -4,28 +4,102 @@ refuses a run that cannot fit."""
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import CLIError
 from .prompts import Item
 
 
-def load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None):
-    """The pipeline, loaded quietly (no per-component progress bar, no type warnings for the demo's stand-ins):
-    what the command writes to stderr is its own one-line errors."""
+@dataclass(frozen=True)
+class Family:
+    """A checkpoint family: the command it serves, its CDGS pipeline, the scheduler built when the shipped one cannot
+    be resampled with, and its per-family defaults (size, steps, guidance, frames, fps) for flags left unset."""
+
+    kind: str
+    module: str
+    cls: str
+    fallback_scheduler: str
+    defaults: dict = field(default_factory=dict)
+
+
+_PIPELINES = "cdgs_gen.pipelines."
+_SD = Family("panorama", _PIPELINES + "pipeline_cdgs_panorama", "CDGSPanoramaPipeline", "ddim",
+             {"height": 512, "width": 4608, "num_inference_steps": 50, "guidance_scale": 7.5})  # fmt: skip
+_SDXL = Family("panorama", _PIPELINES + "pipeline_cdgs_panorama_xl", "CDGSPanoramaXLPipeline", "ddim",
+               {"height": 1024, "width": 4096, "num_inference_steps": 50, "guidance_scale": 5.0})  # fmt: skip
+_FLUX = Family("panorama", _PIPELINES + "pipeline_cdgs_flux_panorama", "CDGSFluxPanoramaPipeline", "flow-euler",
+               {"height": 1024, "width": 4096, "num_inference_steps": 28, "guidance_scale": 3.5})  # fmt: skip
+_SD3 = Family("panorama", _PIPELINES + "pipeline_cdgs_sd3_panorama", "CDGSSD3PanoramaPipeline", "flow-euler",
+              {"height": 1024, "width": 4096, "num_inference_steps": 28, "guidance_scale": 7.0})  # fmt: skip
+_COGVIDEOX = Family("video", _PIPELINES + "pipeline_cdgs_long_video", "CDGSLongVideoPipeline", "cogvideox-ddim",
+                    {"num_frames": 349, "num_inference_steps": 30, "guidance_scale": 6.0, "fps": 8})  # fmt: skip
+_WAN = Family("video", _PIPELINES + "pipeline_cdgs_wan_long_video", "CDGSWanLongVideoPipeline", "unipc",
+              {"num_frames": 321, "num_inference_steps": 50, "guidance_scale": 5.0, "fps": 16})  # fmt: skip
+
+# model_index.json's _class_name -> the family (the diffusers parents, and the CDGS pipelines saved by this package)
+FAMILIES = {
+    "StableDiffusionPipeline": _SD,
+    "CDGSPanoramaPipeline": _SD,
+    "StableDiffusionXLPipeline": _SDXL,
+    "CDGSPanoramaXLPipeline": _SDXL,
+    "FluxPipeline": _FLUX,
+    "CDGSFluxPanoramaPipeline": _FLUX,
+    "StableDiffusion3Pipeline": _SD3,
+    "CDGSSD3PanoramaPipeline": _SD3,
+    "CogVideoXPipeline": _COGVIDEOX,
+    "CDGSLongVideoPipeline": _COGVIDEOX,
+    "WanPipeline": _WAN,
+    "CDGSWanLongVideoPipeline": _WAN,
+}
+DEMO_DEFAULTS = {
+    "panorama": {"height": 64, "width": 512, "num_inference_steps": 50, "guidance_scale": 1.0},
+    "video": {"num_frames": 49, "num_inference_steps": 30, "guidance_scale": 1.0, "fps": 8},
+}
+
+
+def model_family(kind: str, model: str, revision: str | None) -> Family:
+    """The family of ``model`` from its ``model_index.json`` (read before any weight); a family this command does not
+    serve, or one the package has no pipeline for, is refused in one line naming the supported ones."""
+    from diffusers import DiffusionPipeline
+
+    try:
+        config = DiffusionPipeline.load_config(model, revision=revision)
+    except Exception as error:
+        offline = " (offline: HF_HUB_OFFLINE is set)" if os.environ.get("HF_HUB_OFFLINE") else ""
+        first = str(error).splitlines()[0] if str(error) else ""
+        raise CLIError(f"cannot read model {model!r}{offline}: {type(error).__name__}: {first}") from None
+    name = config.get("_class_name", "")
+    family = FAMILIES.get(name)
+    supported = sorted({k for k, f in FAMILIES.items() if f.kind == kind and not k.startswith("CDGS")})
+    if family is None:
+        raise CLIError(f"--model {model!r} is a {name or 'pipeline without _class_name'} checkpoint; cdgs-gen {kind} "
+                       f"supports: {', '.join(supported)}.")  # fmt: skip
+    if family.kind != kind:
+        raise CLIError(f"--model {model!r} is a {name} ({family.kind}) checkpoint; `cdgs-gen {kind}` takes: "
+                       f"{', '.join(supported)}.")  # fmt: skip
+    return family
+
+
+def load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None, family: Family | None = None):
+    """The pipeline (``family``'s CDGS pipeline; the bundled demo without a model), loaded quietly (no per-component
+    progress bar, no type warnings for the demo's stand-ins): what the command writes to stderr is its own one-line
+    errors."""
     from diffusers.utils import logging as diffusers_logging
 
     before = diffusers_logging.get_verbosity()
     diffusers_logging.set_verbosity_error()
     diffusers_logging.disable_progress_bar()
     try:
-        return _load_pipeline(kind, model, dtype, revision)
+        return _load_pipeline(kind, model, dtype, revision, family)
     finally:
         diffusers_logging.set_verbosity(before)
         diffusers_logging.enable_progress_bar()
 
 
-def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None):
+def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | None, family: Family | None):
+    import importlib
+
     import torch
 
     torch_dtype = getattr(torch, dtype)
@@ -34,17 +108,9 @@ def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | Non
 
         print(f"cdgs-gen: no --model given: using the bundled demo {kind} model (synthetic world, offline).")
         return (load_demo_panorama() if kind == "panorama" else load_demo_video()), "cdgs-gen-demo", None
+    family = family or model_family(kind, model, revision)
     try:
-        if kind == "video":
-            from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline as cls
-        else:
-            from diffusers import DiffusionPipeline
-
-            config = DiffusionPipeline.load_config(model, revision=revision)
-            if "XL" in config.get("_class_name", ""):
-                from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline as cls
-            else:
-                from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline as cls
+        cls = getattr(importlib.import_module(family.module), family.cls)
         pipe = cls.from_pretrained(model, torch_dtype=torch_dtype, revision=revision)
     except Exception as error:
         offline = " (offline: HF_HUB_OFFLINE is set)" if os.environ.get("HF_HUB_OFFLINE") else ""
@@ -53,15 +119,21 @@ def _load_pipeline(kind: str, model: str | None, dtype: str, revision: str | Non
     return pipe, model, _resolved_revision(pipe, revision)
 
 
-def choose_scheduler(pipe, kind: str, name: str | None) -> None:
-    """``--scheduler NAME`` builds that scheduler from the loaded one's config; without it a scheduler the search
-    cannot use (the PNDM of SD 1.x / 2.x checkpoints) is converted, as the pipelines themselves do."""
+def choose_scheduler(pipe, kind: str, name: str | None, family: Family | None = None) -> None:
+    """``--scheduler NAME`` builds that scheduler from the loaded one's config (a choice that does not fit the model,
+    a diffusion scheduler on a flow-matching checkpoint or the reverse, is refused in one line); without it a
+    scheduler the search cannot use (the PNDM of SD 1.x / 2.x checkpoints) is converted, as the pipelines themselves
+    do."""
     from cdgs_gen.pipelines.call import ensure_supported_scheduler, scheduler_from_config
 
     if name is not None:
-        pipe.scheduler = scheduler_from_config(name, pipe.scheduler.config)
+        try:
+            pipe.scheduler = scheduler_from_config(name, pipe.scheduler.config)
+        except ValueError as error:
+            raise CLIError(f"--scheduler: {error}") from None
     else:
-        ensure_supported_scheduler(pipe, "ddim" if kind == "panorama" else "cogvideox-ddim")
+        fallback = family.fallback_scheduler if family else ("ddim" if kind == "panorama" else "cogvideox-ddim")
+        ensure_supported_scheduler(pipe, fallback)
 
 
 def _resolved_revision(pipe, revision):
@@ -81,14 +153,15 @@ def memory_needed(pipe, kind: str, kw: dict) -> dict[str, int]:
     """Bytes one item needs, estimated before any work: the search's latents (every candidate) and the decoded output
     (one at a time). A model's own activations are not counted: they depend on the window, not on the length."""
     if kind == "panorama":
-        factor, channels = pipe.vae_scale_factor, pipe.unet.config.in_channels
+        factor, channels = pipe.vae_scale_factor, pipe._latent_channels()
         latent = channels * (kw["height"] // factor) * (kw["width"] // factor)
         decoded = 3 * kw["height"] * kw["width"]
     else:
         spatial, temporal = pipe.vae_scale_factor_spatial, pipe.vae_scale_factor_temporal
-        channels = pipe.transformer.config.in_channels
-        height = kw.get("height") or pipe.transformer.config.sample_height * spatial
-        width = kw.get("width") or pipe.transformer.config.sample_width * spatial
+        channels = pipe._latent_channels()
+        default_height, default_width = pipe._default_size()
+        height = kw.get("height") or default_height
+        width = kw.get("width") or default_width
         frames = (kw["num_frames"] - 1) // temporal + 1
         latent = channels * frames * (height // spatial) * (width // spatial)
         decoded = 3 * kw["num_frames"] * height * width

@@ -22,7 +22,7 @@ from .generate import (
     search_pairs,
     validate,
 )
-from .loading import check_device, choose_scheduler, load_pipeline
+from .loading import DEMO_DEFAULTS, check_device, choose_scheduler, load_pipeline, model_family
 from .processes import collective, crash_point, process_rank
 from .prompts import Item, build_items, check_generation_args, parse_prompt_file, parse_seeds, shard
 from .store import (
@@ -85,17 +85,21 @@ def build_parser() -> argparse.ArgumentParser:
             help="build this scheduler from the checkpoint's scheduler config (default: the checkpoint's own when the "
             "search supports it, else DDIM for SD / CogVideoX-DDIM for CogVideoX, with one logged line)",
         )
-        p.add_argument("--steps", type=int, default=None, help="denoising steps (default 50 panorama, 30 video)")
+        p.add_argument(
+            "--steps", type=int, default=None, help="denoising steps (default: the family's, e.g. 50 SD, 28 FLUX)"
+        )
         p.add_argument("--guidance-scale", type=float, default=None)
         p.add_argument("--negative-prompt", default=None)
         p.add_argument("--stride", type=int, default=None)
         if kind == "panorama":
-            p.add_argument("--width", type=int, default=None, help="px (default 4608, demo 512)")
-            p.add_argument("--height", type=int, default=None, help="px (default 512, demo 64)")
+            p.add_argument("--width", type=int, default=None, help="px (default 4608 SD, 4096 SDXL / FLUX / SD3)")
+            p.add_argument("--height", type=int, default=None, help="px (default 512 SD, 1024 SDXL / FLUX / SD3)")
             p.add_argument("--circular", action="store_true", help="360-degree panorama")
         else:
-            p.add_argument("--num-frames", type=int, default=None, help="4k+1 (default 349, demo 49)")
-            p.add_argument("--fps", type=int, default=8)
+            p.add_argument("--num-frames", type=int, default=None, help="4k+1 (default 349 CogVideoX, 321 Wan)")
+            p.add_argument("--height", type=int, default=None, help="px (default: the model's, 480 for Wan)")
+            p.add_argument("--width", type=int, default=None, help="px (default: the model's, 832 for Wan)")
+            p.add_argument("--fps", type=int, default=None, help="default: the family's (CogVideoX 8, Wan 16)")
             p.add_argument(
                 "--stream",
                 action="store_true",
@@ -123,8 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _defaults(kind: str, args, demo: bool) -> dict:
-    """The generation arguments of the flags (None: the default; 0 is a value, and refused like any bad one)."""
+def _defaults(kind: str, args, defaults: dict) -> dict:
+    """The generation arguments of the flags (None: the family's ``defaults``; 0 is a value, and refused like any bad
+    one)."""
     method = args.method
     allowed = PANORAMA_METHODS if kind == "panorama" else VIDEO_METHODS
     if method is not None and method not in allowed:
@@ -136,16 +141,20 @@ def _defaults(kind: str, args, demo: bool) -> dict:
     base = {
         "method": method,  # None: resolved per item (resolve_item), with the item's own search
         "num_candidates": args.num_candidates,
-        "num_inference_steps": given(args.steps, 50 if kind == "panorama" else 30),
-        "guidance_scale": given(args.guidance_scale, 1.0 if demo else 7.5 if kind == "panorama" else 6.0),
+        "num_inference_steps": given(args.steps, defaults["num_inference_steps"]),
+        "guidance_scale": given(args.guidance_scale, defaults["guidance_scale"]),
         "negative_prompt": args.negative_prompt,
         "stride": args.stride,
     }
     if kind == "panorama":
-        base["height"] = given(args.height, 64 if demo else 512)
-        base["width"] = given(args.width, 512 if demo else 4608)
+        base["height"] = given(args.height, defaults["height"])
+        base["width"] = given(args.width, defaults["width"])
     else:
-        base["num_frames"] = given(args.num_frames, 49 if demo else 349)
+        base["num_frames"] = given(args.num_frames, defaults["num_frames"])
+        for name in ("height", "width"):  # None: the model's own frame size
+            if getattr(args, name) is not None:
+                base[name] = getattr(args, name)
+        args.fps = given(args.fps, defaults["fps"])
     if args.preset is not None:
         base["preset"] = args.preset
     if args.search:
@@ -183,10 +192,10 @@ def _check_resume(kind, items, args, out, model_id, revision, scheduler) -> None
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     kind = args.kind
-    demo = args.model is None
+    family = None if args.model is None else model_family(kind, args.model, args.revision)
     lines = parse_prompt_file(args.prompts, kind, args.allow_absolute_paths)
     seeds = parse_seeds(args.seeds)
-    base = _defaults(kind, args, demo)
+    base = _defaults(kind, args, DEMO_DEFAULTS[kind] if family is None else family.defaults)
     items = build_items(lines, seeds, base)
     for item in items:
         check_generation_args(item.args, lambda name, item=item: f"item {item.id}: {name}")
@@ -203,8 +212,8 @@ def run(argv: list[str] | None = None) -> int:
     state = PartialState(cpu=args.device == "cpu")
     if args.parallel != "items" and state.num_processes == 1:
         print(f"cdgs-gen: --parallel {args.parallel} on one process: nothing to split, each item runs whole.")
-    pipe, model_id, revision = load_pipeline(kind, args.model, args.dtype, args.revision)
-    choose_scheduler(pipe, kind, args.scheduler)
+    pipe, model_id, revision = load_pipeline(kind, args.model, args.dtype, args.revision, family)
+    choose_scheduler(pipe, kind, args.scheduler, family)
     validate(pipe, kind, items, args)
     if args.out.is_dir():
         _check_resume(kind, items, args, args.out, model_id, revision, type(pipe.scheduler).__name__)
@@ -219,7 +228,7 @@ def run(argv: list[str] | None = None) -> int:
     if args.compile:
         import torch
 
-        name = "unet" if kind == "panorama" else "transformer"
+        name = "unet" if hasattr(pipe, "unet") else "transformer"
         setattr(pipe, name, torch.compile(getattr(pipe, name)))
 
     if state.is_main_process:

@@ -269,3 +269,76 @@ def test_unknown_scheduler_choice_is_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--scheduler" in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+def _saved_tiny(tmp_path, name):
+    """A tiny FLUX / Wan pipeline saved as a hub checkpoint folder (its parent's model_index.json)."""
+    from diffusers import FluxPipeline, WanPipeline
+
+    from cdgs_gen.testing.tiny_components import tiny_flux_components, tiny_wan_components
+
+    folder = tmp_path / name
+    if name == "flux":
+        FluxPipeline(**tiny_flux_components(tmp_path / "tok")).save_pretrained(folder)
+    else:
+        WanPipeline(**tiny_wan_components()).save_pretrained(folder)
+    return folder
+
+
+def test_the_cli_picks_the_flux_pipeline_from_model_index_and_refuses_unknown_families(tmp_path, capsys):
+    """`cdgs-gen panorama --model <FLUX folder>` loads CDGSFluxPanoramaPipeline (its model_index says FluxPipeline),
+    with FLUX's scheduler; an unknown family, or a video model for the panorama command, is one line naming the
+    supported ones; a diffusion --scheduler on a flow model is one line too."""
+    from cdgs_gen.apps.cli import main
+
+    model = _saved_tiny(tmp_path, "flux")
+    prompts = _write(tmp_path / "p.txt", "a harbour\n")
+    out = tmp_path / "out"
+    # FLUX's window is 128 latent px (1024 px): 2048 px wide is three windows; 32 px high keeps the tiny model fast
+    flags = ["--device", "cpu", "--height", "32", "--width", "2048", "--max-batch-windows", "8"]
+    code = main(["panorama", "--prompts", str(prompts), "--out", str(out), "--model", str(model), *FAST, *flags])
+    assert code == 0
+    row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
+    assert row["scheduler"] == "FlowMatchEulerDiscreteScheduler"
+    assert Image.open(out / row["file"]).size == (2048, 32)
+    capsys.readouterr()
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    (odd / "model_index.json").write_text(json.dumps({"_class_name": "KandinskyPipeline"}))
+    assert main(["panorama", "--prompts", str(prompts), "--out", str(tmp_path / "o2"), "--model", str(odd)]) == 2
+    err = capsys.readouterr().err
+    assert "KandinskyPipeline" in err and "FluxPipeline" in err and "StableDiffusion3Pipeline" in err
+    assert err.count("\n") == 1
+    wan = tmp_path / "wan"
+    wan.mkdir()
+    (wan / "model_index.json").write_text(json.dumps({"_class_name": "WanPipeline"}))
+    assert main(["panorama", "--prompts", str(prompts), "--out", str(tmp_path / "o3"), "--model", str(wan)]) == 2
+    assert "WanPipeline (video)" in capsys.readouterr().err
+    bad = ["--scheduler", "ddim", *flags]
+    assert (
+        main(
+            ["panorama", "--prompts", str(prompts), "--out", str(tmp_path / "o4"), "--model", str(model), *FAST, *bad]
+        )
+        == 2
+    )
+    assert "does not fit a flow-matching model" in capsys.readouterr().err
+
+
+def test_the_cli_makes_a_long_wan_video_with_wans_defaults(tmp_path):
+    from cdgs_gen.apps.cli import main
+
+    model = _saved_tiny(tmp_path, "wan")
+    prompts = _write(tmp_path / "p.txt", "a fox\n")
+    out = tmp_path / "out"
+    # Wan's window is its native clip, 81 frames (21 latent): 161 frames is three windows
+    flags = ["--device", "cpu", "--height", "16", "--width", "16", "--num-frames", "161", "--guidance-scale", "1"]
+    code = main(["video", "--prompts", str(prompts), "--out", str(out), "--model", str(model), *FAST, *flags])
+    assert code == 0
+    row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
+    assert row["scheduler"] == "UniPCMultistepScheduler"
+    import imageio.v3 as iio
+
+    frames = iio.imread(out / row["file"])
+    assert frames.shape[0] == 161
+    meta = iio.immeta(out / row["file"])
+    assert round(meta["fps"]) == 16  # Wan's default
