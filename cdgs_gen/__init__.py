@@ -33,6 +33,7 @@ _PIPELINES = {
     "CDGSFluxPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_flux_panorama",
     "CDGSSD3PanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama",
     "CDGSWanLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_wan_long_video",
+    "CDGSLTXLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video",
     "CDGSLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_long_video",
 }
 
@@ -47,6 +48,7 @@ def __getattr__(name: str):
 
 __all__ = [
     "CDGSFluxPanoramaPipeline",
+    "CDGSLTXLongVideoPipeline",
     "CDGSLongVideoPipeline",
     "CDGSPanoramaPipeline",
     "CDGSPanoramaXLPipeline",

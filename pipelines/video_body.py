@@ -175,6 +175,11 @@ class CDGSVideoMixin(CDGSPipelineMixin):
     def _latent_channels(self) -> int:
         return self.transformer.config.in_channels
 
+    def _spatial_patch(self) -> int:
+        """Latent px per token side of the transformer (tokens per window = frames x (h / p) x (w / p))."""
+        patch = self.transformer.config.patch_size
+        return int(patch[-1] if isinstance(patch, (list, tuple)) else patch)
+
     def _temporal_patch(self) -> int | None:
         """Latent frames per temporal patch of the transformer (windows are multiples of it); None for 1."""
         return self.transformer.config.patch_size_t
@@ -377,7 +382,8 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         self, args, config: CDGSConfig, cond, uncond, generator, device, model_call, scale_at=None, step_scale=None
     ):
         """Denoise (the core's search over the latent frames) and decode, once the prompts are encoded: ``cond`` /
-        ``uncond`` are the prompt embeddings of the two CFG branches (``uncond`` None without CFG);
+        ``uncond`` are the prompt embeddings of the two CFG branches, or dicts of per-prompt tensors named as the model
+        call reads them (``uncond`` None without CFG);
         ``model_call(model_input, t, row_tensors)`` the pipeline's transformer call on `(N, F, C, h, w)` window rows;
         ``scale_at(t)`` a CFG scale by level (None: the pipeline's ``guidance_scale``) and ``step_scale(i)`` the
         scale a step-end callback is shown."""
@@ -407,9 +413,13 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 window_weights={1: first_latent_rule} if first_latent_weight < 1 else None,
             )
 
+        # the prompt embeddings, or a dict of per-prompt tensors (LTX adds its attention mask)
+        positive = cond if isinstance(cond, dict) else {"prompt_embeds": cond}
+        negative = uncond if isinstance(uncond, dict) or uncond is None else {"prompt_embeds": uncond}
+        dtype = positive["prompt_embeds"].dtype
         conditioning = RowConditioning(
-            {"prompt_embeds": cond},
-            {"prompt_embeds": uncond} if do_cfg else None,
+            positive,
+            negative if do_cfg else None,
             num_candidates,
             placement=(window, latent_frames) if time_layout else None,
         )
@@ -438,7 +448,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 return self.video_processor.postprocess_video(video=decoded, output_type="np")[0]
 
             with vae_tiling(self.vae, vae_tiling_decode):
-                evaluations = self._stream(args, run, decode, generator, device, cond.dtype)
+                evaluations = self._stream(args, run, decode, generator, device, dtype)
             self._current_timestep = None
             self.maybe_free_model_hooks()
             output = CDGSLongVideoPipelineOutput(
@@ -446,10 +456,10 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             )
             return output if return_dict else (None,)
         population = batch_size * num_candidates
-        latents = self._initial_latents(population, num_frames, args, cond.dtype, device, generator, latents)
+        latents = self._initial_latents(population, num_frames, args, dtype, device, generator, latents)
         result = run(latents, self._video_anchors(args, latents.shape, device, latents.dtype), latent_frames)
         self._current_timestep = None
-        final = result.latents.to(cond.dtype)
+        final = result.latents.to(dtype)
         if output_type == "latent":
             frames = final
         elif not self._decodes_here(args):

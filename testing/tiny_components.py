@@ -440,3 +440,55 @@ def tiny_wan_components(seed: int = 0, experts: int = 1, boundary_ratio: float |
         "tokenizer": build_t5_tokenizer(16),
         "scheduler": wan_unipc_scheduler(),
     }
+
+
+def tiny_ltx_components(seed: int = 0) -> dict:
+    """Tiny LTX-Video: a one-layer ``LTXVideoTransformer3DModel`` on 8 latent channels (patch 1 x 1 x 1), the LTX VAE
+    at its smallest (4x temporal, 4x spatial here; 8x / 32x in the real one), a T5 encoder and a locally built
+    tokenizer, LTX's dynamic-shift ``FlowMatchEulerDiscreteScheduler``."""
+    from diffusers import AutoencoderKLLTXVideo, FlowMatchEulerDiscreteScheduler, LTXVideoTransformer3DModel
+
+    torch.manual_seed(seed)
+    transformer = LTXVideoTransformer3DModel(
+        in_channels=8,
+        out_channels=8,
+        patch_size=1,
+        patch_size_t=1,
+        num_attention_heads=4,
+        attention_head_dim=8,
+        cross_attention_dim=32,
+        num_layers=1,
+        caption_channels=16,
+    )
+    vae = AutoencoderKLLTXVideo(
+        in_channels=3,
+        out_channels=3,
+        latent_channels=8,
+        block_out_channels=(8, 8, 8, 8),
+        decoder_block_out_channels=(8, 8, 8, 8),
+        layers_per_block=(1, 1, 1, 1, 1),
+        decoder_layers_per_block=(1, 1, 1, 1, 1),
+        spatio_temporal_scaling=(True, True, False, False),
+        decoder_spatio_temporal_scaling=(True, True, False, False),
+        decoder_inject_noise=(False, False, False, False, False),
+        upsample_residual=(False, False, False, False),
+        upsample_factor=(1, 1, 1, 1),
+        timestep_conditioning=False,
+        patch_size=1,
+        patch_size_t=1,
+        encoder_causal=True,
+        decoder_causal=False,
+    )
+    vae.use_framewise_encoding = False
+    vae.use_framewise_decoding = False
+    scheduler = FlowMatchEulerDiscreteScheduler(
+        shift=1.0, use_dynamic_shifting=True, base_shift=0.95, max_shift=2.05, base_image_seq_len=1024,
+        max_image_seq_len=4096,
+    )  # fmt: skip
+    return {
+        "transformer": transformer.eval(),
+        "vae": vae.eval(),
+        "text_encoder": _tiny_t5_encoder(16),
+        "tokenizer": build_t5_tokenizer(16),
+        "scheduler": scheduler,
+    }

@@ -37,6 +37,9 @@ _COGVIDEOX = Family("video", _PIPELINES + "pipeline_cdgs_long_video", "CDGSLongV
 _WAN = Family("video", _PIPELINES + "pipeline_cdgs_wan_long_video", "CDGSWanLongVideoPipeline", "unipc",
               {"num_frames": 321, "num_inference_steps": 50, "guidance_scale": 5.0, "fps": 16})  # fmt: skip
 
+_LTX = Family("video", _PIPELINES + "pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline", "flow-euler",
+              {"num_frames": 641, "num_inference_steps": 50, "guidance_scale": 3.0, "fps": 25})  # fmt: skip
+
 # model_index.json's _class_name -> the family (the diffusers parents, and the CDGS pipelines saved by this package)
 FAMILIES = {
     "StableDiffusionPipeline": _SD,
@@ -51,6 +54,8 @@ FAMILIES = {
     "CDGSLongVideoPipeline": _COGVIDEOX,
     "WanPipeline": _WAN,
     "CDGSWanLongVideoPipeline": _WAN,
+    "LTXPipeline": _LTX,
+    "CDGSLTXLongVideoPipeline": _LTX,
 }
 DEMO_DEFAULTS = {
     "panorama": {"height": 64, "width": 512, "num_inference_steps": 50, "guidance_scale": 1.0},
@@ -68,7 +73,7 @@ def model_family(kind: str, model: str, revision: str | None) -> Family:
     except Exception as error:
         offline = " (offline: HF_HUB_OFFLINE is set)" if os.environ.get("HF_HUB_OFFLINE") else ""
         first = str(error).splitlines()[0] if str(error) else ""
-        raise CLIError(f"cannot read model {model!r}{offline}: {type(error).__name__}: {first}") from None
+        raise CLIError(f"cannot load model {model!r}{offline}: {type(error).__name__}: {first}") from None
     name = config.get("_class_name", "")
     family = FAMILIES.get(name)
     supported = sorted({k for k, f in FAMILIES.items() if f.kind == kind and not k.startswith("CDGS")})

@@ -5,11 +5,11 @@
 Each checkpoint's CDGS pipeline is built from its shipped config on the meta device
 (:func:`cdgs_gen.testing.meta_pipeline`: the real transformer and VAE, no weights) and the call is resolved by the
 pipeline's own checks (``resolve_call``): FLUX.1-dev / schnell and SD3.5 large / medium at 1024x4096 px, Wan 2.1 /
-2.2 at 480p from 81 (one native clip) to 321 frames. The counts come from the real search loop on the real plan and
-the checkpoint's own scheduler (its shift set as the pipeline sets it), with a free stand-in model: they depend on
-the plan, the schedule and the search settings, not on the weights. A window evaluation is one window through the
-transformer (a CFG pair counts once; true CFG doubles the model calls, not this count). ``panorama_bench
---count-only`` and ``video_bench --count-only`` print the same tables.
+2.2 at 480p from 81 (one native clip) to 321 frames, LTX-Video at 704x480 from 161 to 641 frames. The counts come
+from the real search loop on the real plan and the checkpoint's own scheduler (its shift set as the pipeline sets
+it), with a free stand-in model: they depend on the plan, the schedule and the search settings, not on the weights.
+A window evaluation is one window through the transformer (a CFG pair counts once; true CFG doubles the model
+calls, not this count). ``panorama_bench --count-only`` and ``video_bench --count-only`` print the same tables.
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ VIDEO_FAMILIES = [
     (name, dict(num_frames=frames, num_inference_steps=50))
     for name in ("wan21_t2v_1_3b", "wan21_t2v_14b", "wan22_ti2v_5b", "wan22_t2v_a14b")
     for frames in (81, 321)
+] + [
+    ("ltx_video_0_9", dict(num_frames=frames, height=480, width=704, num_inference_steps=50)) for frames in (161, 641)
 ]
 
 
@@ -104,7 +106,7 @@ def video_plans(methods=("multidiffusion", "cdgs")) -> list[dict]:
                     "window": window,
                     "stride": args.stride,
                     "windows": compositor.num_windows,
-                    "tokens per window": window * (h // 2) * (w // 2),
+                    "tokens per window": window * (h // pipe._spatial_patch()) * (w // pipe._spatial_patch()),
                     "steps": args.num_inference_steps,
                     "evaluations": _count(pipe, args, config, compositor, (frames, 1, 1, 1)),  # windows cut time only
                 }
@@ -137,7 +139,7 @@ def main(argv=None):
         print_plans(out["panorama"], "Flow-matching panoramas at their real default sizes (window evaluations)")
     if "video" in args.kind:
         out["video"] = video_plans()
-        print_plans(out["video"], "Wan long videos at 480p (window evaluations)")
+        print_plans(out["video"], "Wan and LTX-Video long videos (window evaluations)")
     return out
 
 

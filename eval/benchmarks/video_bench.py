@@ -3,7 +3,7 @@
     python -m cdgs_gen.eval.benchmarks.video_bench                         # tiny random-weight CogVideoX on CPU
     python -m cdgs_gen.eval.benchmarks.video_bench --architecture cogvideox-2b --device cuda --dtype float16 \\
         --height 480 --width 720 --frames 49 349 --steps 30 --candidates 10     # the 2B transformer, random weights
-    python -m cdgs_gen.eval.benchmarks.video_bench --count-only    # Wan 2.1 / 2.2 window plans and counts at 480p
+    python -m cdgs_gen.eval.benchmarks.video_bench --count-only    # Wan 2.1 / 2.2 and LTX-Video plans and counts
 
 Table 1: seconds, transformer window-evaluations and peak memory per video for multidiffusion / resample / cdgs
 (each CPU method in a fresh process for its own peak RSS; CUDA: max_memory_allocated). Random weights measure the
@@ -134,7 +134,7 @@ def main(argv=None):
         from cdgs_gen.eval.benchmarks.family_plans import print_plans, video_plans
 
         rows = video_plans()
-        print_plans(rows, "Wan long videos at 480p (window evaluations)")
+        print_plans(rows, "Wan and LTX-Video long videos (window evaluations)")
         return rows
     run = (lambda *a, **k: _isolated(measure, *a, **k)) if args.device == "cpu" else measure
 

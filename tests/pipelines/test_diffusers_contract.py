@@ -14,6 +14,7 @@ import torch
 from diffusers import (
     CogVideoXPipeline,
     FluxPipeline,
+    LTXPipeline,
     StableDiffusion3Pipeline,
     StableDiffusionPipeline,
     StableDiffusionXLPipeline,
@@ -24,6 +25,7 @@ from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGC
 from cdgs_gen import CDGSConfig
 from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video import CDGSLTXLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama import CDGSSD3PanoramaPipeline
@@ -31,6 +33,7 @@ from cdgs_gen.pipelines.pipeline_cdgs_wan_long_video import CDGSWanLongVideoPipe
 from cdgs_gen.testing.tiny_components import (
     tiny_cogvideox_components,
     tiny_flux_components,
+    tiny_ltx_components,
     tiny_sd3_components,
     tiny_sd_components,
     tiny_sdxl_components,
@@ -87,6 +90,10 @@ def _sd3(tmp):
 
 def _wan(tmp):
     return tiny_wan_components()
+
+
+def _ltx(tmp):
+    return tiny_ltx_components()
 
 
 KINDS = {
@@ -153,6 +160,24 @@ KINDS = {
             height=16,
             width=16,
             num_frames=17,
+            window_frames=3,
+            num_inference_steps=3,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
+    ),
+    "ltx": Kind(
+        "ltx",
+        CDGSLTXLongVideoPipeline,
+        LTXPipeline,
+        _ltx,
+        dict(
+            prompt="a sailboat",
+            height=32,  # LTXPipeline takes multiples of 32 px
+            width=32,
+            num_frames=13,
             window_frames=3,
             num_inference_steps=3,
             max_sequence_length=16,
@@ -587,6 +612,8 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
         noise = torch.randn(shape, generator=g) * pipe.scheduler.init_noise_sigma
     elif kind.name == "wan":  # Wan draws (B, C, F, h, w); the long-video latents are (B, F, C, h, w)
         noise = torch.randn((1, pipe.transformer.config.in_channels, 5, 2, 2), generator=g).permute(0, 2, 1, 3, 4)
+    elif kind.name == "ltx":  # LTX draws (B, C, F, h, w) (then packs it)
+        noise = torch.randn((1, pipe.transformer.config.in_channels, 4, 8, 8), generator=g).permute(0, 2, 1, 3, 4)
     else:
         h, w = kind._inputs["height"] // 8, kind._inputs["width"] // 8
         # FlowMatchEuler has no init_noise_sigma: its pipelines draw unscaled noise (the flow starts at s = 1)

@@ -23,6 +23,7 @@ COUNTS = [
     ("wan21_t2v_14b", 14_288_491_584, 14e9),
     ("wan22_ti2v_5b", 4_999_787_712, 5e9),
     ("wan22_t2v_a14b", 14_288_491_584, 14e9),  # each of the two experts
+    ("ltx_video_0_9", 1_923_385_472, 2e9),
 ]
 
 
@@ -59,6 +60,10 @@ def test_the_wan_families_plan_native_clip_windows_from_81_to_321_frames():
         assert (one["window"], one["windows"]) == (21, 1)  # 81 frames: one native clip
         assert (four["window"], four["stride"], four["windows"]) == (21, 11, 7)  # 321 frames: 81 latent frames
     assert rows[("wan22_ti2v_5b", "cdgs", "321")]["latent"] == "81x30x52"  # its 16x spatial VAE
+    # LTX-Video: 8x temporal, 32x spatial; 641 frames at 704x480 = 81 latent frames of 15 x 22, 7 windows of 21
+    ltx = rows[("ltx_video_0_9", "cdgs", "641")]
+    assert (ltx["latent"], ltx["window"], ltx["stride"], ltx["windows"]) == ("81x15x22", 21, 11, 7)
+    assert ltx["tokens per window"] == 21 * 15 * 22
 
 
 @pytest.mark.parametrize("name", ["flux1_dev", "sd35_large"])
