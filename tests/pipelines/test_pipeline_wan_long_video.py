@@ -47,6 +47,20 @@ def test_one_window_equals_the_wan_parent(experts):
     assert torch.allclose(got, expected, atol=1e-5), (got - expected).abs().max()
 
 
+def test_ti2v_per_token_timesteps_one_window_equals_the_parent():
+    """Wan 2.2 TI2V-5B's expand_timesteps: every token of the window gets the step's timestep, as the parent gives
+    every token of its clip."""
+    comps = tiny_wan_components()
+    parent = WanPipeline(**comps, expand_timesteps=True)
+    parent.set_progress_bar_config(disable=True)
+    ours = CDGSWanLongVideoPipeline(**comps, expand_timesteps=True)
+    ours.set_progress_bar_config(disable=True)
+    kwargs = dict(prompt="a fox", num_frames=9, guidance_scale=1.0, **COMMON)
+    expected = parent(**kwargs, generator=_gen(4)).frames
+    got = ours(**kwargs, generator=_gen(4), method="multidiffusion", num_candidates=1, window_frames=3).frames
+    assert torch.allclose(got, expected, atol=1e-5), (got - expected).abs().max()
+
+
 def test_the_experts_switch_at_the_boundary_inside_every_window_evaluation():
     comps = tiny_wan_components(experts=2, boundary_ratio=0.8)  # 4 steps at shift 3: levels 999, 900, 750, 500
     pipe = CDGSWanLongVideoPipeline(**comps)
