@@ -141,3 +141,33 @@ def test_wan_refusals_name_the_argument(pipe):
     finally:
         pipe.transformer.disable_cache()
         pipe.transformer_2 = None
+
+
+def test_a_first_block_cache_on_wan_keeps_per_window_states_skips_work_and_stays_close():
+    """diffusers' first-block cache on Wan's transformer, under the default search: every group of window rows keeps
+    its own state (through cache_context), later blocks are skipped where the first block's residual barely moves, and
+    the result stays close to the uncached one."""
+    from diffusers import FirstBlockCacheConfig
+
+    def run(cached):
+        pipe = CDGSWanLongVideoPipeline(**tiny_wan_components())
+        pipe.set_progress_bar_config(disable=True)
+        if cached:
+            pipe.transformer.enable_cache(FirstBlockCacheConfig(threshold=0.2))
+        calls = []  # rows through the last block's self-attention (a skipped block computes none)
+        attn = pipe.transformer.blocks[-1].attn1
+        inner = attn.processor
+
+        def counted(module, hidden_states, *a, **kw):
+            calls.extend([1] * hidden_states.shape[0])
+            return inner(module, hidden_states, *a, **kw)
+
+        attn.processor = counted
+        call = {**COMMON, "output_type": "latent", "num_inference_steps": 8}
+        out = pipe("a fox", num_frames=17, window_frames=3, stride=2, generator=_gen(), **call)
+        return out.frames.double(), len(calls)
+
+    (plain, plain_calls), (cached, cached_calls) = run(False), run(True)
+    assert torch.isfinite(cached).all()
+    assert cached_calls < plain_calls
+    assert float((cached - plain).norm() / plain.norm()) < 0.1
