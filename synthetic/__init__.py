@@ -105,13 +105,13 @@ def _exact(kind: str):
     return pipe
 
 
-def _pick(kind: str, world: str, trained: bool) -> str | None:
+def _pick(kind: str, world: str, trained: bool, schedule: str = "diffusion") -> str | None:
     """The shipped folder to load, or None for the smooth world's exact model (built in process)."""
     _check_world(world)
     if trained and world != "smooth":
         raise ValueError(f"`trained=True` is shipped for world='smooth' only, got world={world!r}.")
     if trained:
-        return f"{kind}_smooth_trained"
+        return f"{kind}_smooth_flow_trained" if schedule == "flow" else f"{kind}_smooth_trained"
     return None if world == "smooth" else kind
 
 
@@ -122,7 +122,8 @@ FLOW_SHIFT = 3.0  # SD3's and Wan 480p's static shift
 def as_flow_matching(pipe, shift: float = FLOW_SHIFT):
     """The same demo pipeline as a flow-matching one: its closed-form model answers with the velocity of the same
     mixture (``prediction_type="flow_prediction"``) and the scheduler becomes ``FlowMatchEulerDiscreteScheduler``
-    with a static ``shift``, as SD3 and Wan configure it. The trained networks predict epsilon / v and are refused."""
+    with a static ``shift``, as SD3 and Wan configure it. A trained network cannot change what it predicts: it is
+    refused (the flow-trained ones ship with their flow scheduler)."""
     from diffusers import FlowMatchEulerDiscreteScheduler
 
     from .models import _WindowGaussianMixture
@@ -141,11 +142,11 @@ def as_flow_matching(pipe, shift: float = FLOW_SHIFT):
 def _check_schedule(schedule: str, trained: bool) -> None:
     if schedule not in DEMO_SCHEDULES:
         raise ValueError(f"`schedule` must be one of {DEMO_SCHEDULES}, got {schedule!r}.")
-    if schedule == "flow" and trained:
-        raise ValueError(
-            "`schedule='flow'` with `trained=True` is not shipped: the trained demo networks predict epsilon "
-            "(panorama) and v (video); the flow worlds' models are the exact ones (world='default' or 'smooth')."
-        )
+
+
+def _as_schedule(pipe, schedule: str, trained: bool):
+    """The exact models become flow-matching ones on request; a trained folder already is what it was trained as."""
+    return as_flow_matching(pipe) if schedule == "flow" and not trained else pipe
 
 
 def load_demo_panorama(
@@ -159,14 +160,15 @@ def load_demo_panorama(
     (``python -m cdgs_gen.synthetic.train_demo_models``), loaded with ``from_pretrained``.
 
     ``schedule="flow"``: the same world's exact model as a flow-matching model on ``FlowMatchEulerDiscreteScheduler``
-    (:func:`as_flow_matching`)."""
+    (:func:`as_flow_matching`); with ``trained=True`` the network trained as a flow-matching model on the smooth
+    world (``train_demo_models --parameterisation flow``)."""
     _check_schedule(schedule, trained)
-    folder = _pick("panorama", world, trained)
+    folder = _pick("panorama", world, trained, schedule)
     if folder is None:
         pipe = _exact("panorama")
     else:
         pipe = _load(folder, "cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline", path, **kwargs)
-    return as_flow_matching(pipe) if schedule == "flow" else pipe
+    return _as_schedule(pipe, schedule, trained)
 
 
 def load_demo_video(path=None, world: str = "default", trained: bool = False, schedule: str = "diffusion", **kwargs):
@@ -174,9 +176,9 @@ def load_demo_video(path=None, world: str = "default", trained: bool = False, sc
     subject; native clip 13 frames. Use ``guidance_scale=1.0``. ``world`` and ``trained`` as in
     :func:`load_demo_panorama` (the trained model is a ``CogVideoXTransformer3DModel``), and so is ``schedule``."""
     _check_schedule(schedule, trained)
-    folder = _pick("video", world, trained)
+    folder = _pick("video", world, trained, schedule)
     if folder is None:
         pipe = _exact("video")
     else:
         pipe = _load(folder, "cdgs_gen.pipelines.pipeline_cdgs_long_video.CDGSLongVideoPipeline", path, **kwargs)
-    return as_flow_matching(pipe) if schedule == "flow" else pipe
+    return _as_schedule(pipe, schedule, trained)

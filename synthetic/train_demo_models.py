@@ -1,7 +1,7 @@
 """Trains small networks of the real diffusers classes on the smooth synthetic worlds and saves them as pipelines.
 
     python -m cdgs_gen.synthetic.train_demo_models [--kinds panorama video] [--minutes 14] [--seed 0]
-        [--out synthetic/demo_models]
+        [--out synthetic/demo_models] [--parameterisation diffusion|flow]
 
 The closed-form demo models are the exact score of their world; a trained network is not, and that is the point:
 every mechanism of the search is measured on both (``length_bench``). Each network is fitted to fresh samples of
@@ -17,6 +17,12 @@ Training: AdamW, cosine decay, fixed seed, a fixed wall-clock budget per model (
 of the weights (the saved ones). Each model's own quality is printed and written beside it (``quality.json``):
 the fraction of its lone windows in distribution under the world's 0.9999 quantile, and its epsilon error against
 the exact score by noise level. Load with ``load_demo_panorama(world="smooth", trained=True)``.
+
+``--parameterisation flow`` trains the same networks as flow-matching models instead: flow samples
+``x_s = (1 - s) x0 + s eps`` at levels drawn as the sampler visits them (uniform, then SD3's / Wan's shift 3), the
+velocity ``eps - x0`` as the target, timestep ``s * 1000``; they ship with ``FlowMatchEulerDiscreteScheduler``
+(shift 3) in ``<kind>_smooth_flow_trained`` and load with ``load_demo_panorama(world="smooth", trained=True,
+schedule="flow")``.
 """
 
 from __future__ import annotations
@@ -40,6 +46,21 @@ from cdgs_gen.synthetic.fit_demo_models import (
 from cdgs_gen.synthetic.worlds import PanoramaWorld, VideoWorld, nll_threshold
 
 TRAINED_FOLDER = {"panorama": "panorama_smooth_trained", "video": "video_smooth_trained"}
+PARAMETERISATIONS = ("diffusion", "flow")
+
+
+def trained_folder(kind: str, parameterisation: str = "diffusion") -> str:
+    return TRAINED_FOLDER[kind] if parameterisation == "diffusion" else f"{kind}_smooth_flow_trained"
+
+
+def _flow_levels(size: int, generator) -> torch.Tensor:
+    """Flow levels as the sampler visits them: uniform, then the static shift (more time at high noise)."""
+    from cdgs_gen.synthetic import FLOW_SHIFT
+
+    u = torch.rand(size, generator=generator)
+    return FLOW_SHIFT * u / (1 + (FLOW_SHIFT - 1) * u)
+
+
 GENERIC_PROMPT = {"panorama": "a wide landscape panorama", "video": "a subject moving"}
 STYLED_PROMPT = {"panorama": "a {} landscape panorama", "video": "a {} subject moving"}
 TEXT_LENGTH = 32
@@ -124,17 +145,30 @@ def _forward(kind: str, model, noisy, t, cond):
     return model(hidden_states=noisy, encoder_hidden_states=cond, timestep=t).sample
 
 
-def train(kind: str, minutes: float, seed: int = 0, batch_size: int = 64, lr: float = 1e-3, log=print):
+def train(
+    kind: str,
+    minutes: float,
+    seed: int = 0,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    log=print,
+    parameterisation: str = "diffusion",
+):
     """Trains one model for ``minutes`` of wall time; returns the pipeline with the EMA weights in place."""
+    from cdgs_gen.synthetic import as_flow_matching
+
     torch.manual_seed(seed)
     world = _world(kind)
     names = world.style_names()
     build = build_panorama_pipeline if kind == "panorama" else build_video_pipeline
     pipe = build(world=world, exact=True)  # tokenizer, text encoder, VAE and scheduler of the smooth demo world
+    flow = parameterisation == "flow"
+    if flow:
+        pipe = as_flow_matching(pipe)  # its scheduler: FlowMatchEuler, shift 3
     embeds = _prompt_embeddings(kind, pipe, names)
     model = panorama_unet() if kind == "panorama" else video_transformer()
     ema = copy.deepcopy(model).requires_grad_(False)
-    abar_table = pipe.scheduler.alphas_cumprod.float()
+    abar_table = None if flow else pipe.scheduler.alphas_cumprod.float()
     v_prediction = kind == "video"
     optimiser = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     generator = torch.Generator().manual_seed(seed)
@@ -145,11 +179,17 @@ def train(kind: str, minutes: float, seed: int = 0, batch_size: int = 64, lr: fl
         for group in optimiser.param_groups:  # cosine decay over the wall-clock budget
             group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * min(elapsed / budget, 1.0)))
         x0, cond = _batch(kind, world, names, embeds, batch_size, generator)
-        t = torch.randint(0, len(abar_table), (batch_size,), generator=generator)
         eps = torch.randn(x0.shape, generator=generator)
-        a = abar_table[t].reshape(-1, *([1] * (x0.ndim - 1)))
-        noisy = a.sqrt() * x0 + (1 - a).sqrt() * eps
-        target = a.sqrt() * eps - (1 - a).sqrt() * x0 if v_prediction else eps
+        if flow:
+            s = _flow_levels(batch_size, generator)
+            t = s * 1000
+            s = s.reshape(-1, *([1] * (x0.ndim - 1)))
+            noisy, target = (1 - s) * x0 + s * eps, eps - x0
+        else:
+            t = torch.randint(0, len(abar_table), (batch_size,), generator=generator)
+            a = abar_table[t].reshape(-1, *([1] * (x0.ndim - 1)))
+            noisy = a.sqrt() * x0 + (1 - a).sqrt() * eps
+            target = a.sqrt() * eps - (1 - a).sqrt() * x0 if v_prediction else eps
         loss = torch.nn.functional.mse_loss(_forward(kind, model, noisy, t, cond), target)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -168,7 +208,8 @@ def train(kind: str, minutes: float, seed: int = 0, batch_size: int = 64, lr: fl
     components["unet" if kind == "panorama" else "transformer"] = ema.eval()
     trained = type(pipe)(**components)
     trained.set_progress_bar_config(disable=True)
-    return trained, {"steps": step, "minutes": minutes, "batch_size": batch_size, "final_loss": running}
+    info = {"steps": step, "minutes": minutes, "batch_size": batch_size, "final_loss": running}
+    return trained, {**info, "parameterisation": parameterisation}
 
 
 def quality(kind: str, pipe, lone: int = 64, seed: int = 0) -> dict:
@@ -194,14 +235,29 @@ def quality(kind: str, pipe, lone: int = 64, seed: int = 0) -> dict:
     samples = (out.images if kind == "panorama" else out.frames).double()
     nll = world.window_nll(samples, window).min(dim=1)
     threshold = nll_threshold(world, window)
+    from cdgs_gen.synthetic import as_flow_matching
+
     exact = (build_panorama_pipeline if kind == "panorama" else build_video_pipeline)(world=world, exact=True)
+    flow = not hasattr(pipe.scheduler, "alphas_cumprod")
+    if flow:
+        exact = as_flow_matching(exact)
     exact_model = exact.unet if kind == "panorama" else exact.transformer
     trained_model = pipe.unet if kind == "panorama" else pipe.transformer
     embeds = _prompt_embeddings(kind, pipe, world.style_names())
     gen = torch.Generator().manual_seed(seed + 1)
     x0, cond = _batch(kind, world, world.style_names(), embeds, 256, gen)
-    abar_table = pipe.scheduler.alphas_cumprod.float()
     errors = {}
+    if flow:  # velocity error by flow level; eps = x_s + (1 - s) v and x0 = x_s - s v carry it as below
+        for s in (0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.95):
+            noisy = (1 - s) * x0 + s * torch.randn(x0.shape, generator=gen)
+            tt = torch.full((x0.shape[0],), s * 1000)
+            with torch.no_grad():
+                diff = _forward(kind, trained_model, noisy, tt, cond).double()
+                diff = diff - _forward(kind, exact_model, noisy, tt, cond).double()
+            rms = float(diff.pow(2).mean().sqrt())
+            errors[str(s)] = {"rms_eps_error": (1 - s) * rms, "rms_x0_error": s * rms}
+        return _quality_report(world, nll, threshold, errors)
+    abar_table = pipe.scheduler.alphas_cumprod.float()
     for t in (10, 50, 100, 250, 500, 750, 950):
         a = abar_table[t]
         eps = torch.randn(x0.shape, generator=gen)
@@ -218,6 +274,10 @@ def quality(kind: str, pipe, lone: int = 64, seed: int = 0) -> dict:
             "rms_eps_error": float((got - want).pow(2).mean().sqrt()),
             "rms_x0_error": float(((got - want).pow(2).mean() * (1 - a) / a).sqrt()),
         }
+    return _quality_report(world, nll, threshold, errors)
+
+
+def _quality_report(world, nll, threshold: float, errors: dict) -> dict:
     styles = nll.indices.tolist()
     return {
         "lone_in_distribution": float((nll.values <= threshold).double().mean()),
@@ -236,14 +296,15 @@ def main(argv=None):
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 leaves a core for other work)")
+    parser.add_argument("--parameterisation", default="diffusion", choices=PARAMETERISATIONS)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if not 0 < args.minutes <= 30:
         parser.error(f"--minutes must be in (0, 30], got {args.minutes}")
     for kind in args.kinds:
-        pipe, info = train(kind, args.minutes, args.seed, args.batch_size)
+        pipe, info = train(kind, args.minutes, args.seed, args.batch_size, parameterisation=args.parameterisation)
         report = {"training": info, **quality(kind, pipe)}
-        folder = args.out / TRAINED_FOLDER[kind]
+        folder = args.out / trained_folder(kind, args.parameterisation)
         pipe.save_pretrained(folder)
         (folder / "quality.json").write_text(json.dumps(report, indent=2))
         print(json.dumps(report, indent=2))

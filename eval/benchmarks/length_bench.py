@@ -1,7 +1,7 @@
 """Coherence against length and cost on the synthetic worlds: every method at 1x, 2x and 4x the default length.
 
     python -m cdgs_gen.eval.benchmarks.length_bench [--seeds 20] [--paper-seeds 8] [--out runs/length] [--quick]
-        [--variants default smooth smooth-trained flow smooth-flow]
+        [--variants default smooth smooth-trained flow smooth-flow smooth-flow-trained]
 
 Worlds and lengths (the demo models and checkers of :mod:`cdgs_gen.synthetic`; multimodal prompts), each in three
 variants: ``default`` (today's worlds and shipped closed-form models), ``smooth`` (the noise floor's variance / 100,
@@ -9,7 +9,8 @@ the exact model of that world, built in process) and ``smooth-trained`` (network
 trained on the smooth worlds, shipped), so every row is measured where a seam costs little, where it costs a lot,
 and with a model that is not the exact score. ``flow`` and ``smooth-flow`` (by name only) are the default and smooth
 worlds' exact models asked as flow-matching models (the velocity of the same mixture) on
-``FlowMatchEulerDiscreteScheduler`` with shift 3, as SD3 and Wan sample:
+``FlowMatchEulerDiscreteScheduler`` with shift 3, as SD3 and Wan sample; ``smooth-flow-trained`` the networks trained
+as flow-matching models on the smooth worlds:
 
 * panorama: 64 x 512 / 1024 / 2048 px (7 / 15 / 31 windows of 128 px at stride 64), T = 50;
 * video: 49 / 97 / 193 frames (6 / 12 / 24 windows of 4 latent frames at stride 2), T = 30.
@@ -74,7 +75,7 @@ from cdgs_gen.synthetic import (
 
 # World variants: today's worlds (shipped closed-form models), the smooth worlds' exact models, and networks trained
 # on the smooth worlds (a UNet2DConditionModel / CogVideoXTransformer3DModel, cdgs_gen.synthetic.train_demo_models).
-VARIANTS = ("default", "smooth", "smooth-trained", "flow", "smooth-flow")
+VARIANTS = ("default", "smooth", "smooth-trained", "flow", "smooth-flow", "smooth-flow-trained")
 # run unless --variants names others; the flow forms (the same worlds' exact models answering as flow-matching models
 # on FlowMatchEulerDiscreteScheduler, shift 3) are asked for by name
 DEFAULT_VARIANTS = ("default", "smooth", "smooth-trained")
@@ -116,7 +117,7 @@ class Runner:
         key = (name, variant)
         if key not in self.cache:
             smooth, trained = variant.startswith("smooth"), variant.endswith("trained")
-            schedule = "flow" if variant.endswith("flow") else "diffusion"
+            schedule = "flow" if "flow" in variant else "diffusion"
             load = load_demo_panorama if name == "panorama" else load_demo_video
             pipe = load(world="smooth" if smooth else "default", trained=trained, schedule=schedule)
             pipe.set_progress_bar_config(disable=True)

@@ -305,10 +305,12 @@ def test_reconstruction_guidance_runs_through_a_pipeline_under_no_grad():
         CDGSConfig(reconstruction_weight=0.0)
 
 
+@pytest.mark.parametrize("schedule", ["diffusion", "flow"])
 @pytest.mark.parametrize("kind", ["panorama", "video"])
-def test_the_trained_demo_networks_load_with_from_pretrained_and_keep_the_styles_apart(kind):
+def test_the_trained_demo_networks_load_with_from_pretrained_and_keep_the_styles_apart(kind, schedule):
     """The shipped networks are the real diffusers classes; conditioned on a style word they make that style (a
-    check that the weights learned something the exact checker can read), and their quality report is shipped."""
+    check that the weights learned something the exact checker can read), and their quality report is shipped. The
+    flow-trained ones come with FlowMatchEuler and predict the velocity."""
     import json
 
     from diffusers import CogVideoXTransformer3DModel, UNet2DConditionModel
@@ -316,8 +318,10 @@ def test_the_trained_demo_networks_load_with_from_pretrained_and_keep_the_styles
     from cdgs_gen.synthetic import DEMO_DIR, load_demo_video
 
     load = load_demo_panorama if kind == "panorama" else load_demo_video
-    pipe = load(world="smooth", trained=True)
+    pipe = load(world="smooth", trained=True, schedule=schedule)
     pipe.set_progress_bar_config(disable=True)
+    flow = type(pipe.scheduler).__name__ == "FlowMatchEulerDiscreteScheduler"
+    assert flow == (schedule == "flow")
     model = pipe.unet if kind == "panorama" else pipe.transformer
     assert isinstance(model, UNet2DConditionModel if kind == "panorama" else CogVideoXTransformer3DModel)
     world = (PanoramaWorld() if kind == "panorama" else VideoWorld()).smooth()
@@ -337,7 +341,8 @@ def test_the_trained_demo_networks_load_with_from_pretrained_and_keep_the_styles
     window = 16 if kind == "panorama" else 4
     best = world.window_nll(samples, window).argmin(dim=1)
     assert (best == 1).all()
-    report = json.loads((DEMO_DIR / f"{kind}_smooth_trained" / "quality.json").read_text())
+    folder = f"{kind}_smooth_flow_trained" if flow else f"{kind}_smooth_trained"
+    report = json.loads((DEMO_DIR / folder / "quality.json").read_text())
     assert 0 <= report["lone_in_distribution"] <= 1 and report["training"]["steps"] > 1000
     with pytest.raises(ValueError, match="trained"):
         load(world="default", trained=True)

@@ -263,8 +263,10 @@ def test_the_flow_form_of_a_demo_model_is_the_same_mixture(kind):
         assert torch.allclose(x0_f, x0_d, atol=1e-4), (t, (x0_f - x0_d).abs().max())
     with pytest.raises(ValueError, match="`schedule` must be one of"):
         load(schedule="rectified")
-    with pytest.raises(ValueError, match="`schedule='flow'` with `trained=True` is not shipped"):
-        load(world="smooth", trained=True, schedule="flow")
+    with pytest.raises(ValueError, match="needs a closed-form demo model"):  # a network cannot change its output
+        from cdgs_gen.synthetic import as_flow_matching
+
+        as_flow_matching(load(world="smooth", trained=True))
 
 
 def test_the_flow_demo_panorama_follows_the_prompt_and_cdgs_keeps_one_style(panorama_world):
