@@ -50,6 +50,14 @@ class Models:
     def demo(self) -> dict:
         return {kind: getattr(self, kind) is None for kind in KINDS}
 
+    def defaults(self, kind: str) -> dict:
+        """The page's starting values for ``kind``: the demo's, or the model family's (from its model_index.json,
+        read without loading weights: FLUX 1024x4096 and 28 steps, Wan 321 frames at 16 fps, ...)."""
+        from cdgs_gen.apps.cli.loading import DEMO_DEFAULTS, model_family
+
+        model = getattr(self, kind)
+        return DEMO_DEFAULTS[kind] if model is None else model_family(kind, model, None).defaults
+
 
 def search_fields(text: str) -> dict:
     """The page's search box: one ``key=value`` a line (blank lines skipped) -> {key: value text}."""
@@ -216,7 +224,7 @@ def generate(
 
         output = result.frames[0]
         file = out_dir / f"{stem}.mp4"
-        export_to_video(output, str(file), fps=8)
+        export_to_video(output, str(file), fps=models.defaults("video").get("fps", 8))
     manifest = {
         "kind": settings.kind,
         "prompt": kw["prompt"],
@@ -523,15 +531,17 @@ def build(models: Models, out_dir: Path | None = None):
                     lines=2,
                     elem_id=f"{kind}-prompt",
                 )
+                start = models.defaults(kind)
                 if kind == "panorama":
-                    a = gr.Number(label="width px", value=512 if demo[kind] else 4608, precision=0)
-                    b = gr.Number(label="height px", value=64 if demo[kind] else 512, precision=0)
+                    a = gr.Number(label="width px", value=start["width"], precision=0)
+                    b = gr.Number(label="height px", value=start["height"], precision=0)
                 else:
-                    a = gr.Number(label="frames (4k+1)", value=49 if demo[kind] else 349, precision=0)
+                    a = gr.Number(label="frames (4k+1)", value=start["num_frames"], precision=0)
                     b = gr.Number(visible=False, value=0)
                 method = gr.Dropdown(list(methods), value="cdgs", label="method")
                 seed = gr.Number(label="seed", value=0, precision=0)
-                steps = gr.Slider(4, 100, value=20 if demo[kind] else 50, step=1, label="steps")
+                first_steps = 20 if demo[kind] else start["num_inference_steps"]
+                steps = gr.Slider(4, 100, value=first_steps, step=1, label="steps")
                 defaults = CDGSConfig.preset(kind)  # the search's own defaults
                 candidates = gr.Slider(1, 16, value=defaults.population, step=1, label="candidates B")
                 elite = gr.Slider(0.05, 1.0, value=defaults.elite_fraction, step=0.05, label="elite fraction")

@@ -164,3 +164,20 @@ def test_the_real_page_in_headless_chromium(models, tmp_path):
     finally:
         browser.quit()
         page.close()
+
+
+def test_the_page_starts_from_the_model_familys_defaults(tmp_path):
+    """A FLUX checkpoint opens the panorama tab at 1024x4096 and 28 steps, a Wan one the video tab at 321 frames (and
+    its videos are written at 16 fps); the demo keeps its own; read from model_index.json, no weights loaded."""
+    import json
+
+    from cdgs_gen.apps.app import Models
+
+    for name, cls in (("flux", "FluxPipeline"), ("wan", "WanPipeline")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "model_index.json").write_text(json.dumps({"_class_name": cls}))
+    models = Models(panorama=str(tmp_path / "flux"), video=str(tmp_path / "wan"))
+    flux, wan = models.defaults("panorama"), models.defaults("video")
+    assert (flux["width"], flux["height"], flux["num_inference_steps"]) == (4096, 1024, 28)
+    assert (wan["num_frames"], wan["fps"]) == (321, 16)
+    assert Models().defaults("panorama")["width"] == 512
