@@ -224,8 +224,11 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             def step_scale(i):  # the body has set the schedule by the time the search asks
                 return dynamic_guidance_scale(guidance_scale, i, len(self.scheduler.timesteps))
 
+            index = {}  # level -> step, built once, at the first model call (the schedule is set by then)
+
             def scale_at(t):
-                index = {float(level): i for i, level in enumerate(self.scheduler.timesteps)}
+                if not index:
+                    index.update({float(level): i for i, level in enumerate(self.scheduler.timesteps)})
                 return step_scale(index[float(t)])
 
         return self._generate_video(

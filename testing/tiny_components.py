@@ -56,8 +56,9 @@ def sd_ddim_scheduler(set_alpha_to_one: bool = False):
     )
 
 
-def _tiny_vae():
-    """The tiny SD / SDXL VAE: four 8-channel blocks, 4 latent channels, factor 8."""
+def _tiny_vae(**overrides):
+    """The tiny SD / SDXL VAE: four 8-channel blocks, 4 latent channels, factor 8 (``overrides``: other config
+    values)."""
     return AutoencoderKL(
         block_out_channels=(8, 8, 8, 8),
         in_channels=3,
@@ -67,6 +68,7 @@ def _tiny_vae():
         down_block_types=("DownEncoderBlock2D",) * 4,
         up_block_types=("UpDecoderBlock2D",) * 4,
         sample_size=32,
+        **overrides,
     )
 
 
@@ -204,7 +206,6 @@ def tiny_cogvideox_components(seed: int = 0, style: str = "2b", num_layers: int 
     The native clip is ``sample_frames=9`` pixel frames = 3 latent frames (4 with patch_size_t=2 padding).
     """
     from diffusers import AutoencoderKLCogVideoX, CogVideoXTransformer3DModel
-    from transformers import T5Config, T5EncoderModel
 
     if style not in ("2b", "5b", "1.5"):
         raise ValueError(f"`style` must be '2b', '5b' or '1.5', got {style!r}.")
@@ -240,20 +241,7 @@ def tiny_cogvideox_components(seed: int = 0, style: str = "2b", num_layers: int 
         norm_num_groups=2,
         temporal_compression_ratio=4,
     )
-    text_encoder = T5EncoderModel(
-        T5Config(
-            vocab_size=128,
-            d_model=16,
-            d_kv=8,
-            d_ff=32,
-            num_layers=1,
-            num_heads=2,
-            relative_attention_num_buckets=8,
-            decoder_start_token_id=0,
-            pad_token_id=0,
-            eos_token_id=1,
-        )
-    )
+    text_encoder = _tiny_t5_encoder(16)
     scheduler = cogvideox_2b_scheduler()
     return {
         "transformer": transformer.eval(),
@@ -283,22 +271,10 @@ def _tiny_t5_encoder(d_model: int = 16):
     ).eval()
 
 
-def _tiny_flow_vae(latent_channels: int = 4):
-    """A tiny FLUX / SD3-style VAE: factor 8, no quant convs, FLUX.1's shift and scaling factors."""
-    return AutoencoderKL(
-        block_out_channels=(8, 8, 8, 8),
-        in_channels=3,
-        out_channels=3,
-        latent_channels=latent_channels,
-        norm_num_groups=4,
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
-        sample_size=32,
-        use_quant_conv=False,
-        use_post_quant_conv=False,
-        shift_factor=0.1159,
-        scaling_factor=0.3611,
-    ).eval()
+def _tiny_flow_vae():
+    """A tiny FLUX / SD3-style VAE: the tiny VAE without quant convs, with FLUX.1's shift and scaling factors."""
+    flux = dict(use_quant_conv=False, use_post_quant_conv=False, shift_factor=0.1159, scaling_factor=0.3611)
+    return _tiny_vae(**flux).eval()
 
 
 def tiny_flux_components(folder: Path, seed: int = 0, guidance_embeds: bool = True) -> dict:
@@ -331,7 +307,7 @@ def tiny_flux_components(folder: Path, seed: int = 0, guidance_embeds: bool = Tr
     )
     return {
         "transformer": transformer.eval(),
-        "vae": _tiny_flow_vae(4),
+        "vae": _tiny_flow_vae(),
         "text_encoder": CLIPTextModel(_tiny_clip_config(tokenizer)).eval(),
         "tokenizer": tokenizer,
         "text_encoder_2": _tiny_t5_encoder(16),
@@ -366,7 +342,7 @@ def tiny_sd3_components(folder: Path, seed: int = 0) -> dict:
     )
     return {
         "transformer": transformer.eval(),
-        "vae": _tiny_flow_vae(4),
+        "vae": _tiny_flow_vae(),
         "text_encoder": CLIPTextModelWithProjection(_tiny_clip_config(tokenizer)).eval(),
         "tokenizer": tokenizer,
         "text_encoder_2": CLIPTextModelWithProjection(_tiny_clip_config(tokenizer)).eval(),
