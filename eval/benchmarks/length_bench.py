@@ -180,6 +180,27 @@ class Runner:
                 at, elsewhere = at + a, elsewhere + e
         return at / max(elsewhere, 1e-30)
 
+    def judge(self, world_name: str, variant: str, samples: torch.Tensor, stride: int | None = None) -> dict:
+        """Both checkers and the decoded seam ratio of finished samples `(N, *S)` (latents) of one world variant."""
+        pipe, world, threshold, strict, calibration = self.world(world_name, variant)
+        spec = WORLDS[world_name]
+        window_stride = stride or spec["stride"]
+        reports = [
+            check_coherence(world, s.double().cpu(), spec["axis"], spec["window"], window_stride, threshold)
+            for s in samples
+        ]
+        offsets = [check_every_offset(world, s.double().cpu(), spec["axis"], spec["window"], strict) for s in samples]
+        return {
+            "coherence": float(np.mean([r.coherent for r in reports])),
+            "switches": float(np.mean([r.switches for r in reports])),
+            "worst_nll": float(np.mean([r.worst_nll for r in reports])),
+            "one_style": float(np.mean([r.switches == 0 for r in offsets])),
+            "every_offset": float(np.mean([r.coherent for r in offsets])),
+            "worst_over_strict": float(np.median([r.worst_nll - strict for r in offsets])),
+            "seam": self.seam(world_name, pipe, samples.cpu(), window_stride),
+            "lone_seam": calibration["lone_seam"],
+        }
+
     def run(
         self,
         world_name: str,
@@ -192,7 +213,7 @@ class Runner:
         variant: str = "default",
     ) -> dict:
         """One batched pipeline call for all seeds; coherence (both checkers), seams, NFE and seconds per sample."""
-        pipe, world, threshold, strict, calibration = self.world(world_name, variant)
+        pipe = self.world(world_name, variant)[0]
         spec = WORLDS[world_name]
         b = config.population
         generators = seeded_generators(range(seed0, seed0 + seeds), b)
@@ -212,21 +233,7 @@ class Runner:
         out = pipe([spec["prompt"]] * seeds, **kwargs)
         seconds = (time.perf_counter() - start) / seeds
         samples = out.images if world_name == "panorama" else out.frames
-        window_stride = stride or spec["stride"]
-        reports = [
-            check_coherence(world, s.double().cpu(), spec["axis"], spec["window"], window_stride, threshold)
-            for s in samples
-        ]
-        offsets = [check_every_offset(world, s.double().cpu(), spec["axis"], spec["window"], strict) for s in samples]
-        return {
-            "coherence": float(np.mean([r.coherent for r in reports])),
-            "switches": float(np.mean([r.switches for r in reports])),
-            "worst_nll": float(np.mean([r.worst_nll for r in reports])),
-            "one_style": float(np.mean([r.switches == 0 for r in offsets])),
-            "every_offset": float(np.mean([r.coherent for r in offsets])),
-            "worst_over_strict": float(np.median([r.worst_nll - strict for r in offsets])),
-            "seam": self.seam(world_name, pipe, samples.cpu(), window_stride),
-            "lone_seam": calibration["lone_seam"],
+        return self.judge(world_name, variant, samples, stride) | {
             "nfe": sum(out.window_evaluations.values()) / seeds,
             "nfe_by_phase": {k: v / seeds for k, v in out.window_evaluations.items()},
             "seconds": seconds,

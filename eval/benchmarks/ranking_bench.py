@@ -1,0 +1,186 @@
+"""How the final ranking aggregates a candidate's window scores, ``sum`` against ``max``, on the same candidates.
+
+    python -m cdgs_gen.eval.benchmarks.ranking_bench [--seeds 20] [--variants ...] [--worlds ...] [--lengths 1 2 4]
+        [--out runs/ranking]
+    python -m cdgs_gen.eval.benchmarks.ranking_bench --summarize runs/a/results.json runs/b/results.json
+
+The default search ends by ranking its B candidates by the inversion curvature of their windows (Eq. 4) and returns
+the best. Sampling does not depend on how the window scores are aggregated (the sequential prunes add the newest
+window's curvature to each candidate's running sum either way), so one run per world, length and seed set gives the
+population both rankings choose from: the final ranking's per-window scores are recorded (the same call the search
+makes), each aggregation picks its candidate per prompt, and the two picks are judged by the checkers of
+:mod:`~cdgs_gen.eval.benchmarks.length_bench` (one style, every crop in distribution at stride 1, decoded seam).
+
+Why it matters: coherence is a weakest-link property (one crop out of distribution, one style switch, fails a
+sample), and a sum over M windows dilutes one bad window's excess in the noise of the M - 1 good ones, a noise that
+grows as sqrt(M) with the length while the bad window's excess does not. A trained network's curvature is a noisier
+score than an exact model's, which is where the sum ranking was seen to return a switched candidate while a coherent
+one was in the population.
+
+Writes results.json and results.md; prints the table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+import cdgs_gen.population as population
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
+from cdgs_gen.eval.benchmarks.length_bench import (
+    VARIANTS,
+    WORLDS,
+    Runner,
+    base_world,
+    default_config,
+    length_label,
+    single,
+    size_of,
+    world_key,
+)
+
+AGGREGATIONS = ("sum", "max")
+
+
+@contextlib.contextmanager
+def final_scores_recorded():
+    """Records ``(candidates, per-window scores)`` of every final ranking while the block runs (a list it yields);
+    the ranking itself is unchanged."""
+    recorded: list = []
+    original = population.score_candidates
+
+    def recording(predict, clean, scheduler, compositor, config, phase="prune", per_window=False):
+        if phase != "final" or per_window:
+            return original(predict, clean, scheduler, compositor, config, phase, per_window)
+        g = original(predict, clean, scheduler, compositor, config, phase, per_window=True)
+        recorded.append((clean.detach().cpu(), g.detach().cpu()))
+        return population.aggregate_scores(g, config.score_aggregation)
+
+    population.score_candidates = recording
+    try:
+        yield recorded
+    finally:
+        population.score_candidates = original
+
+
+def picks(clean: torch.Tensor, window_scores: torch.Tensor, population_size: int, aggregation: str) -> torch.Tensor:
+    """The candidate each prompt's ranking returns under ``aggregation``: `(G * B, *S)`, `(G * B, M)` -> `(G, *S)`."""
+    scores = population.aggregate_scores(window_scores.double(), aggregation).reshape(-1, population_size)
+    best = scores.argmin(dim=1) + torch.arange(scores.shape[0]) * population_size
+    return clean[best]
+
+
+def compare(runner: Runner, world: str, mult: int, variant: str, seeds: int) -> dict:
+    """One run of the default on ``seeds`` prompts; each aggregation's pick judged."""
+    pipe = runner.world(world, variant)[0]
+    spec = WORLDS[world]
+    config = default_config(world)
+    kwargs = {"max_sequence_length": 32} if world == "video" else {}
+    start = time.perf_counter()
+    with final_scores_recorded() as recorded:
+        out = pipe(
+            [spec["prompt"]] * seeds,
+            num_inference_steps=spec["steps"],
+            guidance_scale=1.0,
+            output_type="latent",
+            generator=seeded_generators(range(seeds), config.population),
+            search=config,
+            **size_of(world, mult),
+            **kwargs,
+        )
+    if len(recorded) != 1:
+        raise RuntimeError(f"expected one final ranking, saw {len(recorded)}")
+    seconds = (time.perf_counter() - start) / seeds
+    clean, window_scores = recorded[0]
+    nfe = sum(out.window_evaluations.values()) / seeds
+    # multidiffusion's count is the cost unit; it does not depend on the seed
+    md = runner.run(world, mult, single("multidiffusion"), 1, variant=variant)["nfe"]
+    row = {
+        "default": config.score_aggregation,
+        "windows": int(window_scores.shape[1]),
+        "nfe": nfe,
+        "nfe_ratio": nfe / md,
+        "seconds": seconds,
+        "seeds": seeds,
+        "config": config.as_dict(),
+    }
+    chosen = {a: picks(clean, window_scores, config.population, a) for a in AGGREGATIONS}
+    for aggregation, samples in chosen.items():
+        row[aggregation] = runner.judge(world, variant, samples)
+    # how often the two rankings return different candidates
+    row["differ"] = float((chosen["sum"] != chosen["max"]).flatten(1).any(dim=1).double().mean())
+    return row
+
+
+def to_markdown(results: dict) -> str:
+    lines = [
+        f"Command: `{results['command']}`",
+        "",
+        "Each cell: one style / every crop in distribution (stride 1, strict) / decoded seam ratio of the candidate "
+        "the ranking returns; `differ`: how often the two rankings return different candidates.",
+        "",
+        "| world | length | windows | sum | max | differ | NFE x MD |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, by_length in results["rows"].items():
+        for mult, r in by_length.items():
+            cells = [
+                f"{r[a]['one_style']:.2f} / {r[a]['every_offset']:.2f} / {r[a]['seam']:.2f}" for a in AGGREGATIONS
+            ]
+            world = base_world(key)
+            lines.append(
+                f"| {key} | {length_label(world, int(mult))} | {r['windows']} | {' | '.join(cells)} | "
+                f"{r['differ']:.2f} | {r['nfe_ratio']:.1f} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    parser = benchmark_parser(__doc__)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
+    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
+    parser.add_argument("--out", type=Path, default=Path("runs/ranking"))
+    parser.add_argument("--summarize", type=Path, nargs="+", help="one table from saved results.json (merged)")
+    args = parser.parse_args(argv)
+    if args.summarize:
+        merged: dict = {"rows": {}}
+        for path in args.summarize:
+            data = json.loads(Path(path).read_text())
+            merged["rows"].update(data["rows"])
+            merged.setdefault("commands", []).append(data["command"])
+        merged["command"] = "`; `".join(merged["commands"])
+        table = to_markdown(merged)
+        print(table)
+        return merged
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    runner = Runner(lone=args.lone)
+    given = argv if argv is not None else sys.argv[1:]
+    results: dict = {"command": ("python -m cdgs_gen.eval.benchmarks.ranking_bench " + " ".join(given)).strip()}
+    results["rows"] = {}
+    for variant in args.variants:
+        for world in args.worlds:
+            key = world_key(world, variant)
+            results["rows"][key] = {}
+            for mult in tqdm(args.lengths, desc=key):
+                results["rows"][key][str(mult)] = compare(runner, world, mult, variant, args.seeds)
+                (args.out / "results.partial.json").write_text(json.dumps(results, indent=2))
+    table = to_markdown(results)
+    (args.out / "results.md").write_text(table)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    print(table)
+    return results
+
+
+if __name__ == "__main__":
+    main()
