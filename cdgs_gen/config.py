@@ -42,14 +42,15 @@ _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
 class CDGSConfig:
     """Everything that shapes the search, validated in one place.
 
-    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench``, README):
-    ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a population of B = 4, the
-    K = 2 best kept after every window by the curvature of a 3-step inversion, and no resampling; then every candidate
-    is harmonised from 0.8 of the schedule by the parallel composition (four-fold overlap, feathered weights, U = 2)
-    and ranked -- coherent on every seed at 1x, 2x and 4x length on every world, exact and trained, and seamless on the
-    smooth worlds, for about 7.6x multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about
-    4.5x, with a seam at every window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's
-    settings (parallel composition, U_T = 10, P = T/2).
+    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench`` and
+    ``ranking_bench``, README): ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a
+    population of B = 4, the K = 2 best kept after every window by the curvature of a 3-step inversion, and no
+    resampling; then every candidate is harmonised from 0.8 of the schedule by the parallel composition (four-fold
+    overlap, feathered weights, U = 2) and the candidate whose worst window curves least is returned -- coherent on
+    every seed at 1x, 2x and 4x length on the exact worlds, and seamless on the smooth ones, for about 8x
+    multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about 4.5x, with a seam at every
+    window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's settings (parallel
+    composition, U_T = 10, P = T/2).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -68,7 +69,15 @@ class CDGSConfig:
         inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
         inversion_steps: P as a count (default 3: the least noisy steps, from the clean end); overrides
             ``inversion_fraction`` unless None.
-        score_aggregation: ``"sum"`` (paper), ``"mean"`` or ``"max"`` over a candidate's windows.
+        score_aggregation: how the final ranking, and the parallel composition's prunes, turn a candidate's window
+            curvatures into its score: ``"max"`` (default: its worst window), ``"sum"`` (the paper's) or ``"mean"``.
+            Coherence is a weakest-link property (one window out of distribution fails the sample), and a sum over M
+            windows dilutes one bad window in the noise of the other M - 1, a noise that grows with the length:
+            with a trained network's noisier curvature the sum returned a switched candidate where a coherent one
+            was in the population (``python -m cdgs_gen.eval.benchmarks.ranking_bench``, README). The sequential
+            composition's prunes rank by each candidate's running sum over its finished windows whatever this says
+            (each prune adds the newest window's score; a running max would let a window every candidate shares
+            hide the newest one).
         final_scoring: score the finished population and return the best first: ``"auto"`` when B exceeds
             ``num_outputs``, ``"always"`` (also gives scores for a single candidate) or ``"never"``.
         num_outputs: how many candidates per prompt to return (best first); at most B.
@@ -143,7 +152,7 @@ class CDGSConfig:
     pruning_end: float = 0.5
     inversion_fraction: float = 0.5
     inversion_steps: int | None = 3
-    score_aggregation: str = "sum"
+    score_aggregation: str = "max"
     final_scoring: str = "auto"
     num_outputs: int = 1
     eta: float = 0.0

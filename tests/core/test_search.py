@@ -438,3 +438,29 @@ def test_the_score_counts_a_windows_disagreement_with_an_anchor():
     # the windows away from the anchor are in distribution for both (the world is symmetric in the sign)
     assert torch.allclose(scores[1, [0, 3, 4]], scores[0, [0, 3, 4]], rtol=1e-6, atol=1e-9)
     assert scores[1].sum() > scores[0].sum()
+
+
+def test_the_default_ranking_scores_a_candidate_by_its_worst_window():
+    """The default ranks the finished candidates by their worst window's curvature (``score_aggregation="max"``): the
+    score it returns is the largest per-window score of the returned sample, not their sum; the paper's preset keeps
+    the sum."""
+    chain = ToyChain(6)
+    scheduler = make_scheduler(DDIMScheduler, steps=12, beta_schedule="squaredcos_cap_v2")
+    comp = WindowCompositor({1: plan_windows(6, 2, 1)})
+    config = CDGSConfig(num_candidates=3)
+    assert config.score_aggregation == "max" and CDGSConfig.paper_panorama().score_aggregation == "sum"
+    gen = torch.Generator().manual_seed(3)
+    model = chain.denoiser(scheduler.alphas_cumprod)
+    result = guided_search(
+        model,
+        torch.randn(3, 6, dtype=torch.float64, generator=gen),
+        ResamplingScheduler(scheduler),
+        comp,
+        config,
+        generator=gen,
+    )
+    per_window = score_candidates(model, result.latents, ResamplingScheduler(scheduler), comp, config, per_window=True)
+    assert per_window.shape == (1, comp.num_windows)
+    assert result.scores.shape == (1, 1)
+    assert torch.allclose(result.scores[0, 0].double(), per_window[0].amax().double(), rtol=1e-5)
+    assert per_window[0].sum() > per_window[0].amax() * 1.5  # the sum would be a different number
