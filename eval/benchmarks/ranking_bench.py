@@ -25,14 +25,13 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
-import time
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
 import cdgs_gen.population as population
-from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.eval.benchmarks.length_bench import (
     VARIANTS,
     WORLDS,
@@ -41,7 +40,6 @@ from cdgs_gen.eval.benchmarks.length_bench import (
     default_config,
     length_label,
     single,
-    size_of,
     world_key,
 )
 
@@ -77,42 +75,31 @@ def picks(clean: torch.Tensor, window_scores: torch.Tensor, population_size: int
 
 
 def compare(runner: Runner, world: str, mult: int, variant: str, seeds: int) -> dict:
-    """One run of the default on ``seeds`` prompts; each aggregation's pick judged."""
-    pipe = runner.world(world, variant)[0]
-    spec = WORLDS[world]
+    """One run of the default on ``seeds`` prompts (:meth:`Runner.run`, which judges the default's own pick); the
+    other aggregation's pick from the same candidates judged beside it."""
     config = default_config(world)
-    kwargs = {"max_sequence_length": 32} if world == "video" else {}
-    start = time.perf_counter()
     with final_scores_recorded() as recorded:
-        out = pipe(
-            [spec["prompt"]] * seeds,
-            num_inference_steps=spec["steps"],
-            guidance_scale=1.0,
-            output_type="latent",
-            generator=seeded_generators(range(seeds), config.population),
-            search=config,
-            **size_of(world, mult),
-            **kwargs,
-        )
+        result = runner.run(world, mult, config, seeds, variant=variant)
     if len(recorded) != 1:
         raise RuntimeError(f"expected one final ranking, saw {len(recorded)}")
-    seconds = (time.perf_counter() - start) / seeds
     clean, window_scores = recorded[0]
-    nfe = sum(out.window_evaluations.values()) / seeds
     # multidiffusion's count is the cost unit; it does not depend on the seed
     md = runner.run(world, mult, single("multidiffusion"), 1, variant=variant)["nfe"]
+    own = config.score_aggregation
     row = {
-        "default": config.score_aggregation,
+        "default": own,
         "windows": int(window_scores.shape[1]),
-        "nfe": nfe,
-        "nfe_ratio": nfe / md,
-        "seconds": seconds,
+        "nfe": result["nfe"],
+        "nfe_ratio": result["nfe"] / md,
+        "seconds": result["seconds"],
         "seeds": seeds,
-        "config": config.as_dict(),
+        "config": result["config"],
     }
+    judged = ("coherence", "switches", "worst_nll", "one_style", "every_offset", "worst_over_strict", "seam")
     chosen = {a: picks(clean, window_scores, config.population, a) for a in AGGREGATIONS}
     for aggregation, samples in chosen.items():
-        row[aggregation] = runner.judge(world, variant, samples)
+        judge = result if aggregation == own else runner.judge(world, variant, samples)
+        row[aggregation] = {k: judge[k] for k in (*judged, "lone_seam")}
     # how often the two rankings return different candidates
     row["differ"] = float((chosen["sum"] != chosen["max"]).flatten(1).any(dim=1).double().mean())
     return row
