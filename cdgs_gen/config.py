@@ -44,12 +44,12 @@ class CDGSConfig:
 
     The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench`` and
     ``ranking_bench``, README): ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a
-    population of B = 4, the K = 2 best kept after every window by the curvature of a 3-step inversion, and no
-    resampling; then every candidate is harmonised from 0.8 of the schedule by the parallel composition (four-fold
-    overlap, feathered weights, U = 2) and the candidate whose worst window curves least is returned -- coherent on
-    every seed at 1x, 2x and 4x length on the exact worlds, and seamless on the smooth ones, for about 8x
-    multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about 4.5x, with a seam at every
-    window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's settings (parallel
+    population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of
+    the schedule, and no resampling; then every candidate is harmonised from 0.8 of the schedule by the parallel
+    composition (four-fold overlap, feathered weights, U = 2) and the candidate whose worst window curves least is
+    returned -- coherent on every seed at 1x, 2x and 4x length on the exact worlds, and seamless on the smooth ones,
+    for about 8x multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about 4.5x, with a seam
+    at every window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's settings (parallel
     composition, U_T = 10, P = T/2).
 
     Attributes:
@@ -67,8 +67,15 @@ class CDGSConfig:
         exploration_end: k_e, progress fraction in [0, 1] where pruning starts.
         pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
         inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
-        inversion_steps: P as a count (default 3: the least noisy steps, from the clean end); overrides
-            ``inversion_fraction`` unless None.
+        inversion_steps: P as a count (default 4); overrides ``inversion_fraction`` unless None.
+        inversion_depth: the fraction of the schedule the P inversion levels span, from the clean end, evenly
+            spaced (default 0.3: P = 4 levels 49, 44, 39, 34 of T = 50, 29, 26, 23, 20 of T = 30); None: P
+            consecutive steps from the clean end (the paper's, and this package's previous default with P = 3). A
+            window whose new part switched style from the part it holds is a coarse feature, decided at high noise;
+            three steps at the clean end see only fine detail, where a trained network's curvature did not tell
+            such a window from a good one (the flow-trained panorama at 4x,
+            ``python -m cdgs_gen.eval.benchmarks.candidates_bench``); over half the schedule the epsilon-trained
+            video network's curvature was too noisy to rank by (docs/results.md).
         score_aggregation: how the final ranking, and the parallel composition's prunes, turn a candidate's window
             curvatures into its score: ``"max"`` (default: its worst window), ``"sum"`` (the paper's) or ``"mean"``.
             Coherence is a weakest-link property (one window out of distribution fails the sample), and a sum over M
@@ -151,7 +158,8 @@ class CDGSConfig:
     exploration_end: float = 0.2
     pruning_end: float = 0.5
     inversion_fraction: float = 0.5
-    inversion_steps: int | None = 3
+    inversion_steps: int | None = 4
+    inversion_depth: float | None = 0.3
     score_aggregation: str = "max"
     final_scoring: str = "auto"
     num_outputs: int = 1
@@ -187,6 +195,7 @@ class CDGSConfig:
             pruning_end=0.5,
             inversion_fraction=0.5,
             inversion_steps=None,
+            inversion_depth=None,
             score_aggregation="sum",
             selection="candidate",
             prune_score="curvature",
@@ -291,6 +300,8 @@ class CDGSConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         positive_int("prune_every", self.prune_every)
+        if self.inversion_depth is not None:
+            fraction("inversion_depth", self.inversion_depth, low_open=True)
         fraction("global_view_end", self.global_view_end)
         fraction("global_view_weight", self.global_view_weight, low_open=True)
         if self.blend is not None and self.blend not in BLEND_MODES:
@@ -366,6 +377,15 @@ class CDGSConfig:
     def num_inversion_steps(self, num_steps: int) -> int:
         p = self.inversion_steps if self.inversion_steps is not None else round(self.inversion_fraction * num_steps)
         return max(2, min(int(p), num_steps))
+
+    def inversion_stride(self, num_steps: int) -> int:
+        """Sampling steps between consecutive inversion levels: 1 (consecutive steps from the clean end) when
+        ``inversion_depth`` is None, else the stride that spreads the P levels over that fraction of the schedule,
+        e.g. 5 for P = 4 over 0.3 of T = 50 (levels 49, 44, 39, 34), 3 for T = 30."""
+        p = self.num_inversion_steps(num_steps)
+        if self.inversion_depth is None or p < 2:
+            return 1
+        return max(1, min(round(self.inversion_depth * num_steps / (p - 1)), (num_steps - 1) // (p - 1)))
 
     def resample_at(self, step_index: int, num_steps: int) -> int:
         if self.method in ("multidiffusion", "spotdiffusion", "syncdiffusion"):

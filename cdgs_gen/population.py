@@ -99,11 +99,14 @@ def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig) -> list
     """The P sampling levels the inversion visits, from the clean end towards noise. A zero-SNR level (``abar = 0``,
     CogVideoX's first) has no finite DDIM inversion and is never included, so P is capped below it."""
     n = scheduler.num_steps
-    levels = [k for k in range(n - 1, n - 1 - config.num_inversion_steps(n), -1) if scheduler.abar(k) > 0]
+    stride = config.inversion_stride(n)
+    span = range(n - 1, max(-1, n - 1 - config.num_inversion_steps(n) * stride), -stride)
+    levels = [k for k in span if scheduler.abar(k) > 0]
     if len(levels) < 2:
         raise ValueError(
             f"the curvature score needs 2 inversion levels with noise level abar > 0; this schedule of {n} steps has "
-            f"{len(levels)} among the last {config.num_inversion_steps(n)}: use more `num_inference_steps`."
+            f"{len(levels)} among the last {config.num_inversion_steps(n)} at stride {stride}: use more "
+            "`num_inference_steps`."
         )
     return levels
 

@@ -6,7 +6,8 @@
 The video pipeline with CogVideoX's dynamic CFG (the sampling scale rises from 1 to 1 + g over the schedule) on the
 styled prompt (``"a red subject moving"``: CFG sharpens the named subject; the negative prompt names none), the
 package's default cdgs (sequential windows, B = 4, K = 2, a prune after every window, a final ranking), at 1x and 2x
-the default length (49 / 97 frames), with the default 3-step inversion and with the paper's P = T/2. One run per
+the default length (49 / 97 frames), with the default inversion (4 levels over 0.3 of the schedule), the previous
+default's 3 consecutive steps and the paper's P = T/2. One run per
 ``inversion_guidance_scale`` setting, same seeds:
 
 * ``"sampling"``: the scores use the sampler's scale of the moment (what the pipelines did before the option);
@@ -36,9 +37,14 @@ SETTINGS = {"sampling": "sampling", "call's guidance_scale (default)": None, "1.
 PROMPT = "a red subject moving"
 
 
-# The default 3-step inversion sits at the clean end (abar >= 0.73 on T = 30), where the demo model's conditional and
-# unconditional predictions coincide; the paper's P = T/2 inversion reaches levels where guidance matters.
-INVERSIONS = {"3 steps (default)": {}, "P = T/2 (paper)": {"inversion_steps": None, "inversion_fraction": 0.5}}
+# A 3-step inversion at the clean end (abar >= 0.73 on T = 30) sits where the demo model's conditional and
+# unconditional predictions coincide; the default's 4 levels over 0.3 of the schedule and the paper's P = T/2 inversion
+# reach levels where guidance matters.
+INVERSIONS = {
+    "4 levels over 0.3 (default)": {},
+    "3 consecutive steps (before)": {"inversion_steps": 3, "inversion_depth": None},
+    "P = T/2 (paper)": {"inversion_steps": None, "inversion_fraction": 0.5},
+}
 
 
 def run(runner: Runner, mult: int, seeds: int, guidance: float, setting, inversion: dict) -> tuple[torch.Tensor, dict]:

@@ -118,7 +118,7 @@ def test_the_knob_table_says_what_the_search_does(name, where):
 
 
 def test_inversion_fraction_acts_only_without_a_fixed_inversion_length():
-    fixed = CDGSConfig(num_candidates=4, composition="overlap")  # inversion_steps=3: the default
+    fixed = CDGSConfig(num_candidates=4, composition="overlap")  # inversion_steps=4: the default
     assert knob_inaction(fixed, "inversion_fraction") is not None
     assert torch.equal(_toy(fixed), _toy(fixed.replace(inversion_fraction=0.9)))
     free = fixed.replace(inversion_steps=None)

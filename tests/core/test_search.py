@@ -300,6 +300,8 @@ def test_nfe_matches_the_closed_form_count(quiet):
         (dict(pruning_end=1.2), "pruning_end"),
         (dict(inversion_steps=1), "inversion_steps"),
         (dict(inversion_fraction=0), "inversion_fraction"),
+        (dict(inversion_depth=0.0), "inversion_depth"),
+        (dict(inversion_depth=1.5), "inversion_depth"),
         (dict(score_aggregation="median"), "score_aggregation"),
         (dict(final_scoring="sometimes"), "final_scoring"),
         (dict(num_candidates=4, num_outputs=11), "num_outputs"),  # None: B grows to hold the outputs
@@ -336,6 +338,53 @@ def test_paper_presets_follow_the_paper():
     )
     assert (video.exploration_end, video.pruning_end) == (0.3, 0.6)
     assert pano.num_inversion_steps(50) == 25 and video.num_inversion_steps(30) == 15
+    assert pano.inversion_stride(50) == 1 and video.inversion_stride(30) == 1  # consecutive steps
+
+
+@pytest.mark.parametrize(
+    "steps, levels",
+    [
+        (50, [49, 44, 39, 34]),  # 0.3 of the panorama schedule in 4 levels
+        (30, [29, 26, 23, 20]),  # 0.3 of the video schedule
+        (6, [5, 4, 3, 2]),  # a short schedule: consecutive steps
+    ],
+)
+def test_the_default_inversion_spans_0_3_of_the_schedule_in_four_levels(steps, levels):
+    from cdgs_gen.population import inversion_levels
+
+    scheduler = ResamplingScheduler(make_scheduler(DDIMScheduler, steps=steps))
+    assert inversion_levels(scheduler, CDGSConfig()) == levels
+    # the paper's and the consecutive form: P steps from the clean end
+    p = CDGSConfig(inversion_depth=None).num_inversion_steps(steps)
+    assert inversion_levels(scheduler, CDGSConfig(inversion_depth=None)) == list(range(steps - 1, steps - 1 - p, -1))
+    assert inversion_levels(scheduler, CDGSConfig.paper_panorama()) == list(
+        range(steps - 1, steps - 1 - steps // 2, -1)
+    )
+
+
+def test_a_deep_inversion_curvature_is_the_ddim_inversion_through_its_levels():
+    """The strided inversion is Eq. 4 along the DDIM inversion path through the levels it names: on the exact
+    Gaussian denoiser the curvature equals :func:`inversion_curvature` called with those levels' noise levels."""
+    from cdgs_gen.population import score_candidates
+    from cdgs_gen.pruning import inversion_curvature
+
+    sched = make_scheduler(DDIMScheduler, steps=50)
+    wrapped = ResamplingScheduler(sched)
+    model = gaussian_denoiser(sched, 8)
+    comp = WindowCompositor({1: plan_windows(8, 8, 4)})
+    clean = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
+    scores = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig())
+    levels = [49, 44, 39, 34]
+    expected = inversion_curvature(
+        lambda w, t, rows: model(w, t),
+        clean,
+        comp.rows(3, clean.device),
+        [wrapped.abar(k) for k in levels],
+        [wrapped.timesteps[k] for k in levels],
+    )
+    torch.testing.assert_close(scores, expected)
+    shallow = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig(inversion_depth=None))
+    assert not torch.allclose(scores, shallow)  # the depth is what changed
 
 
 def _order(length, window, stride, fixed_positions, circular=False):

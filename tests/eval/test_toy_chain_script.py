@@ -31,7 +31,7 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
             r = saved["results"][method][h]
             assert 0.0 <= r["success_rate"] <= 1.0 and r["seconds_per_plan"] > 0
     # the paper's cdgs costs >10x composition alone (population x resampling x pruning); the default's B=4 without
-    # resampling, 3-step inversions after every window costs between B and 2B times as much, less the last of the 7
+    # resampling, 4-level inversions after every window costs between B and 2B times as much, less the last of the 7
     # windows: held at both ends (its neighbour's finished value and the goal anchor) it makes no model call
     md = saved["results"]["multidiffusion"]["8"]["nfe_per_plan"]
     assert saved["results"]["cdgs (paper)"]["8"]["nfe_per_plan"] > 10 * md

@@ -447,7 +447,8 @@ def test_history_records_pruning_steps(pipe):
 
 def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
     """The default search: windows in sequence (stride = window / 2: 5 windows over 48 latent columns), B=4, K=2,
-    pruned after each of the first four windows by 3-step inversions of the finished window, then every candidate
+    pruned after each of the first four windows by 4-level inversions of the finished window (0.3 of 6 steps:
+    stride 1), then every candidate
     harmonised from 0.8 of the schedule (the last of 6 steps) at stride window / 4 (9 windows, the grid moved at
     every evaluation) with U = 2, its last evaluation composing every offset (stride 1: 33 windows)."""
     out = pipe(
@@ -465,8 +466,8 @@ def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
     # B x windows x steps, no resampling; + the pass's one step: B x (9 windows, then every offset's 33)
     assert out.window_evaluations["sample"] == 4 * 5 * 6 + 4 * (9 + 33)
     assert len(out.history) == 5 * 6 + 1  # every window's steps, then the pass's step
-    assert out.window_evaluations["prune"] == 4 * 4 * 3  # 4 prunes x B x P=3
-    assert out.window_evaluations["final"] == 4 * 5 * 3
+    assert out.window_evaluations["prune"] == 4 * 4 * 4  # 4 prunes x B x P=4
+    assert out.window_evaluations["final"] == 4 * 5 * 4
 
 
 @pytest.mark.parametrize("method", ["multidiffusion", "cdgs"])
@@ -547,7 +548,8 @@ def test_a_prompt_in_a_batch_gets_what_it_gets_alone_under_cdgs(pipe):
 @pytest.mark.parametrize("setting,same", [(None, True), (3.0, True), ("sampling", False)])
 def test_scores_use_one_guidance_scale_whatever_the_sampler_has_at_the_end(pipe, setting, same):
     """A callback that changes the sampling guidance after the last step leaves the latents alone; the final ranking
-    then scores at the call's scale (default) or a fixed one, and only ``"sampling"`` follows the changed scale."""
+    then scores at the call's scale (default) or a fixed one, and only ``"sampling"`` follows the changed scale (so
+    there the ranking, and which candidate comes back, may change with it)."""
 
     def jump(p, i, t, kwargs):
         if i == p.num_timesteps - 1:
@@ -559,8 +561,9 @@ def test_scores_use_one_guidance_scale_whatever_the_sampler_has_at_the_end(pipe,
     plain = pipe("a canyon", generator=_gen(), **kwargs)
     jumped = pipe("a canyon", generator=_gen(), callback_on_step_end=jump, **kwargs)
     assert plain.scores is not None
-    assert torch.equal(plain.images, jumped.images)
     assert torch.equal(plain.scores, jumped.scores) is same
+    if same:
+        assert torch.equal(plain.images, jumped.images)
 
 
 def test_the_scoring_predictor_combines_the_branches_at_its_own_scale_by_hand(pipe):
@@ -614,7 +617,7 @@ def test_a_flat_knob_with_no_effect_is_refused_naming_what_would_make_it_act(pip
     for knob, value in (("exploration_end", 0.1), ("pruning_end", 0.9)):
         with pytest.raises(ValueError, match=rf"`{knob}`={value} has no effect: .*composition='overlap'"):
             pipe("a city", **FAST, **{knob: value})  # the default composition is sequential
-    with pytest.raises(ValueError, match=r"`inversion_fraction`=0.8 has no effect: inversion_steps=3"):
+    with pytest.raises(ValueError, match=r"`inversion_fraction`=0.8 has no effect: inversion_steps=4"):
         pipe("a city", **FAST, inversion_fraction=0.8)
     with pytest.raises(ValueError, match=r"`max_resample`=3 has no effect: method='multidiffusion'"):
         pipe("a city", **FAST, method="multidiffusion", max_resample=3)
