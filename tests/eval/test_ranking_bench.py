@@ -34,3 +34,19 @@ def test_recording_the_final_ranking_changes_nothing_and_the_own_pick_is_the_out
         clean, window_scores = recorded[0]
         assert clean.shape == (8, 6) and window_scores.shape == (8, 5)
         assert torch.equal(picks(clean, window_scores, 4, aggregation), result.latents)
+
+
+def test_the_candidates_report_records_every_prune_without_changing_the_search():
+    """``candidates_bench`` reads the sequential prunes' newest-window curvature: one `(N,)` record per prune (every
+    window but the last), the search's output unchanged, the original scoring put back afterwards."""
+    import cdgs_gen.sequential as sequential
+    from cdgs_gen.eval.benchmarks.candidates_bench import prune_scores_recorded
+
+    config = CDGSConfig(num_candidates=4)
+    plain, _ = _run(config, record=False)
+    original = sequential.curvature
+    with prune_scores_recorded() as prunes:
+        recorded, _ = _run(config, record=False)
+    assert sequential.curvature is original
+    assert torch.equal(plain.latents, recorded.latents)
+    assert len(prunes) == 5 - 1 and all(g.shape == (8,) and bool((g > 0).all()) for g in prunes)
