@@ -46,11 +46,11 @@ class CDGSConfig:
     ``ranking_bench``, README): ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a
     population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of
     the schedule, and no resampling; then every candidate is harmonised from 0.8 of the schedule by the parallel
-    composition (four-fold overlap, feathered weights, U = 2) and the candidate whose worst window curves least is
-    returned -- coherent on every seed at 1x, 2x and 4x length on the exact worlds, and seamless on the smooth ones,
-    for about 8x multidiffusion's evaluations (``harmonize_from=1`` is the previous default, about 4.5x, with a seam
-    at every window boundary). :meth:`paper_panorama` and :meth:`paper_video` are the paper's settings (parallel
-    composition, U_T = 10, P = T/2).
+    composition (four-fold overlap, feathered weights, U = 2) and the candidate whose worst window curves least
+    (over 4 steps at the clean end) is returned -- coherent on every seed at 1x, 2x and 4x length on the exact
+    worlds, and seamless on the smooth ones, for about 8x multidiffusion's evaluations (``harmonize_from=1`` is the
+    previous default, about 4.5x, with a seam at every window boundary). :meth:`paper_panorama` and
+    :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -68,14 +68,18 @@ class CDGSConfig:
         pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
         inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
         inversion_steps: P as a count (default 4); overrides ``inversion_fraction`` unless None.
-        inversion_depth: the fraction of the schedule the P inversion levels span, from the clean end, evenly
-            spaced (default 0.3: P = 4 levels 49, 44, 39, 34 of T = 50, 29, 26, 23, 20 of T = 30); None: P
+        inversion_depth: the fraction of the schedule the P inversion levels of a prune span, from the clean end,
+            evenly spaced (default 0.3: P = 4 levels 49, 44, 39, 34 of T = 50, 29, 26, 23, 20 of T = 30); None: P
             consecutive steps from the clean end (the paper's, and this package's previous default with P = 3). A
             window whose new part switched style from the part it holds is a coarse feature, decided at high noise;
             three steps at the clean end see only fine detail, where a trained network's curvature did not tell
             such a window from a good one (the flow-trained panorama at 4x,
             ``python -m cdgs_gen.eval.benchmarks.candidates_bench``); over half the schedule the epsilon-trained
             video network's curvature was too noisy to rank by (docs/results.md).
+        final_inversion_depth: the same for the final ranking (default None: P consecutive steps from the clean
+            end). The prunes have fixed every candidate's layout by then; what is left to choose between the
+            harmonised candidates is fine detail, the seams, which the clean end sees and a deep inversion dilutes
+            (on the smooth exact panorama the deep final ranking returned visibly more seamed candidates).
         score_aggregation: how the final ranking, and the parallel composition's prunes, turn a candidate's window
             curvatures into its score: ``"max"`` (default: its worst window), ``"sum"`` (the paper's) or ``"mean"``.
             Coherence is a weakest-link property (one window out of distribution fails the sample), and a sum over M
@@ -160,6 +164,7 @@ class CDGSConfig:
     inversion_fraction: float = 0.5
     inversion_steps: int | None = 4
     inversion_depth: float | None = 0.3
+    final_inversion_depth: float | None = None
     score_aggregation: str = "max"
     final_scoring: str = "auto"
     num_outputs: int = 1
@@ -300,8 +305,9 @@ class CDGSConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         positive_int("prune_every", self.prune_every)
-        if self.inversion_depth is not None:
-            fraction("inversion_depth", self.inversion_depth, low_open=True)
+        for name in ("inversion_depth", "final_inversion_depth"):
+            if getattr(self, name) is not None:
+                fraction(name, getattr(self, name), low_open=True)
         fraction("global_view_end", self.global_view_end)
         fraction("global_view_weight", self.global_view_weight, low_open=True)
         if self.blend is not None and self.blend not in BLEND_MODES:
@@ -378,14 +384,18 @@ class CDGSConfig:
         p = self.inversion_steps if self.inversion_steps is not None else round(self.inversion_fraction * num_steps)
         return max(2, min(int(p), num_steps))
 
-    def inversion_stride(self, num_steps: int) -> int:
-        """Sampling steps between consecutive inversion levels: 1 (consecutive steps from the clean end) when
-        ``inversion_depth`` is None, else the stride that spreads the P levels over that fraction of the schedule,
-        e.g. 5 for P = 4 over 0.3 of T = 50 (levels 49, 44, 39, 34), 3 for T = 30."""
+    def inversion_stride(self, num_steps: int, phase: str = "prune") -> int:
+        """Sampling steps between consecutive inversion levels of a ``phase`` score (``"prune"``, or ``"final"``:
+        the final ranking, which reads ``final_inversion_depth``): 1 (consecutive steps from the clean end) when the
+        depth is None, else the stride that spreads the P levels over that fraction of the schedule, e.g. 5 for
+        P = 4 over 0.3 of T = 50 (levels 49, 44, 39, 34), 3 for T = 30."""
+        if phase not in ("prune", "final"):
+            raise ValueError(f"`phase` must be 'prune' or 'final', got {phase!r}.")
+        depth = self.inversion_depth if phase == "prune" else self.final_inversion_depth
         p = self.num_inversion_steps(num_steps)
-        if self.inversion_depth is None or p < 2:
+        if depth is None or p < 2:
             return 1
-        return max(1, min(round(self.inversion_depth * num_steps / (p - 1)), (num_steps - 1) // (p - 1)))
+        return max(1, min(round(depth * num_steps / (p - 1)), (num_steps - 1) // (p - 1)))
 
     def resample_at(self, step_index: int, num_steps: int) -> int:
         if self.method in ("multidiffusion", "spotdiffusion", "syncdiffusion"):

@@ -95,11 +95,12 @@ def default_progress(total: int):
     return tqdm(total=total, desc="CDGS", leave=False)
 
 
-def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig) -> list[int]:
-    """The P sampling levels the inversion visits, from the clean end towards noise. A zero-SNR level (``abar = 0``,
+def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig, phase: str = "prune") -> list[int]:
+    """The P sampling levels the inversion of a ``phase`` score visits (``"prune"`` or ``"final"``: see
+    :meth:`CDGSConfig.inversion_stride`), from the clean end towards noise. A zero-SNR level (``abar = 0``,
     CogVideoX's first) has no finite DDIM inversion and is never included, so P is capped below it."""
     n = scheduler.num_steps
-    stride = config.inversion_stride(n)
+    stride = config.inversion_stride(n, phase)
     span = range(n - 1, max(-1, n - 1 - config.num_inversion_steps(n) * stride), -stride)
     levels = [k for k in span if scheduler.abar(k) > 0]
     if len(levels) < 2:
@@ -113,7 +114,7 @@ def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig) -> list
 
 def curvature(predict, windows, rows, scheduler, compositor, config, phase: str) -> torch.Tensor:
     """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), all in batches."""
-    levels = inversion_levels(scheduler, config)
+    levels = inversion_levels(scheduler, config, "final" if phase == "final" else "prune")
     abars = [scheduler.abar(k) for k in levels]
     timesteps = [scheduler.timesteps[k] for k in levels]
 

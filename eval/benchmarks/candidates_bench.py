@@ -2,7 +2,7 @@
 search's scores said about them.
 
     python -m cdgs_gen.eval.benchmarks.candidates_bench --variant smooth-flow-trained --world panorama --length 4 \
-        --seeds 12 13 [--set inversion_depth=null --set inversion_steps=3] [--set harmonize_from=1]
+        --seeds 12 13 [--set inversion_depth=null --set inversion_steps=3] [--set harmonize_from=1] [--png out.png]
 
 One pipeline call of the default search (with ``--set`` overrides: JSON values, as the CLI's ``--search``) on the
 seeds named, on one world variant of :mod:`~cdgs_gen.eval.benchmarks.length_bench`. Per seed and final candidate:
@@ -21,6 +21,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
 
 import cdgs_gen.sequential as sequential
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
@@ -48,8 +53,11 @@ def prune_scores_recorded():
         sequential.curvature = original
 
 
-def report(runner: Runner, variant: str, world: str, mult: int, seeds: list[int], overrides: dict) -> list[dict]:
-    """One call on ``seeds``; one dict per seed and final candidate."""
+def report(
+    runner: Runner, variant: str, world: str, mult: int, seeds: list[int], overrides: dict, png: Path | None = None
+) -> list[dict]:
+    """One call on ``seeds``; one dict per seed and final candidate. ``png`` (panoramas): the returned panoramas,
+    decoded, one row per seed."""
     pipe, world_model, _, strict, _ = runner.world(world, variant)
     spec = WORLDS[world]
     config = default_config(world, **overrides)
@@ -65,7 +73,12 @@ def report(runner: Runner, variant: str, world: str, mult: int, seeds: list[int]
     if world == "video":
         kwargs["max_sequence_length"] = 32
     with final_scores_recorded() as final, prune_scores_recorded() as prunes:
-        pipe([spec["prompt"]] * len(seeds), **kwargs)
+        out = pipe([spec["prompt"]] * len(seeds), **kwargs)
+    if png is not None and world == "panorama":
+        with torch.no_grad():
+            images = pipe.vae.decode(out.images.float()).sample.clamp(-1, 1)
+        rows = ((images + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+        Image.fromarray(np.concatenate(list(rows), axis=0)).save(png)
     clean, window_scores = final[0]
     rows = []
     for j, seed in enumerate(seeds):
@@ -117,6 +130,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--length", type=int, default=4, choices=[1, 2, 4])
     parser.add_argument("--seeds", type=int, nargs="+", default=[12, 13])
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a search field (JSON value)")
+    parser.add_argument("--png", type=Path, help="panoramas: write the returned panoramas here, one row per seed")
     args = parser.parse_args(argv)
     overrides = {}
     for item in args.set:
@@ -127,7 +141,7 @@ def main(argv=None) -> list[dict]:
             overrides[key] = json.loads(value)
         except json.JSONDecodeError:
             overrides[key] = value
-    rows = report(Runner(), args.variant, args.world, args.length, args.seeds, overrides)
+    rows = report(Runner(), args.variant, args.world, args.length, args.seeds, overrides, args.png)
     command = "python -m cdgs_gen.eval.benchmarks.candidates_bench " + " ".join(argv if argv is not None else [])
     print(to_markdown(rows, command.strip()))
     return rows

@@ -302,6 +302,7 @@ def test_nfe_matches_the_closed_form_count(quiet):
         (dict(inversion_fraction=0), "inversion_fraction"),
         (dict(inversion_depth=0.0), "inversion_depth"),
         (dict(inversion_depth=1.5), "inversion_depth"),
+        (dict(final_inversion_depth=-0.1), "final_inversion_depth"),
         (dict(score_aggregation="median"), "score_aggregation"),
         (dict(final_scoring="sometimes"), "final_scoring"),
         (dict(num_candidates=4, num_outputs=11), "num_outputs"),  # None: B grows to hold the outputs
@@ -354,6 +355,9 @@ def test_the_default_inversion_spans_0_3_of_the_schedule_in_four_levels(steps, l
 
     scheduler = ResamplingScheduler(make_scheduler(DDIMScheduler, steps=steps))
     assert inversion_levels(scheduler, CDGSConfig()) == levels
+    # the final ranking chooses among finished candidates whose layout the prunes fixed: 4 steps at the clean end
+    assert inversion_levels(scheduler, CDGSConfig(), "final") == list(range(steps - 1, steps - 5, -1))
+    assert inversion_levels(scheduler, CDGSConfig(final_inversion_depth=0.3), "final") == levels
     # the paper's and the consecutive form: P steps from the clean end
     p = CDGSConfig(inversion_depth=None).num_inversion_steps(steps)
     assert inversion_levels(scheduler, CDGSConfig(inversion_depth=None)) == list(range(steps - 1, steps - 1 - p, -1))
@@ -385,6 +389,9 @@ def test_a_deep_inversion_curvature_is_the_ddim_inversion_through_its_levels():
     torch.testing.assert_close(scores, expected)
     shallow = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig(inversion_depth=None))
     assert not torch.allclose(scores, shallow)  # the depth is what changed
+    # the final ranking's phase reads final_inversion_depth (None: consecutive steps), the same as a shallow prune
+    final = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig(), phase="final")
+    torch.testing.assert_close(final, shallow)
 
 
 def _order(length, window, stride, fixed_positions, circular=False):
