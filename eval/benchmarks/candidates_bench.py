@@ -77,8 +77,8 @@ def report(
     if png is not None and world == "panorama":
         with torch.no_grad():
             images = pipe.vae.decode(out.images.float()).sample.clamp(-1, 1)
-        rows = ((images + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy()
-        Image.fromarray(np.concatenate(list(rows), axis=0)).save(png)
+        pixels = ((images + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+        Image.fromarray(np.concatenate(list(pixels), axis=0)).save(png)
     clean, window_scores = final[0]
     rows = []
     for j, seed in enumerate(seeds):
