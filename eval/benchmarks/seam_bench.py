@@ -2,7 +2,7 @@
 harmonisation) at 2x length on the smooth worlds, exact and trained models, two independent seed sets.
 
     python -m cdgs_gen.eval.benchmarks.seam_bench [--seeds 32] [--kinds panorama video] [--models exact trained]
-        [--rows default pass-grid] [--seed-sets 2] [--first-seed-set 0]
+        [--rows default pass-grid inversion] [--seed-sets 2] [--first-seed-set 0]
 
 The seam ratio of one sample is noisy (a 1024-px panorama has 15 window boundaries), so the length benchmark's
 6-seed values move by +-0.2 between seed sets; this script pools 32 samples per seed set and prints, per row, the
@@ -15,6 +15,10 @@ from 0.7 with U = 3) and the same network's seamless-by-construction reference: 
 at stride window / 4 (every position averaged over four windows from pure noise; incoherent, but it says what seam
 ratio the model itself reaches when no window continues another). The seam ratio is read at the plan's gaps
 (stride 8 latent px / 2 latent frames) for every row, whatever stride the row itself ran.
+
+``--rows inversion`` adds the curvature inversions the default was chosen against: 3 consecutive steps at the clean
+end for the prunes and the final ranking (the default until stop 31), and 4 levels over 0.3 of the schedule for both
+(the default's prunes, its final ranking made as deep).
 """
 
 from __future__ import annotations
@@ -58,6 +62,11 @@ PASS_GRID = {
     ),
 }
 
+INVERSION_ROWS = {
+    "3-step inversion (stop 31)": (CDGSConfig.panorama(inversion_steps=3, inversion_depth=None), {}),
+    "prunes and ranking over 0.3": (CDGSConfig.panorama(final_inversion_depth=0.3), {}),
+}
+
 
 def seam_statistics(latents: torch.Tensor, axis: int, stride: int) -> tuple[float, float]:
     energies = [boundary_energy(z, axis, window_gaps(z.shape[axis], stride)) for z in latents]
@@ -70,7 +79,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, default=32)
     parser.add_argument("--kinds", nargs="+", default=list(SPEC), choices=list(SPEC))
     parser.add_argument("--models", nargs="+", default=["exact", "trained"], choices=["exact", "trained"])
-    parser.add_argument("--rows", nargs="+", default=["default"], choices=["default", "pass-grid"])
+    parser.add_argument("--rows", nargs="+", default=["default"], choices=["default", "pass-grid", "inversion"])
     parser.add_argument("--seed-sets", type=int, default=2, choices=[1, 2])
     parser.add_argument("--first-seed-set", type=int, default=0, choices=[0, 1], help="1: start at the second set")
     args = parser.parse_args(argv)
@@ -98,6 +107,8 @@ def main(argv=None) -> dict:
                 rows_to_run.update(CONFIGS)
             if "pass-grid" in args.rows:
                 rows_to_run.update(PASS_GRID)
+            if "inversion" in args.rows:
+                rows_to_run.update(INVERSION_ROWS)
             for name, (config, extra) in rows_to_run.items():
                 extra = {k: spec["window"] // 4 if v == "quarter" else v for k, v in extra.items()}
                 sets = (0, 500_000)[args.first_seed_set : args.first_seed_set + args.seed_sets]
