@@ -34,6 +34,7 @@ SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
 COMPOSITIONS = ("overlap", "spot", "sequential")
 HELD_POSITIONS = ("replace", "reconstruction")
+RANKINGS = ("prunes", "inversion")
 # What the pipelines call ``num_outputs``, named in its errors so a pipeline user recognises the argument.
 _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
 
@@ -47,10 +48,11 @@ class CDGSConfig:
     population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of
     the schedule, and no resampling; then every candidate is harmonised from 0.8 of the schedule by the parallel
     composition (four-fold overlap, feathered weights, U = 2) and the candidate whose worst window curves least
-    (over 4 steps at the clean end) is returned -- coherent on every seed at 1x, 2x and 4x length on the exact
-    worlds, and seamless on the smooth ones, for about 8x multidiffusion's evaluations (``harmonize_from=1`` is the
-    previous default, about 4.5x, with a seam at every window boundary). :meth:`paper_panorama` and
-    :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
+    (over 4 steps at the clean end) is returned -- coherent on every seed at 1x, 2x and 4x length on the synthetic
+    worlds, and seamless on the smooth ones, for about 8x multidiffusion's evaluations. At a size that fits one
+    window the call is the diffusers parent's (:meth:`at_one_window`). :meth:`short_search` searches on a fifth of
+    the levels and harmonises the output alone (about 2x; weaker at 4x length, docs/cost.md); :meth:`paper_panorama`
+    and :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -130,9 +132,13 @@ class CDGSConfig:
             ``harmonize_population=False`` per returned output.
         harmonize_resample: resampling iterations U at every step of the harmonisation pass (>= 1).
         harmonize_population: True (default): harmonise every candidate before the final ranking, which then sees
-            the pass's outcome and drops a candidate whose pass flipped a decision (on the toy chain a pass over the
-            outputs alone does, the ranked one does not); False: harmonise only the returned outputs, after the
-            ranking (B / num_outputs times cheaper).
+            the pass's outcome and drops a candidate whose pass flipped a decision (at 4x length on the synthetic
+            worlds this selection after the pass is what keeps every crop in distribution, docs/cost.md); False
+            (:meth:`short_search`): rank, then harmonise only the returned outputs (B / num_outputs times cheaper).
+        harmonize_candidates: with ``harmonize_population=False``: R, how many of the best candidates (by the
+            search's ranking) the pass renders; the final ranking then inverts the R rendered ones again and returns
+            the best (a pass can still leave one window out of distribution). None: the outputs alone. At least
+            ``num_outputs``, at most B.
         held_positions: sequential composition: how a window continues the positions it holds (finished windows,
             anchors): ``"replace"`` (RePaint: they are replaced by the held values forward-noised, matched noise) or
             ``"reconstruction"`` (replaced, and the new positions' clean estimate follows the gradient of the held
@@ -152,6 +158,16 @@ class CDGSConfig:
             estimate is almost all of the clean output, composes at sixteen-fold overlap (stride window / 16, at
             least 1: with the pass's default stride, four offsets at once). None: the method's default (off for a
             parallel composition, on for the harmonisation pass).
+        search_fraction: sequential composition: the population searches the sequence on S = max(2, ceil(
+            search_fraction x T)) evenly spread levels of the schedule (DDIM steps between them,
+            :mod:`cdgs_gen.short_schedule`), and the harmonisation pass renders the result at every level from
+            ``harmonize_from``; in (0, 1], or None: every level (1). :meth:`short_search` sets 0.2. Needs a pass
+            (``harmonize_from`` < 1) when below 1.
+        rank_by: how the sequential composition's final ranking scores a finished candidate: ``"inversion"``
+            (default: every window of the finished candidates inverted again, at ``final_inversion_depth``) or
+            ``"prunes"`` (:meth:`short_search`: each window's curvature as the prune after it measured it -- a
+            finished window never changes -- the last window's measured once it is finished, aggregated by
+            ``score_aggregation``; no second inversion). The parallel compositions always rank by inversion.
     """
 
     method: str = "cdgs"
@@ -182,9 +198,12 @@ class CDGSConfig:
     harmonize_resample: int = 2
     harmonize_stride: int | None = None
     harmonize_population: bool = True
+    harmonize_candidates: int | None = None
     moving_windows: bool | None = None
     held_positions: str = "replace"
     reconstruction_weight: float = 1.0
+    search_fraction: float | None = None
+    rank_by: str = "inversion"
 
     @classmethod
     def paper_panorama(cls, **overrides) -> CDGSConfig:
@@ -226,11 +245,23 @@ class CDGSConfig:
         return cls(**overrides).validated()
 
     @classmethod
+    def short_search(cls, **overrides) -> CDGSConfig:
+        """The default's search at about a quarter of its price (2.0-2.1x multidiffusion's window evaluations on the
+        synthetic worlds, ``python -m cdgs_gen.eval.benchmarks.cost_bench``): the population searches on a fifth of
+        the levels (``search_fraction=0.2``), the final ranking reads the prunes' scores (``rank_by="prunes"``) and
+        only the returned outputs are harmonised. Not the default: at 4x length it keeps fewer samples coherent
+        than the default on three worlds (docs/cost.md)."""
+        short = dict(search_fraction=0.2, harmonize_population=False, rank_by="prunes")
+        return cls(**{**short, **overrides}).validated()
+
+    @classmethod
     def preset(cls, name: str, **overrides) -> CDGSConfig:
-        """A named preset: ``"panorama"``, ``"video"``, ``"paper_panorama"`` or ``"paper_video"``."""
+        """A named preset: ``"panorama"``, ``"video"``, ``"short_search"``, ``"paper_panorama"`` or
+        ``"paper_video"``."""
         presets = {
             "panorama": cls.panorama,
             "video": cls.video,
+            "short_search": cls.short_search,
             "paper_panorama": cls.paper_panorama,
             "paper_video": cls.paper_video,
         }
@@ -331,6 +362,33 @@ class CDGSConfig:
                     f"composition='sequential'."
                 )
         positive_int("harmonize_resample", self.harmonize_resample)
+        if self.search_fraction is not None:
+            fraction("search_fraction", self.search_fraction, low_open=True)
+            if self.search_fraction < 1 and self.effective_composition != "sequential":
+                raise ValueError(
+                    f"`search_fraction` acts on the sequential composition only; this config composes "
+                    f"{self.effective_composition!r}: leave it None."
+                )
+        if self.effective_search_fraction < 1 and self.harmonize_level(10**6) is None:
+            raise ValueError(
+                f"`search_fraction`={self.effective_search_fraction} searches on a short schedule, which needs the "
+                "harmonisation pass to render the result at every level: set harmonize_from below 1, or "
+                "search_fraction=1."
+            )
+        if self.harmonize_candidates is not None:
+            positive_int("harmonize_candidates", self.harmonize_candidates)
+            if not self.num_outputs <= self.harmonize_candidates <= self.population:
+                raise ValueError(
+                    f"`harmonize_candidates` must be in [num_outputs={self.num_outputs}, num_candidates="
+                    f"{self.population}], got {self.harmonize_candidates!r}."
+                )
+            if self.harmonize_population:
+                raise ValueError(
+                    "`harmonize_candidates` chooses which candidates the pass renders when harmonize_population=False;"
+                    " harmonize_population=True renders them all: leave it None."
+                )
+        if self.rank_by not in RANKINGS:
+            raise ValueError(f"`rank_by` must be one of {RANKINGS}, got {self.rank_by!r}.")
         if self.harmonize_stride is not None:
             positive_int("harmonize_stride", self.harmonize_stride)
         if self.moving_windows is not None:
@@ -427,6 +485,27 @@ class CDGSConfig:
             return float(self.harmonize_from)
         return 0.8 if self.method == "cdgs" and self.effective_composition == "sequential" else 1.0
 
+    @property
+    def effective_search_fraction(self) -> float:
+        """``search_fraction``, or 1 (every level) when None."""
+        return 1.0 if self.search_fraction is None else float(self.search_fraction)
+
+    def search_levels(self, num_steps: int) -> int:
+        """S, the levels the sequential search visits of a ``num_steps`` schedule (``num_steps``: all of them)."""
+        fraction = self.effective_search_fraction
+        if fraction >= 1:
+            return num_steps
+        return min(num_steps, max(2, math.ceil(fraction * num_steps - 1e-9)))
+
+    def at_one_window(self) -> CDGSConfig:
+        """The config a call runs when its plan has one window (nothing to compose): the default ``cdgs`` (its
+        population left to the method) becomes the parent's sampler -- one candidate per output, every level, no
+        pass, no ranking -- so the call returns the parent's latents through the parent's model calls. A population
+        asked for (``num_candidates``) or another method is kept: best-of-N at one window stays available."""
+        if self.method != "cdgs" or self.num_candidates is not None:
+            return self
+        return self.replace(num_candidates=self.num_outputs, harmonize_from=1.0, search_fraction=1.0)
+
     def harmonize_level(self, num_steps: int) -> int | None:
         """The step the harmonisation pass starts from (None: no pass); always leaves at least one step."""
         start = self.effective_harmonize_from
@@ -445,6 +524,8 @@ class CDGSConfig:
             resample_schedule="constant",
             resample_between=None,
             harmonize_from=None,
+            harmonize_candidates=None,
+            search_fraction=None,
             blend=self.blend or "feathered",
             moving_windows=True if self.moving_windows is None else self.moving_windows,
         ).validated()
@@ -463,6 +544,7 @@ class CDGSConfig:
             composition=self.effective_composition,
             max_resample=self.effective_max_resample,
             harmonize_from=self.effective_harmonize_from,
+            search_fraction=self.effective_search_fraction,
         )
         return out
 
@@ -471,7 +553,7 @@ class CDGSConfig:
 
 # The flat knobs every pipeline takes (diffusers style): None keeps ``search``'s value (or the preset's).
 SEARCH_KNOBS = ("elite_fraction", "max_resample", "exploration_end", "pruning_end", "inversion_fraction")
-PRESETS = ("panorama", "video", "paper_panorama", "paper_video")
+PRESETS = ("panorama", "video", "short_search", "paper_panorama", "paper_video")
 
 
 def knob_inaction(config: CDGSConfig, name: str) -> str | None:

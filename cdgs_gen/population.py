@@ -112,14 +112,16 @@ def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig, phase: 
     return levels
 
 
-def curvature(predict, windows, rows, scheduler, compositor, config, phase: str) -> torch.Tensor:
-    """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), all in batches."""
+def curvature(predict, windows, rows, scheduler, compositor, config, phase: str, count_as: str | None = None):
+    """`(N, *window)` clean windows with their rows -> `(N,)` inversion curvature (Eq. 4), all in batches, at the
+    inversion levels of ``phase`` (``"final"``, or the prunes' for any other); the model calls are counted as
+    ``count_as`` (default ``phase``)."""
     levels = inversion_levels(scheduler, config, "final" if phase == "final" else "prune")
     abars = [scheduler.abar(k) for k in levels]
     timesteps = [scheduler.timesteps[k] for k in levels]
 
     def evaluate(w, t, r):
-        return compositor.evaluate(predict, w, t, r, phase=phase)
+        return compositor.evaluate(predict, w, t, r, phase=count_as or phase)
 
     return inversion_curvature(evaluate, windows, rows, abars, timesteps, scheduler.prediction_type)
 
@@ -192,16 +194,21 @@ class Population:
         return total
 
 
-def finish(predict, x, scheduler, compositor, config, groups, history, pop, interrupted=False) -> SearchResult:
-    """Final ranking: the best ``num_outputs`` distinct candidates per group first (none after an interrupt)."""
+def finish(
+    predict, x, scheduler, compositor, config, groups, history, pop, interrupted=False, scores=None
+) -> SearchResult:
+    """Final ranking: the best ``num_outputs`` distinct candidates per group first (none after an interrupt).
+    ``scores``: `(G * B,)` every candidate's score already measured (the sequential prunes'), whole on every
+    process; None: the finished candidates are inverted (:func:`score_candidates`)."""
     b = config.population
-    scores = None
+    measured, scores = scores, None
     k = config.num_outputs
     order = torch.arange(k, device=x.device).expand(groups, k)
     pop.at("final", scheduler.num_steps)
     if config.scores_final() and not interrupted:
-        all_scores = score_candidates(predict, x, scheduler, compositor, config, phase="final")
-        all_scores = pop.gather(all_scores).reshape(groups, b)
+        if measured is None:
+            measured = pop.gather(score_candidates(predict, x, scheduler, compositor, config, phase="final"))
+        all_scores = measured.reshape(groups, b)
         order = distinct_elites(all_scores, pop.digests(x), k)
         scores = torch.gather(all_scores, 1, order)
     flat = (order + torch.arange(groups, device=x.device)[:, None] * b).reshape(-1)
@@ -225,7 +232,9 @@ class SearchHooks:
             timestep; what it returns (not None) replaces ``latents``. ``latents`` is always the full population
             `(G * B, *S)`. The parallel compositions call it once per step. The sequential composition runs the
             schedule once per window, so it calls it at every step of every window (``i`` restarting at 0 for each
-            window; a window wholly inside the anchors is skipped, with no steps and no calls) and then at the
+            window; on the default's short search schedule ``i`` is the sampling schedule's index of each level it
+            visits, e.g. 0, 5, ..., 45 of 50; a window wholly inside the anchors is skipped, with no steps and no
+            calls) and then at the
             harmonisation pass's steps (``i`` from its start level to ``T - 1``). There ``latents`` is the canvas as
             the sequence stands: finished positions clean, the window being denoised at level ``i + 1``, positions
             still to come as their starting noise; a returned tensor is read back the same way.

@@ -15,6 +15,7 @@ from .config import CDGSConfig
 from .overlap import parallel_steps
 from .population import Anchors, Population, SearchHooks, SearchResult, StepRecord, curvature, default_progress, finish
 from .pruning import (
+    aggregate_scores,
     distinct_elites,
     refill_copies,
     refill_index,
@@ -25,19 +26,25 @@ from .resampling import (
     model_input_scale,
     model_output_from_x0,
 )
+from .short_schedule import ShortSchedule, short_levels
 from .windows import plan_windows
 
 
 @dataclass
 class _Canvas:
     """The population as the sequence builds it: ``clean`` holds the positions finished so far (``finished``, the
-    anchors included), ``noise`` the starting noise of the positions still to come, ``cumulative`` each candidate's
-    summed curvature over its finished windows."""
+    anchors included), ``noise`` the starting noise of the positions still to come, ``window_scores`` `(N, k)` each
+    candidate's curvature of its finished windows, as far as they were scored (one column per scored window)."""
 
     noise: torch.Tensor
     clean: torch.Tensor
     finished: torch.BoolTensor
-    cumulative: torch.Tensor
+    window_scores: torch.Tensor
+
+    @property
+    def cumulative(self) -> torch.Tensor:
+        """`(N,)` each candidate's summed curvature over its scored windows (what the prunes rank by)."""
+        return self.window_scores.sum(dim=1)
 
     @classmethod
     def start(cls, latents: torch.Tensor, anchors: Anchors | None) -> _Canvas:
@@ -47,7 +54,8 @@ class _Canvas:
         if anchors is not None:
             finished = finished | anchors.mask.to(latents.device).expand_as(finished)
             clean = anchors.hold(clean)
-        return cls(latents, clean, finished, torch.zeros(latents.shape[0], dtype=torch.float64, device=latents.device))
+        scores = torch.zeros(latents.shape[0], 0, dtype=torch.float64, device=latents.device)
+        return cls(latents, clean, finished, scores)
 
     def write(self, window: _Window, x: torch.Tensor) -> None:
         """Window ``window`` is finished with latents ``x`` (its held positions keep their values)."""
@@ -93,32 +101,50 @@ def sequential_generation(
     rows_all = compositor.rows(latents.shape[0], latents.device)
     canvas = _Canvas.start(latents, anchors)
     prunes = config.method == "cdgs" and config.num_elites < b
+    # the final ranking reads the windows' scores as they were measured (a finished window never changes)
+    ranked_by_prunes = config.rank_by == "prunes" and config.scores_final()
     history: list[StepRecord] | None = [] if config.return_history else None
     harmonize_at = config.harmonize_level(n)
-    with hooks.progress_bar(m_total * n + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
+    search = search_schedule(scheduler, config)
+    steps = search.num_steps
+    with hooks.progress_bar(m_total * steps + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
         for k, m in enumerate(window_order(compositor, canvas.finished)):
             window = _window(compositor, canvas, rows_all, k, m, latents)
             if bool(window.held.all()):  # inside the anchors: nothing to generate, no model call
-                bar.update(n)
+                bar.update(steps)
                 continue
             bar.set_postfix(window=f"{k + 1}/{m_total}", phase="sample", refresh=False)
             x = _denoise_window(
-                predict, window, canvas, scheduler, compositor, config, generator, hooks, pop, bar, history
+                predict, window, canvas, search, compositor, config, generator, hooks, pop, bar, history
             )
             if x is None:  # interrupted: the finished windows come back, unranked
                 score = hooks.score_predict
                 return finish(score, canvas.clean, scheduler, compositor, config, groups, history, pop, True)
             canvas.write(window, x)
-            if prunes and k < m_total - 1 and k % config.prune_every == 0:
-                bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune", refresh=True)
-                _sequential_prune(canvas, window, scheduler, compositor, config, generator, hooks, pop, history)
+            last = k == m_total - 1
+            prunes_here = prunes and not last and k % config.prune_every == 0
+            if prunes_here or ranked_by_prunes:
+                bar.set_postfix(window=f"{k + 1}/{m_total}", phase="prune" if prunes_here else "score", refresh=True)
+                _score_window(canvas, window, scheduler, compositor, config, hooks, pop, "final" if last else "prune")
+            if prunes_here:
+                _sequential_prune(canvas, window, search, config, generator, hooks, pop, history)
             if hooks.estimate_callback is not None:
                 hooks.estimate_callback(k + 1, canvas.clean)
+        ranking = aggregate_scores(canvas.window_scores, config.score_aggregation) if ranked_by_prunes else None
         if harmonize_at is None:
             bar.set_postfix(window=f"{m_total}/{m_total}", phase="rank", refresh=True)
-            return finish(hooks.score_predict, canvas.clean, scheduler, compositor, config, groups, history, pop)
+            score = hooks.score_predict
+            return finish(score, canvas.clean, scheduler, compositor, config, groups, history, pop, scores=ranking)
         tail = (scheduler, compositor, config, generator, anchors, hooks, pop, bar, history)
-        return _harmonize_and_finish(predict, canvas.clean, harmonize_at, *tail)
+        return _harmonize_and_finish(predict, canvas.clean, harmonize_at, *tail, ranking=ranking)
+
+
+def search_schedule(scheduler: ResamplingScheduler, config: CDGSConfig):
+    """The schedule the sequential search runs its windows on: ``scheduler`` itself, or the short schedule of
+    ``config.search_levels`` of its levels (:class:`~cdgs_gen.short_schedule.ShortSchedule`)."""
+    n = scheduler.num_steps
+    levels = config.search_levels(n)
+    return scheduler if levels >= n else ShortSchedule(scheduler, short_levels(n, levels))
 
 
 def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, latents) -> _Window:
@@ -136,6 +162,9 @@ def _denoise_window(
     """All steps of one window from its starting noise, its held positions inpainted at every level (RePaint);
     the window's clean latents, or None when interrupted."""
     n = scheduler.num_steps
+    # hooks and records see the sampling schedule's own step index (a short schedule's level ``i`` is level
+    # ``scheduler.level(i)`` of the full one)
+    level = getattr(scheduler, "level", lambda i: i)
     x = window.anchor.inpaint(canvas.noise[window.where], 0, scheduler, generator)
     scheduler.reset_history()
     hooks.schedule_started(0)
@@ -145,11 +174,11 @@ def _denoise_window(
             return None
         t = scheduler.timesteps[i]
         if hooks.guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
-            x = hooks.guidance(i, t, x)
+            x = hooks.guidance(level(i), t, x)
         resample = config.resample_at(i, n)
         x = _window_step(predict, x, i, t, resample, window, scheduler, compositor, config, generator)
         if hooks.step_callback is not None:
-            x = _show_canvas(hooks.step_callback, i, t, x, window, canvas)
+            x = _show_canvas(hooks.step_callback, level(i), t, x, window, canvas)
         if history is not None:
             history.append(StepRecord(step=window.k * n + i, timestep=float(t), resample=resample, pruned=False))
         bar.update()
@@ -192,21 +221,27 @@ def _show_canvas(step_callback, i, t, x, window: _Window, canvas: _Canvas) -> to
     return torch.where(window.held, x, changed[window.where])
 
 
-def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, compositor, config, generator, hooks, pop, history):
+def _score_window(canvas: _Canvas, window: _Window, scheduler, compositor, config, hooks, pop, phase: str) -> None:
+    """The curvature of every candidate's newest finished window (Eq. 4, over the prunes' inversion levels of the
+    sampling schedule), appended to the candidates' window scores; counted as ``phase``."""
+    pop.at(phase, window.k * scheduler.num_steps + scheduler.num_steps - 1)
+    windows = canvas.clean[window.where]
+    g = curvature(hooks.score_predict, windows, window.rows, scheduler, compositor, config, "prune", count_as=phase)
+    canvas.window_scores = torch.cat([canvas.window_scores, pop.gather(g).double()[:, None]], dim=1)
+
+
+def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, generator, hooks, pop, history):
     """Guided search over the sequence: rank by the summed curvature of the finished windows, keep the K best and
     refill; the copies draw fresh noise for the positions still to come, so they diverge."""
     b, n = config.population, scheduler.num_steps
     latents = canvas.noise
     groups = latents.shape[0] // b
-    pop.at("prune", window.k * n + n - 1)
-    g = curvature(hooks.score_predict, canvas.clean[window.where], window.rows, scheduler, compositor, config, "prune")
-    canvas.cumulative = canvas.cumulative + pop.gather(g).double()
     scores = canvas.cumulative.reshape(groups, b)
     index = refill_index(distinct_elites(scores, pop.digests(canvas.clean), config.num_elites), b)
     copies = refill_copies(b, config.num_elites, groups, latents.device)
     copies = copies.reshape(-1, *([1] * (latents.ndim - 1)))
     fresh = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
-    canvas.clean, canvas.cumulative = pop.take(canvas.clean, index), canvas.cumulative[index]
+    canvas.clean, canvas.window_scores = pop.take(canvas.clean, index), canvas.window_scores[index]
     canvas.noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(canvas.noise, index))
     record = StepRecord(
         step=window.k * n + n - 1,
@@ -223,11 +258,12 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, compositor, c
 
 
 def _harmonize_and_finish(
-    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history
+    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, ranking=None
 ) -> SearchResult:
     """The harmonisation pass and the final ranking, in the order ``harmonize_population`` says: every candidate
     harmonised, then ranked (the ranking sees the pass's outcome), or the ranked outputs harmonised (each returned row
-    keeps its candidate's generator and conditioning)."""
+    keeps its candidate's generator and conditioning). ``ranking``: `(N,)` scores already measured (the prunes'),
+    used instead of a final inversion."""
     groups = clean.shape[0] // config.population
     # the step callback sees the pass's steps (diffusers' meaning: one call per denoising step); the estimate hook
     # keeps its sequential meaning (one call per finished window)
@@ -254,22 +290,58 @@ def _harmonize_and_finish(
         harmonized, interrupted = run(predict, clean, generator)
         # after an interrupt: the composites as the sequence left them (the pass's latents are still noisy)
         final = clean if interrupted else harmonized
-        return finish(hooks.score_predict, final, scheduler, compositor, config, groups, history, pop, interrupted)
-    result = finish(hooks.score_predict, clean, scheduler, compositor, config, groups, history, pop)
+        score = hooks.score_predict
+        return finish(score, final, scheduler, compositor, config, groups, history, pop, interrupted, ranking)
+    k = config.num_outputs
+    rendered = max(k, config.harmonize_candidates or k)  # the best R of the search's ranking go through the pass
+    top = config.replace(num_outputs=rendered)
+    result = finish(hooks.score_predict, clean, scheduler, compositor, top, groups, history, pop, scores=ranking)
     offsets = torch.arange(groups, device=result.population_index.device)[:, None] * config.population
-    picked = (result.population_index + offsets).reshape(-1)  # each returned row's population row
+    picked = (result.population_index + offsets).reshape(-1)  # each rendered row's population row
     if isinstance(generator, list):
         generator = [generator[j] for j in picked.tolist()]
+    latents, interrupted = run(_rows_named(predict, picked), result.latents, generator)
+    if interrupted:
+        return _best_first(result, k)
+    if rendered == k:
+        # a parallel search rendered each row on the process that owns it: every process gets every row
+        whole = pop.everywhere(latents, torch.arange(latents.shape[0], device=latents.device))
+        return replace(result, latents=whole, stats=pop.total(compositor.stats))
+    # the R rendered candidates ranked again by inversion: the pass can still leave one window out of distribution
+    ranked = config.replace(num_candidates=rendered, rank_by="inversion", harmonize_candidates=None)
+    shared = compositor.share_candidates
+    if compositor.share is not None:  # every process holds the rendered rows: the model work splits them by row
+        compositor.share_candidates = latents.shape[0]
+    try:
+        score = _rows_named(hooks.score_predict, picked)
+        rendered_rows = Population(pop.share, latents.shape[0])  # owned by row, as the pass split them
+        final = finish(score, latents, scheduler, compositor, ranked, groups, history, rendered_rows)
+    finally:
+        compositor.share_candidates = shared
+    index = torch.gather(result.population_index, 1, final.population_index)
+    return replace(final, population_index=index, stats=pop.total(compositor.stats))
 
-    def pass_predict(windows, t, window_rows):
-        # the model's conditioning is chosen by population row (prompt group = row // B): name each row's own
+
+def _rows_named(predict, picked: torch.LongTensor):
+    """``predict`` for rows that stand for population rows ``picked`` (the model's conditioning is chosen by
+    population row, prompt group = row // B): each row is named as its own."""
+
+    def named(windows, t, window_rows):
         own = picked.to(windows.device)[window_rows.sample_index]
         return predict(windows, t, replace(window_rows, sample_index=own))
 
-    latents, interrupted = run(pass_predict, result.latents, generator)
-    if interrupted:
+    return named
+
+
+def _best_first(result: SearchResult, k: int) -> SearchResult:
+    """The first ``k`` of each group's best-first rows."""
+    groups, r = result.population_index.shape
+    if r == k:
         return result
-    return replace(result, latents=latents, stats=pop.total(compositor.stats))
+    shape = result.latents.shape[1:]
+    latents = result.latents.reshape(groups, r, *shape)[:, :k].reshape(-1, *shape)
+    scores = None if result.scores is None else result.scores[:, :k]
+    return replace(result, latents=latents, scores=scores, population_index=result.population_index[:, :k])
 
 
 def harmonization_pass(
