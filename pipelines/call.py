@@ -28,6 +28,7 @@ from cdgs_gen import (
     resolve_search,
 )
 from cdgs_gen.config import SEARCH_KNOBS
+from cdgs_gen.cost import planned_cost
 from cdgs_gen.pipelines.conditioning import (
     CallbackStepState,
     ModelCaches,
@@ -193,8 +194,12 @@ class CDGSPipelineMixin:
         self._check_call_numbers(args)
         config = self._search_config(args)
         self._cdgs_defaults(args)
+        if self._cdgs_num_windows(args) == 1:  # nothing to compose: the default is the parent's sampler
+            config = config.at_one_window()
+            args.num_candidates = config.population
         names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
         self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
+        self._check_schedule_fits(args, config)
         for name, signature in (("callback_on_estimate", "(pipe, i, x0)"), ("callback_on_prune", "(pipe, record)")):
             hook = getattr(args, name)
             if hook is not None and not callable(hook):
@@ -263,7 +268,17 @@ class CDGSPipelineMixin:
         args.method, args.num_candidates = resolved.method, config.population
         setattr(args, self._cdgs_outputs, config.num_outputs)
         check_eta_supported(self.scheduler, config.eta)
-        if config.scores_final() or (config.method == "cdgs" and config.prune_score == "curvature"):
+        return config
+
+    def _cdgs_num_windows(self, args) -> int | None:
+        """How many windows the call's plan has, once the geometry defaults are filled (None where the geometry is
+        not valid yet: the checks that follow refuse it)."""
+        return None
+
+    def _check_schedule_fits(self, args, config: CDGSConfig) -> None:
+        """A schedule too short for the curvature score is refused before any work (not at the first prune)."""
+        searches = config.method == "cdgs" and config.prune_score == "curvature" and config.population > 1
+        if config.scores_final() or searches:
             # the curvature needs two inversion levels with abar > 0: a too-short schedule is refused here, not at
             # the first prune (CogVideoX's zero-terminal-SNR first level does not count)
             from cdgs_gen.population import inversion_levels
@@ -274,7 +289,6 @@ class CDGSPipelineMixin:
                 inversion_levels(ResamplingScheduler(probe), config)
             except ValueError as error:
                 raise ValueError(f"`num_inference_steps`={args.num_inference_steps}: {error}") from None
-        return config
 
     def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
         """Sets ``scheduler``'s timesteps as the parent does (a pipeline whose schedule depends on the call, such as
@@ -398,6 +412,9 @@ class CDGSPipelineMixin:
             return bar
 
         predict, score_predict, caches = predictors
+        if logger.isEnabledFor(logging.INFO):  # the price before the work (cdgs-gen shows this line per item)
+            cost = planned_cost(self.scheduler, compositor, config, latents.shape[1:])
+            logger.info("CDGS %s", cost.describe(args.method))
 
         def schedule_started(first):
             caches.restart()

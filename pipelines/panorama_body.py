@@ -297,6 +297,17 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         if args.width is None and isinstance(args.window_size, int):
             args.width = 4 * args.window_size * self.vae_scale_factor
 
+    def _cdgs_num_windows(self, args) -> int | None:
+        """Windows of the call's plan (across, and down a tall panorama); None for a geometry the checks refuse."""
+        f, window, stride = self.vae_scale_factor, args.window_size, args.stride
+        sizes = (args.height, args.width, window, stride)
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in sizes) or stride > window:
+            return None
+        if window > args.width // f:
+            return None
+        plan = panorama_compositor(args.height // f, args.width // f, window, stride, args.circular_padding, None)
+        return plan.num_windows
+
     def _check_cdgs(self, args) -> None:
         """The checks both panorama pipelines add to their parent's; each error names the argument and what is
         allowed (the search knobs are checked once, by :class:`CDGSConfig`)."""

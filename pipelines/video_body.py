@@ -321,6 +321,17 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         if args.stride is None and isinstance(args.window_frames, int):
             args.stride = -(-args.window_frames // 2)
 
+    def _cdgs_num_windows(self, args) -> int | None:
+        """Windows of the call's plan along the latent frames; None for a length the checks refuse."""
+        temporal, frames = self.vae_scale_factor_temporal, args.num_frames
+        window, stride = args.window_frames, args.stride
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (frames, window, stride)):
+            return None
+        latent_frames = (frames - 1) // temporal + 1
+        if (frames - 1) % temporal or window > latent_frames or stride > window:
+            return None
+        return plan_windows(latent_frames, window, stride).num_windows
+
     def _check_cdgs(self, args) -> None:
         """4k+1 frames, windows that fit the video and the transformer's temporal patches, layout and weights."""
         temporal = self.vae_scale_factor_temporal

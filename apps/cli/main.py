@@ -231,6 +231,8 @@ def run(argv: list[str] | None = None) -> int:
         name = "unet" if hasattr(pipe, "unet") else "transformer"
         setattr(pipe, name, torch.compile(getattr(pipe, name)))
 
+    if state.is_local_main_process:  # each item's planned window evaluations, before its bar (one line per item)
+        _show_planned_cost()
     if state.is_main_process:
         make_out(args.out)
         clean_partials(args.out)
@@ -247,6 +249,27 @@ def run(argv: list[str] | None = None) -> int:
         remove_empty_claims(args.out)
     leave_process_group()  # after _finish_run's wait: every process leaves the group together
     return code
+
+
+def _show_planned_cost() -> None:
+    """The pipelines log each run's planned window evaluations (against multidiffusion's) at INFO: shown here."""
+    import logging
+
+    class CurrentStderr(logging.StreamHandler):
+        """Writes to whatever ``sys.stderr`` is when a line is logged (a caller may have replaced it since)."""
+
+        _cdgs_cli = True
+
+        def emit(self, record):
+            self.stream = sys.stderr
+            super().emit(record)
+
+    log = logging.getLogger("cdgs_gen.pipelines.call")
+    if not any(getattr(h, "_cdgs_cli", False) for h in log.handlers):
+        handler = CurrentStderr()
+        handler.setFormatter(logging.Formatter("cdgs-gen: %(message)s"))
+        log.addHandler(handler)
+    log.setLevel(logging.INFO)
 
 
 def _run_items(pipe, kind: str, items: list[Item], args, state, device: str, model_id: str, revision) -> int:

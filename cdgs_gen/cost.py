@@ -1,0 +1,80 @@
+"""What a search will cost before it runs: its window evaluations by phase, beside multidiffusion's on the same plan.
+
+The count depends on the window plan, the schedule and the search settings, never on the model's weights or the
+latent's values, so it is taken by the real search loop on a stand-in: every axis the plan does not window has size
+one, the model is a free linear map, and the scheduler is a copy (the caller's is left as it was). That keeps one
+definition of the price -- the loop's own counter -- instead of a formula that could drift from the loop.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from tqdm.auto import tqdm
+
+from .compositor import WindowCompositor
+from .config import CDGSConfig
+from .resampling import ResamplingScheduler
+
+
+@dataclass(frozen=True)
+class PlannedCost:
+    """Window evaluations of one prompt's search (``by_phase``) and of multidiffusion (one candidate, no resampling)
+    on the same plan and schedule."""
+
+    by_phase: dict[str, int]
+    multidiffusion: int
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_phase.values())
+
+    @property
+    def ratio(self) -> float:
+        return self.total / max(1, self.multidiffusion)
+
+    def describe(self, method: str) -> str:
+        phases = ", ".join(f"{k} {v}" for k, v in self.by_phase.items())
+        return (
+            f"{method}: {self.total} window evaluations planned per prompt ({phases}), {self.ratio:.2f}x "
+            f"multidiffusion's {self.multidiffusion} on this window plan"
+        )
+
+
+def _stand_in_count(scheduler, compositor: WindowCompositor, config: CDGSConfig, shape) -> dict[str, int]:
+    from .search import guided_search  # the search imports this layer's modules; imported at call time
+
+    latents = torch.zeros(config.population, *shape)
+    run = compositor.for_run()
+    result = guided_search(
+        lambda windows, t, rows: 0.1 * windows,
+        latents,
+        ResamplingScheduler(copy.deepcopy(scheduler)),
+        run,
+        config,
+        generator=torch.Generator().manual_seed(0),
+        hooks=_quiet_hooks(),
+    )
+    return dict(result.stats.by_phase)
+
+
+def _quiet_hooks():
+    from .population import SearchHooks
+
+    return SearchHooks(progress_bar=lambda total: tqdm(total=total, disable=True))
+
+
+def planned_cost(scheduler, compositor: WindowCompositor, config: CDGSConfig, latent_shape) -> PlannedCost:
+    """The window evaluations ``config`` will spend per prompt on ``compositor``'s plan with ``scheduler`` (a diffusers
+    scheduler whose timesteps are set; copied, not stepped) for latents of shape `(N, *latent_shape)`, and
+    multidiffusion's on the same plan."""
+    axes = set(compositor.plans)
+    shape = [n if d + 1 in axes else 1 for d, n in enumerate(latent_shape)]
+    config = config.replace(num_outputs=min(config.num_outputs, config.population), return_history=False)
+    if config.method == "syncdiffusion":  # multidiffusion's windows; its LPIPS gradient passes are not window rows
+        config = config.replace(method="multidiffusion")
+    mine = _stand_in_count(scheduler, compositor, config, shape)
+    md = CDGSConfig(method="multidiffusion", num_candidates=1, max_resample=1)
+    return PlannedCost(mine, sum(_stand_in_count(scheduler, compositor, md, shape).values()))

@@ -1,0 +1,196 @@
+"""The seven CDGS pipelines, each with its diffusers parent, tiny random components and a small call: the registry the
+contract tests (``tests/pipelines/test_diffusers_contract.py``, ``test_one_window.py``) run every check on."""
+
+import torch
+from diffusers import (
+    CogVideoXPipeline,
+    FluxPipeline,
+    LTXPipeline,
+    StableDiffusion3Pipeline,
+    StableDiffusionPipeline,
+    StableDiffusionXLPipeline,
+    WanPipeline,
+)
+
+from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video import CDGSLTXLongVideoPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama import CDGSSD3PanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_wan_long_video import CDGSWanLongVideoPipeline
+from cdgs_gen.testing.tiny_components import (
+    tiny_cogvideox_components,
+    tiny_flux_components,
+    tiny_ltx_components,
+    tiny_sd3_components,
+    tiny_sd_components,
+    tiny_sdxl_components,
+    tiny_wan_components,
+)
+
+
+class Kind:
+    """How to build one pipeline kind and call it small: ``components(tmp)``, call arguments, its output field and
+    its outputs-per-prompt argument."""
+
+    def __init__(self, name, cls, parent, components, inputs, output, per_prompt, extra=None):
+        self.name, self.cls, self.parent = name, cls, parent
+        self._components, self._inputs = components, inputs
+        self.output, self.per_prompt = output, per_prompt
+        self.extra = extra or {}
+
+    def components(self, tmp_path):
+        return self._components(tmp_path)
+
+    def pipe(self, tmp_path, components=None):
+        p = self.cls(**(components or self.components(tmp_path)), **self.extra)
+        p.set_progress_bar_config(disable=True)
+        return p
+
+    def inputs(self, seed=0, **overrides):
+        kwargs = {**self._inputs, "generator": torch.Generator().manual_seed(seed)}
+        kwargs.update(overrides)
+        return kwargs
+
+    def images(self, out):
+        return getattr(out, self.output)
+
+
+def _sd(tmp):
+    return tiny_sd_components(tmp)
+
+
+def _sdxl(tmp):
+    return tiny_sdxl_components(tmp)
+
+
+def _video(tmp):
+    return tiny_cogvideox_components()
+
+
+def _flux(tmp):
+    return tiny_flux_components(tmp)
+
+
+def _sd3(tmp):
+    return tiny_sd3_components(tmp)
+
+
+def _wan(tmp):
+    return tiny_wan_components()
+
+
+def _ltx(tmp):
+    return tiny_ltx_components()
+
+
+KINDS = {
+    "sd": Kind(
+        "sd",
+        CDGSPanoramaPipeline,
+        StableDiffusionPipeline,
+        _sd,
+        dict(prompt="a canyon", height=64, width=256, num_inference_steps=4, output_type="np"),
+        "images",
+        "num_images_per_prompt",
+    ),
+    "sdxl": Kind(
+        "sdxl",
+        CDGSPanoramaXLPipeline,
+        StableDiffusionXLPipeline,
+        _sdxl,
+        dict(prompt="a canyon", height=128, width=256, num_inference_steps=3, output_type="np"),
+        "images",
+        "num_images_per_prompt",
+        extra={"add_watermarker": False},
+    ),
+    "video": Kind(
+        "video",
+        CDGSLongVideoPipeline,
+        CogVideoXPipeline,
+        _video,
+        dict(
+            prompt="a fox",
+            height=64,
+            width=64,
+            num_frames=17,
+            num_inference_steps=3,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
+    ),
+    "flux": Kind(
+        "flux",
+        CDGSFluxPanoramaPipeline,
+        FluxPipeline,
+        _flux,
+        dict(
+            prompt="a canyon",
+            height=32,
+            width=128,
+            window_size=8,
+            num_inference_steps=4,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
+    ),
+    "wan": Kind(
+        "wan",
+        CDGSWanLongVideoPipeline,
+        WanPipeline,
+        _wan,
+        dict(
+            prompt="a fox",
+            height=16,
+            width=16,
+            num_frames=17,
+            window_frames=3,
+            num_inference_steps=3,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
+    ),
+    "ltx": Kind(
+        "ltx",
+        CDGSLTXLongVideoPipeline,
+        LTXPipeline,
+        _ltx,
+        dict(
+            prompt="a sailboat",
+            height=32,  # LTXPipeline takes multiples of 32 px
+            width=32,
+            num_frames=13,
+            window_frames=3,
+            num_inference_steps=3,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
+    ),
+    "sd3": Kind(
+        "sd3",
+        CDGSSD3PanoramaPipeline,
+        StableDiffusion3Pipeline,
+        _sd3,
+        dict(
+            prompt="a canyon",
+            height=32,
+            width=128,
+            window_size=8,
+            num_inference_steps=4,
+            max_sequence_length=16,
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
+    ),
+}
+PANORAMA = ("sd", "sdxl")
