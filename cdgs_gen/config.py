@@ -50,9 +50,10 @@ class CDGSConfig:
     composition (four-fold overlap, feathered weights, U = 2) and the candidate whose worst window curves least
     (over 4 steps at the clean end) is returned -- coherent on every seed at 1x, 2x and 4x length on the synthetic
     worlds, and seamless on the smooth ones, for about 8x multidiffusion's evaluations. At a size that fits one
-    window the call is the diffusers parent's (:meth:`at_one_window`). :meth:`short_search` searches on a fifth of
-    the levels and harmonises the output alone (about 2x; weaker at 4x length, docs/cost.md); :meth:`paper_panorama`
-    and :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10, P = T/2).
+    window the call is the diffusers parent's (:meth:`at_one_window`). :meth:`short_search` searches on 0.3 of
+    the levels and harmonises the output alone (about 2x; weaker at 4x length and on the toy chain, docs/cost.md);
+    :meth:`paper_panorama` and :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10,
+    P = T/2).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -161,7 +162,7 @@ class CDGSConfig:
         search_fraction: sequential composition: the population searches the sequence on S = max(2, ceil(
             search_fraction x T)) evenly spread levels of the schedule (DDIM steps between them,
             :mod:`cdgs_gen.short_schedule`), and the harmonisation pass renders the result at every level from
-            ``harmonize_from``; in (0, 1], or None: every level (1). :meth:`short_search` sets 0.2. Needs a pass
+            ``harmonize_from``; in (0, 1], or None: every level (1). :meth:`short_search` sets 0.3. Needs a pass
             (``harmonize_from`` < 1) when below 1.
         rank_by: how the sequential composition's final ranking scores a finished candidate: ``"inversion"``
             (default: every window of the finished candidates inverted again, at ``final_inversion_depth``) or
@@ -247,11 +248,14 @@ class CDGSConfig:
     @classmethod
     def short_search(cls, **overrides) -> CDGSConfig:
         """The default's search at about a quarter of its price (2.0-2.1x multidiffusion's window evaluations on the
-        synthetic worlds, ``python -m cdgs_gen.eval.benchmarks.cost_bench``): the population searches on a fifth of
-        the levels (``search_fraction=0.2``), the final ranking reads the prunes' scores (``rank_by="prunes"``) and
-        only the returned outputs are harmonised. Not the default: at 4x length it keeps fewer samples coherent
-        than the default on three worlds (docs/cost.md)."""
-        short = dict(search_fraction=0.2, harmonize_population=False, rank_by="prunes")
+        synthetic worlds, ``python -m cdgs_gen.eval.benchmarks.cost_bench``; 2.0-2.5x at the real families' sizes
+        but 6.8x for FLUX.1 schnell's 4 steps, ``family_plans --preset short_search``): the population searches on
+        0.3 of the levels (``search_fraction``), the final ranking reads the prunes' scores (``rank_by="prunes"``)
+        and only the returned outputs are harmonised, at U = 1. Not the default: at 4x length it keeps two seeds in
+        twenty fewer every-offset coherent than the default on the exact panorama, its seams with the trained
+        panorama network are 0.1-0.2 higher, and on the toy chain its pass flips links the default's ranking
+        catches (docs/cost.md)."""
+        short = dict(search_fraction=0.3, harmonize_resample=1, harmonize_population=False, rank_by="prunes")
         return cls(**{**short, **overrides}).validated()
 
     @classmethod

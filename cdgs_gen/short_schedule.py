@@ -1,9 +1,10 @@
-"""A short schedule over some of a sampling schedule's levels: where the default search explores.
+"""A short schedule over some of a sampling schedule's levels: where the short search explores.
 
 A window's layout and style are decided at high noise; the levels in between mostly refine detail. So the sequential
-search runs its population on ``S`` of the ``T`` levels (``S`` about a fifth of ``T``) and one pass renders the chosen
-candidate at every level afterwards (the harmonisation pass, :func:`cdgs_gen.sequential.harmonization_pass`), which
-costs about a fifth of the search at the full schedule.
+search can run its population on ``S`` of the ``T`` levels (``S = ceil(search_fraction x T)``, 0.3 in
+:meth:`~cdgs_gen.config.CDGSConfig.short_search`) and one pass render the chosen candidate at every level afterwards
+(the harmonisation pass, :func:`cdgs_gen.sequential.harmonization_pass`): the search then costs ``S / T`` of the
+search at the full schedule.
 
 Every step of the short schedule is a DDIM step (Song et al. 2021, Eq. 12) between two levels of the sampling
 schedule, written once in the variance-preserving (VP) form every family has (:mod:`cdgs_gen.resampling`):

@@ -17,8 +17,12 @@ VIDEO = dict(num_frames=29, num_inference_steps=8, guidance_scale=1.0, output_ty
 CASES: dict[str, tuple[str, dict, type | None]] = {
     # the default: sequential composition, the population pruned after every window
     "panorama-cdgs": ("panorama", dict(method="cdgs", num_candidates=4), None),
-    # the short search: the population on a fifth of the levels, the best one (or two, ranked again) harmonised
-    "panorama-cdgs-short": ("panorama", dict(num_candidates=4, search=CDGSConfig.short_search(num_candidates=4)), None),
+    # the short search: the population on 0.3 of the levels, the best one (or two, ranked again) harmonised
+    "panorama-cdgs-short": (
+        "panorama",
+        dict(num_candidates=4, search=CDGSConfig.short_search(num_candidates=4)),
+        None,
+    ),
     "panorama-cdgs-short-top2": (
         "panorama",
         dict(num_candidates=4, search=CDGSConfig.short_search(num_candidates=4, harmonize_candidates=2)),
