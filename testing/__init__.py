@@ -5,7 +5,7 @@
 - :func:`load_checkpoint_config`: the shipped config.json values of the real checkpoints users load
   (``testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
   device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, SD3.5, Wan, LTX-Video) from one, on
-  the meta device.
+  the meta device, and :func:`checkpoint_pipeline` the same with random weights on any device.
 It sits on the pipelines (it builds diffusers and transformers models); the synthetic layer's demo models use its
 tokenizers and schedulers, and nothing in the core imports it.
 """
@@ -39,40 +39,66 @@ FLOW_PIPELINES = {
     "wan": ("cdgs_gen.pipelines.pipeline_cdgs_wan_long_video", "CDGSWanLongVideoPipeline"),
     "ltx": ("cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline"),
 }
+# the UNet / CogVideoX checkpoints -> their CDGS pipeline (checkpoint_pipeline builds them too: plans and counts)
+DENOISER_PIPELINES = {
+    "panorama": ("cdgs_gen.pipelines.pipeline_cdgs_panorama", "CDGSPanoramaPipeline"),
+    "panorama_xl": ("cdgs_gen.pipelines.pipeline_cdgs_panorama_xl", "CDGSPanoramaXLPipeline"),
+    "video": ("cdgs_gen.pipelines.pipeline_cdgs_long_video", "CDGSLongVideoPipeline"),
+}
 
 
-def _build(config: dict, meta: bool):
+def _build(config: dict, device: str | None, overrides: dict | None = None):
+    """One diffusers model from its shipped config: on the meta device (no memory, no weights), or built with
+    diffusers' own random initialisation straight on ``device`` (None: the default device)."""
     import diffusers
     import torch
 
-    config = dict(config)
+    config = {**config, **(overrides or {})}
     cls = getattr(diffusers, config.pop("_class_name"))
-    if not meta:
+    if device is None:
         return cls.from_config(config)
-    with torch.device("meta"):
+    with torch.device(device):
         return cls.from_config(config)
 
 
-def meta_pipeline(name: str):
-    """A flow-family checkpoint's CDGS pipeline with its real transformer(s) and VAE on the meta device (no memory, no
-    weights) and its real scheduler; no text encoders. For plans, checks and parameter counts at the real sizes
-    (``validate_call`` runs every check a call would)."""
+def checkpoint_pipeline(name: str, device: str = "meta", transformer_overrides: dict | None = None):
+    """A flow-family checkpoint's CDGS pipeline with its real transformer(s) and VAE and its real scheduler; no text
+    encoders (calls pass ``prompt_embeds``). ``device="meta"``: no memory, no weights, for plans, checks and
+    parameter counts at the real sizes; any other device: random weights (diffusers' initialisation) built there,
+    for timing the real architecture (``eval/benchmarks/gpu_bench.py``). ``transformer_overrides`` replace config
+    fields (``{"num_layers": 1}`` for a quick run of the script on a CPU)."""
     import importlib
 
     ck = load_checkpoint_config(name)
-    if ck["pipeline"] not in FLOW_PIPELINES:
+    known = {**FLOW_PIPELINES, **DENOISER_PIPELINES}
+    if ck["pipeline"] not in known:
         raise ValueError(
-            f"`name` {name!r} is a {ck['pipeline']!r} checkpoint; meta_pipeline builds {tuple(FLOW_PIPELINES)}."
+            f"`name` {name!r} is a {ck['pipeline']!r} checkpoint; checkpoint_pipeline builds {tuple(known)}."
         )
-    module, cls_name = FLOW_PIPELINES[ck["pipeline"]]
+    module, cls_name = known[ck["pipeline"]]
     cls = getattr(importlib.import_module(module), cls_name)
+    denoiser = "unet" if "unet" in ck else "transformer"
     parts = {
-        "scheduler": _build(ck["scheduler"], meta=False),
-        "vae": _build(ck["vae"], meta=True),
-        "transformer": _build(ck["transformer"], meta=True),
+        "scheduler": _build(ck["scheduler"], device=None),
+        "vae": _build(ck["vae"], device=device),
+        denoiser: _build(ck[denoiser], device=device, overrides=transformer_overrides),
     }
+    if ck["pipeline"] in ("panorama", "panorama_xl"):
+        from cdgs_gen.pipelines.call import scheduler_from_config
+
+        parts["scheduler"] = scheduler_from_config("ddim", ck["scheduler"])  # as the pipeline swaps the shipped one
+        encoders = {"text_encoder": None, "tokenizer": None, "image_encoder": None, "feature_extractor": None}
+        if ck["pipeline"] == "panorama":
+            return cls(**parts, **encoders, safety_checker=None, requires_safety_checker=False)
+        return cls(**parts, **encoders, text_encoder_2=None, tokenizer_2=None)
+    if ck["pipeline"] == "video":
+        return cls(**parts, text_encoder=None, tokenizer=None)
     if ck["pipeline"] == "wan":
-        transformer_2 = _build(ck["transformer_2"], meta=True) if "transformer_2" in ck else None
+        transformer_2 = (
+            _build(ck["transformer_2"], device=device, overrides=transformer_overrides)
+            if "transformer_2" in ck
+            else None
+        )
         return cls(**parts, transformer_2=transformer_2, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
     if ck["pipeline"] == "ltx":
         return cls(**parts, text_encoder=None, tokenizer=None)
@@ -82,4 +108,18 @@ def meta_pipeline(name: str):
     return cls(**parts, **encoders)
 
 
-__all__ = ["CHECKPOINTS", "FLOW_PIPELINES", "checkpoint_names", "load_checkpoint_config", "meta_pipeline"]
+def meta_pipeline(name: str):
+    """A checkpoint's CDGS pipeline with its real transformer(s) and VAE on the meta device (no memory, no
+    weights) and its real scheduler; no text encoders. For plans, checks and parameter counts at the real sizes
+    (``validate_call`` runs every check a call would)."""
+    return checkpoint_pipeline(name, device="meta")
+
+
+__all__ = [
+    "CHECKPOINTS",
+    "FLOW_PIPELINES",
+    "checkpoint_names",
+    "checkpoint_pipeline",
+    "load_checkpoint_config",
+    "meta_pipeline",
+]

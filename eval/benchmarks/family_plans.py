@@ -1,11 +1,13 @@
-"""Window plans and window-evaluation counts of the flow-matching families at their real default sizes.
+"""Window plans and window-evaluation counts of every family at its real default size.
 
-    python -m cdgs_gen.eval.benchmarks.family_plans [--kind panorama video]
+    python -m cdgs_gen.eval.benchmarks.family_plans [--kind panorama video] [--preset NAME] [--set field=value ...]
 
 Each checkpoint's CDGS pipeline is built from its shipped config on the meta device
-(:func:`cdgs_gen.testing.meta_pipeline`: the real transformer and VAE, no weights) and the call is resolved by the
-pipeline's own checks (``resolve_call``): FLUX.1-dev / schnell and SD3.5 large / medium at 1024x4096 px, Wan 2.1 /
-2.2 at 480p from 81 (one native clip) to 321 frames, LTX-Video at 704x480 from 161 to 641 frames. The counts come
+(:func:`cdgs_gen.testing.meta_pipeline`: the real UNet / transformer and VAE, no weights) and the call is resolved by
+the pipeline's own checks (``resolve_call``): SD 2 base at 512x4608 px, SDXL, FLUX.1-dev / schnell and SD3.5 large /
+medium at 1024x4096 px, CogVideoX-5B at 49 (one native clip) and 349 frames, Wan 2.1 / 2.2 at 480p from 81 to 321
+frames, LTX-Video at 704x480 from 161 to 641 frames. The ``cdgs`` row is the pipeline's default, or ``--preset``'s
+config with ``--set``'s fields on top. The counts come
 from the real search loop on the real plan and the checkpoint's own scheduler (its shift set as the pipeline sets
 it), with a free stand-in model: they depend on the plan, the schedule and the search settings, not on the weights.
 A window evaluation is one window through the transformer (a CFG pair counts once; true CFG doubles the model
@@ -14,47 +16,56 @@ calls, not this count). ``panorama_bench --count-only`` and ``video_bench --coun
 
 from __future__ import annotations
 
-import torch
-from tqdm.auto import tqdm
-
-from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, WindowCompositor, guided_search, plan_windows
+from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
+from cdgs_gen.config import PRESETS, _field_value
+from cdgs_gen.cost import planned_cost
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 # (fixture, call at the real default size, the family's default steps)
 PANORAMA_FAMILIES = [
+    ("sd2_base", dict(height=512, width=4608, num_inference_steps=50)),
+    ("sdxl_base", dict(height=1024, width=4096, num_inference_steps=50)),
     ("flux1_dev", dict(height=1024, width=4096, num_inference_steps=28)),
     ("flux1_schnell", dict(height=1024, width=4096, num_inference_steps=4)),
     ("sd35_large", dict(height=1024, width=4096, num_inference_steps=28)),
     ("sd35_medium", dict(height=1024, width=4096, num_inference_steps=40)),
 ]
-VIDEO_FAMILIES = [
-    (name, dict(num_frames=frames, num_inference_steps=50))
-    for name in ("wan21_t2v_1_3b", "wan21_t2v_14b", "wan22_ti2v_5b", "wan22_t2v_a14b")
-    for frames in (81, 321)
-] + [
-    ("ltx_video_0_9", dict(num_frames=frames, height=480, width=704, num_inference_steps=50)) for frames in (161, 641)
-]
+VIDEO_FAMILIES = (
+    [("cogvideox_5b", dict(num_frames=frames, num_inference_steps=50)) for frames in (49, 349)]
+    + [
+        (name, dict(num_frames=frames, num_inference_steps=50))
+        for name in ("wan21_t2v_1_3b", "wan21_t2v_14b", "wan22_ti2v_5b", "wan22_t2v_a14b")
+        for frames in (81, 321)
+    ]
+    + [
+        ("ltx_video_0_9", dict(num_frames=frames, height=480, width=704, num_inference_steps=50))
+        for frames in (161, 641)
+    ]
+)
 
 
 def _count(pipe, args, config: CDGSConfig, compositor: WindowCompositor, latent_shape) -> dict:
-    """Window evaluations per phase of one call, by the real search on a one-channel stand-in latent (the count
-    depends on the windowed axes only)."""
+    """Window evaluations per phase of one call, by the real search on a stand-in (:func:`cdgs_gen.cost.planned_cost`:
+    the count depends on the windowed axes only)."""
     scheduler = type(pipe.scheduler).from_config(pipe.scheduler.config)
     pipe._set_schedule(scheduler, args.num_inference_steps, args)
-    latents = torch.randn(config.population, *latent_shape, generator=torch.Generator().manual_seed(0))
-    result = guided_search(
-        lambda windows, t, rows: 0.1 * windows,
-        latents,
-        ResamplingScheduler(scheduler),
-        compositor,
-        config,
-        generator=torch.Generator().manual_seed(1),
-        hooks=SearchHooks(progress_bar=lambda total: tqdm(total=total, disable=True)),
-    )
-    return dict(result.stats.by_phase)
+    return planned_cost(scheduler, compositor, config, latent_shape).by_phase
 
 
-def panorama_plans(methods=("multidiffusion", "cdgs")) -> list[dict]:
+def _panorama_tokens(pipe, args) -> int:
+    """Tokens (latent px for a UNet) per window."""
+    if hasattr(pipe, "_window_tokens"):
+        return pipe._window_tokens(args)
+    return args.window_size**2
+
+
+def _resolve(pipe, method: str, search: CDGSConfig | None, call: dict):
+    if method == "cdgs" and search is not None:
+        return pipe.resolve_call(search=search, **call)
+    return pipe.resolve_call(method=method, **call)
+
+
+def panorama_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = None) -> list[dict]:
     from cdgs_gen.pipelines.panorama_body import panorama_compositor
     from cdgs_gen.testing import meta_pipeline
 
@@ -62,7 +73,7 @@ def panorama_plans(methods=("multidiffusion", "cdgs")) -> list[dict]:
     for name, call in PANORAMA_FAMILIES:
         pipe = meta_pipeline(name)
         for method in methods:
-            args, config = pipe.resolve_call(prompt="a mountain range", method=method, **call)
+            args, config = _resolve(pipe, method, search, dict(prompt="a mountain range", **call))
             f = pipe.vae_scale_factor
             h, w = args.height // f, args.width // f
             compositor = panorama_compositor(h, w, args.window_size, args.stride, False, None)
@@ -75,7 +86,7 @@ def panorama_plans(methods=("multidiffusion", "cdgs")) -> list[dict]:
                     "window": args.window_size,
                     "stride": args.stride,
                     "windows": compositor.num_windows,
-                    "tokens per window": pipe._window_tokens(args),
+                    "tokens per window": _panorama_tokens(pipe, args),
                     "steps": args.num_inference_steps,
                     # an axis no window cuts does not change the count: one row stands in for it
                     "evaluations": _count(pipe, args, config, compositor, (1, h if h > args.window_size else 1, w)),
@@ -84,14 +95,14 @@ def panorama_plans(methods=("multidiffusion", "cdgs")) -> list[dict]:
     return rows
 
 
-def video_plans(methods=("multidiffusion", "cdgs")) -> list[dict]:
+def video_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = None) -> list[dict]:
     from cdgs_gen.testing import meta_pipeline
 
     rows = []
     for name, call in VIDEO_FAMILIES:
         pipe = meta_pipeline(name)
         for method in methods:
-            args, config = pipe.resolve_call(prompt="a fox", method=method, **call)
+            args, config = _resolve(pipe, method, search, dict(prompt="a fox", **call))
             frames = (args.num_frames - 1) // pipe.vae_scale_factor_temporal + 1
             s = pipe.vae_scale_factor_spatial
             h, w = args.height // s, args.width // s
@@ -132,13 +143,24 @@ def print_plans(rows: list[dict], title: str) -> None:
 def main(argv=None):
     parser = benchmark_parser(__doc__)
     parser.add_argument("--kind", nargs="+", default=["panorama", "video"], choices=["panorama", "video"])
+    parser.add_argument(
+        "--preset", default=None, choices=PRESETS, help="the cdgs row's config (default: the pipeline's)"
+    )
+    parser.add_argument("--set", dest="sets", nargs="*", default=[], metavar="FIELD=VALUE")
     args = parser.parse_args(argv)
+    search = None
+    if args.preset or args.sets:
+        try:
+            changes = {k: _field_value(k, v) for k, _, v in (item.partition("=") for item in args.sets)}
+            search = CDGSConfig.preset(args.preset or "panorama", **changes)
+        except (TypeError, ValueError) as error:
+            parser.error(str(error))
     out = {}
     if "panorama" in args.kind:
-        out["panorama"] = panorama_plans()
+        out["panorama"] = panorama_plans(search=search)
         print_plans(out["panorama"], "Flow-matching panoramas at their real default sizes (window evaluations)")
     if "video" in args.kind:
-        out["video"] = video_plans()
+        out["video"] = video_plans(search=search)
         print_plans(out["video"], "Wan and LTX-Video long videos (window evaluations)")
     return out
 

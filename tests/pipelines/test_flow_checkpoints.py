@@ -4,9 +4,11 @@ fixture to its real architecture, and every pipeline's checks pass at the family
 window plan the family should get."""
 
 import pytest
+import torch
 
+from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.family_plans import panorama_plans, video_plans
-from cdgs_gen.testing import meta_pipeline
+from cdgs_gen.testing import checkpoint_pipeline, meta_pipeline
 
 
 def _params(model) -> int:
@@ -74,3 +76,31 @@ def test_real_size_checks_refuse_what_the_real_model_cannot_take(name):
         pipe.validate_call(prompt="x", height=1024, width=4100)
     with pytest.raises(ValueError, match="`window_size` 600 latent px is wider than the panorama"):
         pipe.validate_call(prompt="x", height=1024, width=4096, window_size=600)
+
+
+def test_the_unet_and_cogvideox_families_plan_at_their_real_sizes():
+    """SD 2 base at 512x4608 px: a 64 x 576 latent, 64-px windows at stride 32 (17 windows); SDXL at 1024x4096 px:
+    128-px windows at stride 64 (7); CogVideoX-5B at 349 frames: 88 latent frames, 13-frame windows at stride 7 (12).
+    MultiDiffusion's count is windows x steps; the short search's stays within 3x it."""
+    short = CDGSConfig.short_search()
+    plans = {(r["checkpoint"], r["method"]): r for r in panorama_plans(search=short)}
+    for name, plan in (("sd2_base", (64, 32, 17)), ("sdxl_base", (128, 64, 7))):
+        md, cdgs = plans[(name, "multidiffusion")], plans[(name, "cdgs")]
+        assert (md["window"], md["stride"], md["windows"]) == plan
+        assert sum(md["evaluations"].values()) == plan[2] * md["steps"]
+        assert sum(cdgs["evaluations"].values()) <= 3 * sum(md["evaluations"].values())
+    videos = {(r["checkpoint"], r["method"], r["size"].split()[0]): r for r in video_plans(search=short)}
+    cog = videos[("cogvideox_5b", "multidiffusion", "349")]
+    assert (cog["latent"].split("x")[0], cog["window"], cog["stride"], cog["windows"]) == ("88", 13, 7, 12)
+    assert sum(cog["evaluations"].values()) == 12 * cog["steps"]
+    one = videos[("cogvideox_5b", "cdgs", "49")]
+    assert one["evaluations"] == {"sample": one["steps"]}  # one native clip: the parent's sampler
+
+
+def test_checkpoint_pipeline_builds_random_weights_on_a_device_with_overrides():
+    pipe = checkpoint_pipeline("wan21_t2v_1_3b", device="cpu", transformer_overrides={"num_layers": 1})
+    assert len(pipe.transformer.blocks) == 1 and pipe.transformer.device.type == "cpu"
+    weight = next(pipe.transformer.blocks[0].parameters())
+    assert torch.isfinite(weight).all() and weight.std() > 0  # diffusers' initialisation, not an empty tensor
+    with pytest.raises(ValueError, match="`name` 'nope' must be one of|`name` must be one of"):
+        checkpoint_pipeline("nope")
