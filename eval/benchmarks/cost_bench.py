@@ -1,0 +1,146 @@
+"""What a search costs and what it keeps: the default beside the short search, against multidiffusion, every world.
+
+    python -m cdgs_gen.eval.benchmarks.cost_bench [--seeds 20] [--variants ...] [--worlds ...] [--lengths 1 2 4]
+        [--rows default short_search] [--set row:field=value ...] [--out runs/cost]
+    python -m cdgs_gen.eval.benchmarks.cost_bench --summarize runs/a/results.json runs/b/results.json
+
+Per world variant and length (:mod:`~cdgs_gen.eval.benchmarks.length_bench`'s worlds and checkers), one batched
+pipeline call per row on the same seeds:
+
+* ``default``: the package default (the population at every level, every candidate harmonised and ranked again);
+* ``short_search``: :meth:`CDGSConfig.short_search` (the population searches on a fifth of the levels, the winner
+  rendered at every level by the harmonisation pass);
+* ``multidiffusion``: the cost unit, one candidate (its window evaluations and its CPU seconds per sample).
+
+Each cell gives one style / every crop in distribution (stride 1, strict) / decoded seam ratio (pooled; the world's
+own lone samples' beside it in ``lone seam``), then window evaluations and CPU seconds as multiples of
+multidiffusion's, measured in the same run (candidates batched, so seconds follow evaluations). ``--set
+short_search:harmonize_resample=1`` changes one field of one row (``default`` likewise).
+
+Writes results.json and results.md; prints the table.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from cdgs_gen import CDGSConfig
+from cdgs_gen.config import _field_value
+from cdgs_gen.eval.benchmarks.common import benchmark_parser
+from cdgs_gen.eval.benchmarks.length_bench import VARIANTS, WORLDS, Runner, base_world, length_label, single, world_key
+
+ROWS = ("default", "short_search")
+JUDGED = ("one_style", "every_offset", "seam", "lone_seam", "coherence")
+
+
+def row_config(name: str, changes: dict) -> CDGSConfig:
+    """The config of row ``name`` with ``changes`` (field -> value) on top."""
+    base = CDGSConfig.short_search if name == "short_search" else CDGSConfig.panorama
+    return base(**changes)
+
+
+def measure(runner: Runner, world: str, mult: int, variant: str, seeds: int, rows: dict) -> dict:
+    """Every row on the same seeds, with multidiffusion's evaluations and seconds per sample as the unit."""
+    md = runner.run(world, mult, single("multidiffusion"), seeds, variant=variant)
+    out = {"multidiffusion": {k: md[k] for k in (*JUDGED, "nfe", "seconds")}}
+    for name, config in rows.items():
+        r = runner.run(world, mult, config, seeds, variant=variant)
+        out[name] = {k: r[k] for k in (*JUDGED, "nfe", "nfe_by_phase", "seconds", "config")}
+        out[name]["nfe_ratio"] = r["nfe"] / md["nfe"]
+        out[name]["seconds_ratio"] = r["seconds"] / md["seconds"]
+    return out
+
+
+def to_markdown(results: dict) -> str:
+    names = [n for n in results["row_names"] if n != "multidiffusion"]
+    head = " | ".join(f"{n}: style / every offset / seam | NFE x MD | s x MD" for n in names)
+    lines = [
+        f"Command: `{results['command']}`",
+        "",
+        "Each row cell: one style / every crop in distribution (stride 1, strict) / decoded seam ratio (pooled), then "
+        "window evaluations and CPU seconds per sample as multiples of multidiffusion's in the same run.",
+        "",
+        f"| world | length | lone seam | {head} |",
+        "|---|---|---|" + "---|---|---|" * len(names),
+    ]
+    for key, by_length in results["rows"].items():
+        for mult, r in by_length.items():
+            cells = []
+            for n in names:
+                c = r[n]
+                cells.append(
+                    f"{c['one_style']:.2f} / {c['every_offset']:.2f} / {c['seam']:.2f} | {c['nfe_ratio']:.2f} | "
+                    f"{c['seconds_ratio']:.2f}"
+                )
+            label = length_label(base_world(key), int(mult))
+            lines.append(f"| {key} | {label} | {r[names[0]]['lone_seam']:.2f} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
+def parse_sets(items: list[str], rows: list[str]) -> dict[str, dict]:
+    """``row:field=value`` items -> {row: {field: value}} (values read as JSON first)."""
+    changes: dict[str, dict] = {r: {} for r in rows}
+    for item in items:
+        head, _, value = item.partition("=")
+        row, _, field = head.partition(":")
+        if row not in changes or not field or not value:
+            raise ValueError(f"`--set` takes row:field=value with row one of {rows}, got {item!r}.")
+        changes[row][field] = _field_value(field, value)
+    return changes
+
+
+def main(argv=None) -> dict:
+    parser = benchmark_parser(__doc__)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
+    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    parser.add_argument("--set", dest="sets", nargs="*", default=[], metavar="ROW:FIELD=VALUE")
+    parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
+    parser.add_argument("--out", type=Path, default=Path("runs/cost"))
+    parser.add_argument("--summarize", type=Path, nargs="+", help="one table from saved results.json (merged)")
+    args = parser.parse_args(argv)
+    if args.summarize:
+        merged: dict = {"rows": {}, "commands": []}
+        for path in args.summarize:
+            data = json.loads(Path(path).read_text())
+            merged["rows"].update(data["rows"])
+            merged["commands"].append(data["command"])
+            merged["row_names"] = data["row_names"]
+        merged["command"] = "`; `".join(merged["commands"])
+        print(to_markdown(merged))
+        return merged
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    try:
+        changes = parse_sets(args.sets, args.rows)
+        rows = {name: row_config(name, changes[name]) for name in args.rows}
+    except (TypeError, ValueError) as error:
+        parser.error(str(error))
+    args.out.mkdir(parents=True, exist_ok=True)
+    runner = Runner(lone=args.lone)
+    given = argv if argv is not None else sys.argv[1:]
+    results: dict = {"command": ("python -m cdgs_gen.eval.benchmarks.cost_bench " + " ".join(given)).strip()}
+    results["row_names"] = ["multidiffusion", *args.rows]
+    results["rows"] = {}
+    for variant in args.variants:
+        for world in args.worlds:
+            key = world_key(world, variant)
+            results["rows"][key] = {}
+            for mult in tqdm(args.lengths, desc=key):
+                results["rows"][key][str(mult)] = measure(runner, world, mult, variant, args.seeds, rows)
+                (args.out / "results.partial.json").write_text(json.dumps(results, indent=2))
+    table = to_markdown(results)
+    (args.out / "results.md").write_text(table)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    print(table)
+    return results
+
+
+if __name__ == "__main__":
+    main()
