@@ -1,7 +1,7 @@
 """The paper's toy chain: success rate against horizon for multidiffusion / resample / cdgs.
 
     python -m cdgs_gen.eval.benchmarks.toy_chain [--trials 100] [--horizons 4 7 10 15 20] [--json out.json] \
-        [--plot out.png]
+        [--plot out.png] [--methods ...] [--set "short:field=value" ...]
 
 Exact-score pair factors (see :mod:`cdgs_gen.toy.chain`), cosine schedule, T=50 DDIM with eta=1, start and goal
 anchored at 0. A trial succeeds when every middle value is within 0.3 of +-0.75 with one sign throughout and both
@@ -24,7 +24,8 @@ from cdgs_gen.toy import ToyChain
 
 # name -> config. "cdgs (paper)" is the paper's panorama table (k_e=0.2, k_p=0.5, U_T=10, P=T/2); "cdgs-end" the toy
 # appendix's setting: prune until the end with U_T=30, and invert only the first 10% of the schedule (P=5); "cdgs" the
-# package default (windows in sequence, B=4, K=2, P=3).
+# package default (windows in sequence, B=4, K=2, P=3); "short" CDGSConfig.short_search (``--set short:field=value``
+# changes one of its fields, any row likewise).
 METHODS: dict[str, dict] = {
     "multidiffusion": {"method": "multidiffusion", "num_candidates": 1},
     "resample": {"method": "resample", "num_candidates": 1},
@@ -32,6 +33,7 @@ METHODS: dict[str, dict] = {
     "cdgs (paper)": {"preset": "paper_panorama"},
     "cdgs-end": {"preset": "paper_panorama", "pruning_end": 1.0, "max_resample": 30, "inversion_steps": 5},
     "cdgs": {"preset": "panorama"},
+    "short": {"preset": "short_search"},
 }
 
 
@@ -79,7 +81,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     parser.add_argument("--plot", type=Path, default=Path("toy_chain.png"), help="PNG plot path ('' to skip)")
+    parser.add_argument("--set", dest="sets", nargs="*", default=[], metavar="ROW:FIELD=VALUE")
     args = parser.parse_args(argv)
+    from cdgs_gen.eval.benchmarks.cost_bench import parse_sets
+
+    try:
+        changes = parse_sets(args.sets, list(METHODS))
+    except (TypeError, ValueError) as error:
+        parser.error(str(error))
+    methods = {name: {**METHODS[name], **changes[name]} for name in METHODS}
     if args.trials < 1:
         parser.error(f"--trials must be >= 1, got {args.trials}")
     if any(h < 3 for h in args.horizons):
@@ -88,10 +98,10 @@ def main(argv: list[str] | None = None) -> dict:
     results: dict[str, dict[int, dict]] = {m: {} for m in args.methods}
     jobs = [(m, h) for m in args.methods for h in args.horizons]
     for method, horizon in tqdm(jobs, desc="toy chain"):
-        results[method][horizon] = run_chain(horizon, METHODS[method], args.trials, args.seed)
+        results[method][horizon] = run_chain(horizon, methods[method], args.trials, args.seed)
 
     header = f"{'method':<16}" + "".join(f"{'H=' + str(h):>9}" for h in args.horizons)
-    print(f"\nsuccess rate over {args.trials} chains (T=50 DDIM eta=1, B=10 for cdgs)")
+    print(f"\nsuccess rate over {args.trials} chains (T=50 DDIM eta=1)")
     print(header)
     for method in args.methods:
         print(f"{method:<16}" + "".join(f"{results[method][h]['success_rate']:>9.2f}" for h in args.horizons))
@@ -107,7 +117,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
 
     payload = {
-        "settings": {"trials": args.trials, "seed": args.seed, "steps": 50, "eta": 1.0, "methods": METHODS},
+        "settings": {"trials": args.trials, "seed": args.seed, "steps": 50, "eta": 1.0, "methods": methods},
         "results": {
             m: {str(h): {k: v for k, v in r.items() if k != "plans"} for h, r in by_h.items()}
             for m, by_h in results.items()
@@ -116,7 +126,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(payload, indent=2))
-    if args.plot and str(args.plot):
+    if args.plot and str(args.plot) not in ("", "."):
         _plot(results, args.horizons, args.plot)
     return payload
 

@@ -37,3 +37,21 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
     assert saved["results"]["cdgs (paper)"]["8"]["nfe_per_plan"] > 10 * md
     assert 4 * md * 6 / 7 < saved["results"]["cdgs"]["8"]["nfe_per_plan"] < 8 * md
     assert out_png.stat().st_size > 10_000 and out_png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_toy_chain_set_changes_one_rows_config_and_refuses_an_unknown_row(capsys):
+    import pytest
+
+    def nfe(*sets):
+        args = ["--trials", "2", "--horizons", "6", "--methods", "short", "--plot", "", "--set", *sets]
+        payload = toy_chain.main(args)
+        return payload, payload["results"]["short"]["6"]["nfe_per_plan"]
+
+    preset, four = nfe()
+    assert preset["settings"]["methods"]["short"] == {"preset": "short_search"}
+    changed, two = nfe("short:num_candidates=2")
+    assert changed["settings"]["methods"]["short"]["num_candidates"] == 2
+    assert two < four  # half the population searches: fewer window evaluations per plan
+    with pytest.raises(SystemExit):
+        toy_chain.main(["--trials", "2", "--horizons", "6", "--set", "nope:num_candidates=2"])
+    assert "row one of" in capsys.readouterr().err
