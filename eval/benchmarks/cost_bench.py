@@ -22,16 +22,19 @@ Writes results.json and results.md; prints the table.
 
 from __future__ import annotations
 
-import json
 import sys
-from pathlib import Path
-
-from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig
 from cdgs_gen.config import _field_value
-from cdgs_gen.eval.benchmarks.common import benchmark_parser
-from cdgs_gen.eval.benchmarks.length_bench import VARIANTS, WORLDS, Runner, base_world, length_label, single, world_key
+from cdgs_gen.eval.benchmarks.length_bench import (
+    Runner,
+    base_world,
+    length_label,
+    merge_saved,
+    run_world_grid,
+    single,
+    world_grid_parser,
+)
 
 ROWS = ("default", "short_search")
 JUDGED = ("one_style", "every_offset", "seam", "lone_seam", "coherence")
@@ -94,25 +97,12 @@ def parse_sets(items: list[str], rows: list[str]) -> dict[str, dict]:
 
 
 def main(argv=None) -> dict:
-    parser = benchmark_parser(__doc__)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
-    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser = world_grid_parser(__doc__, "runs/cost")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     parser.add_argument("--set", dest="sets", nargs="*", default=[], metavar="ROW:FIELD=VALUE")
-    parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
-    parser.add_argument("--out", type=Path, default=Path("runs/cost"))
-    parser.add_argument("--summarize", type=Path, nargs="+", help="one table from saved results.json (merged)")
     args = parser.parse_args(argv)
     if args.summarize:
-        merged: dict = {"rows": {}, "commands": []}
-        for path in args.summarize:
-            data = json.loads(Path(path).read_text())
-            merged["rows"].update(data["rows"])
-            merged["commands"].append(data["command"])
-            merged["row_names"] = data["row_names"]
-        merged["command"] = "`; `".join(merged["commands"])
+        merged = merge_saved(args.summarize)
         print(to_markdown(merged))
         return merged
     if args.seeds < 1:
@@ -122,24 +112,16 @@ def main(argv=None) -> dict:
         rows = {name: row_config(name, changes[name]) for name in args.rows}
     except (TypeError, ValueError) as error:
         parser.error(str(error))
-    args.out.mkdir(parents=True, exist_ok=True)
     runner = Runner(lone=args.lone)
     given = argv if argv is not None else sys.argv[1:]
     results: dict = {"command": ("python -m cdgs_gen.eval.benchmarks.cost_bench " + " ".join(given)).strip()}
     results["row_names"] = ["multidiffusion", *args.rows]
-    results["rows"] = {}
-    for variant in args.variants:
-        for world in args.worlds:
-            key = world_key(world, variant)
-            results["rows"][key] = {}
-            for mult in tqdm(args.lengths, desc=key):
-                results["rows"][key][str(mult)] = measure(runner, world, mult, variant, args.seeds, rows)
-                (args.out / "results.partial.json").write_text(json.dumps(results, indent=2))
-    table = to_markdown(results)
-    (args.out / "results.md").write_text(table)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    print(table)
-    return results
+    return run_world_grid(
+        args,
+        results,
+        lambda world, mult, variant: measure(runner, world, mult, variant, args.seeds, rows),
+        to_markdown,
+    )
 
 
 if __name__ == "__main__":

@@ -482,6 +482,54 @@ def base_world(key: str) -> str:
     return key.split("/")[0]
 
 
+def world_grid_parser(doc: str, out: str):
+    """The parser of a script that runs one cell per world variant and length with the same seeds and checkers
+    (``ranking_bench``, ``cost_bench``): ``--seeds --lengths --worlds --variants --lone --out --summarize``."""
+    parser = benchmark_parser(doc)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
+    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
+    parser.add_argument("--out", type=Path, default=Path(out))
+    parser.add_argument("--summarize", type=Path, nargs="+", help="one table from saved results.json (merged)")
+    return parser
+
+
+def merge_saved(paths) -> dict:
+    """Saved ``results.json`` files as one: their rows merged, their commands joined (the last file's other keys)."""
+    merged: dict = {}
+    commands = []
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        rows = {**merged.get("rows", {}), **data["rows"]}
+        merged.update(data)
+        merged["rows"] = rows
+        commands.append(data["command"])
+    merged["commands"] = commands
+    merged["command"] = "`; `".join(commands)
+    return merged
+
+
+def run_world_grid(args, results: dict, cell, to_markdown) -> dict:
+    """``cell(world, mult, variant)`` for every world variant and length of ``args`` into ``results["rows"]``, saved
+    after every cell (``results.partial.json``), then written as results.json / results.md and printed."""
+    args.out.mkdir(parents=True, exist_ok=True)
+    results["rows"] = {}
+    for variant in args.variants:
+        for world in args.worlds:
+            key = world_key(world, variant)
+            results["rows"][key] = {}
+            for mult in tqdm(args.lengths, desc=key):
+                results["rows"][key][str(mult)] = cell(world, mult, variant)
+                (args.out / "results.partial.json").write_text(json.dumps(results, indent=2))
+    table = to_markdown(results)
+    (args.out / "results.md").write_text(table)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    print(table)
+    return results
+
+
 def _calibration_line(results: dict, key: str) -> str:
     c = results.get("calibration", {}).get(key)
     if not c:

@@ -23,24 +23,20 @@ Writes results.json and results.md; prints the table.
 from __future__ import annotations
 
 import contextlib
-import json
 import sys
-from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 import cdgs_gen.population as population
-from cdgs_gen.eval.benchmarks.common import benchmark_parser
 from cdgs_gen.eval.benchmarks.length_bench import (
-    VARIANTS,
-    WORLDS,
     Runner,
     base_world,
     default_config,
     length_label,
+    merge_saved,
+    run_world_grid,
     single,
-    world_key,
+    world_grid_parser,
 )
 
 AGGREGATIONS = ("sum", "max")
@@ -129,44 +125,20 @@ def to_markdown(results: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    parser = benchmark_parser(__doc__)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
-    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
-    parser.add_argument("--out", type=Path, default=Path("runs/ranking"))
-    parser.add_argument("--summarize", type=Path, nargs="+", help="one table from saved results.json (merged)")
+    parser = world_grid_parser(__doc__, "runs/ranking")
     args = parser.parse_args(argv)
     if args.summarize:
-        merged: dict = {"rows": {}}
-        for path in args.summarize:
-            data = json.loads(Path(path).read_text())
-            merged["rows"].update(data["rows"])
-            merged.setdefault("commands", []).append(data["command"])
-        merged["command"] = "`; `".join(merged["commands"])
-        table = to_markdown(merged)
-        print(table)
+        merged = merge_saved(args.summarize)
+        print(to_markdown(merged))
         return merged
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
-    args.out.mkdir(parents=True, exist_ok=True)
     runner = Runner(lone=args.lone)
     given = argv if argv is not None else sys.argv[1:]
     results: dict = {"command": ("python -m cdgs_gen.eval.benchmarks.ranking_bench " + " ".join(given)).strip()}
-    results["rows"] = {}
-    for variant in args.variants:
-        for world in args.worlds:
-            key = world_key(world, variant)
-            results["rows"][key] = {}
-            for mult in tqdm(args.lengths, desc=key):
-                results["rows"][key][str(mult)] = compare(runner, world, mult, variant, args.seeds)
-                (args.out / "results.partial.json").write_text(json.dumps(results, indent=2))
-    table = to_markdown(results)
-    (args.out / "results.md").write_text(table)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    print(table)
-    return results
+    return run_world_grid(
+        args, results, lambda world, mult, variant: compare(runner, world, mult, variant, args.seeds), to_markdown
+    )
 
 
 if __name__ == "__main__":
