@@ -421,6 +421,11 @@ class ResamplingScheduler:
     def num_steps(self) -> int:
         return self.adapter.num_steps
 
+    def level(self, i: int) -> int:
+        """The sampling schedule's level of step ``i``: ``i`` itself (a :class:`~cdgs_gen.short_schedule.ShortSchedule`
+        maps its steps onto this schedule's levels)."""
+        return i
+
     @property
     def flow(self) -> bool:
         """Whether the samples are rectified-flow samples ``(1 - s) x0 + s eps`` (the model predicts a velocity)."""

@@ -162,9 +162,9 @@ def _denoise_window(
     """All steps of one window from its starting noise, its held positions inpainted at every level (RePaint);
     the window's clean latents, or None when interrupted."""
     n = scheduler.num_steps
-    # hooks and records see the sampling schedule's own step index (a short schedule's level ``i`` is level
-    # ``scheduler.level(i)`` of the full one)
-    level = getattr(scheduler, "level", lambda i: i)
+    # hooks see the sampling schedule's own step index (a short schedule's step ``i`` is level ``scheduler.level(i)``
+    # of the full one)
+    level = scheduler.level
     x = window.anchor.inpaint(canvas.noise[window.where], 0, scheduler, generator)
     scheduler.reset_history()
     hooks.schedule_started(0)
