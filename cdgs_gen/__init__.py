@@ -5,45 +5,59 @@ transformer or text encoder.
 """
 
 from . import _quiet  # noqa: F401  (first: before anything imports diffusers)
-from .compositor import EvaluationStats, WindowCompositor, WindowRows
-from .config import METHODS, CDGSConfig, ResolvedSearch, check_knobs_act, resolve_search, search_from_options
-from .parallel import PARALLEL_MODES, SearchGroup, join_process_group, leave_process_group
-from .population import Anchors, SearchHooks, SearchResult, StepRecord, score_candidates
-from .pruning import aggregate_scores, inversion_curvature, refill_counts, refill_index
-from .resampling import (
-    ResamplingScheduler,
-    check_eta_supported,
-    check_scheduler_supported,
-    convert_model_output,
-    flow_sigma,
-    model_input_scale,
-    resample_count,
-    supported_scheduler_names,
-)
-from .search import guided_search
-from .sequential import harmonize
-from .windows import WindowPlan, plan_windows
 
 __version__ = "0.1.0"
 
-# The pipelines import diffusers' model code; they load on first use so that importing the core stays light.
-_PIPELINES = {
-    "CDGSPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama",
-    "CDGSPanoramaXLPipeline": "cdgs_gen.pipelines.pipeline_cdgs_panorama_xl",
-    "CDGSFluxPanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_flux_panorama",
-    "CDGSSD3PanoramaPipeline": "cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama",
-    "CDGSWanLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_wan_long_video",
-    "CDGSLTXLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video",
-    "CDGSLongVideoPipeline": "cdgs_gen.pipelines.pipeline_cdgs_long_video",
+# Every name loads on first use (PEP 562), so that ``import cdgs_gen`` costs nothing: the command line installs its
+# Ctrl-C / SIGTERM handlers before torch and diffusers load, and ``--help`` answers at once.
+_NAMES = {
+    "compositor": ["EvaluationStats", "WindowCompositor", "WindowRows"],
+    "config": ["METHODS", "CDGSConfig", "ResolvedSearch", "check_knobs_act", "resolve_search", "search_from_options"],
+    "parallel": ["PARALLEL_MODES", "SearchGroup", "join_process_group", "leave_process_group"],
+    "population": ["Anchors", "SearchHooks", "SearchResult", "StepRecord", "score_candidates"],
+    "pruning": ["aggregate_scores", "inversion_curvature", "refill_counts", "refill_index"],
+    "resampling": [
+        "ResamplingScheduler",
+        "check_eta_supported",
+        "check_scheduler_supported",
+        "convert_model_output",
+        "flow_sigma",
+        "model_input_scale",
+        "resample_count",
+        "supported_scheduler_names",
+    ],
+    "search": ["guided_search"],
+    "sequential": ["harmonize"],
+    "windows": ["WindowPlan", "plan_windows"],
+    # the pipelines import diffusers' model code
+    "pipelines.pipeline_cdgs_panorama": ["CDGSPanoramaPipeline"],
+    "pipelines.pipeline_cdgs_panorama_xl": ["CDGSPanoramaXLPipeline"],
+    "pipelines.pipeline_cdgs_flux_panorama": ["CDGSFluxPanoramaPipeline"],
+    "pipelines.pipeline_cdgs_sd3_panorama": ["CDGSSD3PanoramaPipeline"],
+    "pipelines.pipeline_cdgs_wan_long_video": ["CDGSWanLongVideoPipeline"],
+    "pipelines.pipeline_cdgs_ltx_long_video": ["CDGSLTXLongVideoPipeline"],
+    "pipelines.pipeline_cdgs_long_video": ["CDGSLongVideoPipeline"],
 }
+_HOME = {name: module for module, names in _NAMES.items() for name in names}
 
 
 def __getattr__(name: str):
-    if name in _PIPELINES:
-        import importlib
+    import importlib
 
-        return getattr(importlib.import_module(_PIPELINES[name]), name)
+    if name in _HOME:
+        value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+        globals()[name] = value  # looked up once
+        return value
+    try:  # a submodule (``cdgs_gen.config`` after ``import cdgs_gen``), as before the names became lazy
+        return importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as error:
+        if error.name != f"{__name__}.{name}":
+            raise
     raise AttributeError(f"module 'cdgs_gen' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOME))
 
 
 __all__ = [

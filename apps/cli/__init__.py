@@ -23,15 +23,47 @@ exit code 2 before the model loads or the output folder is made.
 
 The package, by stage: :mod:`.prompts` (prompt files, anchors, seeds, items), :mod:`.loading` (pipeline, scheduler,
 memory), :mod:`.generate` (one item: its arguments, key and file), :mod:`.store` (the output folder: atomic writes,
-manifest, claims), :mod:`.processes` (rank, collectives) and :mod:`.main` (the parser and the run).
+manifest, claims), :mod:`.processes` (rank, collectives), :mod:`.interrupts` (Ctrl-C and
+SIGTERM) and :mod:`.command` (the parser and the run).
 """
 
-from .errors import CLIError
-from .generate import PANORAMA_METHODS, VIDEO_METHODS, candidate_seed, generate_item, item_key, key_arguments
-from .loading import DECODE_BYTES, SEARCH_COPIES, check_memory, load_pipeline, memory_needed
-from .main import build_parser, main, run
-from .prompts import Item, PromptLine, build_items, parse_prompt_file, parse_seeds, shard
-from .store import CLAIMS, atomic_path, claim, finished_ids, release
+from __future__ import annotations
+
+# The names load on first use (PEP 562): the entry point below installs the Ctrl-C / SIGTERM handlers before torch,
+# diffusers and the pipelines load (seconds), so an interrupt at start-up is one line too.
+_NAMES = {
+    "errors": ["CLIError"],
+    "generate": ["PANORAMA_METHODS", "VIDEO_METHODS", "candidate_seed", "generate_item", "item_key", "key_arguments"],
+    "loading": ["DECODE_BYTES", "SEARCH_COPIES", "check_memory", "load_pipeline", "memory_needed"],
+    "command": ["build_parser", "run"],
+    "prompts": ["Item", "PromptLine", "build_items", "parse_prompt_file", "parse_seeds", "shard"],
+    "store": ["CLAIMS", "atomic_path", "claim", "finished_ids", "release"],
+}
+_HOME = {name: module for module, names in _NAMES.items() for name in names}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``cdgs-gen``: returns the exit code (0 done, 2 a refused input, 130 / 143 interrupted by Ctrl-C / SIGTERM)."""
+    from . import interrupts
+
+    previous = interrupts.install()
+    try:
+        from .command import main as command_main
+    except interrupts.Interrupted as error:  # while the libraries load: nothing started
+        print(interrupts.message(error), flush=True, file=__import__("sys").stderr)
+        return error.exit_code
+    finally:
+        interrupts.restore(previous)
+    return command_main(argv)
+
+
+def __getattr__(name: str):
+    import importlib
+
+    if name in _HOME:
+        return getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "CLAIMS",

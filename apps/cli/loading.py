@@ -63,6 +63,30 @@ DEMO_DEFAULTS = {
 }
 
 
+# What the bundled demo models can make: each denoises windows of one fixed size (a Gaussian mixture over exactly
+# those values), so a panorama is 64 px high and a video's frames are 64 x 64 px; checked before anything loads.
+DEMO_FIXED = {"panorama": {"height": 64}, "video": {"height": 64, "width": 64}}
+
+
+def check_demo_sizes(kind: str, args, lines, prompts: Path) -> None:
+    """Refuses, before loading, a flag or a prompt-file line asking the demo model for a size it cannot make."""
+    what = "64-px-high panoramas" if kind == "panorama" else "64 x 64 px frames"
+    for name, allowed in DEMO_FIXED[kind].items():
+        flag = getattr(args, name, None)
+        if flag is not None and flag != allowed:
+            raise CLIError(
+                f"--{name} {flag}: the bundled demo model makes {what} only ({name} {allowed}); leave --{name} out "
+                "or pass --model."
+            )
+        for line in lines:
+            value = line.overrides.get(name)
+            if value is not None and value != allowed:
+                raise CLIError(
+                    f"{prompts}:{line.line}: {name!r} {value!r}: the bundled demo model makes {what} only ({name} "
+                    f"{allowed}); remove {name!r} from that line or pass --model."
+                )
+
+
 def model_family(kind: str, model: str, revision: str | None) -> Family:
     """The family of ``model`` from its ``model_index.json`` (read before any weight); a family this command does not
     serve, or one the package has no pipeline for, is refused in one line naming the supported ones."""

@@ -9,12 +9,13 @@ import signal
 
 def crash_point(name: str) -> None:
     """Test hook: ``CDGS_GEN_KILL_AT=<name>`` makes the process SIGKILL itself here (the kill -9 tests); with
-    ``CDGS_GEN_KILL_RANK=<r>`` only process ``r`` of a group does."""
+    ``CDGS_GEN_KILL_RANK=<r>`` only process ``r`` of a group does; ``CDGS_GEN_KILL_SIGNAL=INT|TERM`` sends that signal
+    instead (the interrupt tests: Ctrl-C, a scheduler's SIGTERM)."""
     if os.environ.get("CDGS_GEN_KILL_AT") != name:
         return
     rank = os.environ.get("CDGS_GEN_KILL_RANK")
     if rank is None or int(rank) == process_rank():
-        os.kill(os.getpid(), signal.SIGKILL)
+        os.kill(os.getpid(), getattr(signal, "SIG" + os.environ.get("CDGS_GEN_KILL_SIGNAL", "KILL")))
 
 
 def collective(what: str, run):

@@ -99,6 +99,20 @@ def _alive(pid) -> bool:
     return True
 
 
+def drop_own(out: Path) -> None:
+    """Removes this process's claims and partial files (an interrupted run: a signal may land between a claim and the
+    ``finally`` that releases it), then the claims folder if it is empty."""
+    me = {"pid": os.getpid(), "host": socket.gethostname()}
+    for path in (out / CLAIMS).glob("*.claim") if (out / CLAIMS).is_dir() else []:
+        with contextlib.suppress(OSError, json.JSONDecodeError):
+            if json.loads(path.read_text() or "{}") == me:
+                path.unlink()
+    for partial in out.glob(f".*.{_owner()}.*.partial.*") if out.is_dir() else []:
+        with contextlib.suppress(OSError):
+            partial.unlink()
+    remove_empty_claims(out)
+
+
 def clean_stale_claims(out: Path) -> None:
     """Removes claims whose process is gone (a kill -9 between claiming and releasing)."""
     for path in (out / CLAIMS).glob("*.claim") if (out / CLAIMS).is_dir() else []:

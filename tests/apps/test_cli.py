@@ -154,6 +154,52 @@ def test_bad_input_is_one_line_and_exit_code_2_before_any_work(tmp_path, capsys,
     assert not (out / "manifest.jsonl").exists()
 
 
+@pytest.mark.parametrize(
+    ("kind", "line", "flags", "match"),
+    [
+        (
+            "panorama",
+            '{"prompt": "a sky", "height": 128}',
+            [],
+            r"p\.jsonl:1: 'height' 128: the bundled demo model makes 64-px",
+        ),
+        ("panorama", '{"prompt": "a sky"}', ["--height", "96"], r"--height 96: the bundled demo model makes 64-px"),
+        ("video", '{"prompt": "a fox"}', ["--width", "96"], r"--width 96: the bundled demo model makes 64 x 64"),
+    ],
+)
+def test_a_size_the_demo_model_cannot_make_is_refused_before_it_loads(
+    tmp_path, capsys, monkeypatch, kind, line, flags, match
+):
+    """The demo models denoise windows of one fixed size: a jsonl line (or a flag) asking for another height is
+    refused naming the file and line, before the model loads (it used to end in a traceback from the model)."""
+    import cdgs_gen.apps.cli.command as command
+
+    def not_loaded(*args, **kwargs):
+        raise AssertionError("the model was loaded")
+
+    monkeypatch.setattr(command, "load_pipeline", not_loaded)
+    prompts = _write(tmp_path / "p.jsonl", line + "\n")
+    out = tmp_path / "out"
+    assert cli.main([kind, "--prompts", str(prompts), "--out", str(out), *flags, *FAST]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert __import__("re").search(match, err), err
+    assert not out.exists()
+
+
+def test_the_top_level_help_says_what_the_tool_does_and_version_prints_the_version(capsys):
+    import cdgs_gen
+
+    assert cli.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "panoramas and videos from a prompt file" in text
+    assert "The command line: the parser" not in text  # no module docstring for users
+    for kind in ("panorama", "video", "app"):
+        assert f"cdgs-gen {kind}" in text
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"cdgs-gen {cdgs_gen.__version__}"
+
+
 def test_missing_prompt_file_and_unwritable_output(tmp_path, capsys):
     assert cli.main(["panorama", "--prompts", str(tmp_path / "none.txt"), "--out", str(tmp_path / "o")]) == 2
     assert "does not exist" in capsys.readouterr().err

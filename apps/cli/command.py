@@ -4,6 +4,8 @@ together, the final wait)."""
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 from pathlib import Path
 
@@ -11,6 +13,7 @@ from cdgs_gen.apps.manifest import MANIFEST
 from cdgs_gen.config import PRESETS
 from cdgs_gen.resampling import SCHEDULER_CHOICES
 
+from . import interrupts
 from .errors import CLIError
 from .generate import (
     PANORAMA_METHODS,
@@ -22,7 +25,8 @@ from .generate import (
     search_pairs,
     validate,
 )
-from .loading import DEMO_DEFAULTS, check_device, choose_scheduler, load_pipeline, model_family
+from .interrupts import PROGRESS, deferred
+from .loading import DEMO_DEFAULTS, check_demo_sizes, check_device, choose_scheduler, load_pipeline, model_family
 from .processes import collective, crash_point, process_rank
 from .prompts import Item, build_items, check_generation_args, parse_prompt_file, parse_seeds, shard
 from .store import (
@@ -31,6 +35,7 @@ from .store import (
     claim,
     clean_partials,
     clean_stale_claims,
+    drop_own,
     finished_ids,
     finished_rows,
     make_out,
@@ -46,9 +51,28 @@ class _OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"cdgs-gen: error: {self.prog}: {message}\n")
 
 
+DESCRIPTION = """\
+Long, coherent panoramas and videos from a prompt file, with Compositional Diffusion with Guided Search (CDGS) on
+a diffusers model (Stable Diffusion, SDXL, FLUX.1, SD3.5; CogVideoX, Wan, LTX-Video). One output per (prompt line,
+seed), written with a manifest; rerunning the same command resumes where a run stopped.
+
+  cdgs-gen panorama --prompts prompts/demo_panorama.txt --out runs/demo     # the bundled demo model, offline
+  cdgs-gen panorama --prompts prompts/panorama.txt --model stabilityai/stable-diffusion-2-base --out runs/pano
+  cdgs-gen video --prompts prompts/video.jsonl --model zai-org/CogVideoX-2b --num-frames 349 --out runs/video
+  accelerate launch -m cdgs_gen.apps.cli panorama ...                       # over every GPU and node
+  cdgs-gen app                                     # the web page (pip install "cdgs-gen[app]")
+
+'cdgs-gen panorama --help' and 'cdgs-gen video --help' list each kind's options."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog="cdgs-gen", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="kind", required=True)
+    from cdgs_gen import __version__
+
+    parser = _OneLineParser(
+        prog="cdgs-gen", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--version", action="version", version=f"cdgs-gen {__version__}")
+    sub = parser.add_subparsers(dest="kind", required=True, metavar="{panorama,video,app}")
     for kind in ("panorama", "video"):
         p = sub.add_parser(kind, help=f"generate {kind}s from a prompt file")
         p.add_argument("--prompts", type=Path, required=True, help=".txt (one prompt a line) or .jsonl")
@@ -124,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
             action="store_true",
             help="let jsonl anchor files (image, video, keyframes) be absolute paths outside the prompt file's folder",
         )
+    # dispatched in main() before parsing (its own parser); listed here for --help
+    sub.add_parser("app", help="the web page (pip install \"cdgs-gen[app]\"; 'cdgs-gen app --help')")
     return parser
 
 
@@ -194,9 +220,12 @@ def run(argv: list[str] | None = None) -> int:
     kind = args.kind
     family = None if args.model is None else model_family(kind, args.model, args.revision)
     lines = parse_prompt_file(args.prompts, kind, args.allow_absolute_paths)
+    if family is None:
+        check_demo_sizes(kind, args, lines, args.prompts)
     seeds = parse_seeds(args.seeds)
     base = _defaults(kind, args, DEMO_DEFAULTS[kind] if family is None else family.defaults)
     items = build_items(lines, seeds, base)
+    PROGRESS.item_ids = {item.id for item in items}
     for item in items:
         check_generation_args(item.args, lambda name, item=item: f"item {item.id}: {name}")
         resolve_item(kind, item)
@@ -212,6 +241,7 @@ def run(argv: list[str] | None = None) -> int:
     state = PartialState(cpu=args.device == "cpu")
     if args.parallel != "items" and state.num_processes == 1:
         print(f"cdgs-gen: --parallel {args.parallel} on one process: nothing to split, each item runs whole.")
+    PROGRESS.stage = "loading the model"
     pipe, model_id, revision = load_pipeline(kind, args.model, args.dtype, args.revision, family)
     choose_scheduler(pipe, kind, args.scheduler, family)
     validate(pipe, kind, items, args)
@@ -233,6 +263,7 @@ def run(argv: list[str] | None = None) -> int:
 
     if state.is_local_main_process:  # each item's planned window evaluations, before its bar (one line per item)
         _show_planned_cost()
+    PROGRESS.stage, PROGRESS.out = "preparing the output folder", args.out
     if state.is_main_process:
         make_out(args.out)
         clean_partials(args.out)
@@ -240,6 +271,7 @@ def run(argv: list[str] | None = None) -> int:
     collective("waiting for process 0 to prepare the output folder", state.wait_for_everyone)
     from cdgs_gen.parallel import leave_process_group
 
+    PROGRESS.stage = "generating"
     try:
         code = _run_items(pipe, kind, items, args, state, device, model_id, revision)
     except BaseException:
@@ -294,15 +326,18 @@ def _run_items(pipe, kind: str, items: list[Item], args, state, device: str, mod
         if item.id in finished_ids(args.out):
             release(args.out, item.id)
             continue
-        crash_point("claimed")
+        PROGRESS.current = item.id
         try:
+            crash_point("claimed")
             row = generate_item(pipe, kind, item, args, device, args.out, model_id, revision)
-            append_manifest(args.out, row)
+            with deferred():  # a signal here waits for the line to be whole
+                append_manifest(args.out, row)
         except OSError as error:
             raise CLIError(f"cannot write {item.id} into {args.out}: {error.strerror or error}.") from None
         finally:
             crash_point("appended")
             release(args.out, item.id)
+        PROGRESS.current = None  # left set when a signal stops the item: the interrupt's line names it
     return _finish_run(state, args, ids, items)
 
 
@@ -341,15 +376,18 @@ def _run_items_together(pipe, kind: str, todo: list[Item], args, device: str, mo
             collective(f"agreeing on item {item.id}", lambda: dist.broadcast_object_list(go, src=0))
             if not go[0]:
                 continue
+            PROGRESS.current = item.id
             row = generate_item(pipe, kind, item, args, device, args.out, model_id, revision)
             crash_point("item-generated")  # process 0 writes the manifest line while the others go on
             if main:
-                append_manifest(args.out, row)
+                with deferred():
+                    append_manifest(args.out, row)
         except OSError as error:
             raise CLIError(f"cannot write {item.id} into {args.out}: {error.strerror or error}.") from None
         finally:  # a failed item (a lost peer included) releases its claim
             if claimed:
                 release(args.out, item.id)
+        PROGRESS.current = None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -360,8 +398,18 @@ def main(argv: list[str] | None = None) -> int:
         return app_main(argv[1:])
     from cdgs_gen.parallel import ProcessGroupBroke
 
+    previous = interrupts.install()
+    PROGRESS.reset()
     try:
         return run(argv)
+    except (interrupts.Interrupted, KeyboardInterrupt) as error:
+        if isinstance(error, KeyboardInterrupt):  # raised where our handler was not installed (not the main thread)
+            error = interrupts.Interrupted(signal.SIGINT)
+        if PROGRESS.out is not None:  # whatever a finally on the way out could not release
+            drop_own(PROGRESS.out)
+        if os.environ.get("RANK", "0") == "0":  # one line for the job, from its first process
+            print(interrupts.message(error), file=sys.stderr)
+        return error.exit_code
     except SystemExit as exit_:  # argparse: --help (0) or a one-line usage error (2)
         return int(exit_.code or 0)
     except CLIError as error:
@@ -370,3 +418,5 @@ def main(argv: list[str] | None = None) -> int:
     except ProcessGroupBroke as error:  # a lost peer, in the CLI's collectives or the search's
         print(f"cdgs-gen: error: {error}", file=sys.stderr)
         return 1
+    finally:
+        interrupts.restore(previous)
