@@ -56,12 +56,16 @@ def resolve_backbone(backbone, default_loader, allow_random_weights: bool, what:
     return backbone
 
 
+def torch_hub_checkpoints() -> Path:
+    """The torch hub's checkpoint folder ($TORCH_HOME/hub/checkpoints), where torchvision's weights are looked for."""
+    return Path(os.environ.get("TORCH_HOME", Path.home() / ".cache" / "torch")) / "hub" / "checkpoints"
+
+
 def _search_dirs() -> list[Path]:
     dirs = []
     if os.environ.get(WEIGHTS_ENV):
         dirs.append(Path(os.environ[WEIGHTS_ENV]))
-    torch_home = Path(os.environ.get("TORCH_HOME", Path.home() / ".cache" / "torch"))
-    dirs.append(torch_home / "hub" / "checkpoints")
+    dirs.append(torch_hub_checkpoints())
     return dirs
 
 

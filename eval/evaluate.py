@@ -18,8 +18,6 @@ random ones for a dry run, and every output then says so.
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import os
 import sys
 import warnings
@@ -38,6 +36,7 @@ from .backbones import MissingWeightsError
 from .functional.image import STYLE_AGGREGATIONS
 from .functional.video import IMAGING_QUALITY_MODES
 from .image import IntraLPIPS, IntraStyleLoss, PanoramaCLIPScore
+from .report import METRIC_LABELS, summarise, write_outputs  # noqa: F401  (METRIC_LABELS: re-exported)
 from .video import (
     AestheticQuality,
     BackgroundConsistency,
@@ -48,6 +47,7 @@ from .video import (
     SubjectConsistency,
     TemporalFlickering,
 )
+from .views import check_panorama_sizes, check_video_sizes, fit_views, image_size
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".webp"}
 VIDEO_EXTS = {".mp4", ".gif", ".webm", ".mov", ".avi"}
@@ -77,8 +77,8 @@ class Item:
 @dataclass
 class EvalSettings:
     metrics: tuple[str, ...] = ALL_METRICS
-    crop: int = 512
-    stride: int = 512
+    crop: int | None = None  # None: views as high as the panoramas (SyncDiffusion: 512 on its 512-px panoramas)
+    stride: int | None = None  # None: one view
     style_aggregation: str = "sum"
     clip_views: str = "random"
     clip_seed: int = 2023
@@ -276,62 +276,6 @@ def _applies(metric: str, item: Item) -> bool:
     return metric in kinds and (metric not in NEEDS_PROMPT or bool(item.prompt))
 
 
-def check_panorama_sizes(items: list[Item], settings: EvalSettings) -> None:
-    """Refuses, before any backbone loads, a panorama that a requested view metric cannot score (naming the file):
-    Intra-LPIPS and Intra-Style-L need two views, the random Mean-CLIP-S view a panorama wider than the view."""
-    from .functional.image import crop_starts
-
-    crop, stride = settings.crop, settings.stride
-    for item in items:
-        if item.kind != "panorama":
-            continue
-        h, w = _image_size(item.path)
-        if _applies("clip_score", item) and "clip_score" in settings.metrics and settings.clip_views == "random":
-            if h < crop or w <= crop:
-                raise ValueError(
-                    f"{item.path}: clip_score's random `crop` {crop} px needs a panorama at least that high and wider "
-                    f"than it, got {h}x{w} px; pass a smaller --crop (at most {min(h, w - 1)})."
-                )
-        for metric, (vh, vw) in (("intra_lpips", (h, w)), ("intra_style", (crop, round(w * crop / min(h, w))))):
-            if metric not in settings.metrics:
-                continue
-            if h < crop or w < crop:
-                raise ValueError(
-                    f"{item.path}: {metric}'s `crop` {crop} px is larger than the panorama {h}x{w} px; pass a smaller "
-                    f"--crop (and --stride), e.g. --crop {min(h, w) // 2} --stride {min(h, w) // 2}."
-                )
-            if metric == "intra_style" and h > w:
-                vh, vw = round(h * crop / w), crop
-            if len(crop_starts(vh, crop, stride)) * len(crop_starts(vw, crop, stride)) < 2:
-                raise ValueError(
-                    f"{item.path}: {metric} compares pairs of {crop}-px views, and a {h}x{w} panorama has one; pass "
-                    f"a smaller --crop and --stride (e.g. --crop {min(h, w) // 2} --stride {min(h, w) // 2})."
-                )
-
-
-def check_video_sizes(items: list[Item], settings: EvalSettings) -> None:
-    """Refuses, before any backbone loads, a video whose frames torchvision's RAFT cannot run (dynamic degree)."""
-    if "dynamic_degree" not in settings.metrics:
-        return
-    import imageio.v3 as iio
-
-    from .functional.video import check_raft_size
-
-    for item in items:
-        if item.kind != "video":
-            continue
-        try:
-            h, w = iio.improps(item.path).shape[-3:-1]
-        except Exception as error:  # imageio's plugins raise assorted types for unreadable files
-            raise ValueError(f"{item.path}: not a readable video ({type(error).__name__}: {error}).") from None
-        check_raft_size(int(h), int(w), str(item.path))
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    with Image.open(path) as img:  # the header only
-        return img.height, img.width
-
-
 def evaluate_items(
     items: list[Item], metrics: dict, settings: EvalSettings, rank: int = 0, world_size: int = 1
 ) -> list[dict]:
@@ -354,7 +298,7 @@ def _evaluate_item(index, item, metrics, settings, rank, world_size, rows, progr
     wanted = [m for m in metrics[item.method] if _applies(m, item)]
     if index % world_size != rank:
         if "clip_score" in wanted:  # stay on the single-process crop stream
-            metrics[item.method]["clip_score"].skip(*_image_size(item.path))
+            metrics[item.method]["clip_score"].skip(*image_size(item.path))
         return
     row = {"index": index, "file": str(item.path), "kind": item.kind, "method": item.method, "prompt": item.prompt}
     if item.kind == "panorama":
@@ -376,133 +320,6 @@ def _evaluate_item(index, item, metrics, settings, rank, world_size, rows, progr
             row[name] = float(value)
     rows.append(row)
     progress.update()
-
-
-def summarise(rows: list[dict], metrics, means: dict | None = None) -> dict:
-    """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean. ``means`` (method -> metric ->
-    value, from the metrics' ``compute()``: VBench's weighting, reduced over every process) gives the means; without
-    it they are the plain mean of the per-file values. std is over the per-file values."""
-    by_method: dict = defaultdict(lambda: defaultdict(list))
-    by_prompt: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
-    for row in rows:
-        for metric in metrics:
-            if metric in row:
-                by_method[row["method"]][metric].append(row[metric])
-                by_prompt[row["method"]][row["prompt"] or ""][metric].append(row[metric])
-
-    def stats(method, metric, values):
-        mean = means[method][metric] if means is not None else float(np.mean(values))
-        std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
-        return {"mean": float(mean), "std": std, "n": len(values)}
-
-    methods = {m: {k: stats(m, k, v) for k, v in d.items()} for m, d in by_method.items()}
-    prompts = {
-        m: {p: {k: float(np.mean(v)) for k, v in d.items()} for p, d in pd.items()} for m, pd in by_prompt.items()
-    }
-    return {"by_method": methods, "by_prompt": prompts}
-
-
-METRIC_LABELS = {
-    "intra_lpips": "Intra-LPIPS (lower better)",
-    "intra_style": "Intra-Style-L (lower better)",
-    "clip_score": "Mean-CLIP-S (higher better)",
-    "subject_consistency": "Subject consistency (higher better)",
-    "background_consistency": "Background consistency, CLIP ViT-B/32 (higher better)",
-    "temporal_flickering": "Temporal flickering (higher better)",
-    "dynamic_degree": "Dynamic degree, share of moving videos (RAFT)",
-    "aesthetic": "Aesthetic quality (higher better)",
-    "imaging_quality": "Imaging quality, MUSIQ-SPAQ / 100 (higher better)",
-    "overall_consistency": "Overall consistency, ViCLIP cosine (higher better)",
-    "frame_clip_score": "Frame CLIP score x100, ViT-B/16 per frame (not VBench's ViCLIP; higher better)",
-}
-
-
-def write_outputs(out: Path, items, rows, summary, settings: EvalSettings) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    metrics = [m for m in settings.metrics if any(m in r for r in rows)]
-    notes = {
-        "intra_style": f"{settings.style_aggregation} over view pairs"
-        + (
-            " (SyncDiffusion's published aggregation: grows with the pair count)"
-            if settings.style_aggregation == "sum"
-            else " (mean over pairs)"
-        ),
-        "clip_score": f"x100 cosine, clamped at 0, {settings.clip_views} {settings.crop}-px view(s), seed "
-        f"{settings.clip_seed}",
-        "views": f"{settings.crop}-px views at stride {settings.stride}",
-    }
-    if settings.allow_random_weights:
-        notes["WARNING"] = "computed on RANDOM backbone weights: not comparable with any published number"
-    payload = {
-        "settings": dict(settings.__dict__),
-        "notes": notes,
-        "files": rows,
-        "summary": summary,
-    }
-    written = [out / "results.json", out / "results.csv", out / "results.md"]
-    written[0].write_text(json.dumps(payload, indent=2))
-    with written[1].open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["file", "kind", "method", "prompt", *metrics])
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: row.get(k, "") for k in writer.fieldnames})
-    lines = []
-    if settings.allow_random_weights:
-        lines += [f"**{notes['WARNING']}**", ""]
-    lines += ["| method | " + " | ".join(METRIC_LABELS[m] for m in metrics) + " |", "|---|" + "---|" * len(metrics)]
-    for method, stats in summary["by_method"].items():
-        cells = [
-            f"{stats[m]['mean']:.4f} ± {stats[m]['std']:.4f} (n={stats[m]['n']})" if m in stats else "–"
-            for m in metrics
-        ]
-        lines.append(f"| {method} | " + " | ".join(cells) + " |")
-    lines += ["", *[f"- {k}: {v}" for k, v in notes.items()]]
-    written[2].write_text("\n".join(lines) + "\n")
-    written += _figures(out, items, summary, metrics, settings)
-    return written
-
-
-def _figures(out: Path, items, summary, metrics, settings) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    methods = list(summary["by_method"])
-    for metric in metrics:
-        present = [m for m in methods if metric in summary["by_method"][m]]
-        means = [summary["by_method"][m][metric]["mean"] for m in present]
-        stds = [summary["by_method"][m][metric]["std"] for m in present]
-        fig, ax = plt.subplots(figsize=(1.6 + 1.2 * len(present), 3.2))
-        ax.bar(present, means, yerr=stds, capsize=4, color=[f"C{i}" for i in range(len(present))])
-        ax.set_title(
-            METRIC_LABELS[metric] + (" [RANDOM WEIGHTS]" if settings.allow_random_weights else ""), fontsize=9
-        )
-        fig.tight_layout()
-        path = out / f"fig_{metric}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
-    firsts = {}
-    for item in items:  # each method's first panorama and first video
-        firsts.setdefault((item.method, item.kind), item)
-    fig, axes = plt.subplots(len(firsts), 1, figsize=(10, 1.6 * len(firsts) + 0.4), squeeze=False)
-    for ax, ((method, _), item) in zip(axes[:, 0], sorted(firsts.items(), key=lambda kv: (kv[0][1], kv[0][0]))):
-        if item.kind == "panorama":
-            picture = load_image(item.path).permute(1, 2, 0).numpy()
-        else:
-            video = load_video(item.path)
-            idx = np.linspace(0, len(video) - 1, min(8, len(video))).round().astype(int)
-            picture = torch.cat(list(video[idx]), dim=-1).permute(1, 2, 0).numpy()
-        ax.imshow(picture)
-        ax.set_title(f"{method}: {item.path.name}", fontsize=8, loc="left")
-        ax.axis("off")
-    fig.tight_layout()
-    path = out / "strip.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return [*written, path]
 
 
 def init_distributed(device: str) -> tuple[int, int, str]:
@@ -548,7 +365,8 @@ def evaluate_folder(folder, out=None, backbones: dict | None = None, settings: E
         for m in settings.metrics
         if (m in PANORAMA_METRICS and "panorama" in kinds) or (m in VIDEO_METRICS and "video" in kinds)
     )
-    check_panorama_sizes(items, settings)
+    given = fit_views(items, settings)
+    check_panorama_sizes(items, settings, given)
     check_video_sizes(items, settings)
     rank, world_size, settings.device = init_distributed(settings.device)
     if backbones is None:
@@ -598,7 +416,9 @@ def weights_main(argv: list[str] | None = None) -> int:
     from .weights import format_report, weight_report
 
     parser = _OneLineParser(
-        prog="cdgs-eval weights", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="cdgs-eval weights",
+        description="Every backbone weight the chosen metrics need: where it was found, or where it comes from and "
+        "the command that puts it where cdgs-eval looks. Exit code 1 while any is missing.",
     )
     parser.add_argument("--metrics", nargs="+", default=list(ALL_METRICS), choices=list(ALL_METRICS))
     parser.add_argument(
@@ -612,18 +432,35 @@ def weights_main(argv: list[str] | None = None) -> int:
     return 0 if all(r["found"] for r in rows) else 1
 
 
+DESCRIPTION = """\
+The paper's panorama metrics (Intra-LPIPS, Intra-Style-L, Mean-CLIP-S) and VBench-style video metrics over a folder
+of outputs, with a table per method.
+
+  cdgs-eval runs/pano                                  # every panorama and video under runs/pano
+  cdgs-eval runs/pano --metrics intra_lpips clip_score --style-aggregation mean
+  cdgs-eval weights                                    # the weights each metric needs: where found, how to get them
+
+Reads manifest.jsonl when the folder has one (cdgs-gen writes it), else every image and video below the folder
+(the method from the first sub-folder, the prompt from a <stem>.txt beside the file). Writes results.json,
+results.csv, results.md, a figure per metric and strip.png into --out (default: the folder). Panorama views are as
+high as the panoramas unless --crop / --stride say otherwise (SyncDiffusion: 512-px views of 512-px panoramas).
+The backbones need their real weights ('cdgs-eval weights' lists them); --allow-random-weights is a dry run."""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["weights"]:  # every weight a metric set needs (a folder named weights: cdgs-eval ./weights)
         return weights_main(argv[1:])
     parser = _OneLineParser(
-        prog="cdgs-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="cdgs-eval", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("folder", type=Path)
     parser.add_argument("--out", type=Path, default=None, help="where to write the results (default: the folder)")
     parser.add_argument("--metrics", nargs="+", default=list(ALL_METRICS), choices=list(ALL_METRICS))
-    parser.add_argument("--crop", type=int, default=512, help="view size in px (SyncDiffusion: 512)")
-    parser.add_argument("--stride", type=int, default=512, help="view stride in px (SyncDiffusion: 512)")
+    parser.add_argument(
+        "--crop", type=int, default=None, help="view size in px (default: the panoramas' height; SyncDiffusion 512)"
+    )
+    parser.add_argument("--stride", type=int, default=None, help="view stride in px (default: the view size)")
     parser.add_argument("--style-aggregation", choices=STYLE_AGGREGATIONS, default="sum")
     parser.add_argument("--clip-views", choices=("random", "all"), default="random")
     parser.add_argument("--clip-seed", type=int, default=2023)

@@ -32,10 +32,15 @@ class WeightSpec:
         return self.name.split("/")[-1]
 
     def get_command(self) -> str:
-        target = os.environ.get(bb.WEIGHTS_ENV) or f"${bb.WEIGHTS_ENV}"
+        """A command that puts the weight where cdgs-eval looks: ``$CDGS_EVAL_WEIGHTS`` when it is set, else the
+        torch hub's checkpoint folder (files) or the Hugging Face cache (models), both real folders."""
+        target = os.environ.get(bb.WEIGHTS_ENV)
         if self.kind == "file":
-            return f"curl -L -o {target}/{self.name} {self.source}"
+            folder = target or str(bb.torch_hub_checkpoints())
+            return f"mkdir -p {folder} && curl -L -o {folder}/{self.name} {self.source}"
         if self.kind == "hub":
+            if target is None:
+                return f"huggingface-cli download {self.name}"  # into the Hugging Face cache, where it is looked for
             return f"huggingface-cli download {self.name} --local-dir {target}/{self.folder_name()}"
         model = self.name.split("_")[2]
         return f"python -c \"import open_clip; open_clip.create_model_and_transforms('{model}', pretrained='openai')\""

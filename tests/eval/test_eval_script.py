@@ -191,3 +191,74 @@ def test_cli_temporal_flickering_needs_no_model(tmp_path, capsys):
     payload = json.loads((tmp_path / "o" / "results.json").read_text())
     values = [r["temporal_flickering"] for r in payload["files"] if "temporal_flickering" in r]
     assert len(values) == 2 and all(0 < v < 1 for v in values)
+
+
+def _demo_sized(tmp_path, width=512):
+    """Two 64-px-high panoramas, the bundled demo's size (cdgs-gen panorama on the demo model writes 64 x 512)."""
+    rng = np.random.default_rng(1)
+    root = tmp_path / "demo" / "cdgs"
+    root.mkdir(parents=True)
+    for k in range(2):
+        Image.fromarray(rng.integers(0, 255, (64, width, 3), dtype=np.uint8)).save(root / f"p{k}.png")
+        (root / f"p{k}.txt").write_text("a sky")
+    return root.parent
+
+
+def test_the_default_views_are_as_high_as_the_panoramas_so_the_demos_output_is_scored(tmp_path):
+    """The protocol's crop is the panorama's height (SyncDiffusion: 512 on 512-px panoramas): on the demo's 64 x 512
+    panoramas the default views are 64 px at stride 64, i.e. 8 views a panorama and 28 pairs."""
+    settings = EvalSettings(metrics=("intra_lpips", "intra_style", "clip_score"), allow_random_weights=True)
+    result = evaluate_folder(_demo_sized(tmp_path), tmp_path / "o", backbones=_backbones(), settings=settings)
+    written = json.loads((tmp_path / "o" / "results.json").read_text())["settings"]
+    assert (written["crop"], written["stride"]) == (64, 64)
+    assert sorted(r["file"].split("/")[-1] for r in result["rows"]) == ["p0.png", "p1.png"]
+    assert all(np.isfinite(r["intra_lpips"]) and r["intra_lpips"] > 0 for r in result["rows"])
+    # the same numbers as asking for those views explicitly
+    explicit = EvalSettings(metrics=("intra_lpips",), crop=64, stride=64, allow_random_weights=True)
+    again = evaluate_folder(_demo_sized(tmp_path / "b"), tmp_path / "o2", backbones=_backbones(), settings=explicit)
+    assert [r["intra_lpips"] for r in again["rows"]] == [r["intra_lpips"] for r in result["rows"]]
+
+
+@pytest.mark.parametrize(
+    ("flags", "broken"),
+    [
+        (["--crop", "512"], ["clip_score", "intra_lpips", "intra_style"]),  # every view metric, in one message
+        (["--crop", "64", "--stride", "600"], ["intra_lpips", "intra_style"]),
+    ],
+)
+def test_a_view_size_that_cannot_fit_is_one_message_naming_every_metric_it_breaks(tmp_path, capsys, flags, broken):
+    code = main([str(_demo_sized(tmp_path)), *flags, "--allow-random-weights"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "a 64x512 px panorama cannot take " + " ".join(flags) in err
+    for metric in ("clip_score", "intra_lpips", "intra_style"):
+        assert (metric in err) == (metric in broken), err
+    assert "leave --crop / --stride out (views as high as the panorama, 64 px)" in err
+
+
+def test_a_panorama_too_narrow_for_views_of_its_height_gets_views_that_fit(tmp_path, capsys):
+    """64 x 96: one 64-px view at stride 64, so the pair metric needs smaller views, and the message gives some."""
+    code = main([str(_demo_sized(tmp_path, width=96)), "--metrics", "intra_lpips", "--allow-random-weights"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "a 64x96 px panorama cannot take views as high as the panorama (64 px, stride 64)" in err, err
+    assert "pass views that fit, e.g. --crop 64 --stride 32" in err, err
+
+
+def test_the_help_is_plain_text_and_names_the_weights_subcommand(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "``" not in text and ":mod:" not in text
+    assert "cdgs-eval weights" in text and "as high as the panoramas" in text
+
+
+def test_the_get_it_commands_name_a_real_folder_without_the_environment_variable(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv(bb.WEIGHTS_ENV, raising=False)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    assert main(["weights", "--metrics", "intra_lpips", "clip_score"]) == 1
+    commands = [line for line in capsys.readouterr().out.splitlines() if "get it:" in line]
+    assert len(commands) == 2 and not any("$" in line for line in commands)
+    checkpoints = str(tmp_path / "torch" / "hub" / "checkpoints")
+    assert f"curl -L -o {checkpoints}/vgg16-397923af.pth" in commands[0]
+    assert commands[1].endswith("huggingface-cli download openai/clip-vit-base-patch16")
