@@ -81,11 +81,13 @@ class PanoramaCLIPScore(WeightedMeanMetric):
 
     In a torch.distributed process group (``sync_crops=True``, the default) the random views are those of one process
     going through every process's panoramas in the order a round-robin split deals them (``DistributedSampler``
-    without shuffling: process q's j-th panorama of each ``update`` comes after process q - 1's and before q + 1's):
-    every ``update`` gathers the sizes of the other processes' batches (one small all-gather) and draws their views
-    too, so ``compute()`` gives the one-process value. Every process must call ``update`` the same number of times
-    (``DistributedSampler`` pads for that). ``sync_crops=False`` leaves the stream to the caller, who calls
-    :meth:`skip` with the size of each panorama scored elsewhere (``cdgs-eval``, which knows every file, does).
+    without shuffling: process q's k-th panorama comes after process q - 1's k-th and before q + 1's), so
+    ``compute()`` gives the one-process value. As torchmetrics does with its states, nothing is exchanged in
+    ``update``: it keeps this process's panoramas (on the CPU) and ``compute()`` (or torchmetrics' ``sync()``) gathers
+    every process's sizes once, draws the views in that order and scores its own. So processes may update a
+    different number of times, with batches of any size. ``sync_crops=False`` leaves the stream to the caller, who
+    calls :meth:`skip` with the size of each panorama scored elsewhere (``cdgs-eval``, which knows every file, does;
+    it then keeps no panorama).
     """
 
     higher_is_better = True
@@ -109,36 +111,68 @@ class PanoramaCLIPScore(WeightedMeanMetric):
         self.crop, self.views, self.seed = crop, views, seed
         self.generator = generator if generator is not None else crop_stream(seed)
         self.sync_crops = bool(sync_crops)
+        self._pending: list[tuple[torch.Tensor, str]] = []  # (panorama, prompt) waiting for compute()'s views
 
     def update(self, images: torch.Tensor, texts: list[str]) -> None:
-        positions = self._positions_in_the_group(images) if self.views == "random" else None
-        self._accumulate(
-            panorama_clip_score(
-                images, texts, self.clip, self.crop, self.views, generator=self.generator, positions=positions
-            )
-        )
+        if self.views == "random" and self._in_a_group():  # the views are drawn at compute()
+            images = check_images(images, (0.0, 1.0))
+            if len(texts) != len(images):
+                raise ValueError(f"`texts` must have one prompt per panorama ({len(images)}), got {len(texts)}.")
+            self._pending.extend((image.detach().cpu(), text) for image, text in zip(images, texts))
+            return
+        scores = panorama_clip_score(images, texts, self.clip, self.crop, self.views, generator=self.generator)
+        self._accumulate(scores)
 
-    def _positions_in_the_group(self, images: torch.Tensor) -> list[tuple[int, int]] | None:
-        """This process's views, drawn as one process would draw every process's batch (see the class doc); None
-        outside a process group (the batch draws its own)."""
+    def _in_a_group(self) -> bool:
         import torch.distributed as dist
 
-        if not (self.sync_crops and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
-            return None
-        size = (int(images.shape[0]), int(images.shape[-2]), int(images.shape[-1]))
+        return self.sync_crops and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+    def _score_pending(self) -> None:
+        """Draws every process's views in the one-process order (one all-gather of the panoramas' sizes, made by
+        every process once per compute) and scores this process's own."""
+        import torch.distributed as dist
+
+        if not self._in_a_group():
+            return
+        mine = [(int(image.shape[-2]), int(image.shape[-1])) for image, _ in self._pending]
         sizes: list = [None] * dist.get_world_size()
-        dist.all_gather_object(sizes, size)
-        mine, rank = [], dist.get_rank()
-        for j in range(max(n for n, _, _ in sizes)):
-            for q, (n, h, w) in enumerate(sizes):
-                if j < n:
-                    drawn = draw_crop(self.generator, h, w, self.crop)
+        dist.all_gather_object(sizes, mine)
+        positions, rank = [], dist.get_rank()
+        for k in range(max(len(shard) for shard in sizes)):
+            for q, shard in enumerate(sizes):
+                if k < len(shard):
+                    drawn = draw_crop(self.generator, *shard[k], self.crop)
                     if q == rank:
-                        mine.append(drawn)
-        return mine
+                        positions.append(drawn)
+        pending, self._pending = self._pending, []
+        device = self.total.device
+        for (image, text), position in zip(pending, positions, strict=True):
+            score = panorama_clip_score(image[None].to(device), [text], self.clip, self.crop, positions=[position])
+            self._accumulate(score)
+
+    def sync(self, *args, **kwargs):
+        # every compute() enters here, synced or not: the kept panoramas are scored before the states are reduced
+        self._score_pending()
+        return super().sync(*args, **kwargs)
+
+    def forward(self, *args, **kwargs):
+        # torchmetrics' forward resets before it scores the batch: the panoramas kept so far are scored first
+        self._score_pending()
+        return super().forward(*args, **kwargs)
+
+    def reset(self) -> None:
+        super().reset()
+        self._pending = []
 
     def skip(self, height: int, width: int) -> None:
-        """Advances the crop stream past a panorama of this size without scoring it."""
+        """Advances the crop stream past a panorama of this size without scoring it (``sync_crops=False``: with
+        ``sync_crops=True`` in a process group the other processes' panoramas are drawn for at ``compute()``)."""
+        if self.views == "random" and self._in_a_group():
+            raise ValueError(
+                "skip() with `sync_crops=True` in a process group would draw those views twice: the metric draws "
+                "every process's views at compute(); pass sync_crops=False to keep the stream yourself."
+            )
         if self.views == "random":
             draw_crop(self.generator, height, width, self.crop)
 

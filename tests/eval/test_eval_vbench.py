@@ -538,14 +538,21 @@ def test_every_metric_class_has_the_functional_form_of_the_same_name():
         assert issubclass(getattr(metrics, name), Metric)
 
 
-def _clip_shard_worker(rank, world_size, port, panoramas, clip_dir, out, sync):
+def _clip_shard_worker(rank, world_size, port, panoramas, clip_dir, out, sync, batches=None):
+    from datetime import timedelta
+
     import torch.distributed as dist
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=world_size)
+    # a collective that one process never joins fails here in a minute instead of gloo's 30
+    dist.init_process_group("gloo", rank=rank, world_size=world_size, timeout=timedelta(seconds=60))
     metric = PanoramaCLIPScore(bb.load_hf_clip(clip_dir), crop=32, seed=2023, sync_crops=sync)
-    for panorama, text in panoramas[rank::world_size]:  # round robin, one panorama per update
-        metric.update(panorama, [text])
+    share = panoramas[rank::world_size]  # round robin
+    sizes = (batches or {}).get(rank, [1] * len(share))  # panoramas per update (one by default)
+    start = 0
+    for n in sizes:
+        metric.update(torch.cat([p for p, _ in share[start : start + n]]), [t for _, t in share[start : start + n]])
+        start += n
     torch.save(metric.compute(), f"{out}.{rank}")
     dist.destroy_process_group()
 
@@ -581,3 +588,29 @@ def test_panorama_clip_score_in_a_process_group_is_the_one_process_value_without
         values[sync] = [float(torch.load(f"{out}.{rank}")) for rank in range(2)]
     assert values[True] == [pytest.approx(expected, abs=1e-5)] * 2
     assert abs(values[False][0] - expected) > 1e-4  # the naive split draws other views
+
+
+@pytest.mark.slow  # several processes
+def test_panorama_clip_score_with_a_different_number_of_updates_per_process_neither_blocks_nor_changes(tmp_path):
+    """Five panoramas over two processes: process 0 updates three times, process 1 once with a batch of two. Nothing
+    is exchanged in update() (torchmetrics' rule: states meet at compute()), so the uneven counts cannot block, and
+    compute() is still the one-process value."""
+    import torch.multiprocessing as mp
+
+    _tiny_hf_clip(tmp_path)
+    clip = bb.load_hf_clip(str(tmp_path / "clip"))
+    gen = torch.Generator().manual_seed(4)
+    panoramas = [(torch.rand(1, 3, 32, 96, generator=gen), f"a coast {k}") for k in range(5)]
+    single = PanoramaCLIPScore(clip, crop=32, seed=2023)
+    for panorama, text in panoramas:
+        single.update(panorama, [text])
+    expected = float(single.compute())
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "uneven"
+    batches = {0: [1, 1, 1], 1: [2]}
+    mp.spawn(
+        _clip_shard_worker, args=(2, port, panoramas, str(tmp_path / "clip"), out, True, batches), nprocs=2, join=True
+    )
+    assert [float(torch.load(f"{out}.{rank}")) for rank in range(2)] == [pytest.approx(expected, abs=1e-5)] * 2
