@@ -12,7 +12,8 @@ __version__ = "0.1.0"
 # Ctrl-C / SIGTERM handlers before torch and diffusers load, and ``--help`` answers at once.
 _NAMES = {
     "compositor": ["EvaluationStats", "WindowCompositor", "WindowRows"],
-    "config": ["METHODS", "CDGSConfig", "ResolvedSearch", "check_knobs_act", "resolve_search", "search_from_options"],
+    "config": ["METHODS", "CDGSConfig"],
+    "resolve": ["ResolvedSearch", "check_knobs_act", "resolve_search", "search_from_options"],
     "parallel": ["PARALLEL_MODES", "SearchGroup", "join_process_group", "leave_process_group"],
     "population": ["Anchors", "SearchHooks", "SearchResult", "StepRecord", "score_candidates"],
     "pruning": ["aggregate_scores", "inversion_curvature", "refill_counts", "refill_index"],

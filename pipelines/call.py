@@ -27,7 +27,6 @@ from cdgs_gen import (
     guided_search,
     resolve_search,
 )
-from cdgs_gen.config import SEARCH_KNOBS
 from cdgs_gen.cost import planned_cost
 from cdgs_gen.pipelines.conditioning import (
     CallbackStepState,
@@ -38,6 +37,7 @@ from cdgs_gen.pipelines.conditioning import (
     read_back_callback,
 )
 from cdgs_gen.resampling import SCHEDULER_CHOICES
+from cdgs_gen.resolve import SEARCH_KNOBS
 
 logger = logging.getLogger(__name__)
 

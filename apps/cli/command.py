@@ -220,8 +220,6 @@ def run(argv: list[str] | None = None) -> int:
     kind = args.kind
     family = None if args.model is None else model_family(kind, args.model, args.revision)
     lines = parse_prompt_file(args.prompts, kind, args.allow_absolute_paths)
-    if family is None:
-        check_demo_sizes(kind, args, lines, args.prompts)
     seeds = parse_seeds(args.seeds)
     base = _defaults(kind, args, DEMO_DEFAULTS[kind] if family is None else family.defaults)
     items = build_items(lines, seeds, base)
@@ -229,6 +227,8 @@ def run(argv: list[str] | None = None) -> int:
     for item in items:
         check_generation_args(item.args, lambda name, item=item: f"item {item.id}: {name}")
         resolve_item(kind, item)
+    if family is None:  # after the generic checks: a 0 is "must be >= 1" first
+        check_demo_sizes(kind, args, lines, args.prompts)
     check_out(args.out)
     check_device(args.device)
     import torch

@@ -10,15 +10,8 @@ import platform
 import time
 from pathlib import Path
 
-from cdgs_gen.config import (
-    METHODS_BY_KIND,
-    SEARCH_KNOBS,
-    CDGSConfig,
-    check_knobs_act,
-    explicit_fields,
-    resolve_search,
-    search_from_options,
-)
+from cdgs_gen.config import METHODS_BY_KIND, CDGSConfig
+from cdgs_gen.resolve import SEARCH_KNOBS, check_knobs_act, explicit_fields, resolve_search, search_from_options
 
 from .errors import CLIError
 from .loading import check_memory

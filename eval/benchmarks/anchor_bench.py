@@ -18,7 +18,7 @@ can choose one), the defaults of each method, and the world's exact likelihood a
   decoded region against ``vae.decode(vae.encode(image))``, and the seam: the mean absolute jump between the pixel
   columns across the anchor's border against the mean jump between neighbouring columns elsewhere; and the length
   benchmark's seam measure at the anchor's border (decoded difference energy at that one gap over elsewhere, pooled
-  over the seeds, :meth:`~cdgs_gen.eval.benchmarks.length_bench.Runner.seam`), beside the same measure on the
+  over the seeds, :meth:`~cdgs_gen.eval.benchmarks.world_grid.Runner.seam`), beside the same measure on the
   world's own samples at the same gap (about 1): panorama and video alike.
 
 ``--variants`` runs the worlds the length benchmark runs: today's (``default``), the smooth worlds' exact models
@@ -41,7 +41,7 @@ import torch
 
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
-from cdgs_gen.eval.benchmarks.length_bench import VARIANTS, WORLDS, Runner
+from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import check_coherence
 

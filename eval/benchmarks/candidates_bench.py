@@ -29,8 +29,8 @@ from PIL import Image
 
 import cdgs_gen.sequential as sequential
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
-from cdgs_gen.eval.benchmarks.length_bench import VARIANTS, WORLDS, Runner, default_config, size_of
 from cdgs_gen.eval.benchmarks.ranking_bench import final_scores_recorded
+from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner, default_config, size_of
 from cdgs_gen.synthetic import check_every_offset
 
 

@@ -25,8 +25,7 @@ from __future__ import annotations
 import sys
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.config import _field_value
-from cdgs_gen.eval.benchmarks.length_bench import (
+from cdgs_gen.eval.benchmarks.world_grid import (
     Runner,
     base_world,
     length_label,
@@ -35,6 +34,7 @@ from cdgs_gen.eval.benchmarks.length_bench import (
     single,
     world_grid_parser,
 )
+from cdgs_gen.resolve import _field_value
 
 ROWS = ("default", "short_search")
 JUDGED = ("one_style", "every_offset", "seam", "lone_seam", "coherence")

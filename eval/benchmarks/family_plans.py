@@ -17,9 +17,10 @@ calls, not this count). ``panorama_bench --count-only`` and ``video_bench --coun
 from __future__ import annotations
 
 from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
-from cdgs_gen.config import PRESETS, _field_value
+from cdgs_gen.config import PRESETS
 from cdgs_gen.cost import planned_cost
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
+from cdgs_gen.resolve import _field_value
 
 # (fixture, call at the real default size, the family's default steps)
 PANORAMA_FAMILIES = [

@@ -31,7 +31,7 @@ import torch
 
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import seeded_generators
-from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
+from cdgs_gen.eval.benchmarks.world_grid import WORLDS, Runner
 
 SETTINGS = {"sampling": "sampling", "call's guidance_scale (default)": None, "1.0 (no guidance)": 1.0}
 PROMPT = "a red subject moving"

@@ -28,7 +28,7 @@ import sys
 import torch
 
 import cdgs_gen.population as population
-from cdgs_gen.eval.benchmarks.length_bench import (
+from cdgs_gen.eval.benchmarks.world_grid import (
     Runner,
     base_world,
     default_config,

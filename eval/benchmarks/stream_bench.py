@@ -28,7 +28,7 @@ def _child(length: int, stream: bool, steps: int, out: str) -> dict:
     import numpy as np
     import torch
 
-    from cdgs_gen.eval.benchmarks.length_bench import WORLDS, Runner
+    from cdgs_gen.eval.benchmarks.world_grid import WORLDS, Runner
     from cdgs_gen.synthetic import check_coherence
 
     runner = Runner()

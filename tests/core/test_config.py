@@ -9,7 +9,7 @@ from helpers import make_scheduler
 from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, WindowCompositor, guided_search, plan_windows
-from cdgs_gen.config import SEARCH_KNOBS, explicit_fields, knob_inaction, resolve_search, search_from_options
+from cdgs_gen.resolve import SEARCH_KNOBS, explicit_fields, knob_inaction, resolve_search, search_from_options
 from cdgs_gen.toy import ToyChain
 
 

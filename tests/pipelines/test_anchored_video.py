@@ -100,7 +100,7 @@ def _latents_of(pipe, frames):
 
 
 def test_streaming_writes_every_frame_once_in_chunks_and_stays_coherent(demo):
-    from cdgs_gen.eval.benchmarks.length_bench import WORLDS
+    from cdgs_gen.eval.benchmarks.world_grid import WORLDS
     from cdgs_gen.synthetic import check_coherence, nll_threshold
 
     kwargs = {**RUN, "num_frames": 97, "num_inference_steps": 12}

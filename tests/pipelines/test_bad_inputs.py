@@ -210,11 +210,16 @@ def test_cdgs_eval_refuses(tmp_path, capsys, case):
     [
         (["--imaging-quality-mode", "square"], "--imaging-quality-mode: invalid choice: 'square'"),
         (["--metrics", "motion_smoothness"], "--metrics: invalid choice: 'motion_smoothness'"),
-        (["--metrics", "clip_score", "--crop", "64"], "a.png: clip_score's random `crop` 64 px needs a panorama"),
-        (["--metrics", "intra_lpips", "--crop", "64"], "a.png: intra_lpips compares pairs of 64-px views"),
-        (["--metrics", "intra_style", "--crop", "128"], "a.png: intra_style's `crop` 128 px is larger than"),
+        (["--metrics", "clip_score", "--crop", "64"], "a.png: a 64x64 px panorama cannot take --crop 64: clip_score"),
+        (
+            ["--metrics", "intra_lpips", "--crop", "64"],
+            "intra_lpips compares pairs of views and 64-px views at stride",
+        ),
+        (["--metrics", "intra_style", "--crop", "128"], "a.png: a 64x64 px panorama cannot take --crop 128: intra_st"),
+        (["--metrics", "intra_lpips"], "cannot take views as high as the panorama (64 px, stride 64): intra_lpips"),
+        (["--metrics", "intra_lpips", "--crop", "0"], "`crop` (--crop) must be an int >= 1, got 0"),
     ],
-    ids=["imaging mode", "motion smoothness", "clip view", "one lpips view", "style crop"],
+    ids=["imaging mode", "motion smoothness", "clip view", "one lpips view", "style crop", "default view", "crop 0"],
 )
 def test_cdgs_eval_refuses_arguments(tmp_path, capsys, extra, needle):
     folder = tmp_path / "runs"
