@@ -21,6 +21,23 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .page_parts import (  # noqa: F401  (re-exported: the page's pictures and lines)
+    _planned_cost,
+    _preview_images,
+    _reporting_progress,
+    compare_table,
+    done_line,
+    population_strip,
+    prune_line,
+    prune_position,
+    returned_line,
+    score_chart,
+    shown_size,
+    spans_line,
+    window_borders,
+    window_spans,
+)
+
 INSTALL_HINT = 'the app needs Gradio, an optional extra: pip install "cdgs-gen[app]"'
 KINDS = ("panorama", "video")
 
@@ -134,6 +151,21 @@ class Run:
     previews: list = field(default_factory=list)  # (step, [per-candidate preview images])
     steps: int | None = None  # the schedule's length: a sequential run's prunes are labelled by window
     sequential: bool = False  # windows one after another (the default cdgs): history steps are window-steps
+    spans: list = field(default_factory=list)  # the windows: [first, last] px (panorama) or frames (video)
+    multidiffusion: int | None = None  # multidiffusion's window evaluations on the same plan (the planned cost)
+    population: int = 1  # candidates B
+    rank_by: str = "inversion"  # how the returned candidate was chosen
+
+    def lines(self) -> str:
+        """What the page says under the result: the windows, which candidate came back and why, the done line."""
+        m = self.manifest
+        return "\n\n".join(
+            [
+                spans_line(self.kind, self.spans),
+                returned_line(m["scores"], self.population, self.rank_by),
+                done_line(m["seconds"], m["nfe_total"], self.multidiffusion),
+            ]
+        )
 
 
 def _check_int(name: str, value, low: int) -> int:
@@ -142,26 +174,6 @@ def _check_int(name: str, value, low: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < low:
         raise ValueError(f"`{name}` must be an int >= {low}, got {value!r}.")
     return value
-
-
-def _preview_images(pipe, kind: str, x0, limit: int = 8) -> list:
-    """Each candidate's Tweedie estimate decoded (a panorama, or a video's middle frame), as PIL images."""
-    import numpy as np
-    import PIL.Image
-    import torch
-
-    images = []
-    with torch.no_grad():
-        for z in x0[:limit]:
-            z = z[None].to(pipe.vae.dtype)
-            if kind == "panorama":
-                pixels = pipe.vae.decode(z / pipe.vae.config.scaling_factor, return_dict=False)[0][0]
-            else:
-                decoded = pipe.decode_latents(z)  # (1, C, F, H, W)
-                pixels = decoded[0, :, decoded.shape[2] // 2]
-            array = ((pixels.float().clamp(-1, 1) + 1) * 127.5).round().byte().permute(1, 2, 0).cpu().numpy()
-            images.append(PIL.Image.fromarray(np.ascontiguousarray(array)))
-    return images
 
 
 def generate(
@@ -202,7 +214,7 @@ def generate(
 
     generators = [torch.Generator().manual_seed(candidate_seed(settings.seed, k)) for k in range(b)]
     start = time.perf_counter()
-    with _reporting_progress(pipe, on_progress):
+    with _reporting_progress(pipe, on_progress), _planned_cost() as planned:
         result = pipe(
             **kw,
             generator=generators,
@@ -249,103 +261,11 @@ def generate(
         previews,
         kw.get("num_inference_steps"),
         sequential,
+        window_spans(pipe, settings.kind, kw),
+        planned[0].multidiffusion if planned else None,
+        b,
+        config.rank_by,
     )
-
-
-class _Reporter:
-    """A tqdm stand-in for the pipeline's progress bar that reports ``(done, total)``."""
-
-    def __init__(self, total: int, report):
-        self.total, self.done, self.report = total, 0, report
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-    def update(self, n: int = 1):
-        self.done += n
-        self.report(self.done, self.total)
-
-    def set_description(self, *args, **kwargs):
-        pass
-
-    def set_postfix(self, *args, **kwargs):
-        pass
-
-
-class _reporting_progress:
-    """Within it, ``pipe.progress_bar(total=...)`` reports to ``on_progress`` (the page's progress bar)."""
-
-    def __init__(self, pipe, on_progress):
-        self.pipe, self.on_progress = pipe, on_progress
-
-    def __enter__(self):
-        if self.on_progress is not None:
-            self.pipe.progress_bar = lambda total=None, **kw: _Reporter(total or 1, self.on_progress)
-        return self
-
-    def __exit__(self, *exc):
-        self.pipe.__dict__.pop("progress_bar", None)  # back to the pipeline's own method
-        return False
-
-
-def prune_position(record, steps: int | None = None, sequential: bool = False) -> str:
-    """Where a prune happened, in the words of the composition: after window w (the sequential loop prunes after
-    windows; its history counts window-steps) or at step i of the schedule."""
-    if sequential and steps:
-        return f"after window {record.step // steps + 1}"
-    return f"step {record.step}"
-
-
-def score_chart(history: list | None, steps: int | None = None, sequential: bool = False):
-    """The search over its prunes: every candidate's score relative to the best of that prune (0 = the best; lower
-    is better), so the gaps between candidates show at every prune; survivors filled, the pruned hollow. The x axis
-    is the window after which it pruned (sequential) or the step. None when the run did not prune."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    prunes = [r for r in (history or []) if r.pruned and r.scores]
-    if not prunes:
-        return None
-    by_window = sequential and bool(steps)
-    fig, ax = plt.subplots(figsize=(6, 3))
-    for r in prunes:
-        scores = r.scores[0]
-        best = min(scores)
-        kept = set(r.survivors or range(len(scores)))
-        x = r.step // steps + 1 if by_window else r.step
-        for j, score in enumerate(scores):
-            ax.scatter(x, score - best, s=28, color="C0", facecolors="C0" if j in kept else "none")
-    ax.set_xlabel("window (pruned after it)" if by_window else "step")
-    ax.set_ylabel("score - best score (lower is better)")
-    ax.set_title("filled: survived, hollow: pruned", fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def population_strip(images: list, vertical: bool = True, gap: int = 2, labels: list[str] | None = None):
-    """The population's previews in one image: one row per candidate (panoramas) or side by side (video frames);
-    ``labels`` (e.g. the methods of Compare) are written on each tile's top-left corner."""
-    import PIL.Image
-    import PIL.ImageDraw
-
-    w, h = images[0].size
-    n = len(images)
-    size = (w, n * h + (n - 1) * gap) if vertical else (n * w + (n - 1) * gap, h)
-    strip = PIL.Image.new("RGB", size, (255, 255, 255))
-    draw = PIL.ImageDraw.Draw(strip)
-    for j, image in enumerate(images):
-        corner = (0, j * (h + gap)) if vertical else (j * (w + gap), 0)
-        strip.paste(image, corner)
-        if labels is not None:
-            box = draw.textbbox((corner[0] + 3, corner[1] + 2), labels[j])
-            draw.rectangle((box[0] - 2, box[1] - 1, box[2] + 2, box[3] + 1), fill=(255, 255, 255))
-            draw.text((corner[0] + 3, corner[1] + 2), labels[j], fill=(0, 0, 0))
-    return strip
 
 
 def compare(models: Models, settings: Settings, methods: list[str], out_dir: Path) -> list[Run]:
@@ -361,32 +281,10 @@ def _replace(settings: Settings, **changes) -> Settings:
     return replace(settings, **changes)
 
 
-def prune_line(record, steps: int | None = None, sequential: bool = False) -> str:
-    """One prune as the page's search log shows it: where (after window w, or step i), every candidate's score, the
-    survivors marked."""
-    scores = record.scores[0]
-    where = prune_position(record, steps, sequential)
-    if record.survivors is None:  # window selection: the best spliced paths' costs, best first
-        return f"{where}: spliced paths " + " ".join(f"{score:.2f}" for score in scores)
-    kept = set(record.survivors)
-    marks = ["**" if j in kept else "~~" for j in range(len(scores))]
-    parts = [f"{mark}{score:.2f}{mark}" for mark, score in zip(marks, scores)]
-    return f"{where}: " + " ".join(parts) + f" ({len(kept)} survive)"
-
-
 def page_message(error: Exception) -> str:
     """An error as the page shows it (plain text: Gradio's error badge shows markdown backticks literally)."""
     message = str(error) if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
     return message.replace("`", "'")
-
-
-def compare_table(runs: list[Run]) -> str:
-    rows = ["| method | NFE | seconds | score |", "|---|---|---|---|"]
-    for run in runs:
-        m = run.manifest
-        score = "-" if m["scores"] is None else f"{m['scores'][0]:.3f}"
-        rows.append(f"| {run.method} | {m['nfe_total']} | {m['seconds']:.2f} | {score} |")
-    return "\n".join(rows)
 
 
 # -- the page ----------------------------------------------------------------------------------------------------
@@ -402,7 +300,9 @@ def page_handlers(models: Models, out_dir: Path):
 
     demo = models.demo
 
-    def settings_from(kind, prompt, method, seed, steps, candidates, elite, resample, a, b, preset=None, search=""):
+    def settings_from(
+        kind, prompt, method, seed, steps, candidates, elite, resample, a, b, preset=None, search="", borders=False
+    ):
         size = dict(width=int(a), height=int(b)) if kind == "panorama" else dict(num_frames=int(a))
         from cdgs_gen import resolve_search, search_from_options
 
@@ -472,16 +372,29 @@ def page_handlers(models: Models, out_dir: Path):
                 log.append(prune_line(a, settings.steps, sequential))
             else:
                 strip = population_strip(b, vertical=kind == "panorama")
-            yield gr.update(), strip, gr.update(), gr.update(), gr.update(), "\n\n".join(log)
+            keep = gr.update()
+            yield keep, strip, keep, keep, keep, "\n\n".join(log), keep, keep
         thread.join()
         if "error" in outcome:
             # the previous run's outputs and log go first: what stays beside the error is this run's
-            yield None, None, None, None, None, ""
+            yield None, None, None, None, None, "", "", None
             raise gr.Error(page_message(outcome["error"]))
         run = outcome["run"]
-        shown = run.output if kind == "panorama" else str(run.file)
+        views = None
+        if kind == "panorama":  # shown enlarged pixel for pixel; the borders' copy for the toggle
+            plain = shown_size(run.output)
+            views = (plain, window_borders(plain, run.spans, plain.size[0] // run.output.size[0]))
+        shown = (views[1] if borders_on(values) else views[0]) if views else str(run.file)
         chart = score_chart(run.history, run.steps, run.sequential)
-        yield shown, strip, str(run.file), json.dumps(run.manifest), chart, "\n\n".join(log)
+        manifest = json.dumps(run.manifest)
+        yield shown, strip, str(run.file), manifest, chart, "\n\n".join(log), run.lines(), views
+
+    def borders_on(values) -> bool:
+        return bool(values[12]) if len(values) > 12 else False
+
+    def toggle_borders(show, views):
+        """The result with or without its window borders (the two copies the run left in the page's state)."""
+        return gr.update() if not views else views[1 if show else 0]
 
     def run_compare(kind, prompt, methods, seed, steps):
         settings = Settings(
@@ -496,14 +409,11 @@ def page_handlers(models: Models, out_dir: Path):
             runs = compare(models, settings, list(methods), out_dir)
         except Exception as error:  # the message on the page, not a traceback
             raise gr.Error(page_message(error)) from None
-        labels = [run.method for run in runs]
-        if kind == "panorama":
-            stacked = population_strip([run.output for run in runs], vertical=True, gap=6, labels=labels)
-        else:  # each video's middle frame, side by side
-            frames = [run.output[len(run.output) // 2] for run in runs]
-            stacked = population_strip(frames, vertical=False, gap=6, labels=labels)
-        return stacked, compare_table(runs)
+        # each method's picture (a panorama, or a video's middle frame) with its name as the caption, not on it
+        pictures = [run.output if kind == "panorama" else run.output[len(run.output) // 2] for run in runs]
+        return [(shown_size(p), run.method) for p, run in zip(pictures, runs)], compare_table(runs)
 
+    run_streaming.toggle_borders = toggle_borders
     return run_streaming, run_compare
 
 
@@ -554,25 +464,37 @@ def build(models: Models, out_dir: Path | None = None):
                     lines=2,
                     placeholder="composition=overlap\ninversion_steps=null",
                 )
+                borders = gr.Checkbox(
+                    label="show the window borders", value=False, visible=kind == "panorama", elem_id=f"{kind}-borders"
+                )
                 button = gr.Button(f"Generate {kind}", variant="primary", elem_id=f"{kind}-generate")
             with gr.Column():
-                if kind == "panorama":
-                    result = gr.Image(label="panorama", type="pil", elem_id=f"{kind}-result")
-                else:
-                    result = gr.Video(label="video", elem_id=f"{kind}-result")
-                previews = gr.Image(
-                    label="the search: each candidate's Tweedie estimate (one "
+                # the pictures' captions sit above them, not on them (Gradio's label badge covers a corner)
+                gr.Markdown(
+                    "The search: each candidate's Tweedie estimate (one "
                     + ("row" if kind == "panorama" else "middle frame")
-                    + " each), updated every two steps",
-                    type="pil",
-                    elem_id=f"{kind}-previews",
+                    + " each), updated every two steps."
                 )
+                previews = gr.Image(show_label=False, type="pil", elem_id=f"{kind}-previews")
                 download = gr.File(label="download")
                 manifest = gr.Code(label="manifest line", language="json")
                 chart = gr.Plot(label="scores at each prune", elem_id=f"{kind}-chart")
                 log = gr.Markdown(label="prunes (bold: survived)", elem_id=f"{kind}-prunes")
+        with gr.Row():  # the whole page's width: a wide panorama is shown as high as it can be
+            with gr.Column():
+                if kind == "panorama":
+                    gr.Markdown(
+                        "The panorama, enlarged pixel for pixel to at least 256 px high (the file is its size)."
+                    )
+                    result = gr.Image(show_label=False, type="pil", elem_id=f"{kind}-result")
+                else:
+                    result = gr.Video(show_label=False, elem_id=f"{kind}-result")
+                status = gr.Markdown(elem_id=f"{kind}-status")
+        views = gr.State(None)
         inputs = [gr.State(kind), prompt, method, seed, steps, candidates, elite, resample, a, b, preset, search]
-        button.click(run_streaming, inputs, [result, previews, download, manifest, chart, log])
+        outputs = [result, previews, download, manifest, chart, log, status, views]
+        button.click(run_streaming, [*inputs, borders], outputs)
+        borders.change(run_streaming.toggle_borders, [borders, views], [result])
 
     with gr.Blocks(title="cdgs-gen") as page:
         gr.Markdown(
@@ -596,11 +518,8 @@ def build(models: Models, out_dir: Path | None = None):
                     steps = gr.Slider(4, 100, value=20, step=1, label="steps")
                     button = gr.Button("Compare", variant="primary", elem_id="compare-run")
                 with gr.Column():
-                    stacked = gr.Image(
-                        label="the methods in the order picked (panoramas stacked; videos' middle frames)",
-                        type="pil",
-                        elem_id="compare-result",
-                    )
+                    gr.Markdown("The methods in the order picked (panoramas; videos' middle frames), each captioned.")
+                    stacked = gr.Gallery(show_label=False, columns=1, elem_id="compare-result")
                     table = gr.Markdown()
             button.click(run_compare, [kind, prompt, methods, seed, steps], [stacked, table])
     page.queue(default_concurrency_limit=1)  # one generation at a time; a second request waits its turn

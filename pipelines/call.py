@@ -414,7 +414,7 @@ class CDGSPipelineMixin:
         predict, score_predict, caches = predictors
         if logger.isEnabledFor(logging.INFO):  # the price before the work (cdgs-gen shows this line per item)
             cost = planned_cost(self.scheduler, compositor, config, latents.shape[1:])
-            logger.info("CDGS %s", cost.describe(args.method))
+            logger.info("CDGS %s", cost.describe(args.method), extra={"cdgs_cost": cost})
 
         def schedule_started(first):
             caches.restart()

@@ -60,6 +60,42 @@ def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(mo
         1 for c in figure.axes[0].collections if len(c.get_facecolors()) == 0 or c.get_facecolors()[0][3] == 0
     )
     assert hollow == sum(len(r.scores[0]) - len(set(r.survivors)) for r in prunes)
+    # under the result: its windows, which candidate came back and why, and the done line against multidiffusion
+    # (7 windows of 128 px at stride 64; multidiffusion evaluates each window once a step: 7 x 8)
+    assert run.spans == [(64 * j, 64 * j + 127) for j in range(7)]
+    assert run.multidiffusion == 7 * 8 and run.population == 4
+    lines = run.lines().split("\n\n")
+    assert lines[0] == "7 windows (px): 0-127, 64-191, 128-255, 192-319, 256-383, 320-447, 384-511"
+    score = run.manifest["scores"][0]
+    assert lines[1] == (
+        f"Returned: the best of the 4 final candidates by the final inversion-curvature score, {score:.3f} (lower is "
+        "better)."
+    )
+    total = run.manifest["nfe_total"]
+    assert lines[2] == (
+        f"Done in {run.manifest['seconds']:.1f} s: {total} window evaluations, {total / 56:.2f}x multidiffusion's 56 "
+        "on this window plan."
+    )
+
+
+def test_the_result_is_shown_pixel_for_pixel_at_a_visible_size_with_its_windows_marked_on_request():
+    import numpy as np
+    import PIL.Image
+
+    rng = np.random.default_rng(0)
+    image = PIL.Image.fromarray(rng.integers(0, 256, (64, 512, 3), dtype=np.uint8))
+    shown = app.shown_size(image)
+    assert shown.size == (2048, 256)  # 4 x: the smallest whole factor that reaches 256 px
+    assert np.array_equal(np.asarray(shown)[::4, ::4], np.asarray(image))  # each pixel a 4 x 4 block
+    tall = PIL.Image.new("RGB", (600, 300))
+    assert app.shown_size(tall) is tall
+    spans = [(0, 127), (64, 191)]
+    marked = np.asarray(app.window_borders(shown, spans, scale=4)).astype(int)
+    plain = np.asarray(shown).astype(int)
+    changed = sorted(set(np.nonzero((marked != plain).any(axis=(0, 2)))[0].tolist()))
+    edges = {0, 128 * 4 - 1, 64 * 4, 192 * 4 - 1}  # each window's first and last shown column
+    assert set(changed) <= edges and len(changed) >= 3  # a random pixel may already be the line's colour
+    assert (marked[:, 10] == plain[:, 10]).all()  # the picture itself is untouched between the lines
 
 
 def test_a_video_comes_as_an_mp4_and_methods_compare_on_one_seed(models, tmp_path):
@@ -71,16 +107,14 @@ def test_a_video_comes_as_an_mp4_and_methods_compare_on_one_seed(models, tmp_pat
     for r in runs:  # each method's own NFE and seconds, side by side
         assert f"| {r.method} | {r.manifest['nfe_total']} |" in table
     assert runs[0].manifest["nfe_total"] < runs[1].manifest["nfe_total"]  # one candidate against a population
-    # Compare's picture names its rows: a white label box with black text in each row's corner
+    # Compare names each picture in its caption and writes nothing on it: the pictures are the runs' own, enlarged
     _, compare_page = app.page_handlers(models, tmp_path)
-    stacked, _ = compare_page("panorama", "a wide landscape panorama", ["multidiffusion", "cdgs"], 0, 8)
+    gallery, _ = compare_page("panorama", "a wide landscape panorama", ["multidiffusion", "cdgs"], 0, 8)
     import numpy as np
 
-    pixels = np.asarray(stacked)
-    row_height = runs[0].output.size[1] + 6
-    for k in range(2):
-        corner = pixels[k * row_height + 1 : k * row_height + 13, 1:60].reshape(-1, 3)
-        assert (corner == 255).all(axis=1).any() and (corner < 40).all(axis=1).any()  # anti-aliased black text
+    assert [caption for _, caption in gallery] == ["multidiffusion", "cdgs"]
+    for (picture, _), run in zip(gallery, runs):
+        assert np.array_equal(np.asarray(picture)[::4, ::4], np.asarray(run.output))
 
 
 @pytest.mark.parametrize(
@@ -101,7 +135,7 @@ def test_bad_input_is_a_message_on_the_page_not_a_traceback(models, tmp_path, ch
     updates = generate("panorama", *values, progress=lambda *a, **k: None)
     with pytest.raises(gr.Error, match=match) as raised:
         shown = list(next(updates))  # before the error: every output and the log cleared
-        assert shown == [None, None, None, None, None, ""]
+        assert shown == [None, None, None, None, None, "", "", None]
         next(updates)
     assert "`" not in str(raised.value)  # plain text: the page's badge shows backticks literally
     with pytest.raises(gr.Error, match="pick at least one method"):
@@ -157,9 +191,17 @@ def test_the_real_page_in_headless_chromium(models, tmp_path):
         assert browser.execute_script("return arguments[0].naturalHeight", strip) == 4 * 64 + 3 * 2  # 4 candidates
         wait.until(lambda b: b.execute_script("return arguments[0].naturalWidth", chart) > 0)
         width = browser.execute_script("return arguments[0].naturalWidth", image)
+        assert width == 4 * 512  # the 512 x 64 panorama, enlarged 4 x pixel for pixel
+        # shown across the page: a person sees it (the 64-px original in a half column was about 80 px high)
+        assert browser.execute_script("return arguments[0].getBoundingClientRect().height", image) >= 128
+        status = wait.until(ec.visibility_of_element_located((By.CSS_SELECTOR, "#panorama-status")))
+        assert "7 windows (px)" in status.text and "Returned: the best of the 4" in status.text
+        assert "Done in" in status.text and "multidiffusion's" in status.text
+        before = image.get_attribute("src")
+        browser.find_element(By.CSS_SELECTOR, "#panorama-borders input").click()
+        wait.until(lambda b: b.find_element(By.CSS_SELECTOR, "#panorama-result img").get_attribute("src") != before)
         shot = tmp_path / "app.png"
         browser.save_screenshot(str(shot))
-        assert width == 512  # the panorama itself, at its size
         assert shot.stat().st_size > 10_000
     finally:
         browser.quit()
