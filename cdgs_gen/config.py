@@ -496,7 +496,18 @@ class CDGSConfig:
         asked for (``num_candidates``) or another method is kept: best-of-N at one window stays available."""
         if self.method != "cdgs" or self.num_candidates is not None:
             return self
-        return self.replace(num_candidates=self.num_outputs, harmonize_from=1.0, search_fraction=1.0)
+        return self.replace(
+            num_candidates=self.num_outputs, elite_fraction=1.0, harmonize_from=1.0, search_fraction=1.0
+        )
+
+    def at_few_steps(self) -> CDGSConfig:
+        """The config the default runs on a schedule too short for the curvature score (fewer than two inversion
+        levels: 1-2 flow-matching steps, FLUX.1 schnell's and the distilled models'): the windows and the
+        harmonisation pass as usual, one candidate per output, nothing pruned or ranked (there is no score to rank
+        by). A population asked for (``num_candidates``) or another method is kept, and refused with the reason."""
+        if self.method != "cdgs" or self.num_candidates is not None:
+            return self
+        return self.replace(num_candidates=self.num_outputs, elite_fraction=1.0)
 
     def harmonize_level(self, num_steps: int) -> int | None:
         """The step the harmonisation pass starts from (None: no pass); always leaves at least one step."""

@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 from tqdm.auto import tqdm
 
 from cdgs_gen.apps.manifest import MANIFEST, read_manifest
@@ -36,6 +35,7 @@ from .backbones import MissingWeightsError
 from .functional.image import STYLE_AGGREGATIONS
 from .functional.video import IMAGING_QUALITY_MODES
 from .image import IntraLPIPS, IntraStyleLoss, PanoramaCLIPScore
+from .media import load_image, load_video, video_fps  # noqa: F401  (re-exported)
 from .report import METRIC_LABELS, summarise, write_outputs  # noqa: F401  (METRIC_LABELS: re-exported)
 from .video import (
     AestheticQuality,
@@ -128,40 +128,6 @@ def _kind(path: Path) -> str:
     if suffix in VIDEO_EXTS:
         return "video"
     raise ValueError(f"{path}: not an image or video ({suffix}).")
-
-
-def load_image(path: Path) -> torch.Tensor:
-    """`(3, H, W)` float in [0, 1]. A file PIL cannot read (corrupt, truncated, not an image) is a ValueError naming
-    it."""
-    try:
-        with Image.open(path) as img:
-            return torch.from_numpy(np.asarray(img.convert("RGB")).copy()).permute(2, 0, 1).float() / 255
-    except (OSError, SyntaxError, ValueError) as error:  # PIL raises these for unreadable / truncated files
-        raise ValueError(f"{path}: not a readable image ({type(error).__name__}: {error}).") from None
-
-
-def load_video(path: Path) -> torch.Tensor:
-    """`(F, 3, H, W)` uint8 (imageio; MP4 through imageio-ffmpeg)."""
-    import imageio.v3 as iio
-
-    try:
-        frames = iio.imread(path)
-    except Exception as error:  # imageio's plugins raise assorted types for unreadable files
-        raise ValueError(f"{path}: not a readable video ({type(error).__name__}: {error}).") from None
-    if frames.ndim == 3:  # a single frame
-        frames = frames[None]
-    return torch.from_numpy(np.ascontiguousarray(frames[..., :3])).permute(0, 3, 1, 2)
-
-
-def video_fps(path: Path) -> float:
-    """The frame rate a video file declares (8.0, CogVideoX's, when it declares none)."""
-    import imageio.v3 as iio
-
-    try:
-        fps = iio.immeta(path).get("fps")
-    except Exception:  # a format without metadata
-        fps = None
-    return float(fps) if isinstance(fps, (int, float)) and fps > 0 else 8.0
 
 
 def build_backbones(metrics, allow_random_weights: bool, device: str) -> dict:

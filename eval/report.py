@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .media import load_image, load_video
+
 
 def summarise(rows: list[dict], metrics, means: dict | None = None) -> dict:
     """method -> metric -> {mean, std, n}, and method -> prompt -> metric -> mean. ``means`` (method -> metric ->
@@ -98,8 +100,6 @@ def write_outputs(out: Path, items, rows, summary, settings) -> list[Path]:
 
 def _figures(out: Path, items, summary, metrics, settings) -> list[Path]:
     import matplotlib
-
-    from .evaluate import load_image, load_video
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

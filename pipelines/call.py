@@ -192,14 +192,29 @@ class CDGSPipelineMixin:
         args.callback_on_step_end_tensor_inputs = args.callback_on_step_end_tensor_inputs or ["latents"]
         ensure_supported_scheduler(self, self._cdgs_scheduler)
         self._check_call_numbers(args)
-        config = self._search_config(args)
         self._cdgs_defaults(args)
+        # the parent's own input errors first (its check_inputs, and what its __call__ checks before any work), as a
+        # diffusers user and diffusers' tests expect; then the search's and the composition's
+        names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
+        self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=None)
+        self._check_as_the_parent_call(args)
+        config = self._search_config(args)
         if self._cdgs_num_windows(args) == 1:  # nothing to compose: the default is the parent's sampler
             config = config.at_one_window()
             args.num_candidates = config.population
-        names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
         self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
-        self._check_schedule_fits(args, config)
+        try:
+            self._check_schedule_fits(args, config)
+        except ValueError as error:
+            few = config.at_few_steps()
+            if few is config:  # a population or method the caller chose: refused, with the reason
+                raise
+            config, args.num_candidates = few, few.population
+            levels = str(error).split("; ", 1)[-1].split(": use", 1)[0]  # "this schedule of 2 steps has 1 ..."
+            logger.warning(
+                f"CDGS: {args.num_inference_steps} steps are too few for the curvature score, which needs 2 inversion "
+                f"levels ({levels}): the default runs one candidate per output, nothing pruned or ranked."
+            )
         for name, signature in (("callback_on_estimate", "(pipe, i, x0)"), ("callback_on_prune", "(pipe, record)")):
             hook = getattr(args, name)
             if hook is not None and not callable(hook):
@@ -207,6 +222,10 @@ class CDGSPipelineMixin:
         prepared = self._prepare_cdgs(args)
         search_group = self._search_group(args, prepared["population"])
         return ResolvedCall(**vars(args), **prepared, search_group=search_group), config
+
+    def _check_as_the_parent_call(self, args) -> None:
+        """What the parent's ``__call__`` refuses before any work beyond its ``check_inputs`` (a family with such a
+        check overrides this)."""
 
     def _search_group(self, args, population: int) -> SearchGroup | None:
         """``parallel`` as the core's :class:`SearchGroup` (None for one process), checked before any work."""
@@ -277,7 +296,9 @@ class CDGSPipelineMixin:
 
     def _check_schedule_fits(self, args, config: CDGSConfig) -> None:
         """A schedule too short for the curvature score is refused before any work (not at the first prune)."""
-        searches = config.method == "cdgs" and config.prune_score == "curvature" and config.population > 1
+        searches = (
+            config.method == "cdgs" and config.prune_score == "curvature" and config.num_elites < config.population
+        )
         if config.scores_final() or searches:
             # the curvature needs two inversion levels with abar > 0: a too-short schedule is refused here, not at
             # the first prune (CogVideoX's zero-terminal-SNR first level does not count)

@@ -57,6 +57,10 @@ class CDGSPanoramaPipelineOutput(BaseOutput):
     window_evaluations: dict[str, int]
 
 
+def _positive_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value > 0
+
+
 def default_stride(window: int) -> int:
     """Two-fold overlap (stride = window / 2, merge weight 0.5), the paper's composition: at 512x4608 with 64-px
     latent windows that is 17 windows, against MultiDiffusion's 65 at stride 8 (see the README's geometry table)."""
@@ -287,15 +291,24 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     def _cdgs_defaults(self, args) -> None:
         """The window is the UNet's sample size, the stride half of it; height and width default to one window high
         and four wide (the model's own image size, and a panorama of it)."""
-        refuse_ip_adapter(self._window_model(), args.ip_adapter_image, args.ip_adapter_image_embeds)
+        self._round_size_as_the_parent(args)
         if args.window_size is None:
             args.window_size = self._default_window()
+            latent_width = args.width // self.vae_scale_factor if _positive_int(args.width) else None
+            m = self._latent_multiple
+            if latent_width is not None and m <= latent_width < args.window_size:
+                # an image narrower than the model's window is one window across it, as the parent makes it
+                args.window_size = latent_width // m * m
         if args.stride is None and isinstance(args.window_size, int):
             args.stride = default_stride(args.window_size)
         if args.height is None and isinstance(args.window_size, int):
             args.height = args.window_size * self.vae_scale_factor
         if args.width is None and isinstance(args.window_size, int):
             args.width = 4 * args.window_size * self.vae_scale_factor
+
+    def _round_size_as_the_parent(self, args) -> None:
+        """Where the parent rounds a height or width down to its latent grid with a warning (FLUX), so does this
+        pipeline (the others refuse such a size, as their parents do)."""
 
     def _cdgs_num_windows(self, args) -> int | None:
         """Windows of the call's plan (across, and down a tall panorama); None for a geometry the checks refuse."""
@@ -311,6 +324,11 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     def _check_cdgs(self, args) -> None:
         """The checks both panorama pipelines add to their parent's; each error names the argument and what is
         allowed (the search knobs are checked once, by :class:`CDGSConfig`)."""
+        negatives = (
+            getattr(args, "negative_ip_adapter_image", None),
+            getattr(args, "negative_ip_adapter_image_embeds", None),
+        )
+        refuse_ip_adapter(self._window_model(), args.ip_adapter_image, args.ip_adapter_image_embeds, *negatives)
         grid = self.vae_scale_factor * self._latent_multiple
         what = "the VAE scale factor" if self._latent_multiple == 1 else "the VAE scale factor x the patch size"
         for name in ("height", "width"):
@@ -458,13 +476,13 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         )
 
 
-def refuse_ip_adapter(unet, ip_adapter_image, ip_adapter_image_embeds) -> None:
-    """IP-Adapter is not offered per window yet: an image (or its embeds) passed, or an adapter loaded into the UNet,
-    is a clear error instead of a crash inside the UNet."""
-    if ip_adapter_image is not None or ip_adapter_image_embeds is not None:
+def refuse_ip_adapter(unet, ip_adapter_image, ip_adapter_image_embeds, *negatives) -> None:
+    """IP-Adapter is not offered per window yet: an image (or its embeds, FLUX's negative ones included) passed, or
+    an adapter loaded into the UNet, is a clear error instead of a crash inside the UNet."""
+    if ip_adapter_image is not None or ip_adapter_image_embeds is not None or any(n is not None for n in negatives):
         raise ValueError(
-            "`ip_adapter_image` / `ip_adapter_image_embeds` are not supported by the CDGS panorama pipelines (each "
-            "window would need its own image conditioning); pass None."
+            "`ip_adapter_image` / `ip_adapter_image_embeds` (and their `negative_` forms) are not supported by the "
+            "CDGS panorama pipelines (each window would need its own image conditioning); pass None."
         )
     if getattr(unet.config, "encoder_hid_dim_type", None) == "ip_image_proj":
         raise ValueError(

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 from diffusers import FluxPipeline
+from diffusers.utils import logging
 from diffusers.utils.torch_utils import randn_tensor
 
 from cdgs_gen import CDGSConfig, SearchGroup
@@ -32,6 +33,9 @@ from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS, FlowPanoramaMixi
 from cdgs_gen.pipelines.panorama_body import CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSFluxPanoramaPipeline", "CDGSPanoramaPipelineOutput", "FLOW_PANORAMA_METHODS"]
+
+
+logger = logging.get_logger(__name__)
 
 
 class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
@@ -50,6 +54,35 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
 
     def _latent_channels(self) -> int:
         return self.transformer.config.in_channels // 4  # the packed token holds 2 x 2 latent pixels
+
+    def _check_as_the_parent_call(self, args) -> None:
+        """FluxPipeline's ``__call__`` refuses true CFG on prompt and negative embeds of different shapes."""
+        negative = args.negative_prompt is not None or (
+            args.negative_prompt_embeds is not None and args.negative_pooled_prompt_embeds is not None
+        )
+        scale = args.true_cfg_scale
+        true_cfg = isinstance(scale, (int, float)) and scale > 1 and negative
+        embeds, negative_embeds = args.prompt_embeds, args.negative_prompt_embeds
+        if true_cfg and embeds is not None and negative_embeds is not None and embeds.shape != negative_embeds.shape:
+            raise ValueError(
+                "`prompt_embeds` and `negative_prompt_embeds` must have the same shape when passed directly, but got: "
+                f"`prompt_embeds` {tuple(embeds.shape)} != `negative_prompt_embeds` {tuple(negative_embeds.shape)}."
+            )
+
+    def _round_size_as_the_parent(self, args) -> None:
+        """FluxPipeline rounds a height or width that is not a multiple of 16 px down to one, with a warning."""
+        grid = self.vae_scale_factor * 2
+        h, w = args.height, args.width
+        sizes = [v for v in (h, w) if isinstance(v, int) and not isinstance(v, bool)]
+        if any(v > grid and v % grid for v in sizes):
+            logger.warning(
+                f"`height` and `width` have to be divisible by {grid} but are {h} and {w}. Dimensions will be resized "
+                "accordingly"
+            )
+            for name in ("height", "width"):
+                value = getattr(args, name)
+                if isinstance(value, int) and not isinstance(value, bool) and value > grid:
+                    setattr(args, name, value // grid * grid)
 
     def _schedule_sigmas(self, num_inference_steps: int):
         return np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)  # FluxPipeline's
@@ -149,6 +182,8 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         decode_mode: str = "auto",
         ip_adapter_image=None,
         ip_adapter_image_embeds=None,
+        negative_ip_adapter_image=None,
+        negative_ip_adapter_image_embeds=None,
         search: CDGSConfig | None = None,
         inversion_guidance_scale: float | str | None = None,
         image=None,
@@ -215,6 +250,8 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         embeds_guidance = bool(self.transformer.config.guidance_embeds)
 
         def transformer_call(model_in, t, kw):
+            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees this call's level
+            self._current_timestep = t
             n, c, h, w = model_in.shape
             packed = self._pack_latents(model_in, n, c, h, w)
             # window-local positions: the window is a whole image to the model
@@ -237,7 +274,7 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
             f = self.vae_scale_factor
             return self._unpack_latents(out, h * f, w * f, f)
 
-        return self._generate_panorama(
+        output = self._generate_panorama(
             args,
             config,
             batch_size,
@@ -249,3 +286,5 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
             use_cfg=true_cfg,
             cfg_scale=float(true_cfg_scale) if true_cfg else None,
         )
+        self._current_timestep = None  # as the parent, once the loop is done
+        return output

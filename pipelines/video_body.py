@@ -9,13 +9,15 @@ from dataclasses import dataclass
 import numpy as np
 import PIL.Image
 import torch
-from diffusers.utils import BaseOutput
+from diffusers.utils import BaseOutput, logging
 
 from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
 from cdgs_gen.config import METHODS_BY_KIND
 from cdgs_gen.pipelines.call import CDGSPipelineMixin, noise_scale_for_parent
 from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
 from cdgs_gen.pipelines.panorama_body import image_pixels, vae_tiling
+
+logger = logging.get_logger(__name__)
 
 VIDEO_METHODS = METHODS_BY_KIND["video"]
 
@@ -318,6 +320,15 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         args.width = args.width or default_width
         if args.window_frames is None:
             args.window_frames = self.native_latent_frames()
+            frames, temporal = args.num_frames, self.vae_scale_factor_temporal
+            if isinstance(frames, int) and not isinstance(frames, bool) and frames >= 1:
+                latent_frames = (frames - 1) // temporal + 1
+                p_t = self._temporal_patch()
+                shorter = latent_frames if not p_t else latent_frames // p_t * p_t
+                if (
+                    1 <= shorter < args.window_frames
+                ):  # a video shorter than the native clip: one window, as the parent
+                    args.window_frames = shorter
         if args.stride is None and isinstance(args.window_frames, int):
             args.stride = -(-args.window_frames // 2)
 
@@ -328,7 +339,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (frames, window, stride)):
             return None
         latent_frames = (frames - 1) // temporal + 1
-        if (frames - 1) % temporal or window > latent_frames or stride > window:
+        if window > latent_frames or stride > window:
             return None
         return plan_windows(latent_frames, window, stride).num_windows
 
@@ -336,8 +347,15 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         """4k+1 frames, windows that fit the video and the transformer's temporal patches, layout and weights."""
         temporal = self.vae_scale_factor_temporal
         num_frames = args.num_frames
-        if not isinstance(num_frames, int) or num_frames < 1 or (num_frames - 1) % temporal:
-            raise ValueError(f"`num_frames` must be of the form {temporal}k+1 (e.g. 49, 97, 349), got {num_frames!r}.")
+        if not isinstance(num_frames, int) or isinstance(num_frames, bool) or num_frames < 1:
+            raise ValueError(
+                f"`num_frames` must be an int of the form {temporal}k+1 (e.g. 49, 97, 349), got {num_frames!r}."
+            )
+        if (num_frames - 1) % temporal:  # as the parent: (num_frames - 1) // temporal + 1 latent frames, decoded
+            logger.warning(
+                f"`num_frames` - 1 should be divisible by {temporal}: {num_frames} gives "
+                f"{(num_frames - 1) // temporal + 1} latent frames, decoded as the parent decodes them."
+            )
         latent_frames = (num_frames - 1) // temporal + 1
         window = args.window_frames
         if not isinstance(window, int) or window < 1 or window > latent_frames:

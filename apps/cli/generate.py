@@ -130,6 +130,14 @@ def validate(pipe, kind: str, items: list[Item], args) -> None:
             continue
         seen.add(key)
         streamed = {"frame_sink": _validation_sink} if kind == "video" and args.stream else {}
+        temporal = getattr(pipe, "vae_scale_factor_temporal", None)
+        frames = kw.get("num_frames")
+        if kind == "video" and temporal and isinstance(frames, int) and (frames - 1) % temporal:
+            # the pipelines floor such a count as their parents do; a manifest line must name the frames it holds
+            example = temporal * 12 + 1
+            raise CLIError(
+                f"item {item.id}: num_frames must be of the form {temporal}k+1 (e.g. {example}), got {frames}."
+            )
         check_memory(pipe, kind, item, kw, args.device, streamed=bool(streamed))
         try:
             pipe.validate_call(

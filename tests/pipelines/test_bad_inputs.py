@@ -92,7 +92,7 @@ CLI_CASES = [
 VIDEO_CLI_CASES = [
     ("frames 0", ["--num-frames", "0"], "--num-frames must be an int >= 1"),
     ("frames not 4k+1", ["--num-frames", "50"], "num_frames"),
-    ("frames too few", ["--num-frames", "5"], "window_frames"),
+    ("frames too few", ["--num-frames", "5"], "--num-frames 5: the bundled demo model makes videos of at least 13"),
     ("fps 0", ["--fps", "0"], "--fps must be >= 1"),
     ("fps negative", ["--fps", "-8"], "--fps must be >= 1"),
     ("video method syncdiffusion", ["--method", "syncdiffusion"], "--method must be one of"),
@@ -343,7 +343,6 @@ def test_panorama_pipeline_refuses_bad_latents(sd, latents, needle):
 VIDEO_BASE = dict(prompt="a fox", height=64, width=64, num_frames=17, num_inference_steps=3, max_sequence_length=16)
 VIDEO_CASES = [
     ("num_frames", 0),
-    ("num_frames", 18),
     ("window_frames", 0),
     ("window_frames", 99),
     ("stride", 0),
@@ -363,6 +362,19 @@ VIDEO_CASES = [
 def test_video_pipeline_refuses(video, name, value):
     with pytest.raises(ValueError, match=name):
         video(**{**VIDEO_BASE, name: value})
+
+
+def test_a_frame_count_that_is_not_4k_plus_1_is_made_as_the_parent_makes_it_with_a_warning(video, caplog):
+    """CogVideoXPipeline takes (num_frames - 1) // 4 + 1 latent frames of any num_frames (diffusers' own tests call it
+    with 8): so does the CDGS pipeline, and it says so in one warning."""
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        odd = video(**{**VIDEO_BASE, "num_frames": 18}, output_type="latent", generator=torch.manual_seed(0)).frames
+    assert "`num_frames` - 1 should be divisible by 4: 18 gives 5 latent frames" in caplog.text
+    assert odd.shape[1] == (18 - 1) // 4 + 1 == 5
+    even = video(**{**VIDEO_BASE, "num_frames": 17}, output_type="latent", generator=torch.manual_seed(0)).frames
+    assert torch.equal(odd, even)  # 18 frames are 17's latents, as the parent floors them
 
 
 def test_video_pipeline_refuses_bad_latents(video):

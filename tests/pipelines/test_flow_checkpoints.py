@@ -71,9 +71,12 @@ def test_the_wan_families_plan_native_clip_windows_from_81_to_321_frames():
 @pytest.mark.parametrize("name", ["flux1_dev", "sd35_large"])
 def test_real_size_checks_refuse_what_the_real_model_cannot_take(name):
     pipe = meta_pipeline(name)
-    # FLUX's message is ours (multiples of 16 px); SD3's parent refuses first, in its own words
-    with pytest.raises(ValueError, match="`width` must be a positive multiple of|divisible by 16"):
-        pipe.validate_call(prompt="x", height=1024, width=4100)
+    if name == "flux1_dev":  # FluxPipeline rounds a size off its 16-px grid down (with a warning): so does ours
+        args, _ = pipe.resolve_call(prompt="x", height=1024, width=4100)
+        assert (args.height, args.width) == (1024, 4096)
+    else:  # SD3's parent refuses it, in its own words
+        with pytest.raises(ValueError, match="divisible by 16"):
+            pipe.validate_call(prompt="x", height=1024, width=4100)
     with pytest.raises(ValueError, match="`window_size` 600 latent px is wider than the panorama"):
         pipe.validate_call(prompt="x", height=1024, width=4096, window_size=600)
 
