@@ -131,3 +131,9 @@ def test_core_sources_name_no_model_class():
             text = path.read_text()
             for model_class in MODEL_CLASSES:
                 assert model_class not in text, (path, model_class)
+
+
+def test_no_project_module_is_over_600_lines():
+    """Small modules (the brief): a module that grows past 600 lines is split where its parts meet."""
+    long = {name: n for name, path in modules().items() if (n := len(path.read_text().splitlines())) > 600}
+    assert not long, f"modules over 600 lines: {long}"

@@ -157,6 +157,7 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 
 
+@pytest.mark.slow  # a real browser
 @pytest.mark.skipif(
     not (CHROMIUM and CHROMEDRIVER),
     reason="no system browser: apt-get install chromium chromium-driver (.ci/run does)",
