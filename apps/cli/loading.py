@@ -68,22 +68,25 @@ DEMO_DEFAULTS = {
 DEMO_FIXED = {"panorama": {"height": 64}, "video": {"height": 64, "width": 64}}
 
 
-# the demo video model's window is its native clip (13 frames): a shorter video has no window it can denoise
+# the demo models' windows are their native size (a 128-px-wide panorama window, a 13-frame clip): a shorter
+# panorama or video has no window they can denoise
 DEMO_MIN_FRAMES = 13
+DEMO_MINIMUM = {
+    "panorama": ("width", 128, "panoramas at least 128 px wide (its window is 128 px)", "a wider panorama"),
+    "video": ("num_frames", DEMO_MIN_FRAMES, f"videos of at least {DEMO_MIN_FRAMES} frames (its window is its native "
+              "clip)", "more frames"),
+}  # fmt: skip
 
 
 def check_demo_sizes(kind: str, args, lines, prompts: Path) -> None:
     """Refuses, before loading, a flag or a prompt-file line asking the demo model for a size it cannot make."""
     what = "64-px-high panoramas" if kind == "panorama" else "64 x 64 px frames"
-    if kind == "video":
-        given = [("--num-frames", getattr(args, "num_frames", None))]
-        given += [(f"{prompts}:{line.line}: 'num_frames'", line.overrides.get("num_frames")) for line in lines]
-        for where, frames in given:
-            if isinstance(frames, int) and frames < DEMO_MIN_FRAMES:
-                raise CLIError(
-                    f"{where} {frames}: the bundled demo model makes videos of at least {DEMO_MIN_FRAMES} frames (its "
-                    "window is its native clip); ask for more frames or pass --model."
-                )
+    name, least, makes, instead = DEMO_MINIMUM[kind]
+    given = [(f"--{name.replace('_', '-')}", getattr(args, name, None))]
+    given += [(f"{prompts}:{line.line}: {name!r}", line.overrides.get(name)) for line in lines]
+    for where, value in given:
+        if isinstance(value, int) and value < least:
+            raise CLIError(f"{where} {value}: the bundled demo model makes {makes}; ask for {instead} or pass --model.")
     for name, allowed in DEMO_FIXED[kind].items():
         flag = getattr(args, name, None)
         if flag is not None and flag != allowed:

@@ -137,7 +137,7 @@ def test_video_cli_writes_an_mp4_per_item(tmp_path):
     [
         (["--method", "greedy"], "--method must be one of"),
         (["--width", "100"], "width"),
-        (["--width", "64"], "window_size"),
+        (["--width", "64"], r"--width 64: the bundled demo model makes panoramas at least 128 px wide"),
         (["--num-candidates", "0"], "num-candidates"),
         (["--seeds", "5-1"], "--seeds"),
         (["--model", "no-such-org/no-such-model"], "cannot load model 'no-such-org/no-such-model'"),

@@ -19,6 +19,7 @@ from cdgs_gen import SearchGroup
 from cdgs_gen.apps import cli
 
 WORKER = Path(__file__).parents[1] / "parallel_worker.py"
+FAMILY_WORKER = WORKER.parent / "parallel_family_worker.py"
 
 
 def _env() -> dict:
@@ -26,11 +27,13 @@ def _env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(WORKER.parent)}
 
 
-def _launch(processes: int, *args, timeout: int = 300, monitor: float | None = None) -> subprocess.CompletedProcess:
+def _launch(
+    processes: int, *args, timeout: int = 300, monitor: float | None = None, worker: Path = WORKER
+) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes)]
     if monitor is not None:  # how often the launcher looks at its processes (it stops them all once one fails)
         command += ["--monitor-interval", str(monitor)]
-    command += ["--master_addr", "127.0.0.1", "--master_port", str(free_port()), str(WORKER), *map(str, args)]
+    command += ["--master_addr", "127.0.0.1", "--master_port", str(free_port()), str(worker), *map(str, args)]
     return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=_env())
 
 
@@ -70,6 +73,29 @@ def test_one_generation_on_2_or_3_processes_is_bit_identical_to_one_process(tmp_
                     assert max(parts) <= 1.5 * sum(parts) / processes, (key, parts)
                 checked += 1
     assert checked >= 2 * len(CASES)  # every case in some mode on both group sizes, most in both modes
+
+
+@pytest.mark.slow  # several processes
+def test_every_family_spread_over_two_processes_is_bit_identical_to_one_process(tmp_path):
+    """SD, SDXL, FLUX, SD3, CogVideoX, Wan and LTX (tiny random components, made batch-invariant), the default method
+    with two candidates, in both modes: every process returns the one-process latents, scores and counts."""
+    from pipeline_kinds import KINDS
+
+    done = _launch(2, "--out", tmp_path, worker=FAMILY_WORKER, timeout=600)
+    assert done.returncode == 0, done.stderr[-4000:]
+    results = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    for name in KINDS:
+        ref = results[0][f"{name}/one"]
+        assert torch.equal(results[1][f"{name}/one"]["latents"], ref["latents"]), name  # the same call everywhere
+        assert ref["scores"] is not None and ref["evaluations"], name  # the search ran: candidates ranked
+        for mode in ("candidates", "windows"):
+            for rank in (0, 1):
+                run, where = results[rank][f"{name}/{mode}"], f"{name} in {mode} mode on process {rank}"
+                assert torch.equal(run["latents"], ref["latents"]), where
+                assert torch.equal(run["scores"], ref["scores"]), where
+                assert run["evaluations"] == ref["evaluations"], where
+            parts = [results[rank][f"{name}/{mode}"]["rows_here"] for rank in (0, 1)]
+            assert sum(parts) == ref["rows_here"] and max(parts) < sum(parts), (name, mode, parts)  # the work split
 
 
 @pytest.mark.slow  # several processes

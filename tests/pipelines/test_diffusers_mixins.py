@@ -172,16 +172,18 @@ def test_flux_rounds_a_size_off_its_grid_down_as_the_parent_with_the_parents_war
     )
 
 
+@pytest.mark.parametrize("off_grid", [0, 2], ids=["4k+1", "off-grid"])
 @pytest.mark.parametrize("name", ["video", "wan", "ltx"])
-def test_a_video_shorter_than_the_native_clip_is_one_window_as_the_parent_makes_it(name, tmp_path):
+def test_a_video_shorter_than_the_native_clip_is_one_window_as_the_parent_makes_it(name, off_grid, tmp_path):
     """diffusers' own Wan test asks for 9 frames with no window argument: the default window is the native clip
-    shortened to the video, and the call is the parent's."""
+    shortened to the video, and the call is the parent's -- also for a num_frames off the 4k+1 grid, which the
+    parents floor to it (as the CDGS call does, with a warning) rather than refuse."""
     kind = KINDS[name]
     components = kind.components(tmp_path)
     parent = kind.parent(**components)
     parent.set_progress_bar_config(disable=True)
     ours = kind.pipe(tmp_path, components)
-    frames = ours.vae_scale_factor_temporal + 1  # two latent frames, shorter than every native clip
+    frames = ours.vae_scale_factor_temporal + 1 + off_grid  # two latent frames, shorter than every native clip
     call = _native(kind, ours, num_frames=frames)
     expected = parent(**{**call, "generator": torch.Generator().manual_seed(0)}).frames
     got = ours(**{**call, "generator": torch.Generator().manual_seed(0)}).frames

@@ -143,8 +143,6 @@ def test_paper_preset_anchors_regions_and_circular(pipe):
 def test_flux_refusals_name_the_argument(pipe):
     with pytest.raises(ValueError, match="`window_size` must be a positive int \\(latent pixels, a multiple of 2\\)"):
         pipe.validate_call(prompt="x", height=32, width=128, window_size=7)
-    with pytest.raises(ValueError, match="`width` must be a positive multiple of the VAE scale factor x the patch"):
-        pipe.validate_call(prompt="x", height=32, width=120, window_size=8)
     with pytest.raises(ValueError, match="`true_cfg_scale` must be a finite number >= 1"):
         pipe.validate_call(prompt="x", height=32, width=128, window_size=8, true_cfg_scale=0.5)
     with pytest.raises(ValueError, match="method"):

@@ -246,7 +246,6 @@ def test_cogvideox_dpm_scheduler_runs_with_resampling():
 @pytest.mark.parametrize(
     "kwargs,match",
     [
-        (dict(num_frames=34), "4k\\+1"),
         (dict(num_frames=33, window_frames=12), "window_frames"),
         (dict(num_frames=33, stride=0), "stride"),
         (dict(num_frames=33, stride=4), "stride"),

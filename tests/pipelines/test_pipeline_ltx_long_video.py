@@ -82,7 +82,5 @@ def test_continuation_keeps_a_clip_and_ltx_refusals_name_the_argument(pipe):
     assert out.frames.shape == (1, 21, 3, 32, 32)
     with pytest.raises(ValueError, match="`prompt_layout` must be 'batch' for LTX-Video"):
         pipe.validate_call(prompt=["a", "b"], prompt_layout="time", num_frames=21, height=32, width=32)
-    with pytest.raises(ValueError, match="`num_frames` must be of the form 4k\\+1"):
-        pipe.validate_call(prompt="x", num_frames=20, height=32, width=32)
     with pytest.raises(ValueError, match="`decode_noise_scale` must be a number in \\[0, 1\\]"):
         pipe.validate_call(prompt="x", num_frames=21, height=32, width=32, window_frames=3, decode_noise_scale=2.0)

@@ -217,7 +217,7 @@ def test_windows_are_batched_under_the_budget(pipe):
     [
         (dict(height=60), "divisible"),
         (dict(width=100), "divisible"),
-        (dict(width=64), "wider than the panorama"),
+        (dict(width=64, window_size=16), "wider than the panorama"),  # a default window shrinks; this one was asked for
         (dict(stride=0), "stride"),
         (dict(stride=40), "stride"),
         (dict(method="syncdiffusio"), "method"),

@@ -91,7 +91,7 @@ def test_sdxl_pil_output_and_circular(pipe):
 
 def test_sdxl_bad_inputs(pipe):
     with pytest.raises(ValueError, match="wider than the panorama"):
-        pipe("a sea", height=128, width=64, num_inference_steps=2)
+        pipe("a sea", height=128, width=64, window_size=16, num_inference_steps=2)
     with pytest.raises(ValueError, match="num_images_per_prompt"):
         pipe("a sea", height=128, width=256, num_candidates=1, num_images_per_prompt=2)
 

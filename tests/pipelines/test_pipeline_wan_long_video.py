@@ -129,8 +129,6 @@ def test_continuation_keeps_the_given_clip_and_streaming_matches_its_frames(pipe
 
 
 def test_wan_refusals_name_the_argument(pipe):
-    with pytest.raises(ValueError, match="`num_frames` must be of the form 4k\\+1"):
-        pipe.validate_call(prompt="x", num_frames=20, height=16, width=16)
     with pytest.raises(ValueError, match="`window_frames` must be an int in \\[1, 5\\] latent frames"):
         pipe.validate_call(prompt="x", num_frames=17, height=16, width=16, window_frames=9)
     pipe.transformer_2 = pipe.transformer  # a cache hook on the low-noise expert is refused in one line
