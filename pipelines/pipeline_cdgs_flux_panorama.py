@@ -148,8 +148,8 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         negative_prompt: str | list[str] | None = None,
         negative_prompt_2: str | list[str] | None = None,
         true_cfg_scale: float = 1.0,
-        height: int | None = 1024,
-        width: int | None = 4096,
+        height: int | None = None,
+        width: int | None = None,
         num_inference_steps: int = 28,
         guidance_scale: float = 3.5,
         num_images_per_prompt: int = 1,
@@ -197,7 +197,8 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         Arguments are those of ``FluxPipeline`` (``sigmas`` and the IP adapters are not offered) plus the panorama
         ones of ``CDGSPanoramaPipeline.__call__`` (``method``: every one but ``"syncdiffusion"``). Differences:
 
-        * ``height`` / ``width`` are multiples of 16 px (a token is 2 x 2 latent px) and ``window_size`` an even
+        * ``height`` / ``width`` (default one window high and four wide: 1024x4096) are multiples of 16 px (a token is
+          2 x 2 latent px; off that grid they are rounded down with the parent's warning) and ``window_size`` an even
           number of latent px, default 128 (1024 px, FLUX's own size), stride 64; a 1024x4096 panorama has 7 windows;
         * ``guidance_scale`` is FLUX.1-dev's guidance embedding (ignored by schnell, which has none); true CFG
           (``negative_prompt`` and ``true_cfg_scale > 1``) doubles the model calls, as in the parent;

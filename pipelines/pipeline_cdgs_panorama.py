@@ -68,8 +68,8 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
     def __call__(
         self,
         prompt: str | list[str] | None = None,
-        height: int | None = 512,
-        width: int | None = 2048,
+        height: int | None = None,
+        width: int | None = None,
         num_inference_steps: int = 50,
         guidance_scale: float = 7.5,
         negative_prompt: str | list[str] | None = None,
@@ -120,9 +120,10 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
             prompt, height, width, num_inference_steps, guidance_scale, negative_prompt, generator,
             prompt_embeds, negative_prompt_embeds, output_type, return_dict, cross_attention_kwargs,
             guidance_rescale, clip_skip, callback_on_step_end, callback_on_step_end_tensor_inputs:
-                as in ``StableDiffusionPipeline``. ``width`` may be any multiple of the VAE scale factor at least one
-                window wide. ``generator`` is one generator, one per output image (batch x num_images_per_prompt) or
-                one per candidate (batch x num_candidates).
+                as in ``StableDiffusionPipeline``; ``height`` / ``width`` default to one window high and four
+                wide (512 x 2048 on SD 1.x / 2 base: the model's own size on any UNet). ``width`` may be any
+                multiple of the VAE scale factor at least one window wide. ``generator`` is one generator, one per
+                output image (batch x num_images_per_prompt) or one per candidate (batch x num_candidates).
             num_images_per_prompt: how many of the population to return per prompt, best first (<= num_candidates).
             eta, return_history: flat knobs like the ones below (None keeps ``search``'s value, else 0.0 / False);
                 ``eta > 0`` needs a scheduler whose step takes it (DDIM).

@@ -84,8 +84,8 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         self,
         prompt: str | list[str] | None = None,
         prompt_2: str | list[str] | None = None,
-        height: int | None = 1024,
-        width: int | None = 4096,
+        height: int | None = None,
+        width: int | None = None,
         num_inference_steps: int = 50,
         guidance_scale: float = 5.0,
         negative_prompt: str | list[str] | None = None,
@@ -140,7 +140,8 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
 
         Arguments are those of ``StableDiffusionXLPipeline`` (``denoising_end``, IP adapters and the negative size
         conditioning are not offered) plus the panorama ones of ``CDGSPanoramaPipeline.__call__``. Differences:
-        the default window is the UNet's sample size (128 latent px = 1024 px) and the default stride 16 latent px
+        ``height`` / ``width`` default to one window high and four wide (1024x4096); the default window is the UNet's
+        sample size (128 latent px = 1024 px) and the default stride 16 latent px
         (a 1024x4096 panorama has 25 windows). ``original_size`` / ``target_size`` default to the window's pixel size
         and ``crops_coords_top_left`` to (0, 0): every window is conditioned as a whole, uncropped SDXL image.
 

@@ -103,8 +103,8 @@ class CDGSSD3PanoramaPipeline(FlowPanoramaMixin, StableDiffusion3Pipeline):
         prompt: str | list[str] | None = None,
         prompt_2: str | list[str] | None = None,
         prompt_3: str | list[str] | None = None,
-        height: int | None = 1024,
-        width: int | None = 4096,
+        height: int | None = None,
+        width: int | None = None,
         num_inference_steps: int = 28,
         guidance_scale: float = 7.0,
         negative_prompt: str | list[str] | None = None,
@@ -153,10 +153,10 @@ class CDGSSD3PanoramaPipeline(FlowPanoramaMixin, StableDiffusion3Pipeline):
 
         Arguments are those of ``StableDiffusion3Pipeline`` (``sigmas``, ``mu``, skip-layer guidance and the IP
         adapter are not offered) plus the panorama ones of ``CDGSPanoramaPipeline.__call__`` (``method``: every one
-        but ``"syncdiffusion"``). ``height`` / ``width`` are multiples of 16 px and ``window_size`` a multiple of
-        the patch size (2) in latent px, default 128 (1024 px, the model's size), stride 64: a 1024x4096 panorama
-        has 7 windows. ``latents`` and a step-end callback's ``latents`` are `(batch * num_candidates, 16, H / 8,
-        W / 8)`.
+        but ``"syncdiffusion"``). ``height`` / ``width`` (default one window high and four wide: 1024x4096) are
+        multiples of 16 px and ``window_size`` a multiple of the patch size (2) in latent px, default 128 (1024 px,
+        the model's size), stride 64: a 1024x4096 panorama has 7 windows. ``latents`` and a step-end callback's
+        ``latents`` are `(batch * num_candidates, 16, H / 8, W / 8)`.
 
         Returns:
             :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or ``(images,)`` when
