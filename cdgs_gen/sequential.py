@@ -93,8 +93,9 @@ def sequential_generation(
     (:func:`window_order`), so every window is generated next to something already fixed, and a window lying wholly
     inside the anchors is skipped (no model call). ``step_callback`` is called at every step of every generated
     window with the step's index and the canvas (see :func:`guided_search`); ``guidance`` at every step of every
-    window, with that window's latents. After an ``interrupt`` the finished windows come back (the
-    positions no window finished are zero), unranked.
+    window, with that window's latents. After an ``interrupt`` the latents come back as the step callback last saw
+    them (diffusers' meaning): the canvas as it stands (finished positions clean, the window at its level, the rest
+    their starting noise), or the harmonisation pass's latents at its step; unranked.
     """
     b, n, m_total = config.population, scheduler.num_steps, compositor.num_windows
     groups = latents.shape[0] // b
@@ -114,12 +115,12 @@ def sequential_generation(
                 bar.update(steps)
                 continue
             bar.set_postfix(window=f"{k + 1}/{m_total}", phase="sample", refresh=False)
-            x = _denoise_window(
+            x, interrupted = _denoise_window(
                 predict, window, canvas, search, compositor, config, generator, hooks, pop, bar, history
             )
-            if x is None:  # interrupted: the finished windows come back, unranked
-                score = hooks.score_predict
-                return finish(score, canvas.clean, scheduler, compositor, config, groups, history, pop, True)
+            if interrupted:  # the canvas as the step callback last saw it, unranked
+                shown = _canvas_view(canvas, window, x)
+                return finish(hooks.score_predict, shown, scheduler, compositor, config, groups, history, pop, True)
             canvas.write(window, x)
             last = k == m_total - 1
             prunes_here = prunes and not last and k % config.prune_every == 0
@@ -158,9 +159,9 @@ def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, l
 
 def _denoise_window(
     predict, window: _Window, canvas: _Canvas, scheduler, compositor, config, generator, hooks, pop, bar, history
-) -> torch.Tensor | None:
-    """All steps of one window from its starting noise, its held positions inpainted at every level (RePaint);
-    the window's clean latents, or None when interrupted."""
+) -> tuple[torch.Tensor, bool]:
+    """All steps of one window from its starting noise, its held positions inpainted at every level (RePaint):
+    the window's clean latents, or its latents at the step ``interrupt`` stopped it; and whether it did."""
     n = scheduler.num_steps
     # hooks see the sampling schedule's own step index (a short schedule's step ``i`` is level ``scheduler.level(i)``
     # of the full one)
@@ -171,7 +172,7 @@ def _denoise_window(
     for i in range(n):
         pop.at("step", window.k * n + i)
         if pop.interrupted(hooks.interrupt):
-            return None
+            return x, True
         t = scheduler.timesteps[i]
         if hooks.guidance is not None:  # per-step hooks (dynamic CFG) see the window being denoised
             x = hooks.guidance(level(i), t, x)
@@ -182,7 +183,7 @@ def _denoise_window(
         if history is not None:
             history.append(StepRecord(step=window.k * n + i, timestep=float(t), resample=resample, pruned=False))
         bar.update()
-    return x
+    return x, False
 
 
 def _window_step(predict, x, i, t, resample, window: _Window, scheduler, compositor, config, generator):
@@ -203,14 +204,19 @@ def _window_step(predict, x, i, t, resample, window: _Window, scheduler, composi
     return x_next
 
 
-def _show_canvas(step_callback, i, t, x, window: _Window, canvas: _Canvas) -> torch.Tensor:
-    """The step callback sees the whole population (finished positions clean, the window at its level, the rest
-    their starting noise); what it returns is read back the same way. Returns the window's latents."""
-    shown = _write_window(
-        torch.where(canvas.finished, canvas.clean, canvas.noise),
-        torch.where(window.held, window.held_values, x),
+def _canvas_view(canvas: _Canvas, window: _Window, x: torch.Tensor) -> torch.Tensor:
+    """The whole population as it stands: finished positions clean, the window ``x`` at its level, the rest their
+    starting noise."""
+    return _write_window(
+        torch.where(canvas.finished, canvas.clean, canvas.noise), torch.where(window.held, window.held_values, x),
         window.where,
-    )
+    )  # fmt: skip
+
+
+def _show_canvas(step_callback, i, t, x, window: _Window, canvas: _Canvas) -> torch.Tensor:
+    """The step callback sees the whole population (:func:`_canvas_view`); what it returns is read back the same
+    way. Returns the window's latents."""
+    shown = _canvas_view(canvas, window, x)
     changed = step_callback(i, t, shown)
     if changed is None:
         return x
@@ -287,11 +293,10 @@ def _harmonize_and_finish(
         )
 
     if config.harmonize_population:
+        # after an interrupt: the pass's latents at its step, as the step callback last saw them
         harmonized, interrupted = run(predict, clean, generator)
-        # after an interrupt: the composites as the sequence left them (the pass's latents are still noisy)
-        final = clean if interrupted else harmonized
         score = hooks.score_predict
-        return finish(score, final, scheduler, compositor, config, groups, history, pop, interrupted, ranking)
+        return finish(score, harmonized, scheduler, compositor, config, groups, history, pop, interrupted, ranking)
     k = config.num_outputs
     rendered = max(k, config.harmonize_candidates or k)  # the best R of the search's ranking go through the pass
     top = config.replace(num_outputs=rendered)
@@ -301,8 +306,9 @@ def _harmonize_and_finish(
     if isinstance(generator, list):
         generator = [generator[j] for j in picked.tolist()]
     latents, interrupted = run(_rows_named(predict, picked), result.latents, generator)
-    if interrupted:
-        return _best_first(result, k)
+    if interrupted:  # the rendered rows at the pass's step, as the step callback last saw them; the best k of each
+        whole = pop.everywhere(latents, torch.arange(latents.shape[0], device=latents.device))
+        return _best_first(replace(result, latents=whole), k)
     if rendered == k:
         # a parallel search rendered each row on the process that owns it: every process gets every row
         whole = pop.everywhere(latents, torch.arange(latents.shape[0], device=latents.device))

@@ -82,10 +82,17 @@ def panorama_compositor(
     return WindowCompositor(plans, max_batch=max_batch)
 
 
+def _can_tile(vae) -> bool:
+    """Whether the VAE has diffusers' tiled decoding (AsymmetricAutoencoderKL and the consistency decoder do not)."""
+    return hasattr(vae, "use_tiling")
+
+
 @contextlib.contextmanager
 def vae_tiling(vae, enabled: bool):
-    """Temporarily switches the VAE's tiled decoding on (restoring the caller's setting afterwards)."""
+    """Temporarily switches the VAE's tiled decoding on (restoring the caller's setting afterwards); a VAE without
+    tiled decoding decodes whole, as on the parent."""
     before = getattr(vae, "use_tiling", False)
+    enabled = enabled and _can_tile(vae)
     if enabled and not before:
         vae.enable_tiling()
     try:
@@ -289,8 +296,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         )
 
     def _cdgs_defaults(self, args) -> None:
-        """The window is the UNet's sample size, the stride half of it; height and width default to one window high
-        and four wide (the model's own image size, and a panorama of it)."""
+        """The window is the model's own size, the stride half of it; height and width default to one window, the
+        parent's default image (as on the parent: a panorama is asked for by its width)."""
         self._round_size_as_the_parent(args)
         if args.window_size is None:
             args.window_size = self._default_window()
@@ -304,7 +311,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         if args.height is None and isinstance(args.window_size, int):
             args.height = args.window_size * self.vae_scale_factor
         if args.width is None and isinstance(args.window_size, int):
-            args.width = 4 * args.window_size * self.vae_scale_factor
+            args.width = args.window_size * self.vae_scale_factor
 
     def _round_size_as_the_parent(self, args) -> None:
         """Where the parent rounds a height or width down to its latent grid with a warning (FLUX), so does this
@@ -355,6 +362,11 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             raise ValueError(f"`guidance_rescale` must be in [0, 1], got {rescale!r}.")
         if args.decode_mode not in DECODE_MODES:
             raise ValueError(f"`decode_mode` must be one of {DECODE_MODES}, got {args.decode_mode!r}.")
+        if args.decode_mode == "tiled" and not _can_tile(self.vae):
+            raise ValueError(
+                f"`decode_mode` 'tiled' needs a VAE with tiled decoding; {type(self.vae).__name__} has none: use "
+                "'auto' or 'full'."
+            )
         if "syncdiffusion" in self._cdgs_methods:
             self._check_sync(args)
         check_scheduler_supported(self.scheduler)

@@ -197,7 +197,7 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         Arguments are those of ``FluxPipeline`` (``sigmas`` and the IP adapters are not offered) plus the panorama
         ones of ``CDGSPanoramaPipeline.__call__`` (``method``: every one but ``"syncdiffusion"``). Differences:
 
-        * ``height`` / ``width`` (default one window high and four wide: 1024x4096) are multiples of 16 px (a token is
+        * ``height`` / ``width`` (default the parent's 1024 x 1024: one window) are multiples of 16 px (a token is
           2 x 2 latent px; off that grid they are rounded down with the parent's warning) and ``window_size`` an even
           number of latent px, default 128 (1024 px, FLUX's own size), stride 64; a 1024x4096 panorama has 7 windows;
         * ``guidance_scale`` is FLUX.1-dev's guidance embedding (ignored by schnell, which has none); true CFG

@@ -120,9 +120,9 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
             prompt, height, width, num_inference_steps, guidance_scale, negative_prompt, generator,
             prompt_embeds, negative_prompt_embeds, output_type, return_dict, cross_attention_kwargs,
             guidance_rescale, clip_skip, callback_on_step_end, callback_on_step_end_tensor_inputs:
-                as in ``StableDiffusionPipeline``; ``height`` / ``width`` default to one window high and four
-                wide (512 x 2048 on SD 1.x / 2 base: the model's own size on any UNet). ``width`` may be any
-                multiple of the VAE scale factor at least one window wide. ``generator`` is one generator, one per
+                as in ``StableDiffusionPipeline``; ``height`` / ``width`` default to the parent's (the UNet's sample
+                size: one window, 512 x 512 on SD 2 base); a panorama is asked for by its ``width``, any multiple
+                of the VAE scale factor at least one window wide. ``generator`` is one generator, one per
                 output image (batch x num_images_per_prompt) or one per candidate (batch x num_candidates).
             num_images_per_prompt: how many of the population to return per prompt, best first (<= num_candidates).
             eta, return_history: flat knobs like the ones below (None keeps ``search``'s value, else 0.0 / False);
@@ -144,7 +144,8 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
             prompt_layout: ``"batch"`` (a list of prompts is a batch, as in diffusers) or ``"width"`` (a list of
                 prompts placed left to right along one panorama; each window uses the embedding at its centre,
                 interpolated between neighbouring prompts).
-            decode_mode: ``"auto"`` (VAE tiled decoding when wider than two windows), ``"full"`` or ``"tiled"``.
+            decode_mode: ``"auto"`` (VAE tiled decoding when wider than two windows and the VAE has it), ``"full"``
+                or ``"tiled"`` (refused for a VAE without tiled decoding).
             sync_weight, sync_decay, sync_steps: SyncDiffusion's w0, decay and number of synced steps
                 (README-recommended 20, 0.95, 10; SyncDiffusion also recommends stride 16).
             sync_lpips: the LPIPS network SyncDiffusion uses (a module or a zero-argument factory); default

@@ -140,7 +140,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
 
         Arguments are those of ``StableDiffusionXLPipeline`` (``denoising_end``, IP adapters and the negative size
         conditioning are not offered) plus the panorama ones of ``CDGSPanoramaPipeline.__call__``. Differences:
-        ``height`` / ``width`` default to one window high and four wide (1024x4096); the default window is the UNet's
+        ``height`` / ``width`` default to the parent's (1024 x 1024: one window); the default window is the UNet's
         sample size (128 latent px = 1024 px) and the default stride 16 latent px
         (a 1024x4096 panorama has 25 windows). ``original_size`` / ``target_size`` default to the window's pixel size
         and ``crops_coords_top_left`` to (0, 0): every window is conditioned as a whole, uncropped SDXL image.

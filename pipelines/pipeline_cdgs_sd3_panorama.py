@@ -153,7 +153,7 @@ class CDGSSD3PanoramaPipeline(FlowPanoramaMixin, StableDiffusion3Pipeline):
 
         Arguments are those of ``StableDiffusion3Pipeline`` (``sigmas``, ``mu``, skip-layer guidance and the IP
         adapter are not offered) plus the panorama ones of ``CDGSPanoramaPipeline.__call__`` (``method``: every one
-        but ``"syncdiffusion"``). ``height`` / ``width`` (default one window high and four wide: 1024x4096) are
+        but ``"syncdiffusion"``). ``height`` / ``width`` (default the parent's 1024 x 1024: one window) are
         multiples of 16 px and ``window_size`` a multiple of the patch size (2) in latent px, default 128 (1024 px,
         the model's size), stride 64: a 1024x4096 panorama has 7 windows. ``latents`` and a step-end callback's
         ``latents`` are `(batch * num_candidates, 16, H / 8, W / 8)`.

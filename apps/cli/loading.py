@@ -86,7 +86,9 @@ def check_demo_sizes(kind: str, args, lines, prompts: Path) -> None:
     given += [(f"{prompts}:{line.line}: {name!r}", line.overrides.get(name)) for line in lines]
     for where, value in given:
         if isinstance(value, int) and value < least:
-            raise CLIError(f"{where} {value}: the bundled demo model makes {makes}; ask for {instead} or pass --model.")
+            raise CLIError(
+                f"{where} {value}: the bundled demo model makes {makes}; ask for {instead} or pass --model."
+            )
     for name, allowed in DEMO_FIXED[kind].items():
         flag = getattr(args, name, None)
         if flag is not None and flag != allowed:

@@ -230,3 +230,68 @@ def test_a_few_step_call_runs_under_the_default_and_says_what_the_search_did(ste
     assert out.scores is None and torch.isfinite(out.images).all()
     with pytest.raises(ValueError, match="curvature score needs 2 inversion levels"):
         pipe(**kind.inputs(num_inference_steps=steps, output_type="latent", num_candidates=4))
+
+
+def test_an_interrupt_returns_the_latents_the_step_callback_last_saw(kind, tmp_path):
+    """diffusers' ``test_pipeline_interrupt`` on several windows under the default: ``pipe._interrupt`` set by the
+    step-end callback at a step stops the call there, and the output (``output_type="latent"``) is the latents that
+    callback saw -- the canvas as it stands mid-sequence (each prompt's first candidate; nothing is ranked)."""
+    pipe = kind.pipe(tmp_path)
+    seen = []
+
+    def record(p, i, t, tensors):
+        seen.append(tensors["latents"].clone())
+        return tensors
+
+    call = kind.inputs(output_type="latent", num_inference_steps=4)
+    pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=record)
+    stop_at = len(seen) // 2 + 1  # a step in the middle of the call: mid-sequence (or in the pass)
+    calls = []
+
+    def interrupt(p, i, t, tensors):
+        calls.append(i)
+        if len(calls) == stop_at:
+            p._interrupt = True
+        return tensors
+
+    out = pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=interrupt)
+    assert len(calls) == stop_at  # no step after the interrupt
+    got = kind.images(out)
+    population = seen[stop_at - 1]
+    b = population.shape[0] // got.shape[0]
+    assert b > 1  # the default's population: the output is each prompt's first candidate, unranked
+    expected = population[::b]
+    if kind.output == "frames" and expected.shape != got.shape:  # CogVideoX-style (B, F, C, H, W) against the canvas
+        expected = expected.permute(0, 2, 1, 3, 4)
+    assert got.shape == expected.shape
+    assert torch.allclose(got, expected, atol=1e-5)
+    assert out.scores is None
+
+
+def test_a_vae_without_tiled_decoding_decodes_a_wide_panorama_whole(tmp_path):
+    """diffusers' ``test_multi_vae`` swaps in VAEs without tiled decoding (AsymmetricAutoencoderKL, the consistency
+    decoder): ``decode_mode="auto"`` decodes a wide panorama whole with them, as the parent decodes its image, and an
+    explicit ``"tiled"`` is refused in one line."""
+    from diffusers import AsymmetricAutoencoderKL
+
+    kind = KINDS["sd"]  # SDXL decodes through the same body
+    components = kind.components(tmp_path)
+    blocks = [8, 8, 8, 8]
+    components["vae"] = AsymmetricAutoencoderKL(
+        down_block_types=["DownEncoderBlock2D"] * 4, down_block_out_channels=blocks, layers_per_down_block=1,
+        up_block_types=["UpDecoderBlock2D"] * 4, up_block_out_channels=blocks, layers_per_up_block=1,
+        latent_channels=4, norm_num_groups=4, sample_size=32,
+    ).eval()  # fmt: skip
+    assert not hasattr(components["vae"], "use_tiling")
+    pipe = kind.pipe(tmp_path, components)
+    call = kind.inputs(output_type="pt", num_inference_steps=2)
+    window_px = pipe._default_window() * pipe.vae_scale_factor
+    call["width"] = 4 * window_px  # wider than two windows: "auto" would tile
+    call.pop("window_size", None)
+    images = pipe(**call).images
+    assert images.shape[-2:] == (call["height"], call["width"])
+    assert torch.isfinite(images).all()
+    with pytest.raises(
+        ValueError, match="`decode_mode` 'tiled' needs a VAE with tiled decoding; AsymmetricAutoencoder"
+    ):
+        pipe.validate_call(**{**call, "decode_mode": "tiled"})

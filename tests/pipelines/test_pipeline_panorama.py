@@ -217,7 +217,7 @@ def test_windows_are_batched_under_the_budget(pipe):
     [
         (dict(height=60), "divisible"),
         (dict(width=100), "divisible"),
-        (dict(width=64, window_size=16), "wider than the panorama"),  # a default window shrinks; this one was asked for
+        (dict(width=64, window_size=16), "wider than the panorama"),  # asked for (a default window shrinks)
         (dict(stride=0), "stride"),
         (dict(stride=40), "stride"),
         (dict(method="syncdiffusio"), "method"),
@@ -491,9 +491,10 @@ def test_interrupt_from_a_callback_stops_the_loop(pipe, method):
 
 
 def test_height_and_width_none_fall_back_to_the_model_size(pipe):
-    out = pipe("a bay", height=None, width=None, num_inference_steps=2, output_type="latent", method="multidiffusion")
+    """As on the parent: no size is the UNet's sample size (one window); a panorama is asked for by its width."""
+    out = pipe("a bay", num_inference_steps=2, output_type="latent", method="multidiffusion")
     window = pipe.unet.config.sample_size  # 16 latent px
-    assert out.images.shape[-2:] == (window, 4 * window)
+    assert out.images.shape[-2:] == (window, window)
 
 
 def test_return_dict_false_returns_what_the_parent_returns(pipe):
