@@ -23,6 +23,21 @@ LINE = re.compile(
 )
 
 
+@pytest.fixture(autouse=True)
+def _sigint_as_at_a_terminal():
+    """A shell's background job without job control starts with SIGINT ignored, and the command keeps an ignored
+    SIGINT ignored (as nohup'd jobs expect: ``test_an_ignored_sigint_stays_ignored``). These tests are about Ctrl-C at
+    a terminal, so they start from Python's own handler here and from the default disposition in a child."""
+    before = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
+def _child_sigint_default() -> None:  # preexec_fn of the commands started here
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _prompts(tmp_path: Path) -> Path:
     path = tmp_path / "p.txt"
     path.write_text("a wide landscape panorama\na panorama at sunset\n")
@@ -73,6 +88,19 @@ def test_a_signal_stops_the_run_in_one_line_and_leaves_nothing(tmp_path, capsys,
     assert len(list(out.glob("*.png"))) == 4 and _leftovers(out) == []
 
 
+def test_an_ignored_sigint_stays_ignored(tmp_path, capsys, monkeypatch):
+    """Started with SIGINT ignored (nohup, a background job), the command does not take it over: a SIGINT at the
+    first claim changes nothing and the run finishes."""
+    prompts, out = _prompts(tmp_path), tmp_path / "out"
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    monkeypatch.setenv("CDGS_GEN_KILL_AT", "claimed")
+    monkeypatch.setenv("CDGS_GEN_KILL_SIGNAL", "INT")
+    assert cli.main(_args(prompts, out)) == 0
+    assert "interrupted" not in capsys.readouterr().err
+    assert len(list(out.glob("*.png"))) == 4 and _leftovers(out) == []
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+
+
 @pytest.mark.slow  # a process of its own
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_while_the_command_starts_is_one_line_too(tmp_path, sig, code):
@@ -85,6 +113,7 @@ def test_a_signal_while_the_command_starts_is_one_line_too(tmp_path, sig, code):
         env=env,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_child_sigint_default,
     )
     time.sleep(1.5)
     process.send_signal(sig)
