@@ -76,6 +76,10 @@ class Models:
         return DEMO_DEFAULTS[kind] if model is None else model_family(kind, model, None).defaults
 
 
+def _family_size(defaults: dict) -> dict:
+    return {"width": defaults.get("width"), "height": defaults.get("height")}
+
+
 def search_fields(text: str) -> dict:
     """The page's search box: one ``key=value`` a line (blank lines skipped) -> {key: value text}."""
     out = {}
@@ -131,7 +135,7 @@ class Settings:
             kw["prompt_layout"] = "width" if self.kind == "panorama" else "time"
         if demo:
             kw["guidance_scale"] = 1.0  # the demo models are exact
-        if self.kind == "panorama":  # None: the pipeline's default (one window high, four wide)
+        if self.kind == "panorama":  # None: the pipeline's default (the parent's: one window)
             kw.update({k: v for k, v in dict(height=self.height, width=self.width).items() if v is not None})
         else:
             kw.update(num_frames=self.num_frames)
@@ -402,7 +406,8 @@ def page_handlers(models: Models, out_dir: Path):
             prompt=prompt,
             seed=int(seed),
             steps=int(steps),
-            **({} if demo.get(kind) else {"width": None, "height": None}),
+            # a real model's panorama at its family's size (SD 512x4608, FLUX 1024x4096), as the form starts
+            **({} if demo.get(kind) or kind != "panorama" else _family_size(models.defaults(kind))),
             **({"num_frames": 49} if kind == "video" else {}),
         )
         try:
