@@ -295,3 +295,36 @@ def test_a_vae_without_tiled_decoding_decodes_a_wide_panorama_whole(tmp_path):
         ValueError, match="`decode_mode` 'tiled' needs a VAE with tiled decoding; AsymmetricAutoencoder"
     ):
         pipe.validate_call(**{**call, "decode_mode": "tiled"})
+
+
+@pytest.mark.parametrize("where", ["sequence", "pass"])
+def test_an_interrupt_in_the_short_searchs_pass_returns_what_the_callback_saw(where, tmp_path):
+    """The short search renders only the winner in its pass: an interrupt there returns the rendered row at that
+    step, and one mid-sequence the canvas of the population's first candidate."""
+    from cdgs_gen import CDGSConfig
+
+    kind = KINDS["sd"]
+    pipe = kind.pipe(tmp_path)
+    call = kind.inputs(output_type="latent", num_inference_steps=8, num_candidates=3)
+    call["search"] = CDGSConfig.short_search(num_candidates=3)
+    seen = []
+
+    def record(p, i, t, tensors):
+        seen.append(tensors["latents"].clone())
+        return tensors
+
+    pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=record)
+    stop_at = 2 if where == "sequence" else len(seen) - 1
+    assert (seen[stop_at - 1].shape[0] == 1) == (where == "pass")  # the pass renders one row, the sequence three
+
+    calls = []
+
+    def interrupt(p, i, t, tensors):
+        calls.append(i)
+        if len(calls) == stop_at:
+            p._interrupt = True
+        return tensors
+
+    got = kind.images(pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=interrupt))
+    expected = seen[stop_at - 1][:: seen[stop_at - 1].shape[0] // got.shape[0]]
+    assert torch.allclose(got, expected, atol=1e-5)
