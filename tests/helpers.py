@@ -80,3 +80,20 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def accelerate_cli(*cli_args: str, processes: int = 2) -> list[str]:
+    """``accelerate launch`` of ``cdgs_gen.apps.cli`` on ``processes`` CPU processes of this machine (a free port)."""
+    import sys
+
+    launch = [
+        "--num_processes",
+        str(processes),
+        "--cpu",
+        "--num_machines",
+        "1",
+        "--main_process_port",
+        str(free_port()),
+    ]
+    launch += ["--mixed_precision", "no", "--dynamo_backend", "no"]
+    return [sys.executable, "-m", "accelerate.commands.launch", *launch, "-m", "cdgs_gen.apps.cli", *cli_args]

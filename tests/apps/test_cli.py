@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import free_port
+from helpers import accelerate_cli
 from PIL import Image
 
 from cdgs_gen.apps import cli
@@ -213,32 +213,7 @@ def test_missing_prompt_file_and_unwritable_output(tmp_path, capsys):
 def test_two_accelerate_processes_make_each_item_once(tmp_path):
     prompts = _write(tmp_path / "p.txt", "a wide landscape panorama\na panorama at sunset\n")
     out = tmp_path / "multi"
-    cmd = [
-        sys.executable,
-        "-m",
-        "accelerate.commands.launch",
-        "--num_processes",
-        "2",
-        "--cpu",
-        "--num_machines",
-        "1",
-        "--main_process_port",
-        str(free_port()),
-        "--mixed_precision",
-        "no",
-        "--dynamo_backend",
-        "no",
-        "-m",
-        "cdgs_gen.apps.cli",
-        "panorama",
-        "--prompts",
-        str(prompts),
-        "--seeds",
-        "0-2",
-        "--out",
-        str(out),
-        *FAST,
-    ]
+    cmd = accelerate_cli("panorama", "--prompts", str(prompts), "--seeds", "0-2", "--out", str(out), *FAST)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=300)
     rows = _manifest(out)

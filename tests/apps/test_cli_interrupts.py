@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import free_port
+from helpers import accelerate_cli
 
 from cdgs_gen.apps import cli
 
@@ -129,25 +129,7 @@ def test_sigterm_under_accelerate_launch_releases_every_claim(tmp_path):
     """Process 0 of two gets SIGTERM while it holds a claim; the launcher then stops process 1. No claim or partial
     file is left, and the same command, rerun, makes every item."""
     prompts, out = _prompts(tmp_path), tmp_path / "out"
-    launch = [
-        sys.executable,
-        "-m",
-        "accelerate.commands.launch",
-        "--num_processes",
-        "2",
-        "--cpu",
-        "--num_machines",
-        "1",
-        "--main_process_port",
-        str(free_port()),
-        "--mixed_precision",
-        "no",
-        "--dynamo_backend",
-        "no",
-        "-m",
-        "cdgs_gen.apps.cli",
-        *_args(prompts, out),
-    ]
+    launch = accelerate_cli(*_args(prompts, out))
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     stopped = subprocess.run(
         launch,

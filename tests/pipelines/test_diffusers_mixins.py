@@ -47,6 +47,32 @@ TIMESTEPPED = ("video", "flux", "wan", "ltx")
 CACHED = ("video", "flux")  # the families diffusers runs the PAB / FasterCache mixins on
 
 
+def _callback_latents(pipe, call) -> list:
+    """Every ``latents`` the step-end callback sees in one call (seed 0)."""
+    seen = []
+
+    def record(p, i, t, tensors):
+        seen.append(tensors["latents"].clone())
+        return tensors
+
+    pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=record)
+    return seen
+
+
+def _interrupted_at(pipe, call, stop_at: int):
+    """The call (seed 0) with ``pipe._interrupt`` set at the ``stop_at``-th callback; (output, callbacks made)."""
+    calls = []
+
+    def interrupt(p, i, t, tensors):
+        calls.append(i)
+        if len(calls) == stop_at:
+            p._interrupt = True
+        return tensors
+
+    out = pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=interrupt)
+    return out, len(calls)
+
+
 @pytest.fixture(params=list(KINDS))
 def kind(request):
     return KINDS[request.param]
@@ -237,25 +263,11 @@ def test_an_interrupt_returns_the_latents_the_step_callback_last_saw(kind, tmp_p
     step-end callback at a step stops the call there, and the output (``output_type="latent"``) is the latents that
     callback saw -- the canvas as it stands mid-sequence (each prompt's first candidate; nothing is ranked)."""
     pipe = kind.pipe(tmp_path)
-    seen = []
-
-    def record(p, i, t, tensors):
-        seen.append(tensors["latents"].clone())
-        return tensors
-
     call = kind.inputs(output_type="latent", num_inference_steps=4)
-    pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=record)
+    seen = _callback_latents(pipe, call)
     stop_at = len(seen) // 2 + 1  # a step in the middle of the call: mid-sequence (or in the pass)
-    calls = []
-
-    def interrupt(p, i, t, tensors):
-        calls.append(i)
-        if len(calls) == stop_at:
-            p._interrupt = True
-        return tensors
-
-    out = pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=interrupt)
-    assert len(calls) == stop_at  # no step after the interrupt
+    out, made = _interrupted_at(pipe, call, stop_at)
+    assert made == stop_at  # no step after the interrupt
     got = kind.images(out)
     population = seen[stop_at - 1]
     b = population.shape[0] // got.shape[0]
@@ -307,24 +319,9 @@ def test_an_interrupt_in_the_short_searchs_pass_returns_what_the_callback_saw(wh
     pipe = kind.pipe(tmp_path)
     call = kind.inputs(output_type="latent", num_inference_steps=8, num_candidates=3)
     call["search"] = CDGSConfig.short_search(num_candidates=3)
-    seen = []
-
-    def record(p, i, t, tensors):
-        seen.append(tensors["latents"].clone())
-        return tensors
-
-    pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=record)
+    seen = _callback_latents(pipe, call)
     stop_at = 2 if where == "sequence" else len(seen) - 1
     assert (seen[stop_at - 1].shape[0] == 1) == (where == "pass")  # the pass renders one row, the sequence three
-
-    calls = []
-
-    def interrupt(p, i, t, tensors):
-        calls.append(i)
-        if len(calls) == stop_at:
-            p._interrupt = True
-        return tensors
-
-    got = kind.images(pipe(**{**call, "generator": torch.Generator().manual_seed(0)}, callback_on_step_end=interrupt))
+    got = kind.images(_interrupted_at(pipe, call, stop_at)[0])
     expected = seen[stop_at - 1][:: seen[stop_at - 1].shape[0] // got.shape[0]]
     assert torch.allclose(got, expected, atol=1e-5)
