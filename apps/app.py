@@ -158,7 +158,7 @@ class Run:
     spans: list = field(default_factory=list)  # the windows: [first, last] px (panorama) or frames (video)
     multidiffusion: int | None = None  # multidiffusion's window evaluations on the same plan (the planned cost)
     population: int = 1  # candidates B
-    rank_by: str = "inversion"  # how the returned candidate was chosen
+    rank_by: str = "inversion"  # how the returned candidate was chosen: "inversion", "prunes" or "rendered"
 
     def lines(self) -> str:
         """What the page says under the result: the windows, which candidate came back and why, the done line."""
@@ -268,7 +268,7 @@ def generate(
         window_spans(pipe, settings.kind, kw),
         planned[0].multidiffusion if planned else None,
         b,
-        config.rank_by,
+        "rendered" if config.renders_best_first else config.rank_by,
     )
 
 

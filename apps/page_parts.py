@@ -158,7 +158,11 @@ def returned_line(scores: list | None, population: int, rank_by: str) -> str:
     """Which candidate the page shows, and why."""
     if scores is None or population <= 1:
         return "Returned: the only candidate (one candidate per output: nothing to rank)."
-    how = "the final inversion-curvature score" if rank_by == "inversion" else "the curvature of its prunes"
+    how = {
+        "inversion": "the final inversion-curvature score",
+        "prunes": "the curvature of its prunes",
+        "rendered": "the curvature of its windows once the pass rendered it",
+    }[rank_by]
     return f"Returned: the best of the {population} final candidates by {how}, {scores[0]:.3f} (lower is better)."
 
 

@@ -28,7 +28,7 @@ _NAMES = {
         "supported_scheduler_names",
     ],
     "search": ["guided_search"],
-    "sequential": ["harmonize"],
+    "harmonization": ["harmonize"],
     "windows": ["WindowPlan", "plan_windows"],
     # the pipelines import diffusers' model code
     "pipelines.pipeline_cdgs_panorama": ["CDGSPanoramaPipeline"],

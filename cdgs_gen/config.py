@@ -17,6 +17,7 @@ METHODS = ("multidiffusion", "resample", "cdgs", "spotdiffusion", "sequential", 
 METHODS_BY_KIND = {"panorama": METHODS, "video": tuple(m for m in METHODS if m != "syncdiffusion")}
 # B for ``num_candidates=None`` under ``method="cdgs"`` (grown to hold every output); one per output otherwise.
 DEFAULT_POPULATION = 4
+DEFAULT_SEARCH_FRACTION = 0.3
 FINAL_SCORING = ("auto", "always", "never")
 SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
@@ -120,14 +121,21 @@ class CDGSConfig:
             ``harmonize_resample`` window evaluations per candidate (M' windows at ``harmonize_stride``); with
             ``harmonize_population=False`` per returned output.
         harmonize_resample: resampling iterations U at every step of the harmonisation pass (>= 1).
-        harmonize_population: True (default): harmonise every candidate before the final ranking, which then sees
-            the pass's outcome and drops a candidate whose pass flipped a decision (at 4x length on the synthetic
-            worlds this selection after the pass is what keeps every crop in distribution, docs/cost.md); False
-            (:meth:`short_search`): rank, then harmonise only the returned outputs (B / num_outputs times cheaper).
-        harmonize_candidates: with ``harmonize_population=False``: R, how many of the best candidates (by the
-            search's ranking) the pass renders; the final ranking then inverts the R rendered ones again and returns
-            the best (a pass can still leave one window out of distribution). None: the outputs alone. At least
-            ``num_outputs``, at most B.
+        harmonize_population: False (default): rank, then harmonise the best candidates best first (see
+            ``harmonize_tolerance``); True (:meth:`full_search`): harmonise every candidate before the final
+            ranking, which then sees every pass's outcome (B / num_outputs times the pass's price).
+        harmonize_candidates: with ``harmonize_population=False``: R, at most how many of the best candidates (by
+            the search's ranking) the pass renders. None: B with ``harmonize_tolerance`` set, else the outputs
+            alone. At least ``num_outputs``, at most B.
+        harmonize_tolerance: with ``harmonize_population=False``: best-first rendering. The best ``num_outputs``
+            candidates are rendered and scored again the way the search's ranking scored them; a pass that flipped
+            a decision the search made (a chain link, a style: docs/cost.md) leaves a window out of distribution and
+            its score jumps, so while fewer than ``num_outputs`` rendered candidates kept their score within this
+            factor of their score before the pass, the next-best candidate is rendered too (at most R); the best
+            rendered ones return. 2.0 (default): on the toy chain a pass that kept the search's decisions moved the
+            score by 0.98-1.60x, one that flipped a link by 3.6-4.7x (docs/cost.md). 0: render all R and
+            return the best; ``math.inf``: never render another. None: render exactly R, and when R > num_outputs
+            rank them again by the final inversion (the pre-stop-39 behaviour).
         held_positions: sequential composition: how a window continues the positions it holds (finished windows,
             anchors): ``"replace"`` (RePaint: they are replaced by the held values forward-noised, matched noise) or
             ``"reconstruction"`` (replaced, and the new positions' clean estimate follows the gradient of the held
@@ -150,13 +158,14 @@ class CDGSConfig:
         search_fraction: sequential composition: the population searches the sequence on S = max(2, ceil(
             search_fraction x T)) evenly spread levels of the schedule (DDIM steps between them,
             :mod:`cdgs_gen.short_schedule`), and the harmonisation pass renders the result at every level from
-            ``harmonize_from``; in (0, 1], or None: every level (1). :meth:`short_search` sets 0.3. Needs a pass
-            (``harmonize_from`` < 1) when below 1.
+            ``harmonize_from``; in (0, 1], or None: the method's default, 0.3 for ``cdgs`` on the sequential
+            composition with a pass, every level (1) otherwise. Needs a pass (``harmonize_from`` < 1) when below 1.
         rank_by: how the sequential composition's final ranking scores a finished candidate: ``"inversion"``
-            (default: every window of the finished candidates inverted again, at ``final_inversion_depth``) or
-            ``"prunes"`` (:meth:`short_search`: each window's curvature as the prune after it measured it -- a
-            finished window never changes -- the last window's measured once it is finished, aggregated by
-            ``score_aggregation``; no second inversion). The parallel compositions always rank by inversion.
+            (:meth:`full_search`: every window of the finished candidates inverted again, at
+            ``final_inversion_depth``) or ``"prunes"`` (default: each window's curvature as the prune after it
+            measured it -- a finished window never changes -- the last window's measured once it is finished,
+            aggregated by ``score_aggregation``; no second inversion). The parallel compositions always rank by
+            inversion.
     """
 
     method: str = "cdgs"
@@ -186,13 +195,14 @@ class CDGSConfig:
     harmonize_from: float | None = None
     harmonize_resample: int = 2
     harmonize_stride: int | None = None
-    harmonize_population: bool = True
+    harmonize_population: bool = False
     harmonize_candidates: int | None = None
+    harmonize_tolerance: float | None = 2.0
     moving_windows: bool | None = None
     held_positions: str = "replace"
     reconstruction_weight: float = 1.0
     search_fraction: float | None = None
-    rank_by: str = "inversion"
+    rank_by: str = "prunes"
 
     @classmethod
     def paper_panorama(cls, **overrides) -> CDGSConfig:
@@ -234,25 +244,29 @@ class CDGSConfig:
         return cls(**overrides).validated()
 
     @classmethod
+    def full_search(cls, **overrides) -> CDGSConfig:
+        """The default before stop 39, at about three times its price (7.6-8.3x multidiffusion's window evaluations
+        on the synthetic worlds): the population searches every level, every candidate is harmonised, and the
+        final ranking inverts every window of the harmonised candidates again."""
+        full = dict(search_fraction=1.0, harmonize_population=True, rank_by="inversion", harmonize_tolerance=None)
+        return cls(**{**full, **overrides}).validated()
+
+    @classmethod
     def short_search(cls, **overrides) -> CDGSConfig:
-        """The default's search at about a quarter of its price (2.0-2.1x multidiffusion's window evaluations on the
-        synthetic worlds, ``python -m cdgs_gen.eval.benchmarks.cost_bench``; 2.0-2.5x at the real families' sizes
-        but 6.8x for FLUX.1 schnell's 4 steps, ``family_plans --preset short_search``): the population searches on
-        0.3 of the levels (``search_fraction``), the final ranking reads the prunes' scores (``rank_by="prunes"``)
-        and only the returned outputs are harmonised, at U = 1. Not the default: at 4x length it keeps two seeds in
-        twenty fewer every-offset coherent than the default on the exact panorama, its seams with the trained
-        panorama network are 0.1-0.2 higher, and on the toy chain its pass flips links the default's ranking
-        catches (docs/cost.md)."""
+        """The short search as it shipped before stop 39 (2.0-2.1x multidiffusion on the synthetic worlds): the
+        default's search, its pass at U = 1 rendering the winner alone; the trained panorama network's seams are
+        0.1-0.2 higher than the default's and on the toy chain the pass flips links (docs/cost.md)."""
         short = dict(search_fraction=0.3, harmonize_resample=1, harmonize_population=False, rank_by="prunes")
-        return cls(**{**short, **overrides}).validated()
+        return cls(**{**short, "harmonize_tolerance": None, **overrides}).validated()
 
     @classmethod
     def preset(cls, name: str, **overrides) -> CDGSConfig:
-        """A named preset: ``"panorama"``, ``"video"``, ``"short_search"``, ``"paper_panorama"`` or
-        ``"paper_video"``."""
+        """A named preset: ``"panorama"``, ``"video"``, ``"full_search"``, ``"short_search"``, ``"paper_panorama"``
+        or ``"paper_video"``."""
         presets = {
             "panorama": cls.panorama,
             "video": cls.video,
+            "full_search": cls.full_search,
             "short_search": cls.short_search,
             "paper_panorama": cls.paper_panorama,
             "paper_video": cls.paper_video,
@@ -379,6 +393,12 @@ class CDGSConfig:
                     "`harmonize_candidates` chooses which candidates the pass renders when harmonize_population=False;"
                     " harmonize_population=True renders them all: leave it None."
                 )
+        t = self.harmonize_tolerance
+        if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and t >= 0):
+            raise ValueError(
+                f"`harmonize_tolerance` must be None or a number >= 0 (a factor on a candidate's score; 0 renders "
+                f"every one of harmonize_candidates, math.inf only the outputs), got {t!r}."
+            )
         if self.rank_by not in RANKINGS:
             raise ValueError(f"`rank_by` must be one of {RANKINGS}, got {self.rank_by!r}.")
         if self.harmonize_stride is not None:
@@ -479,8 +499,33 @@ class CDGSConfig:
 
     @property
     def effective_search_fraction(self) -> float:
-        """``search_fraction``, or 1 (every level) when None."""
-        return 1.0 if self.search_fraction is None else float(self.search_fraction)
+        """``search_fraction``, or when None the method's default: 0.3 for ``cdgs`` on the sequential composition
+        with a pass to render the result (chosen on the synthetic worlds, docs/cost.md), 1 (every level)
+        otherwise."""
+        if self.search_fraction is not None:
+            return float(self.search_fraction)
+        searches_short = self.method == "cdgs" and self.effective_composition == "sequential"
+        return DEFAULT_SEARCH_FRACTION if searches_short and self.effective_harmonize_from < 1 else 1.0
+
+    @property
+    def renders_best_first(self) -> bool:
+        """Whether the harmonisation pass renders best first (``harmonize_tolerance``): how many candidates it renders
+        then depends on their scores, between ``num_outputs`` and :attr:`rendered_candidates`."""
+        return (
+            self.effective_composition == "sequential"
+            and self.effective_harmonize_from < 1
+            and not self.harmonize_population
+            and self.harmonize_tolerance is not None
+            and self.rendered_candidates > self.num_outputs
+            and self.scores_final()
+        )
+
+    @property
+    def rendered_candidates(self) -> int:
+        """R, at most how many candidates the harmonisation pass renders when ``harmonize_population=False``."""
+        if self.harmonize_candidates is not None:
+            return self.harmonize_candidates
+        return self.population if self.harmonize_tolerance is not None else self.num_outputs
 
     def search_levels(self, num_steps: int) -> int:
         """S, the levels the sequential search visits of a ``num_steps`` schedule (``num_steps``: all of them)."""
@@ -552,4 +597,4 @@ class CDGSConfig:
         return out
 
 
-PRESETS = ("panorama", "video", "short_search", "paper_panorama", "paper_video")
+PRESETS = ("panorama", "video", "full_search", "short_search", "paper_panorama", "paper_video")

@@ -9,6 +9,7 @@ definition of the price -- the loop's own counter -- instead of a formula that c
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -26,6 +27,7 @@ class PlannedCost:
 
     by_phase: dict[str, int]
     multidiffusion: int
+    at_most: int | None = None  # best-first rendering: when every candidate it may render is rendered
 
     @property
     def total(self) -> int:
@@ -37,10 +39,16 @@ class PlannedCost:
 
     def describe(self, method: str) -> str:
         phases = ", ".join(f"{k} {v}" for k, v in self.by_phase.items())
-        return (
+        line = (
             f"{method}: {self.total} window evaluations planned per prompt ({phases}), {self.ratio:.2f}x "
             f"multidiffusion's {self.multidiffusion} on this window plan"
         )
+        if self.at_most is not None and self.at_most > self.total:
+            line += (
+                f"; up to {self.at_most} ({self.at_most / max(1, self.multidiffusion):.2f}x) if the harmonisation "
+                "pass flips the search's choice for every candidate it may render"
+            )
+        return line
 
 
 def _stand_in_count(scheduler, compositor: WindowCompositor, config: CDGSConfig, shape) -> dict[str, int]:
@@ -75,6 +83,11 @@ def planned_cost(scheduler, compositor: WindowCompositor, config: CDGSConfig, la
     config = config.replace(num_outputs=min(config.num_outputs, config.population), return_history=False)
     if config.method == "syncdiffusion":  # multidiffusion's windows; its LPIPS gradient passes are not window rows
         config = config.replace(method="multidiffusion")
+    at_most = None
+    if config.renders_best_first:
+        # the stand-in's scores say nothing about a real pass: count no re-render, and every re-render (factor 0)
+        at_most = sum(_stand_in_count(scheduler, compositor, config.replace(harmonize_tolerance=0.0), shape).values())
+        config = config.replace(harmonize_tolerance=math.inf)
     mine = _stand_in_count(scheduler, compositor, config, shape)
     md = CDGSConfig(method="multidiffusion", num_candidates=1, max_resample=1)
-    return PlannedCost(mine, sum(_stand_in_count(scheduler, compositor, md, shape).values()))
+    return PlannedCost(mine, sum(_stand_in_count(scheduler, compositor, md, shape).values()), at_most)

@@ -5,15 +5,15 @@ final ranking."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from diffusers.utils.torch_utils import randn_tensor
 
 from .compositor import WindowCompositor, WindowPredictor, WindowRows
 from .config import CDGSConfig
-from .overlap import parallel_steps
-from .population import Anchors, Population, SearchHooks, SearchResult, StepRecord, curvature, default_progress, finish
+from .harmonization import _harmonize_and_finish, harmonization_pass, harmonize  # noqa: F401 (re-exported)
+from .population import Anchors, SearchHooks, SearchResult, StepRecord, curvature, finish
 from .pruning import (
     aggregate_scores,
     distinct_elites,
@@ -21,13 +21,11 @@ from .pruning import (
     refill_index,
 )
 from .resampling import (
-    Generator,
     ResamplingScheduler,
     model_input_scale,
     model_output_from_x0,
 )
 from .short_schedule import ShortSchedule, short_levels
-from .windows import plan_windows
 
 
 @dataclass
@@ -163,14 +161,14 @@ def _denoise_window(
     """All steps of one window from its starting noise, its held positions inpainted at every level (RePaint):
     the window's clean latents, or its latents at the step ``interrupt`` stopped it; and whether it did."""
     n = scheduler.num_steps
-    # hooks see the sampling schedule's own step index (a short schedule's step ``i`` is level ``scheduler.level(i)``
-    # of the full one)
-    level = scheduler.level
+    # hooks and the history see the sampling schedule's own step index (a short schedule's step ``i`` is level
+    # ``scheduler.level(i)`` of the full one): window k's steps are k * T + level
+    level, full_n = scheduler.level, getattr(scheduler, "full", scheduler).num_steps
     x = window.anchor.inpaint(canvas.noise[window.where], 0, scheduler, generator)
     scheduler.reset_history()
     hooks.schedule_started(0)
     for i in range(n):
-        pop.at("step", window.k * n + i)
+        pop.at("step", window.k * full_n + level(i))
         if pop.interrupted(hooks.interrupt):
             return x, True
         t = scheduler.timesteps[i]
@@ -179,11 +177,13 @@ def _denoise_window(
         resample = config.resample_at(i, n)
         x = _window_step(predict, x, i, t, resample, window, scheduler, compositor, config, generator)
         if hooks.step_callback is not None:
-            x = _show_canvas(hooks.step_callback, level(i), t, x, window, canvas)
+            x = _show_covered_levels(hooks, scheduler, i, x, window, canvas)
         if history is not None:
-            history.append(StepRecord(step=window.k * n + i, timestep=float(t), resample=resample, pruned=False))
+            record = StepRecord(step=window.k * full_n + level(i), timestep=float(t), resample=resample, pruned=False)
+            history.append(record)
         bar.update()
-    return x, False
+    # an interrupt at the window's last step: the canvas with this window as the callback saw it, not the next one's
+    return x, pop.interrupted(hooks.interrupt)
 
 
 def _window_step(predict, x, i, t, resample, window: _Window, scheduler, compositor, config, generator):
@@ -202,6 +202,19 @@ def _window_step(predict, x, i, t, resample, window: _Window, scheduler, composi
             x = scheduler.renoise(x_next, i, generator)
             scheduler.reset_history()
     return x_next
+
+
+def _show_covered_levels(hooks: SearchHooks, scheduler, i: int, x, window: _Window, canvas: _Canvas) -> torch.Tensor:
+    """The step callback after step ``i``, once for every level of the sampling schedule the step covers (a short
+    schedule's step jumps over several), with that level's index and timestep and the latents after the step: a
+    callback keyed on the step index (diffusers' CFG cutoffs, a per-step counter) sees every step as on the parent.
+    A callback that sets the interrupt stops the calls there."""
+    full = getattr(scheduler, "full", scheduler)
+    for level in range(scheduler.level(i), scheduler.level(i + 1)):
+        x = _show_canvas(hooks.step_callback, level, full.timesteps[level], x, window, canvas)
+        if hooks.interrupt is not None and bool(hooks.interrupt()):
+            break
+    return x
 
 
 def _canvas_view(canvas: _Canvas, window: _Window, x: torch.Tensor) -> torch.Tensor:
@@ -240,6 +253,7 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, gener
     """Guided search over the sequence: rank by the summed curvature of the finished windows, keep the K best and
     refill; the copies draw fresh noise for the positions still to come, so they diverge."""
     b, n = config.population, scheduler.num_steps
+    full = getattr(scheduler, "full", scheduler)  # the history counts the sampling schedule's levels
     latents = canvas.noise
     groups = latents.shape[0] // b
     scores = canvas.cumulative.reshape(groups, b)
@@ -250,8 +264,8 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, gener
     canvas.clean, canvas.window_scores = pop.take(canvas.clean, index), canvas.window_scores[index]
     canvas.noise = torch.where(copies, fresh * scheduler.init_noise_scale, pop.take(canvas.noise, index))
     record = StepRecord(
-        step=window.k * n + n - 1,
-        timestep=float(scheduler.timesteps[-1]),
+        step=window.k * full.num_steps + full.num_steps - 1,
+        timestep=float(full.timesteps[-1]),
         resample=config.resample_at(n - 1, n),
         pruned=True,
         scores=scores.tolist(),
@@ -261,174 +275,6 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, gener
         history[-1] = record
     if hooks.prune_callback is not None:
         hooks.prune_callback(record)
-
-
-def _harmonize_and_finish(
-    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, ranking=None
-) -> SearchResult:
-    """The harmonisation pass and the final ranking, in the order ``harmonize_population`` says: every candidate
-    harmonised, then ranked (the ranking sees the pass's outcome), or the ranked outputs harmonised (each returned row
-    keeps its candidate's generator and conditioning). ``ranking``: `(N,)` scores already measured (the prunes'),
-    used instead of a final inversion."""
-    groups = clean.shape[0] // config.population
-    # the step callback sees the pass's steps (diffusers' meaning: one call per denoising step); the estimate hook
-    # keeps its sequential meaning (one call per finished window)
-    hooks = replace(hooks, estimate_callback=None)
-
-    def run(pass_predict, latents, pass_generator):
-        return harmonization_pass(
-            pass_predict,
-            latents,
-            level,
-            scheduler,
-            compositor,
-            config,
-            pass_generator,
-            anchors,
-            hooks,
-            pop,
-            bar,
-            history,
-            step_offset=compositor.num_windows * scheduler.num_steps - level,
-        )
-
-    if config.harmonize_population:
-        # after an interrupt: the pass's latents at its step, as the step callback last saw them
-        harmonized, interrupted = run(predict, clean, generator)
-        score = hooks.score_predict
-        return finish(score, harmonized, scheduler, compositor, config, groups, history, pop, interrupted, ranking)
-    k = config.num_outputs
-    rendered = max(k, config.harmonize_candidates or k)  # the best R of the search's ranking go through the pass
-    top = config.replace(num_outputs=rendered)
-    result = finish(hooks.score_predict, clean, scheduler, compositor, top, groups, history, pop, scores=ranking)
-    offsets = torch.arange(groups, device=result.population_index.device)[:, None] * config.population
-    picked = (result.population_index + offsets).reshape(-1)  # each rendered row's population row
-    if isinstance(generator, list):
-        generator = [generator[j] for j in picked.tolist()]
-    latents, interrupted = run(_rows_named(predict, picked), result.latents, generator)
-    if interrupted:  # the rendered rows at the pass's step, as the step callback last saw them; the best k of each
-        whole = pop.everywhere(latents, torch.arange(latents.shape[0], device=latents.device))
-        return _best_first(replace(result, latents=whole), k)
-    if rendered == k:
-        # a parallel search rendered each row on the process that owns it: every process gets every row
-        whole = pop.everywhere(latents, torch.arange(latents.shape[0], device=latents.device))
-        return replace(result, latents=whole, stats=pop.total(compositor.stats))
-    # the R rendered candidates ranked again by inversion: the pass can still leave one window out of distribution
-    ranked = config.replace(num_candidates=rendered, rank_by="inversion", harmonize_candidates=None)
-    shared = compositor.share_candidates
-    if compositor.share is not None:  # every process holds the rendered rows: the model work splits them by row
-        compositor.share_candidates = latents.shape[0]
-    try:
-        score = _rows_named(hooks.score_predict, picked)
-        rendered_rows = Population(pop.share, latents.shape[0])  # owned by row, as the pass split them
-        final = finish(score, latents, scheduler, compositor, ranked, groups, history, rendered_rows)
-    finally:
-        compositor.share_candidates = shared
-    index = torch.gather(result.population_index, 1, final.population_index)
-    return replace(final, population_index=index, stats=pop.total(compositor.stats))
-
-
-def _rows_named(predict, picked: torch.LongTensor):
-    """``predict`` for rows that stand for population rows ``picked`` (the model's conditioning is chosen by
-    population row, prompt group = row // B): each row is named as its own."""
-
-    def named(windows, t, window_rows):
-        own = picked.to(windows.device)[window_rows.sample_index]
-        return predict(windows, t, replace(window_rows, sample_index=own))
-
-    return named
-
-
-def _best_first(result: SearchResult, k: int) -> SearchResult:
-    """The first ``k`` of each group's best-first rows."""
-    groups, r = result.population_index.shape
-    if r == k:
-        return result
-    shape = result.latents.shape[1:]
-    latents = result.latents.reshape(groups, r, *shape)[:, :k].reshape(-1, *shape)
-    scores = None if result.scores is None else result.scores[:, :k]
-    return replace(result, latents=latents, scores=scores, population_index=result.population_index[:, :k])
-
-
-def harmonization_pass(
-    predict, clean, level, scheduler, compositor, config, generator, anchors, hooks, pop, bar, history, step_offset=0
-) -> tuple[torch.Tensor, bool]:
-    """Forward-noise finished latents to ``level`` with the exact kernel from the clean end (one draw at their full
-    shape), then finish them with the parallel composition of :meth:`CDGSConfig.harmonization` at
-    ``harmonize_stride``. Returns the latents and whether ``interrupt`` stopped the pass."""
-    pass_config = config.harmonization().replace(num_candidates=1, num_outputs=1)
-    pass_compositor = _harmonization_compositor(compositor, config)
-    shared = pass_compositor.share_candidates
-    if shared is not None:  # a parallel search splits these rows by row
-        pass_compositor.share_candidates = clean.shape[0]
-    scheduler.reset_history()
-    x = scheduler.add_noise(clean, level, generator)
-    hooks.schedule_started(level)
-    try:
-        return parallel_steps(
-            predict,
-            x,
-            level,
-            scheduler,
-            pass_compositor,
-            pass_config,
-            generator,
-            anchors,
-            hooks,
-            pop,
-            bar,
-            history,
-            step_offset=step_offset,
-            phase="harmonise",
-        )
-    finally:
-        pass_compositor.share_candidates = shared
-
-
-def harmonize(
-    predict: WindowPredictor,
-    latents: torch.Tensor,
-    scheduler: ResamplingScheduler,
-    compositor: WindowCompositor,
-    config: CDGSConfig | None = None,
-    generator: Generator = None,
-    anchors: Anchors | None = None,
-) -> torch.Tensor:
-    """The harmonisation pass on its own: finished latents `(N, *S)` (clean, e.g. a composite made elsewhere) are
-    forward-noised to ``config``'s ``harmonize_from`` level and finished by the parallel composition with
-    ``harmonize_resample``, ``harmonize_stride`` and ``blend`` (see :class:`CDGSConfig`). Returns `(N, *S)` clean
-    latents. On a seamless sample the pass is a draw from (approximately) the same distribution near it; on a seamed
-    one it averages the overlaps where the seams were.
-
-    Raises:
-        ValueError: if ``config`` asks for no pass (``harmonize_from=1``).
-    """
-    config = config or CDGSConfig()
-    level = config.harmonize_level(scheduler.num_steps)
-    if level is None:
-        raise ValueError(
-            f"`harmonize_from` must be below 1 for a harmonisation pass, got {config.effective_harmonize_from!r}."
-        )
-    hooks = SearchHooks(progress_bar=default_progress, score_predict=predict)
-    pop = Population(None, latents.shape[0])
-    run = compositor.for_run()  # the caller's compositor is left as it was
-    with default_progress(scheduler.num_steps - level) as bar:
-        out, _ = harmonization_pass(
-            predict, latents, level, scheduler, run, config, generator, anchors, hooks, pop, bar, None
-        )
-    return out
-
-
-def _harmonization_compositor(compositor: WindowCompositor, config: CDGSConfig) -> WindowCompositor:
-    """The compositor of the harmonisation pass: the plan's, or re-planned at ``harmonize_stride`` along the chain."""
-    axis = compositor.chain_axis
-    plan = compositor.plans[axis]
-    stride = config.harmonize_stride or max(1, plan.window // 4)
-    if stride == plan.stride:
-        return compositor
-    if stride > plan.window:
-        raise ValueError(f"`harmonize_stride` must be at most the window ({plan.window}), got {stride}.")
-    return compositor.with_plan(axis, plan_windows(plan.length, plan.window, stride, circular=plan.circular))
 
 
 def reconstruction_guided_output(

@@ -3,7 +3,7 @@
 A window's layout and style are decided at high noise; the levels in between mostly refine detail. So the sequential
 search can run its population on ``S`` of the ``T`` levels (``S = ceil(search_fraction x T)``, 0.3 in
 :meth:`~cdgs_gen.config.CDGSConfig.short_search`) and one pass render the chosen candidate at every level afterwards
-(the harmonisation pass, :func:`cdgs_gen.sequential.harmonization_pass`): the search then costs ``S / T`` of the
+(the harmonisation pass, :func:`cdgs_gen.harmonization.harmonization_pass`): the search then costs ``S / T`` of the
 search at the full schedule.
 
 Every step of the short schedule is a DDIM step (Song et al. 2021, Eq. 12) between two levels of the sampling

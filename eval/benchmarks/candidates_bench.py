@@ -28,9 +28,10 @@ import torch
 from PIL import Image
 
 import cdgs_gen.sequential as sequential
+from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
 from cdgs_gen.eval.benchmarks.ranking_bench import final_scores_recorded
-from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner, default_config, size_of
+from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner, size_of
 from cdgs_gen.synthetic import check_every_offset
 
 
@@ -60,7 +61,7 @@ def report(
     decoded, one row per seed."""
     pipe, world_model, _, strict, _ = runner.world(world, variant)
     spec = WORLDS[world]
-    config = default_config(world, **overrides)
+    config = CDGSConfig.full_search(**overrides)  # its every candidate rendered and ranked: what this report reads
     b = config.population
     kwargs = dict(
         num_inference_steps=spec["steps"],

@@ -1,15 +1,18 @@
-"""What a search costs and what it keeps: the default beside the short search, against multidiffusion, every world.
+"""What a search costs and what it keeps: the default beside the full search (the default before stop 39) and the short
+search, against multidiffusion, every world.
 
     python -m cdgs_gen.eval.benchmarks.cost_bench [--seeds 20] [--variants ...] [--worlds ...] [--lengths 1 2 4]
-        [--rows default short_search] [--set row:field=value ...] [--out runs/cost]
+        [--rows default full_search short_search] [--set row:field=value ...] [--out runs/cost]
     python -m cdgs_gen.eval.benchmarks.cost_bench --summarize runs/a/results.json runs/b/results.json
 
 Per world variant and length (:mod:`~cdgs_gen.eval.benchmarks.length_bench`'s worlds and checkers), one batched
 pipeline call per row on the same seeds:
 
-* ``default``: the package default (the population at every level, every candidate harmonised and ranked again);
-* ``short_search``: :meth:`CDGSConfig.short_search` (the population searches on a fifth of the levels, the winner
-  rendered at every level by the harmonisation pass);
+* ``default``: the package default (the population searches on 0.3 of the levels, the pass renders best first: the
+  winner, and the next candidate only when the pass made the winner's score jump);
+* ``full_search``: :meth:`CDGSConfig.full_search` (the population at every level, every candidate harmonised and
+  ranked again);
+* ``short_search``: :meth:`CDGSConfig.short_search` (as the default, its pass at U = 1 rendering the winner alone);
 * ``multidiffusion``: the cost unit, one candidate (its window evaluations and its CPU seconds per sample).
 
 Each cell gives one style / every crop in distribution (stride 1, strict) / decoded seam ratio (pooled; the world's
@@ -36,14 +39,13 @@ from cdgs_gen.eval.benchmarks.world_grid import (
 )
 from cdgs_gen.resolve import _field_value
 
-ROWS = ("default", "short_search")
+ROWS = ("default", "full_search", "short_search")
 JUDGED = ("one_style", "every_offset", "seam", "lone_seam", "coherence")
 
 
 def row_config(name: str, changes: dict) -> CDGSConfig:
     """The config of row ``name`` with ``changes`` (field -> value) on top."""
-    base = CDGSConfig.short_search if name == "short_search" else CDGSConfig.panorama
-    return base(**changes)
+    return CDGSConfig.preset("panorama" if name == "default" else name, **changes)
 
 
 def measure(runner: Runner, world: str, mult: int, variant: str, seeds: int, rows: dict) -> dict:

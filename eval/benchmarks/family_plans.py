@@ -46,11 +46,13 @@ VIDEO_FAMILIES = (
 
 
 def _count(pipe, args, config: CDGSConfig, compositor: WindowCompositor, latent_shape) -> dict:
-    """Window evaluations per phase of one call, by the real search on a stand-in (:func:`cdgs_gen.cost.planned_cost`:
-    the count depends on the windowed axes only)."""
+    """Window evaluations of one call, by the real search on a stand-in (:func:`cdgs_gen.cost.planned_cost`: the
+    count depends on the windowed axes only): ``{"evaluations": by phase, "at most": the count when the pass must
+    render every candidate it may (best first), else the same total}``."""
     scheduler = type(pipe.scheduler).from_config(pipe.scheduler.config)
     pipe._set_schedule(scheduler, args.num_inference_steps, args)
-    return planned_cost(scheduler, compositor, config, latent_shape).by_phase
+    cost = planned_cost(scheduler, compositor, config, latent_shape)
+    return {"evaluations": cost.by_phase, "at most": cost.at_most or cost.total}
 
 
 def _panorama_tokens(pipe, args) -> int:
@@ -90,7 +92,7 @@ def panorama_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None
                     "tokens per window": _panorama_tokens(pipe, args),
                     "steps": args.num_inference_steps,
                     # an axis no window cuts does not change the count: one row stands in for it
-                    "evaluations": _count(pipe, args, config, compositor, (1, h if h > args.window_size else 1, w)),
+                    **_count(pipe, args, config, compositor, (1, h if h > args.window_size else 1, w)),
                 }
             )
     return rows
@@ -120,7 +122,7 @@ def video_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = 
                     "windows": compositor.num_windows,
                     "tokens per window": window * (h // pipe._spatial_patch()) * (w // pipe._spatial_patch()),
                     "steps": args.num_inference_steps,
-                    "evaluations": _count(pipe, args, config, compositor, (frames, 1, 1, 1)),  # windows cut time only
+                    **_count(pipe, args, config, compositor, (frames, 1, 1, 1)),  # windows cut time only
                 }
             )
     return rows
@@ -129,8 +131,8 @@ def video_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = 
 def print_plans(rows: list[dict], title: str) -> None:
     print(f"\n{title}")
     head = ("checkpoint", "method", "size", "latent", "window", "stride", "windows", "tokens/window", "steps")
-    print("| " + " | ".join(head) + " | evaluations | x MD | by phase |")
-    print("|" + "---|" * (len(head) + 3))
+    print("| " + " | ".join(head) + " | evaluations | x MD | by phase | at most (every candidate rendered) |")
+    print("|" + "---|" * (len(head) + 4))
     base = {}
     for r in rows:
         total = sum(r["evaluations"].values())
@@ -138,6 +140,7 @@ def print_plans(rows: list[dict], title: str) -> None:
         base.setdefault(key, total)  # multidiffusion comes first for each size
         cells = [r["checkpoint"], r["method"], r["size"], r["latent"], r["window"], r["stride"], r["windows"]]
         cells += [r["tokens per window"], r["steps"], total, f"{total / base[key]:.2f}", r["evaluations"]]
+        cells += [f"{r['at most']} ({r['at most'] / base[key]:.2f}x)"]
         print("| " + " | ".join(str(c) for c in cells) + " |")
 
 

@@ -28,10 +28,10 @@ import sys
 import torch
 
 import cdgs_gen.population as population
+from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.world_grid import (
     Runner,
     base_world,
-    default_config,
     length_label,
     merge_saved,
     run_world_grid,
@@ -71,9 +71,10 @@ def picks(clean: torch.Tensor, window_scores: torch.Tensor, population_size: int
 
 
 def compare(runner: Runner, world: str, mult: int, variant: str, seeds: int) -> dict:
-    """One run of the default on ``seeds`` prompts (:meth:`Runner.run`, which judges the default's own pick); the
-    other aggregation's pick from the same candidates judged beside it."""
-    config = default_config(world)
+    """One run of the full search (:meth:`CDGSConfig.full_search`, the default before stop 39: the one whose final
+    ranking inverts every harmonised candidate) on ``seeds`` prompts (:meth:`Runner.run`, which judges its own
+    pick); the other aggregation's pick from the same candidates judged beside it."""
+    config = CDGSConfig.full_search()
     with final_scores_recorded() as recorded:
         result = runner.run(world, mult, config, seeds, variant=variant)
     if len(recorded) != 1:

@@ -24,7 +24,8 @@ from cdgs_gen.toy import ToyChain
 
 # name -> config. "cdgs (paper)" is the paper's panorama table (k_e=0.2, k_p=0.5, U_T=10, P=T/2); "cdgs-end" the toy
 # appendix's setting: prune until the end with U_T=30, and invert only the first 10% of the schedule (P=5); "cdgs" the
-# package default (windows in sequence, B=4, K=2, P=3); "short" CDGSConfig.short_search (``--set short:field=value``
+# package default (windows in sequence on 0.3 of the levels, B=4, K=2, the pass rendering best first); "full" the
+# default before stop 39 (CDGSConfig.full_search); "short" CDGSConfig.short_search (``--set short:field=value``
 # changes one of its fields, any row likewise).
 METHODS: dict[str, dict] = {
     "multidiffusion": {"method": "multidiffusion", "num_candidates": 1},
@@ -33,6 +34,7 @@ METHODS: dict[str, dict] = {
     "cdgs (paper)": {"preset": "paper_panorama"},
     "cdgs-end": {"preset": "paper_panorama", "pruning_end": 1.0, "max_resample": 30, "inversion_steps": 5},
     "cdgs": {"preset": "panorama"},
+    "full": {"preset": "full_search"},
     "short": {"preset": "short_search"},
 }
 

@@ -90,12 +90,14 @@ def test_the_planned_price_is_what_the_run_spends(config):
     assert f"{planned.ratio:.2f}x multidiffusion's {planned.multidiffusion}" in planned.describe("cdgs")
 
 
-def test_the_short_search_costs_about_a_quarter_of_the_default():
+def test_the_default_costs_under_three_multidiffusions_where_the_full_search_costs_six():
     short, *_ = _run(CDGSConfig.short_search(), steps=50, length=32)
     default, *_ = _run(CDGSConfig(), steps=50, length=32)
+    full, *_ = _run(CDGSConfig.full_search(), steps=50, length=32)
     md, *_ = _run(CDGSConfig(method="multidiffusion", num_candidates=1), steps=50, length=32)
     assert short.stats.window_evals <= 2.3 * md.stats.window_evals
-    assert default.stats.window_evals >= 6 * md.stats.window_evals
+    assert short.stats.window_evals < default.stats.window_evals <= 3 * md.stats.window_evals
+    assert full.stats.window_evals >= 6 * md.stats.window_evals
 
 
 def test_ranking_by_the_prunes_inverts_only_the_last_window_again():

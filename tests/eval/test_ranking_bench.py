@@ -26,7 +26,7 @@ def _run(config, record: bool):
 
 def test_recording_the_final_ranking_changes_nothing_and_the_own_pick_is_the_output():
     for aggregation in ("sum", "max"):
-        config = CDGSConfig(num_candidates=4, score_aggregation=aggregation)
+        config = CDGSConfig.full_search(num_candidates=4, score_aggregation=aggregation)
         plain, _ = _run(config, record=False)
         result, recorded = _run(config, record=True)
         assert torch.equal(plain.latents, result.latents)
@@ -42,7 +42,7 @@ def test_the_candidates_report_records_every_prune_without_changing_the_search()
     import cdgs_gen.sequential as sequential
     from cdgs_gen.eval.benchmarks.candidates_bench import prune_scores_recorded
 
-    config = CDGSConfig(num_candidates=4)
+    config = CDGSConfig.full_search(num_candidates=4)
     plain, _ = _run(config, record=False)
     original = sequential.curvature
     with prune_scores_recorded() as prunes:

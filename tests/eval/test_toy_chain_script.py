@@ -15,6 +15,7 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
             "--methods",
             "multidiffusion",
             "cdgs",
+            "full",
             "cdgs (paper)",
             "--json",
             str(out_json),
@@ -30,12 +31,14 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
         for h in ("4", "8"):
             r = saved["results"][method][h]
             assert 0.0 <= r["success_rate"] <= 1.0 and r["seconds_per_plan"] > 0
-    # the paper's cdgs costs >10x composition alone (population x resampling x pruning); the default's B=4 without
-    # resampling, 4-level inversions after every window costs between B and 2B times as much, less the last of the 7
-    # windows: held at both ends (its neighbour's finished value and the goal anchor) it makes no model call
+    # the paper's cdgs costs >10x composition alone (population x resampling x pruning); the full search's B=4
+    # without resampling, 4-level inversions after every window costs between B and 2B times as much, less the last
+    # of the 7 windows: held at both ends (its neighbour's finished value and the goal anchor) it makes no model call;
+    # the default searches on 0.3 of the levels and renders best first: under 3x
     md = saved["results"]["multidiffusion"]["8"]["nfe_per_plan"]
     assert saved["results"]["cdgs (paper)"]["8"]["nfe_per_plan"] > 10 * md
-    assert 4 * md * 6 / 7 < saved["results"]["cdgs"]["8"]["nfe_per_plan"] < 8 * md
+    assert 4 * md * 6 / 7 < saved["results"]["full"]["8"]["nfe_per_plan"] < 8 * md
+    assert md < saved["results"]["cdgs"]["8"]["nfe_per_plan"] <= 3 * md
     assert out_png.stat().st_size > 10_000 and out_png.read_bytes()[:4] == b"\x89PNG"
 
 

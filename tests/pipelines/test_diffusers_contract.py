@@ -239,8 +239,10 @@ def test_callback_zeroing_the_last_step_zeroes_the_default_output(kind, pipe):
 
 
 def test_callback_latents_are_the_canvas_and_an_unchanged_return_changes_nothing(kind, pipe):
-    """Under the sequential composition the callback's ``latents`` is the whole canvas; returning it as given is
-    the same as no callback, bit for bit."""
+    """Under the sequential composition the callback's ``latents`` is the whole canvas (every candidate) at the
+    sequence's steps, then the rows the harmonisation pass renders (each prompt's output, the parent's batch; a
+    candidate rendered again after a flip likewise); returning it as given is the same as no callback, bit for
+    bit."""
     shapes = []
 
     def identity(p, i, t, kwargs):
@@ -252,7 +254,10 @@ def test_callback_latents_are_the_canvas_and_an_unchanged_return_changes_nothing
     called = kind.images(pipe(**kind.inputs(output_type="latent"), callback_on_step_end=identity))
     assert torch.equal(plain, called)
     population = CDGSConfig().population
-    assert set(shapes) == {(population, *plain.shape[1:])}
+    assert all(shape[1:] == plain.shape[1:] for shape in shapes)
+    first_pass = next(j for j, shape in enumerate(shapes) if shape[0] != population)
+    assert first_pass > 0 and all(shape[0] == population for shape in shapes[:first_pass])
+    assert {shape[0] for shape in shapes[first_pass:]} == {plain.shape[0]}  # one prompt, one output per render
 
 
 class _GuidanceSpy(PipelineCallback):

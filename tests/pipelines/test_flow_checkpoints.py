@@ -6,7 +6,6 @@ window plan the family should get."""
 import pytest
 import torch
 
-from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.family_plans import panorama_plans, video_plans
 from cdgs_gen.testing import checkpoint_pipeline, meta_pipeline
 
@@ -49,10 +48,13 @@ def test_the_panorama_families_plan_seven_1024px_windows_at_1024x4096():
         assert cdgs["tokens per window"] == 4096  # 64 x 64 tokens: FLUX's and SD3's own 1024-px image
         md = rows[(name, "multidiffusion")]
         assert sum(md["evaluations"].values()) == 7 * md["steps"]
-    # the default search within 10x MultiDiffusion's evaluations at the families' usual step counts
-    for name in ("flux1_dev", "sd35_large", "sd35_medium"):
+    # the default search within 3x MultiDiffusion's evaluations at 40 steps and 3.03x at 28 (the fixed price of the
+    # prunes' inversions and the render's score weighs more on a short schedule: docs/cost.md); a pass that flips
+    # the search's choice for every one of the 4 candidates costs at most 6.6x
+    for name, most in (("flux1_dev", 3.04), ("sd35_large", 3.04), ("sd35_medium", 3.0)):
         cdgs, md = (sum(rows[(name, m)]["evaluations"].values()) for m in ("cdgs", "multidiffusion"))
-        assert cdgs / md < 10
+        assert 2.0 < cdgs / md <= most
+        assert cdgs < rows[(name, "cdgs")]["at most"] <= 6.6 * md
 
 
 def test_the_wan_families_plan_native_clip_windows_from_81_to_321_frames():
@@ -84,18 +86,19 @@ def test_real_size_checks_refuse_what_the_real_model_cannot_take(name):
 def test_the_unet_and_cogvideox_families_plan_at_their_real_sizes():
     """SD 2 base at 512x4608 px: a 64 x 576 latent, 64-px windows at stride 32 (17 windows); SDXL at 1024x4096 px:
     128-px windows at stride 64 (7); CogVideoX-5B at 349 frames: 88 latent frames, 13-frame windows at stride 7 (12).
-    MultiDiffusion's count is windows x steps; the short search's stays within 3x it."""
-    short = CDGSConfig.short_search()
-    plans = {(r["checkpoint"], r["method"]): r for r in panorama_plans(search=short)}
+    MultiDiffusion's count is windows x steps; the default's stays within 3x it."""
+    plans = {(r["checkpoint"], r["method"]): r for r in panorama_plans()}
     for name, plan in (("sd2_base", (64, 32, 17)), ("sdxl_base", (128, 64, 7))):
         md, cdgs = plans[(name, "multidiffusion")], plans[(name, "cdgs")]
         assert (md["window"], md["stride"], md["windows"]) == plan
         assert sum(md["evaluations"].values()) == plan[2] * md["steps"]
         assert sum(cdgs["evaluations"].values()) <= 3 * sum(md["evaluations"].values())
-    videos = {(r["checkpoint"], r["method"], r["size"].split()[0]): r for r in video_plans(search=short)}
+    videos = {(r["checkpoint"], r["method"], r["size"].split()[0]): r for r in video_plans()}
     cog = videos[("cogvideox_5b", "multidiffusion", "349")]
     assert (cog["latent"].split("x")[0], cog["window"], cog["stride"], cog["windows"]) == ("88", 13, 7, 12)
     assert sum(cog["evaluations"].values()) == 12 * cog["steps"]
+    cdgs = videos[("cogvideox_5b", "cdgs", "349")]
+    assert sum(cdgs["evaluations"].values()) <= 3 * sum(cog["evaluations"].values())
     one = videos[("cogvideox_5b", "cdgs", "49")]
     assert one["evaluations"] == {"sample": one["steps"]}  # one native clip: the parent's sampler
 

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from diffusers import CogVideoXDPMScheduler, CogVideoXPipeline, EulerDiscreteScheduler
@@ -60,12 +62,17 @@ def test_every_method_makes_a_long_video_from_overlapping_windows(pipe, method):
     assert out.scores.shape == (1, 2) and (out.scores[:, 1:] >= out.scores[:, :-1]).all()
     if method != "cdgs":  # 4 windows (starts 0, 2, 4, 6) x 3 candidates per model pass
         assert out.window_evaluations["sample"] % (4 * 3) == 0
-    else:  # the harmonisation pass on top of the sequence: 3 candidates x 7 windows at stride 1 x U = 2 per step
+    else:  # the harmonisation pass renders best first: each render 7 windows at stride 1 x U = 2 per pass step
         kwargs = dict(num_frames=33, **FAST, method=method, num_candidates=3, num_videos_per_prompt=2, stride=2)
-        alone = pipe("a dog runs", **kwargs, max_resample=2, generator=_gen(), search=CDGSConfig(harmonize_from=1.0))
+        runs = {
+            t: pipe("a dog runs", **kwargs, max_resample=2, generator=_gen(), search=CDGSConfig(harmonize_tolerance=t))
+            for t in (math.inf, 0.0)  # the two outputs alone; every candidate
+        }
         steps = FAST["num_inference_steps"]
-        pass_steps = steps - round(0.8 * steps)
-        assert out.window_evaluations["sample"] - alone.window_evaluations["sample"] == 3 * 7 * 2 * pass_steps
+        per_render = 7 * 2 * (steps - round(0.8 * steps))
+        outputs_alone, every_one = (runs[t].window_evaluations["sample"] for t in (math.inf, 0.0))
+        assert every_one - outputs_alone == per_render  # the third candidate: one render more
+        assert out.window_evaluations["sample"] in (outputs_alone, every_one)
 
 
 @pytest.mark.parametrize("style", ["5b", "1.5"])
