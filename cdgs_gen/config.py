@@ -32,17 +32,17 @@ _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
 class CDGSConfig:
     """Everything that shapes the search, validated in one place.
 
-    The defaults were chosen on the synthetic worlds (``python -m cdgs_gen.eval.benchmarks.length_bench`` and
-    ``ranking_bench``, README): ``cdgs`` generates the windows in sequence, each continuing the finished ones, with a
+    The defaults were chosen on the synthetic worlds (``cost_bench``, ``length_bench``, docs/cost.md): ``cdgs``
+    generates the windows in sequence, each continuing the finished ones, on 0.3 of the schedule's levels, with a
     population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of
-    the schedule, and no resampling; then every candidate is harmonised from 0.8 of the schedule by the parallel
-    composition (four-fold overlap, feathered weights, U = 2) and the candidate whose worst window curves least
-    (over 4 steps at the clean end) is returned -- coherent on every seed at 1x, 2x and 4x length on the synthetic
-    worlds, and seamless on the smooth ones, for about 8x multidiffusion's evaluations. At a size that fits one
-    window the call is the diffusers parent's (:meth:`at_one_window`). :meth:`short_search` searches on 0.3 of
-    the levels and harmonises the output alone (about 2x; weaker at 4x length and on the toy chain, docs/cost.md);
-    :meth:`paper_panorama` and :meth:`paper_video` are the paper's settings (parallel composition, U_T = 10,
-    P = T/2).
+    the schedule, and no resampling; then the candidate whose worst window curves least is harmonised from 0.8 of
+    the schedule by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored again, and the
+    next one is rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every seed
+    in twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for
+    about 2.5x multidiffusion's evaluations. At a size that fits one window the call is the diffusers parent's
+    (:meth:`at_one_window`). :meth:`full_search` is the default before stop 39 (every level, every candidate
+    harmonised and ranked again: about 8x); :meth:`short_search` renders the winner alone at U = 1 (about 2x);
+    :meth:`paper_panorama` and :meth:`paper_video` are the paper's (parallel composition, U_T = 10, P = T/2).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
