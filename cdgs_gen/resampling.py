@@ -427,6 +427,11 @@ class ResamplingScheduler:
         return i
 
     @property
+    def full(self) -> ResamplingScheduler:
+        """The sampling schedule whose levels :meth:`level` names: this one (a short schedule spans another)."""
+        return self
+
+    @property
     def flow(self) -> bool:
         """Whether the samples are rectified-flow samples ``(1 - s) x0 + s eps`` (the model predicts a velocity)."""
         return self.adapter.flow

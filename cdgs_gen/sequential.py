@@ -12,7 +12,7 @@ from diffusers.utils.torch_utils import randn_tensor
 
 from .compositor import WindowCompositor, WindowPredictor, WindowRows
 from .config import CDGSConfig
-from .harmonization import _harmonize_and_finish, harmonization_pass, harmonize  # noqa: F401 (re-exported)
+from .harmonization import _harmonize_and_finish
 from .population import Anchors, SearchHooks, SearchResult, StepRecord, curvature, finish
 from .pruning import (
     aggregate_scores,
@@ -163,7 +163,7 @@ def _denoise_window(
     n = scheduler.num_steps
     # hooks and the history see the sampling schedule's own step index (a short schedule's step ``i`` is level
     # ``scheduler.level(i)`` of the full one): window k's steps are k * T + level
-    level, full_n = scheduler.level, getattr(scheduler, "full", scheduler).num_steps
+    level, full_n = scheduler.level, scheduler.full.num_steps
     x = window.anchor.inpaint(canvas.noise[window.where], 0, scheduler, generator)
     scheduler.reset_history()
     hooks.schedule_started(0)
@@ -209,7 +209,7 @@ def _show_covered_levels(hooks: SearchHooks, scheduler, i: int, x, window: _Wind
     schedule's step jumps over several), with that level's index and timestep and the latents after the step: a
     callback keyed on the step index (diffusers' CFG cutoffs, a per-step counter) sees every step as on the parent.
     A callback that sets the interrupt stops the calls there."""
-    full = getattr(scheduler, "full", scheduler)
+    full = scheduler.full
     for level in range(scheduler.level(i), scheduler.level(i + 1)):
         x = _show_canvas(hooks.step_callback, level, full.timesteps[level], x, window, canvas)
         if hooks.interrupt is not None and bool(hooks.interrupt()):
@@ -253,7 +253,7 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, gener
     """Guided search over the sequence: rank by the summed curvature of the finished windows, keep the K best and
     refill; the copies draw fresh noise for the positions still to come, so they diverge."""
     b, n = config.population, scheduler.num_steps
-    full = getattr(scheduler, "full", scheduler)  # the history counts the sampling schedule's levels
+    full = scheduler.full  # the history counts the sampling schedule's levels
     latents = canvas.noise
     groups = latents.shape[0] // b
     scores = canvas.cumulative.reshape(groups, b)
