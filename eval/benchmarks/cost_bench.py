@@ -2,7 +2,7 @@
 search, against multidiffusion, every world.
 
     python -m cdgs_gen.eval.benchmarks.cost_bench [--seeds 20] [--variants ...] [--worlds ...] [--lengths 1 2 4]
-        [--rows default full_search short_search] [--set row:field=value ...] [--out runs/cost]
+        [--rows default full_search short_search] [--set row:field=value ...] [--steps N] [--out runs/cost]
     python -m cdgs_gen.eval.benchmarks.cost_bench --summarize runs/a/results.json runs/b/results.json
 
 Per world variant and length (:mod:`~cdgs_gen.eval.benchmarks.length_bench`'s worlds and checkers), one batched
@@ -18,7 +18,8 @@ pipeline call per row on the same seeds:
 Each cell gives one style / every crop in distribution (stride 1, strict) / decoded seam ratio (pooled; the world's
 own lone samples' beside it in ``lone seam``), then window evaluations and CPU seconds as multiples of
 multidiffusion's, measured in the same run (candidates batched, so seconds follow evaluations). ``--set
-short_search:harmonize_resample=1`` changes one field of one row (``default`` likewise).
+short_search:harmonize_resample=1`` changes one field of one row (``default`` likewise); ``--steps 28`` samples
+every world on FLUX.1-dev's and SD3.5 large's 28 steps instead of its own (50 panorama, 30 video).
 
 Writes results.json and results.md; prints the table.
 """
@@ -114,7 +115,7 @@ def main(argv=None) -> dict:
         rows = {name: row_config(name, changes[name]) for name in args.rows}
     except (TypeError, ValueError) as error:
         parser.error(str(error))
-    runner = Runner(lone=args.lone)
+    runner = Runner(lone=args.lone, steps=args.steps)
     given = argv if argv is not None else sys.argv[1:]
     results: dict = {"command": ("python -m cdgs_gen.eval.benchmarks.cost_bench " + " ".join(given)).strip()}
     results["row_names"] = ["multidiffusion", *args.rows]

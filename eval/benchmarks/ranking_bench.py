@@ -134,7 +134,7 @@ def main(argv=None) -> dict:
         return merged
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
-    runner = Runner(lone=args.lone)
+    runner = Runner(lone=args.lone, steps=args.steps)
     given = argv if argv is not None else sys.argv[1:]
     results: dict = {"command": ("python -m cdgs_gen.eval.benchmarks.ranking_bench " + " ".join(given)).strip()}
     return run_world_grid(

@@ -71,10 +71,15 @@ def single(method: str, **overrides) -> CDGSConfig:
 class Runner:
     """Loads each world's demo pipeline once and judges samples with the world's exact likelihood."""
 
-    def __init__(self, margin: float = 0.5, lone: int = 64):
+    def __init__(self, margin: float = 0.5, lone: int = 64, steps: int | None = None):
+        """``steps``: every world sampled (its lone windows included) on that many steps instead of its own."""
         self.cache: dict = {}
         self.margin = margin
         self.lone = lone
+        self.steps = steps
+
+    def steps_of(self, world_name: str) -> int:
+        return self.steps or WORLDS[world_name]["steps"]
 
     def world(self, name: str, variant: str = "default"):
         """``(pipe, world, threshold, strict threshold, calibration)`` of one world variant."""
@@ -103,7 +108,7 @@ class Runner:
         kwargs = {"max_sequence_length": 32} if name == "video" else {}
         out = pipe(
             [spec["prompt"]] * self.lone,
-            num_inference_steps=spec["steps"],
+            num_inference_steps=self.steps_of(name),
             guidance_scale=1.0,
             output_type="latent",
             generator=gens,
@@ -182,7 +187,7 @@ class Runner:
         b = config.population
         generators = seeded_generators(range(seed0, seed0 + seeds), b)
         kwargs = dict(
-            num_inference_steps=spec["steps"],
+            num_inference_steps=self.steps_of(world_name),
             guidance_scale=1.0,
             output_type="latent",
             generator=generators,
@@ -218,13 +223,14 @@ def base_world(key: str) -> str:
 
 def world_grid_parser(doc: str, out: str):
     """The parser of a script that runs one cell per world variant and length with the same seeds and checkers
-    (``ranking_bench``, ``cost_bench``): ``--seeds --lengths --worlds --variants --lone --out --summarize``."""
+    (``ranking_bench``, ``cost_bench``): ``--seeds --lengths --worlds --variants --lone --steps --out --summarize``."""
     parser = benchmark_parser(doc)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 4])
     parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=list(WORLDS))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--lone", type=int, default=64, help="lone windows that calibrate the strict threshold")
+    parser.add_argument("--steps", type=int, help="sample every world on this many steps (default: each its own)")
     parser.add_argument("--out", type=Path, default=Path(out))
     parser.add_argument("--summarize", type=Path, nargs="+", help="one table from saved results.json (merged)")
     return parser
