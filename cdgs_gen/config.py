@@ -155,8 +155,8 @@ class CDGSConfig:
             estimate is almost all of the clean output, composes at sixteen-fold overlap (stride window / 16, at
             least 1: with the pass's default stride, four offsets at once). None: the method's default (off for a
             parallel composition, on for the harmonisation pass).
-        search_fraction: sequential composition: the population searches the sequence on S = max(2, ceil(
-            search_fraction x T)) evenly spread levels of the schedule (DDIM steps between them,
+        search_fraction: sequential composition: the population searches the sequence on S = max(2, round(
+            search_fraction x T)) evenly spread levels (halves up) of the schedule (DDIM steps between them,
             :mod:`cdgs_gen.short_schedule`), and the harmonisation pass renders the result at every level from
             ``harmonize_from``; in (0, 1], or None: the method's default, 0.3 for ``cdgs`` on the sequential
             composition with a pass, every level (1) otherwise. Needs a pass (``harmonize_from`` < 1) when below 1.
@@ -532,7 +532,7 @@ class CDGSConfig:
         fraction = self.effective_search_fraction
         if fraction >= 1:
             return num_steps
-        return min(num_steps, max(2, math.ceil(fraction * num_steps - 1e-9)))
+        return min(num_steps, max(2, math.floor(fraction * num_steps + 0.5 + 1e-9)))  # 8 of 28, not 9: docs/cost.md
 
     def at_one_window(self) -> CDGSConfig:
         """The config a call runs when its plan has one window (nothing to compose): the default ``cdgs`` (its

@@ -1,7 +1,7 @@
 """A short schedule over some of a sampling schedule's levels: where the short search explores.
 
 A window's layout and style are decided at high noise; the levels in between mostly refine detail. So the sequential
-search can run its population on ``S`` of the ``T`` levels (``S = ceil(search_fraction x T)``, 0.3 in
+search can run its population on ``S`` of the ``T`` levels (``S = round(search_fraction x T)``, 0.3 in
 :meth:`~cdgs_gen.config.CDGSConfig.short_search`) and one pass render the chosen candidate at every level afterwards
 (the harmonisation pass, :func:`cdgs_gen.harmonization.harmonization_pass`): the search then costs ``S / T`` of the
 search at the full schedule.

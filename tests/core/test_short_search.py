@@ -19,6 +19,15 @@ def test_short_levels_spread_evenly_from_the_noisiest():
         short_levels(10, 11)
 
 
+def test_the_search_visits_the_nearest_whole_number_of_levels():
+    """S = round(0.3 T), halves up, at least 2: 8 of FLUX.1-dev's 28 (8.4; a ceiling made it 9 and the default
+    3.03x multidiffusion), 15 of 50, 2 of 5 (1.5) and of 4 (1.2, raised to the two a short schedule needs)."""
+    config = CDGSConfig()
+    assert [config.search_levels(t) for t in (28, 50, 30, 40, 25, 5, 4, 2)] == [8, 15, 9, 12, 8, 2, 2, 2]
+    assert CDGSConfig(search_fraction=0.5).search_levels(7) == 4  # 3.5: halves up
+    assert CDGSConfig.full_search().search_levels(28) == 28
+
+
 @pytest.mark.parametrize("cls", [DDIMScheduler, FlowMatchEulerDiscreteScheduler])
 def test_on_every_level_the_short_step_is_the_schedulers_own_deterministic_step(cls):
     """DDIM at eta = 0 and FlowMatchEuler are the step the short schedule writes once in VP form: on all levels the
