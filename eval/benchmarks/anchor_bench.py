@@ -1,13 +1,15 @@
 """Anchored generation on the synthetic worlds (ground truth): is the rest generated in the anchor's style?
 
     python -m cdgs_gen.eval.benchmarks.anchor_bench [--seeds 20] [--out runs/anchor] [--quick]
-        [--variants default smooth smooth-trained]
+        [--variants default smooth smooth-trained] [--settings left center right "both ends" "first clip"
+        "first and last clip"] [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
 
 Through the real pipelines and the demo models, with the multimodal prompt (it names no style, so only the anchor
 can choose one), the defaults of each method, and the world's exact likelihood as the judge:
 
-* ``one anchor``: a clean crop of one style (a world sample of one window, decoded to pixels as a user's image
-  would be) at the left edge of a 64 x 512 panorama, or the first 13 frames (4 latent frames) of a 49-frame video;
+* ``one anchor``: a clean crop of one style (a true window of the world: one of its samples that the demo VAE
+  decodes without clamping, decoded to pixels as a user's image would be) at the left edge, the centre or the right
+  edge of a 64 x 512 panorama, or the first 13 frames (4 latent frames) of a 49-frame video;
   success = every window in distribution and in the anchor's style. The styles cycle over the seeds.
 * ``two anchors``: one-window crops of two different styles at both ends (panorama: left and right edge; video: the
   first 13 frames as ``video=`` and the last window of another subject's clip as four ``keyframes`` at frames
@@ -19,7 +21,10 @@ can choose one), the defaults of each method, and the world's exact likelihood a
   columns across the anchor's border against the mean jump between neighbouring columns elsewhere; and the length
   benchmark's seam measure at the anchor's border (decoded difference energy at that one gap over elsewhere, pooled
   over the seeds, :meth:`~cdgs_gen.eval.benchmarks.world_grid.Runner.seam`), beside the same measure on the
-  world's own samples at the same gap (about 1): panorama and video alike.
+  world's own samples at the same gap (about 1): panorama and video alike;
+* ``border crops in distribution``: the share of seeds whose every crop of one window at stride 1 that straddles an
+  anchor border is under the strict threshold (the length benchmark's every-offset check, on the border's crops),
+  and ``anchor in distribution``, the anchored window itself under it.
 
 ``--variants`` runs the worlds the length benchmark runs: today's (``default``), the smooth worlds' exact models
 (``smooth``) and the networks trained on the smooth worlds (``smooth-trained``), where a seam at the border is
@@ -33,6 +38,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -52,17 +58,46 @@ METHODS = {
 }
 
 
+# The demo VAEs decode a latent by upsampling it and clamping to [-1, 1]; a world sample with a value beyond +-1 comes
+# back from its pixels as another latent, which is no sample of the world (a saturated photo of a world that has
+# none), and no continuation can put the crops through it in distribution. The anchors are therefore true windows:
+# world samples drawn again (seed + 1_000_000 k) until no value is clamped. ``--anchors clamped`` keeps the first
+# draw of every seed, as this benchmark did until stop 40.
+TRUE_ANCHORS = True
+
+
+def _true_window(world, style: str, window: int, seed: int) -> torch.Tensor:
+    """The first of the world's samples of ``style`` from seed ``10_000 + seed + 1_000_000 k`` that the decode does
+    not clamp (every latent value in [-1, 1]); the first draw when ``TRUE_ANCHORS`` is off."""
+    for k in range(1000):
+        z = world.sample(style, window, generator=torch.Generator().manual_seed(10_000 + seed + 1_000_000 * k))
+        if not TRUE_ANCHORS or float(z.abs().max()) <= 1:
+            return z
+    raise RuntimeError(f"no unclamped {style!r} window in 1000 draws")
+
+
 def _panorama_crop(pipe, world, style: str, seed: int) -> torch.Tensor:
     """A one-window scene of ``style`` as pixels `(3, 64, 128)` in [0, 1]."""
-    z = world.sample(style, WORLDS["panorama"]["window"], generator=torch.Generator().manual_seed(10_000 + seed))
+    z = _true_window(world, style, WORLDS["panorama"]["window"], seed)
     return ((pipe.vae.decode(z.float()).sample[0] + 1) / 2).clamp(0, 1)
 
 
 def _video_clip(pipe, world, subject: str, seed: int) -> torch.Tensor:
     """The first window of a clip of ``subject`` as pixel frames `(13, 3, 64, 64)` in [0, 1]."""
-    z = world.sample(subject, WORLDS["video"]["window"], generator=torch.Generator().manual_seed(10_000 + seed))
+    z = _true_window(world, subject, WORLDS["video"]["window"], seed)
     video = pipe.vae.decode(z.float().permute(0, 2, 1, 3, 4)).sample[0].permute(1, 0, 2, 3)
     return ((video + 1) / 2).clamp(0, 1)
+
+
+def straddling_in_distribution(world, latent: torch.Tensor, axis: int, borders: list[int], strict: float) -> bool:
+    """Whether every crop of one window at stride 1 along ``axis`` that holds positions on both sides of an anchor
+    border (``borders``: latent positions where an anchored span starts or ends) is under the world's strict
+    threshold: the every-offset check of the length benchmark, on the crops the border is in."""
+    window = WORLDS["panorama" if axis == 2 else "video"]["window"]
+    length = latent.shape[axis]
+    offsets = sorted({o for b in borders for o in range(max(0, b - window + 1), min(length - window, b - 1) + 1)})
+    crops = torch.stack([latent.narrow(axis, o, window) for o in offsets])
+    return bool((world.window_nll(crops, window).min(1).values <= strict).all())
 
 
 def _one_transition(report, window: int, stride: int) -> bool:
@@ -82,9 +117,9 @@ def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
     return math.inf if mse == 0 else 10 * math.log10(1 / mse)
 
 
-def anchor_seam(runner: Runner, name: str, variant: str, latents: list[torch.Tensor], gap: int) -> dict:
-    """The seam measure at the anchor's border (latent position ``gap``) on the outputs, and on as many of the
-    world's own samples of the same length (the reference, about 1)."""
+def anchor_seam(runner: Runner, name: str, variant: str, latents: list[torch.Tensor], gaps: list[int]) -> dict:
+    """The seam measure at the anchors' borders (latent positions ``gaps``) on the outputs, and on as many of the
+    world's own samples of the same length at the same gaps (the reference, about 1)."""
     pipe, world = runner.world(name, variant)[:2]
     stride = WORLDS[name]["stride"]
     length = latents[0].shape[-1] if name == "panorama" else latents[0].shape[0]
@@ -92,24 +127,31 @@ def anchor_seam(runner: Runner, name: str, variant: str, latents: list[torch.Ten
     styles = world.style_names()
     own = torch.cat([world.sample(styles[k % len(styles)], length, 1, gen) for k in range(len(latents))]).float()
     return {
-        "anchor_seam": runner.seam(name, pipe, torch.stack(latents), stride, gaps=[gap]),
-        "anchor_seam_world": runner.seam(name, pipe, own, stride, gaps=[gap]),
+        "anchor_seam": runner.seam(name, pipe, torch.stack(latents), stride, gaps=gaps),
+        "anchor_seam_world": runner.seam(name, pipe, own, stride, gaps=gaps),
     }
 
 
-def run_panorama(runner: Runner, method: str, seeds: int, two: bool, variant: str = "default") -> dict:
-    pipe, world, threshold = runner.world("panorama", variant)[:3]
+PANORAMA_SPANS = {"left": (0, 16), "center": (24, 40), "right": (48, 64)}  # latent columns of a 64 x 512 panorama
+
+
+def run_panorama(
+    runner: Runner, method: str, seeds: int, two: bool, variant: str = "default", position: str = "left"
+) -> dict:
+    """One anchor at ``position`` (``two``: left and right, two styles)."""
+    pipe, world, threshold, strict = runner.world("panorama", variant)[:4]
     spec = WORLDS["panorama"]
     styles = world.style_names()
     config = METHODS[method]("panorama")
     b = config.population
     successes, switches, worst, exact, psnr, seam_ratio, latents = [], [], [], [], [], [], []
+    straddling, anchor_in = [], []
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
         style = styles[s % len(styles)]
         images = [_panorama_crop(pipe, world, style, s)]
-        positions = ["left"]
+        positions = [position]
         if two:
             other = styles[(s + 1 + s // len(styles)) % len(styles)]
             if other == style:
@@ -140,15 +182,20 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool, variant: st
             successes.append(in_dist and all(st == style for st in report.styles))
         switches.append(report.switches)
         worst.append(report.worst_nll)
+        spans = [PANORAMA_SPANS[p] for p in positions]
+        borders = [b for span in spans for b in span if 0 < b < latent.shape[-1]]
+        straddling.append(straddling_in_distribution(world, latent, 2, borders, strict))
+        first = latent[..., spans[0][0] : spans[0][1]]
+        anchor_in.append(bool(world.window_nll(first[None], spec["window"]).min() <= strict))
         encoded = vae_encode(pipe.vae, images[0][None] * 2 - 1)[0].double()
-        exact.append(float((latent[:, :, : encoded.shape[-1]] - encoded).abs().max()))
+        exact.append(float((first - encoded).abs().max()))
         decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)
         round_trip = ((pipe.vae.decode(encoded[None].float()).sample[0] + 1) / 2).clamp(0, 1)
-        width = images[0].shape[-1]
-        psnr.append(_psnr(decoded[:, :, :width], round_trip))
+        psnr.append(_psnr(decoded[:, :, spans[0][0] * 8 : spans[0][1] * 8], round_trip))
         jumps = (decoded[:, :, 1:] - decoded[:, :, :-1]).abs().mean(dim=(0, 1))  # (W - 1,) column jumps
-        border = float(jumps[width - 1])
-        elsewhere = float(torch.cat([jumps[: width - 1], jumps[width:]]).mean())
+        edge = (spans[0][1] if spans[0][1] < latent.shape[-1] else spans[0][0]) * 8  # px of the first anchor's border
+        border = float(jumps[edge - 1])
+        elsewhere = float(torch.cat([jumps[: edge - 1], jumps[edge:]]).mean())
         seam_ratio.append(border / max(elsewhere, 1e-12))
     return {
         "success": float(np.mean(successes)),
@@ -157,7 +204,9 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool, variant: st
         "anchor_max_latent_error": float(np.max(exact)),
         "anchor_psnr_db": float(np.mean(psnr)),
         "seam_jump_ratio": float(np.mean(seam_ratio)),
-        **anchor_seam(runner, "panorama", variant, latents, spec["window"]),
+        "straddling_in_distribution": float(np.mean(straddling)),
+        "anchor_in_distribution": float(np.mean(anchor_in)),
+        **anchor_seam(runner, "panorama", variant, latents, [b for span in spans for b in span if 0 < b < 64]),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
@@ -165,12 +214,14 @@ def run_panorama(runner: Runner, method: str, seeds: int, two: bool, variant: st
 
 
 def run_video(runner: Runner, method: str, seeds: int, two: bool = False, variant: str = "default") -> dict:
-    pipe, world, threshold = runner.world("video", variant)[:3]
+    pipe, world, threshold, strict = runner.world("video", variant)[:4]
     spec = WORLDS["video"]
     subjects = world.style_names()
     config = METHODS[method]("video")
     b = config.population
     successes, switches, worst, exact, latents = [], [], [], [], []
+    straddling, anchor_in = [], []
+    borders = [spec["window"], 9] if two else [spec["window"]]  # the clip's 4 latent frames; keyframes at 9..12
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
@@ -203,6 +254,8 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
             successes.append(not any(report.out_of_distribution) and all(st == subject for st in report.styles))
         switches.append(report.switches)
         worst.append(report.worst_nll)
+        straddling.append(straddling_in_distribution(world, latent, 0, borders, strict))
+        anchor_in.append(bool(world.window_nll(latent[None, : spec["window"]], spec["window"]).min() <= strict))
         encoded = pipe.vae.encode((clip * 2 - 1).permute(1, 0, 2, 3)[None]).latent_dist.mode()[0].permute(1, 0, 2, 3)
         exact.append(float((latent[: encoded.shape[0]] - encoded.double()).abs().max()))
     return {
@@ -210,36 +263,64 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
         "switches": float(np.mean(switches)),
         "worst_nll": float(np.mean(worst)),
         "anchor_max_latent_error": float(np.max(exact)),
-        **anchor_seam(runner, "video", variant, latents, spec["window"]),
+        "straddling_in_distribution": float(np.mean(straddling)),
+        "anchor_in_distribution": float(np.mean(anchor_in)),
+        **anchor_seam(runner, "video", variant, latents, borders),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
     }
 
 
+SETTINGS = ("left", "center", "right", "both ends", "first clip", "first and last clip")
+
+
 def main(argv: list[str] | None = None) -> int:
+    global TRUE_ANCHORS
     parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("runs/anchor"))
     parser.add_argument("--quick", action="store_true", help="4 seeds, for a smoke run")
     parser.add_argument("--variants", nargs="+", default=["default"], choices=list(VARIANTS))
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=SETTINGS)
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument(
+        "--anchors", default="true", choices=["true", "clamped"], help="true windows (default) or first draws"
+    )
     args = parser.parse_args(argv)
+    TRUE_ANCHORS = args.anchors == "true"
     seeds = 4 if args.quick else args.seeds
     runner = Runner()
     results: dict = {}
     for variant in args.variants:
         prefix = "" if variant == "default" else f"{variant} world, "
         settings = {
-            "panorama: one anchor (left)": lambda m: run_panorama(runner, m, seeds, two=False, variant=variant),
-            "panorama: two anchors (both ends)": lambda m: run_panorama(runner, m, seeds, two=True, variant=variant),
-            "video: first clip": lambda m: run_video(runner, m, seeds, variant=variant),
-            "video: first clip and last clip": lambda m: run_video(runner, m, seeds, two=True, variant=variant),
+            "left": ("panorama: one anchor (left)", lambda m: run_panorama(runner, m, seeds, False, variant, "left")),
+            "center": (
+                "panorama: one anchor (center)",
+                lambda m: run_panorama(runner, m, seeds, False, variant, "center"),
+            ),
+            "right": (
+                "panorama: one anchor (right)",
+                lambda m: run_panorama(runner, m, seeds, False, variant, "right"),
+            ),
+            "both ends": (
+                "panorama: two anchors (both ends)",
+                lambda m: run_panorama(runner, m, seeds, True, variant, "left"),
+            ),
+            "first clip": ("video: first clip", lambda m: run_video(runner, m, seeds, variant=variant)),
+            "first and last clip": (
+                "video: first clip and last clip",
+                lambda m: run_video(runner, m, seeds, two=True, variant=variant),
+            ),
         }
-        for setting, run in settings.items():
-            results[prefix + setting] = {method: run(method) for method in METHODS}
-        print(variant, "done", flush=True)
-    variants = "" if args.variants == ["default"] else " --variants " + " ".join(args.variants)
-    lines = [f"Command: `python -m cdgs_gen.eval.benchmarks.anchor_bench --seeds {seeds}{variants}`", ""]
+        for key in args.settings:
+            setting, run = settings[key]
+            results[prefix + setting] = {method: run(method) for method in args.methods}
+            print(prefix + setting, "done", flush=True)
+    given = argv if argv is not None else sys.argv[1:]
+    command = ("python -m cdgs_gen.eval.benchmarks.anchor_bench " + " ".join(given)).strip()
+    lines = [f"Command: `{command}`", ""]
     for setting, rows in results.items():
         first = next(iter(rows.values()))
         lines += [
@@ -247,15 +328,16 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"The world's own samples' seam at the same gap: {first['anchor_seam_world']:.2f}.",
             "",
-            "| method | success | switches | worst NLL | anchor max latent error | anchor PSNR (dB) | seam jump ratio "
-            "| seam at the border | NFE | s / sample |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| method | success | switches | worst NLL | border crops in distribution | anchor in distribution "
+            "| anchor max latent error | anchor PSNR (dB) | seam jump ratio | seam at the border | NFE | s / sample |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for method, r in rows.items():
             psnr = f"{r['anchor_psnr_db']:.1f}" if "anchor_psnr_db" in r else "-"
             seam = f"{r['seam_jump_ratio']:.2f}" if "seam_jump_ratio" in r else "-"
             lines.append(
                 f"| {method} | {r['success']:.2f} | {r['switches']:.2f} | {r['worst_nll']:.2f} | "
+                f"{r['straddling_in_distribution']:.2f} | {r['anchor_in_distribution']:.2f} | "
                 f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['anchor_seam']:.2f} | {r['nfe']:.0f} | "
                 f"{r['seconds']:.2f} |"
             )
