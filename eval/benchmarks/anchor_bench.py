@@ -15,7 +15,8 @@ can choose one), the defaults of each method, and the world's exact likelihood a
   first 13 frames as ``video=`` and the last window of another subject's clip as four ``keyframes`` at frames
   36..48); success = at most one style switch, and every window in distribution except the ones that straddle it
   (a window that holds a transition mixes two styles, which no single-style window of this world does). Switches
-  and the worst window's NLL are reported beside it.
+  and the worst window's NLL are reported beside it. ``both ends, one style``: two windows of one style at the
+  panorama's ends, a gap of 256 px between them; success as for one anchor.
 * the anchored region itself: the maximum latent difference to the encoded image (0 = exact), the PSNR of the
   decoded region against ``vae.decode(vae.encode(image))``, and the seam: the mean absolute jump between the pixel
   columns across the anchor's border against the mean jump between neighbouring columns elsewhere; and the length
@@ -136,9 +137,16 @@ PANORAMA_SPANS = {"left": (0, 16), "center": (24, 40), "right": (48, 64)}  # lat
 
 
 def run_panorama(
-    runner: Runner, method: str, seeds: int, two: bool, variant: str = "default", position: str = "left"
+    runner: Runner,
+    method: str,
+    seeds: int,
+    two: bool,
+    variant: str = "default",
+    position: str = "left",
+    same_style: bool = False,
 ) -> dict:
-    """One anchor at ``position`` (``two``: left and right, two styles)."""
+    """One anchor at ``position`` (``two``: left and right, two styles; with ``same_style`` two windows of one style,
+    so nothing between them has to change and the crops across both borders can all be in distribution)."""
     pipe, world, threshold, strict = runner.world("panorama", variant)[:4]
     spec = WORLDS["panorama"]
     styles = world.style_names()
@@ -156,6 +164,7 @@ def run_panorama(
             other = styles[(s + 1 + s // len(styles)) % len(styles)]
             if other == style:
                 other = styles[(s + 1) % len(styles)]
+            other = style if same_style else other
             images.append(_panorama_crop(pipe, world, other, s + 1000))
             positions.append("right")
         generators = seeded_generators(s, b)
@@ -176,7 +185,7 @@ def run_panorama(
         latents.append(latent)
         report = check_coherence(world, latent, 2, spec["window"], spec["stride"], threshold)
         in_dist = not any(report.out_of_distribution)
-        if two:
+        if two and not same_style:
             successes.append(_one_transition(report, spec["window"], spec["stride"]))
         else:
             successes.append(in_dist and all(st == style for st in report.styles))
@@ -272,7 +281,7 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
     }
 
 
-SETTINGS = ("left", "center", "right", "both ends", "first clip", "first and last clip")
+SETTINGS = ("left", "center", "right", "both ends", "both ends, one style", "first clip", "first and last clip")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -307,6 +316,10 @@ def main(argv: list[str] | None = None) -> int:
             "both ends": (
                 "panorama: two anchors (both ends)",
                 lambda m: run_panorama(runner, m, seeds, True, variant, "left"),
+            ),
+            "both ends, one style": (
+                "panorama: two anchors of one style (both ends)",
+                lambda m: run_panorama(runner, m, seeds, True, variant, "left", same_style=True),
             ),
             "first clip": ("video: first clip", lambda m: run_video(runner, m, seeds, variant=variant)),
             "first and last clip": (
