@@ -154,19 +154,21 @@ def run_panorama(
     b = config.population
     successes, switches, worst, exact, psnr, seam_ratio, latents = [], [], [], [], [], [], []
     straddling, anchor_in = [], []
+    positions = [position, "right"] if two else [position]
+    spans = [PANORAMA_SPANS[p] for p in positions]
+    length = PANORAMA_SPANS["right"][1]
+    borders = [b for span in spans for b in span if 0 < b < length]  # latent columns where an anchored span ends
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
         style = styles[s % len(styles)]
         images = [_panorama_crop(pipe, world, style, s)]
-        positions = [position]
         if two:
             other = styles[(s + 1 + s // len(styles)) % len(styles)]
             if other == style:
                 other = styles[(s + 1) % len(styles)]
             other = style if same_style else other
             images.append(_panorama_crop(pipe, world, other, s + 1000))
-            positions.append("right")
         generators = seeded_generators(s, b)
         out = pipe(
             spec["prompt"],
@@ -191,8 +193,6 @@ def run_panorama(
             successes.append(in_dist and all(st == style for st in report.styles))
         switches.append(report.switches)
         worst.append(report.worst_nll)
-        spans = [PANORAMA_SPANS[p] for p in positions]
-        borders = [b for span in spans for b in span if 0 < b < latent.shape[-1]]
         straddling.append(straddling_in_distribution(world, latent, 2, borders, strict))
         first = latent[..., spans[0][0] : spans[0][1]]
         anchor_in.append(bool(world.window_nll(first[None], spec["window"]).min() <= strict))
@@ -202,7 +202,7 @@ def run_panorama(
         round_trip = ((pipe.vae.decode(encoded[None].float()).sample[0] + 1) / 2).clamp(0, 1)
         psnr.append(_psnr(decoded[:, :, spans[0][0] * 8 : spans[0][1] * 8], round_trip))
         jumps = (decoded[:, :, 1:] - decoded[:, :, :-1]).abs().mean(dim=(0, 1))  # (W - 1,) column jumps
-        edge = (spans[0][1] if spans[0][1] < latent.shape[-1] else spans[0][0]) * 8  # px of the first anchor's border
+        edge = (spans[0][1] if spans[0][1] < length else spans[0][0]) * 8  # px of the first anchor's border
         border = float(jumps[edge - 1])
         elsewhere = float(torch.cat([jumps[: edge - 1], jumps[edge:]]).mean())
         seam_ratio.append(border / max(elsewhere, 1e-12))
@@ -215,7 +215,7 @@ def run_panorama(
         "seam_jump_ratio": float(np.mean(seam_ratio)),
         "straddling_in_distribution": float(np.mean(straddling)),
         "anchor_in_distribution": float(np.mean(anchor_in)),
-        **anchor_seam(runner, "panorama", variant, latents, [b for span in spans for b in span if 0 < b < 64]),
+        **anchor_seam(runner, "panorama", variant, latents, borders),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
