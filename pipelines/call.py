@@ -175,6 +175,9 @@ class CDGSPipelineMixin:
     """
 
     _guidance_offset = 0  # the CFG weight is guidance_scale + this (1 on Z-Image: its guidance is pos + s (pos - neg))
+    _guidance_scale_optional = False  # guidance_scale may be None (Qwen-Image's: for a guidance embedding it lacks)
+    # (guided, text_branch) -> the guided output a family's parent returns (None: the CFG combination as it is)
+    _renormalize_guided = None
     _cdgs_methods: tuple[str, ...] = ()
     _cdgs_preset: str = "panorama"
     _cdgs_scheduler: str = "ddim"
@@ -323,7 +326,9 @@ class CDGSPipelineMixin:
         if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
             raise ValueError(f"`num_inference_steps` must be an int >= 1, got {steps!r}.")
         g = args.guidance_scale
-        if not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g):
+        if g is None and self._guidance_scale_optional:
+            pass
+        elif not isinstance(g, (int, float)) or isinstance(g, bool) or not math.isfinite(g):
             raise ValueError(f"`guidance_scale` must be a finite number, got {g!r}.")
         if args.output_type not in OUTPUT_TYPES:
             raise ValueError(f"`output_type` must be one of {OUTPUT_TYPES}, got {args.output_type!r}.")

@@ -254,6 +254,9 @@ def make_cfg_predictor(
         guided = out_uncond + scale * (out_text - out_uncond)
         if getattr(pipe, "guidance_rescale", 0.0) > 0.0:
             guided = rescale_noise_cfg(guided, out_text, guidance_rescale=pipe.guidance_rescale)
+        renormalize = getattr(pipe, "_renormalize_guided", None)  # a family's own rescale (Qwen-Image's)
+        if renormalize is not None:
+            guided = renormalize(guided, out_text)
         return guided
 
     return predict

@@ -11,30 +11,41 @@ when ``return_dict=False``.
 from __future__ import annotations
 
 import numpy as np
+import torch
 from diffusers.pipelines.flux.pipeline_flux import calculate_shift, retrieve_timesteps
+from diffusers.utils import logging
+from diffusers.utils.torch_utils import randn_tensor
 
 from cdgs_gen.pipelines.panorama_body import PANORAMA_METHODS, CDGSPanoramaMixin
+
+logger = logging.get_logger(__name__)
 
 # SyncDiffusion back-propagates an LPIPS loss through the SD VAE's decode; not offered on the flow backbones
 FLOW_PANORAMA_METHODS = tuple(m for m in PANORAMA_METHODS if m != "syncdiffusion")
 
 
-def flow_schedule(scheduler, num_inference_steps: int, sequence_length: int, sigmas=None, device=None) -> None:
+def flow_schedule(
+    scheduler, num_inference_steps: int, sequence_length: int, sigmas=None, device=None, mu: float | None = None
+) -> None:
     """The parents' schedule for a ``sequence_length``-token image: ``sigmas`` (None: the scheduler's own; dropped on
     a flow-sigma UniPC, which makes its own) and, where the scheduler shifts dynamically, the ``mu`` of that length
-    (``calculate_shift`` with the scheduler's base / max lengths and shifts, as FluxPipeline and
+    (given, or ``calculate_shift`` with the scheduler's base / max lengths and shifts, as FluxPipeline and
     StableDiffusion3Pipeline compute it)."""
     config = scheduler.config
     if getattr(config, "use_flow_sigmas", False):
         sigmas = None
     kwargs = {}
     if config.get("use_dynamic_shifting", False):
-        kwargs["mu"] = calculate_shift(
-            sequence_length,
-            config.get("base_image_seq_len", 256),
-            config.get("max_image_seq_len", 4096),
-            config.get("base_shift", 0.5),
-            config.get("max_shift", 1.15),
+        kwargs["mu"] = (
+            mu
+            if mu is not None
+            else calculate_shift(
+                sequence_length,
+                config.get("base_image_seq_len", 256),
+                config.get("max_image_seq_len", 4096),
+                config.get("base_shift", 0.5),
+                config.get("max_shift", 1.15),
+            )
         )
     retrieve_timesteps(scheduler, num_inference_steps, device, sigmas=sigmas, **kwargs)
 
@@ -61,6 +72,42 @@ class FlowPanoramaMixin(CDGSPanoramaMixin):
         return (min(window, height) // p) * (window // p)
 
     _linspace_sigmas = False  # the parent hands set_timesteps linspace(1, 1 / T, T) (FluxPipeline, ZImagePipeline)
+    # the parent packs 2 x 2 latent px into each token of its latents (FluxPipeline, QwenImagePipeline): the body
+    # composes the unpacked latent, draws the parent's noise unpacked, and rounds sizes off the grid as the parent
+    _packed_tokens = False
+
+    def _latent_channels(self) -> int:
+        if self._packed_tokens:
+            return self.transformer.config.in_channels // 4  # a packed token holds 2 x 2 latent pixels
+        return super()._latent_channels()
+
+    def _round_size_as_the_parent(self, args) -> None:
+        """The packing parents round a height or width that is not a multiple of 16 px down to one, with a
+        warning (their ``check_inputs``' words)."""
+        if not self._packed_tokens:
+            return
+        grid = self.vae_scale_factor * 2
+        h, w = args.height, args.width
+        sizes = [v for v in (h, w) if isinstance(v, int) and not isinstance(v, bool)]
+        if any(v > grid and v % grid for v in sizes):
+            logger.warning(
+                f"`height` and `width` have to be divisible by {grid} but are {h} and {w}. Dimensions will be resized "
+                "accordingly"
+            )
+            for name in ("height", "width"):
+                value = getattr(args, name)
+                if isinstance(value, int) and not isinstance(value, bool) and value > grid:
+                    setattr(args, name, value // grid * grid)
+
+    def _initial_latents(self, args, population: int, dtype, device, generator) -> torch.Tensor:
+        if not self._packed_tokens:
+            return super()._initial_latents(args, population, dtype, device, generator)
+        if args.latents is not None:
+            return args.latents.to(device=device, dtype=dtype)
+        f = self.vae_scale_factor
+        shape = (population, self._latent_channels(), args.height // f, args.width // f)
+        # the parent draws the same noise in the same order and packs it; the flow starts at s = 1 (pure noise)
+        return randn_tensor(shape, generator=generator, device=device, dtype=dtype)
 
     def _schedule_sigmas(self, num_inference_steps: int):
         """The sigmas the parent hands ``set_timesteps`` (None: the scheduler's own)."""
@@ -68,9 +115,15 @@ class FlowPanoramaMixin(CDGSPanoramaMixin):
             return np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)
         return None
 
+    def _schedule_mu(self, tokens: int, num_inference_steps: int) -> float | None:
+        """The dynamic shift for one window's ``tokens`` (None: the scheduler's ``calculate_shift``)."""
+        return None
+
     def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
         sigmas = self._schedule_sigmas(num_inference_steps)
-        flow_schedule(scheduler, num_inference_steps, self._window_tokens(args), sigmas, device)
+        tokens = self._window_tokens(args)
+        mu = self._schedule_mu(tokens, num_inference_steps)
+        flow_schedule(scheduler, num_inference_steps, tokens, sigmas, device, mu=mu)
 
     def _flow_decode(self, z):
         """The flow VAEs' decode: ``z / scaling_factor + shift_factor``."""

@@ -154,13 +154,16 @@ def vae_encode(vae, pixels: torch.Tensor) -> torch.Tensor:
     undoes it."""
     from diffusers.pipelines.stable_diffusion.pipeline_stable_diffusion_img2img import retrieve_latents
 
-    z = retrieve_latents(vae.encode(pixels.to(vae.device, vae.dtype)), sample_mode="argmax")
     cfg = vae.config
+    one_frame = hasattr(cfg, "temperal_downsample")  # a video VAE (Qwen-Image's, Wan's) encodes the image as 1 frame
+    pixels = pixels.to(vae.device, vae.dtype)
+    z = retrieve_latents(vae.encode(pixels.unsqueeze(2) if one_frame else pixels), sample_mode="argmax")
+    z = z[:, :, 0] if one_frame else z
     mean, std = getattr(cfg, "latents_mean", None), getattr(cfg, "latents_std", None)
     if mean is not None and std is not None:
         m = torch.tensor(mean).view(1, -1, 1, 1).to(z)
         s = torch.tensor(std).view(1, -1, 1, 1).to(z)
-        return (z - m) * cfg.scaling_factor / s
+        return (z - m) * getattr(cfg, "scaling_factor", 1.0) / s  # the video VAEs have no scaling factor
     shift = getattr(cfg, "shift_factor", None)  # FLUX / SD3: decode is z / scaling + shift
     if shift is not None:
         return (z - shift) * cfg.scaling_factor
@@ -295,6 +298,10 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             args.latents,
         )
 
+    def _returned_latents(self, latents: torch.Tensor) -> torch.Tensor:
+        """What ``output_type="latent"`` returns: the panorama latent (FLUX.2's parent returns it de-normalised)."""
+        return latents
+
     def _cdgs_defaults(self, args) -> None:
         """The window is the model's own size, the stride half of it; height and width default to one window, the
         parent's default image (as on the parent: a panorama is asked for by its width)."""
@@ -396,7 +403,9 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         """The population (prompts x candidates) and the placed images (pixels and corners), converted once: a bad
         image or position is refused here, still before any model work."""
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
-        placed = place_images(args.image, args.image_position, args.height, args.width, self.vae_scale_factor)
+        # FLUX.2's `image` is its parent's reference images, refused in its check_inputs: it has no image_position
+        position = getattr(args, "image_position", None)
+        placed = place_images(args.image, position, args.height, args.width, self.vae_scale_factor)
         return {"population": batch * args.num_candidates, "placed_images": placed}
 
     def _start_panorama(self, args) -> int:
@@ -461,7 +470,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         )
         has_nsfw = None
         if args.output_type == "latent":
-            image = result.latents
+            image = self._returned_latents(result.latents)
         elif not self._decodes_here(args):
             image = None
         else:

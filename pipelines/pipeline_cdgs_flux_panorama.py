@@ -24,8 +24,6 @@ from typing import Any
 import numpy as np
 import torch
 from diffusers import FluxPipeline
-from diffusers.utils import logging
-from diffusers.utils.torch_utils import randn_tensor
 
 from cdgs_gen import CDGSConfig, SearchGroup
 from cdgs_gen.pipelines.conditioning import RowConditioning
@@ -33,9 +31,6 @@ from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS, FlowPanoramaMixi
 from cdgs_gen.pipelines.panorama_body import CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSFluxPanoramaPipeline", "CDGSPanoramaPipelineOutput", "FLOW_PANORAMA_METHODS"]
-
-
-logger = logging.get_logger(__name__)
 
 
 class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
@@ -51,10 +46,8 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
     """
 
     _latent_multiple = 2  # 2 x 2 latent pixels packed per token
+    _packed_tokens = True
     _linspace_sigmas = True  # FluxPipeline's sigmas
-
-    def _latent_channels(self) -> int:
-        return self.transformer.config.in_channels // 4  # the packed token holds 2 x 2 latent pixels
 
     def _check_as_the_parent_call(self, args) -> None:
         """FluxPipeline's ``__call__`` refuses true CFG on prompt and negative embeds of different shapes."""
@@ -69,29 +62,6 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
                 "`prompt_embeds` and `negative_prompt_embeds` must have the same shape when passed directly, but got: "
                 f"`prompt_embeds` {tuple(embeds.shape)} != `negative_prompt_embeds` {tuple(negative_embeds.shape)}."
             )
-
-    def _round_size_as_the_parent(self, args) -> None:
-        """FluxPipeline rounds a height or width that is not a multiple of 16 px down to one, with a warning."""
-        grid = self.vae_scale_factor * 2
-        h, w = args.height, args.width
-        sizes = [v for v in (h, w) if isinstance(v, int) and not isinstance(v, bool)]
-        if any(v > grid and v % grid for v in sizes):
-            logger.warning(
-                f"`height` and `width` have to be divisible by {grid} but are {h} and {w}. Dimensions will be resized "
-                "accordingly"
-            )
-            for name in ("height", "width"):
-                value = getattr(args, name)
-                if isinstance(value, int) and not isinstance(value, bool) and value > grid:
-                    setattr(args, name, value // grid * grid)
-
-    def _initial_latents(self, args, population: int, dtype, device, generator) -> torch.Tensor:
-        if args.latents is not None:
-            return args.latents.to(device=device, dtype=dtype)
-        f = self.vae_scale_factor
-        shape = (population, self._latent_channels(), args.height // f, args.width // f)
-        # the parent draws the same unpacked noise and packs it; the flow starts at s = 1 (pure noise, unscaled)
-        return randn_tensor(shape, generator=generator, device=device, dtype=dtype)
 
     def check_inputs(
         self,

@@ -6,6 +6,7 @@ from diffusers import (
     CogVideoXPipeline,
     FluxPipeline,
     LTXPipeline,
+    QwenImagePipeline,
     StableDiffusion3Pipeline,
     StableDiffusionPipeline,
     StableDiffusionXLPipeline,
@@ -18,6 +19,7 @@ from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video import CDGSLTXLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama_xl import CDGSPanoramaXLPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_qwen_image_panorama import CDGSQwenImagePanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_sd3_panorama import CDGSSD3PanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_wan_long_video import CDGSWanLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_z_image_panorama import CDGSZImagePanoramaPipeline
@@ -29,19 +31,20 @@ from cdgs_gen.testing.tiny_components import (
     tiny_sd_components,
     tiny_sdxl_components,
     tiny_wan_components,
-    tiny_zimage_components,
 )
+from cdgs_gen.testing.tiny_qwen_components import tiny_qwen_image_components, tiny_zimage_components
 
 
 class Kind:
     """How to build one pipeline kind and call it small: ``components(tmp)``, call arguments, its output field and
     its outputs-per-prompt argument."""
 
-    def __init__(self, name, cls, parent, components, inputs, output, per_prompt, extra=None):
+    def __init__(self, name, cls, parent, components, inputs, output, per_prompt, extra=None, cfg="guidance_scale"):
         self.name, self.cls, self.parent = name, cls, parent
         self._components, self._inputs = components, inputs
         self.output, self.per_prompt = output, per_prompt
         self.extra = extra or {}
+        self.cfg = cfg  # the argument that weighs the CFG pair (Qwen-Image's true_cfg_scale)
 
     def components(self, tmp_path):
         return self._components(tmp_path)
@@ -90,6 +93,10 @@ def _ltx(tmp):
 
 def _zimage(tmp):
     return tiny_zimage_components()
+
+
+def _qwenimage(tmp):
+    return tiny_qwen_image_components()
 
 
 KINDS = {
@@ -215,6 +222,28 @@ KINDS = {
         ),
         "images",
         "num_images_per_prompt",
+    ),
+    "qwenimage": Kind(
+        "qwenimage",
+        CDGSQwenImagePanoramaPipeline,
+        QwenImagePipeline,
+        _qwenimage,
+        dict(
+            prompt="a canyon",
+            negative_prompt="blurry",
+            true_cfg_scale=3.0,  # true CFG, the parent's rescale included
+            height=32,
+            width=128,
+            window_size=8,  # the tiny VAE has 4 px per latent px: 7 windows
+            num_inference_steps=4,
+            # the parent drops the template's first 34 tokens (the real tokenizer's system prompt) and keeps the next
+            # max_sequence_length: the character-level stand-in needs more of them to reach the prompt's own
+            max_sequence_length=256,
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
+        cfg="true_cfg_scale",
     ),
 }
 PANORAMA = ("sd", "sdxl")

@@ -38,6 +38,9 @@ _WAN = Family("video", _PIPELINES + "pipeline_cdgs_wan_long_video", "CDGSWanLong
               {"num_frames": 321, "num_inference_steps": 50, "guidance_scale": 5.0, "fps": 16})  # fmt: skip
 _ZIMAGE = Family("panorama", _PIPELINES + "pipeline_cdgs_z_image_panorama", "CDGSZImagePanoramaPipeline", "flow-euler",
                  {"height": 1024, "width": 4096, "num_inference_steps": 50, "guidance_scale": 5.0})  # fmt: skip
+_QWEN_IMAGE = Family("panorama", _PIPELINES + "pipeline_cdgs_qwen_image_panorama", "CDGSQwenImagePanoramaPipeline",
+                     "flow-euler", {"height": 1024, "width": 4096, "num_inference_steps": 50,
+                                    "guidance_scale": None})  # for guidance-distilled checkpoints only  # fmt: skip
 
 _LTX = Family("video", _PIPELINES + "pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline", "flow-euler",
               {"num_frames": 641, "num_inference_steps": 50, "guidance_scale": 3.0, "fps": 25})  # fmt: skip
@@ -54,6 +57,8 @@ FAMILIES = {
     "CDGSSD3PanoramaPipeline": _SD3,
     "ZImagePipeline": _ZIMAGE,  # Z-Image and Z-Image-Turbo (Turbo: pass --steps 9 --guidance-scale 0, its card's call)
     "CDGSZImagePanoramaPipeline": _ZIMAGE,
+    "QwenImagePipeline": _QWEN_IMAGE,  # its true CFG (4.0) runs with a negative prompt: --negative-prompt " "
+    "CDGSQwenImagePanoramaPipeline": _QWEN_IMAGE,
     "CogVideoXPipeline": _COGVIDEOX,
     "CDGSLongVideoPipeline": _COGVIDEOX,
     "WanPipeline": _WAN,

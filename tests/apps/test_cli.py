@@ -355,7 +355,7 @@ def test_the_cli_picks_the_z_image_pipeline_from_model_index(tmp_path):
     assert FAMILIES["ZImagePipeline"].cls == "CDGSZImagePanoramaPipeline"
 
     from cdgs_gen.apps.cli import main
-    from cdgs_gen.testing.tiny_components import tiny_zimage_components
+    from cdgs_gen.testing.tiny_qwen_components import tiny_zimage_components
 
     model = tmp_path / "zimage"
     ZImagePipeline(**tiny_zimage_components()).save_pretrained(model)
@@ -366,6 +366,28 @@ def test_the_cli_picks_the_z_image_pipeline_from_model_index(tmp_path):
     row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
     assert row["scheduler"] == "FlowMatchEulerDiscreteScheduler"
     assert Image.open(out / row["file"]).size == (2048, 32)
+
+
+def test_the_cli_picks_the_qwen_image_pipeline_from_model_index(tmp_path):
+    """A saved Qwen-Image folder loads CDGSQwenImagePanoramaPipeline; ``--negative-prompt " "`` turns on its true CFG
+    (the parent's true_cfg_scale of 4, as on its card) and no ``--guidance-scale`` leaves the guidance embedding's
+    argument unset, as the parent wants it for a checkpoint without one."""
+    from diffusers import QwenImagePipeline
+
+    from cdgs_gen.apps.cli import main
+    from cdgs_gen.apps.cli.loading import FAMILIES
+    from cdgs_gen.testing.tiny_qwen_components import tiny_qwen_image_components
+
+    assert FAMILIES["QwenImagePipeline"].cls == "CDGSQwenImagePanoramaPipeline"
+    model = tmp_path / "qwen"
+    QwenImagePipeline(**tiny_qwen_image_components()).save_pretrained(model)
+    prompts = _write(tmp_path / "p.txt", "a harbour\n")
+    out = tmp_path / "out"
+    flags = ["--device", "cpu", "--height", "32", "--width", "1024", "--negative-prompt", " "]
+    assert main(["panorama", "--prompts", str(prompts), "--out", str(out), "--model", str(model), *FAST, *flags]) == 0
+    row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
+    assert row["scheduler"] == "FlowMatchEulerDiscreteScheduler"
+    assert Image.open(out / row["file"]).size == (1024, 32)
 
 
 def test_the_cli_makes_a_long_wan_video_with_wans_defaults(tmp_path):

@@ -321,7 +321,9 @@ def test_builtin_cfg_cutoff_callbacks_do_on_every_window_what_they_do_on_the_par
 
 
 def test_callback_cfg_changes_the_guidance(kind, pipe):
-    """A callback that raises the guidance scale mid-run changes the result (the predictor reads it every call)."""
+    """A callback that raises the guidance scale mid-run changes the result (the predictor reads it every call).
+    Qwen-Image's CFG weight is ``true_cfg_scale``, fixed for the call on its parent, and its ``guidance_scale`` is for
+    a guidance embedding the model lacks: there, as on the parent, the callback changes nothing."""
 
     def raise_guidance(p, i, t, kwargs):
         p._guidance_scale = 12.0
@@ -332,13 +334,17 @@ def test_callback_cfg_changes_the_guidance(kind, pipe):
         **kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1, guidance_scale=3.0),
         callback_on_step_end=raise_guidance,
     )
+    if kind.name == "qwenimage":
+        assert _max_diff(kind.images(plain), kind.images(changed)) == 0
+        return
     assert _max_diff(kind.images(plain), kind.images(changed)) > 1e-5
 
 
 def test_cfg_runs_both_branches(kind, pipe):
-    """guidance_scale > 1 runs the unconditional branch (the output changes with the scale); 1 does not."""
-    one = pipe(**kind.inputs(output_type="latent", guidance_scale=1.0))
-    six = pipe(**kind.inputs(output_type="latent", guidance_scale=6.0))
+    """guidance_scale (Qwen-Image: true_cfg_scale) > 1 runs the unconditional branch (the output changes with the
+    scale); 1 does not."""
+    one = pipe(**kind.inputs(output_type="latent", **{kind.cfg: 1.0}))
+    six = pipe(**kind.inputs(output_type="latent", **{kind.cfg: 6.0}))
     assert _max_diff(kind.images(one), kind.images(six)) > 1e-5
 
 
@@ -430,7 +436,8 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
     elif kind.name == "ltx":  # LTX draws (B, C, F, h, w) (then packs it)
         noise = torch.randn((1, pipe.transformer.config.in_channels, 4, 8, 8), generator=g).permute(0, 2, 1, 3, 4)
     else:
-        h, w = kind._inputs["height"] // 8, kind._inputs["width"] // 8
+        f = pipe.vae_scale_factor
+        h, w = kind._inputs["height"] // f, kind._inputs["width"] // f
         # FlowMatchEuler has no init_noise_sigma: its pipelines draw unscaled noise (the flow starts at s = 1)
         noise = torch.randn((1, 4, h, w), generator=g) * getattr(pipe.scheduler, "init_noise_sigma", 1.0)
     given = kind.images(

@@ -42,9 +42,10 @@ NOT_OFFERED = {
         "skip_layer_guidance_stop",
     },  # fmt: skip
     "zimage": {"sigmas"},
+    "qwenimage": {"sigmas"},
 }
 # the families whose parent keeps `current_timestep` and supports diffusers' cache hooks on its transformer
-TIMESTEPPED = ("video", "flux", "wan", "ltx")
+TIMESTEPPED = ("video", "flux", "wan", "ltx", "qwenimage")
 CACHED = ("video", "flux")  # the families diffusers runs the PAB / FasterCache mixins on
 
 

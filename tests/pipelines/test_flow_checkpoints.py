@@ -26,6 +26,8 @@ COUNTS = [
     ("wan22_t2v_a14b", 14_288_491_584, 14e9),  # each of the two experts
     ("ltx_video_0_9", 1_923_385_472, 2e9),
     ("z_image_turbo", 6_154_908_736, 6e9),  # Z-Image's "6B" single-stream DiT
+    # Qwen-Image's "20B" MMDiT: 40,860,802,176 bytes of bf16 weights in the checkpoint's safetensors index
+    ("qwen_image", 20_430_401_088, 20e9),
 ]
 
 
@@ -43,7 +45,7 @@ def test_fixtures_build_the_real_architectures(name, exact, published):
 
 def test_the_panorama_families_plan_seven_1024px_windows_at_1024x4096():
     rows = {(r["checkpoint"], r["method"]): r for r in panorama_plans()}
-    for name in ("flux1_dev", "flux1_schnell", "sd35_large", "sd35_medium", "z_image_turbo"):
+    for name in ("flux1_dev", "flux1_schnell", "sd35_large", "sd35_medium", "z_image_turbo", "qwen_image"):
         cdgs = rows[(name, "cdgs")]
         assert (cdgs["window"], cdgs["stride"], cdgs["windows"]) == (128, 64, 7)
         assert cdgs["tokens per window"] == 4096  # 64 x 64 tokens: FLUX's and SD3's own 1024-px image
@@ -93,6 +95,18 @@ def test_z_image_turbo_at_its_real_size_is_the_parent_at_one_window_and_refuses_
     assert pipe._window_tokens(args) == 4096
     with pytest.raises(ValueError, match="Width must be divisible by 16"):
         pipe.validate_call(prompt="x", height=1024, width=4100)
+
+
+def test_qwen_image_at_its_real_size_is_the_parent_at_one_window_and_rounds_as_its_parent():
+    """Qwen-Image (dynamic exponential shift stretched to 0.02, true CFG): the parent's default 1024-px image is one
+    window with no population; 1024x4096 is 7 windows of 4096 tokens; a width off the 16-px grid is rounded down, as
+    the parent does; the VAE has 8 px per latent px and the panorama 16 latent channels."""
+    pipe = meta_pipeline("qwen_image")
+    args, config = pipe.resolve_call(prompt="x", negative_prompt=" ")
+    assert (args.height, args.width, args.window_size, config.population) == (1024, 1024, 128, 1)
+    args, _ = pipe.resolve_call(prompt="x", negative_prompt=" ", height=1024, width=4100)
+    assert (args.width, pipe._window_tokens(args), pipe._latent_channels()) == (4096, 4096, 16)
+    assert pipe.vae_scale_factor == 8 and pipe.scheduler.config.shift_terminal == 0.02
 
 
 def test_the_unet_and_cogvideox_families_plan_at_their_real_sizes():

@@ -7,7 +7,7 @@ from diffusers import ZImagePipeline
 
 from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS
 from cdgs_gen.pipelines.pipeline_cdgs_z_image_panorama import CDGSZImagePanoramaPipeline, padded_rows
-from cdgs_gen.testing.tiny_components import tiny_zimage_components
+from cdgs_gen.testing.tiny_qwen_components import tiny_zimage_components
 
 COMMON = dict(num_inference_steps=4, max_sequence_length=32)
 

@@ -1,0 +1,237 @@
+"""Tiny components of the families whose text encoders are Qwen models (Z-Image, Qwen-Image, FLUX.2 [klein]), built
+in-process from diffusers' fast-test configs, with a locally built Qwen-style tokenizer (no hub)."""
+
+import torch
+
+from cdgs_gen.testing.tiny_components import _tiny_flow_vae
+
+# Qwen's chat format, as Z-Image's and Qwen-Image's prompt encoders apply it (``enable_thinking`` is accepted and
+# ignored: the tiny tokenizer has no thinking tokens)
+QWEN_CHAT_TEMPLATE = (
+    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n{{ message['content'] }}<|im_end|>\n"
+    "{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+
+
+def build_qwen_tokenizer(max_length: int = 64):
+    """A character-level tokenizer with Qwen's special tokens and chat template, built in-process (no hub): what
+    Z-Image's ``Qwen2Tokenizer`` does to a prompt (chat template, then ids and an attention mask), on a small
+    vocabulary."""
+    import string
+
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    specials = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
+    chars = string.ascii_letters + string.digits + string.punctuation + " \n"
+    vocab = {t: i for i, t in enumerate(specials + ["<unk>"] + list(dict.fromkeys(chars)))}
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.Split("", behavior="isolated")  # one token per character
+    fast = PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        pad_token="<|endoftext|>",
+        eos_token="<|im_end|>",
+        unk_token="<unk>",
+        additional_special_tokens=specials[1:],
+        model_max_length=max_length,
+    )
+    fast.chat_template = QWEN_CHAT_TEMPLATE
+    return fast
+
+
+def tiny_zimage_components(seed: int = 0) -> dict:
+    """Tiny Z-Image: diffusers' fast-test ``ZImageTransformer2DModel`` (patch 2, two layers, one refiner layer) on the
+    tiny flow VAE's 4 latent channels, a two-layer ``Qwen3Model`` text encoder over a locally built Qwen-style
+    tokenizer, and Z-Image's ``FlowMatchEulerDiscreteScheduler`` (static shift 3, as Z-Image-Turbo ships it)."""
+    from diffusers import FlowMatchEulerDiscreteScheduler, ZImageTransformer2DModel
+    from transformers import Qwen3Config, Qwen3Model
+
+    tokenizer = build_qwen_tokenizer()
+    torch.manual_seed(seed)
+    transformer = ZImageTransformer2DModel(
+        all_patch_size=(2,),
+        all_f_patch_size=(1,),
+        in_channels=4,
+        dim=32,
+        n_layers=2,
+        n_refiner_layers=1,
+        n_heads=2,
+        n_kv_heads=2,
+        norm_eps=1e-5,
+        qk_norm=True,
+        cap_feat_dim=16,
+        rope_theta=256.0,
+        t_scale=1000.0,
+        axes_dims=[8, 4, 4],
+        axes_lens=[256, 64, 64],  # diffusers' test has 32: 64 tokens a side is the parent's default 1024-px image
+    )
+    with torch.no_grad():  # initialised with torch.empty; diffusers' fast tests fix them the same way
+        transformer.x_pad_token.copy_(torch.ones_like(transformer.x_pad_token))
+        transformer.cap_pad_token.copy_(torch.ones_like(transformer.cap_pad_token))
+    config = Qwen3Config(
+        hidden_size=16,
+        intermediate_size=16,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        head_dim=8,
+        vocab_size=len(tokenizer),
+        max_position_embeddings=512,
+    )
+    return {
+        "transformer": transformer.eval(),
+        "vae": _tiny_flow_vae(),
+        "text_encoder": Qwen3Model(config).eval(),
+        "tokenizer": tokenizer,
+        "scheduler": FlowMatchEulerDiscreteScheduler(shift=3.0),
+    }
+
+
+def qwen_image_scheduler():
+    """Qwen-Image's scheduler as the checkpoint ships it (scheduler/scheduler_config.json): dynamic exponential shift
+    between 0.5 and 0.9 over 256-8192 tokens, stretched to a terminal sigma of 0.02."""
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    return FlowMatchEulerDiscreteScheduler(
+        shift=1.0,
+        use_dynamic_shifting=True,
+        base_shift=0.5,
+        max_shift=0.9,
+        base_image_seq_len=256,
+        max_image_seq_len=8192,
+        time_shift_type="exponential",
+        shift_terminal=0.02,
+    )
+
+
+def tiny_qwen_image_components(seed: int = 0) -> dict:
+    """Tiny Qwen-Image: diffusers' fast-test ``QwenImageTransformer2DModel`` (patch 2, two layers, 4 latent channels)
+    and ``AutoencoderKLQwenImage`` (4 px per latent px), its ``Qwen2_5_VLForConditionalGeneration`` text encoder over
+    the locally built Qwen-style tokenizer, and Qwen-Image's real scheduler config."""
+    from diffusers import AutoencoderKLQwenImage, QwenImageTransformer2DModel
+    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+    torch.manual_seed(seed)
+    transformer = QwenImageTransformer2DModel(
+        patch_size=2,
+        in_channels=16,
+        out_channels=4,
+        num_layers=2,
+        attention_head_dim=16,
+        num_attention_heads=3,
+        joint_attention_dim=16,
+        guidance_embeds=False,
+        axes_dims_rope=(8, 4, 4),
+    )
+    torch.manual_seed(seed)
+    vae = AutoencoderKLQwenImage(
+        base_dim=24,
+        z_dim=4,
+        dim_mult=[1, 2, 4],
+        num_res_blocks=1,
+        temperal_downsample=[False, True],
+        latents_mean=[0.0] * 4,
+        latents_std=[1.0] * 4,
+    )
+    torch.manual_seed(seed)
+    config = Qwen2_5_VLConfig(
+        text_config={
+            "hidden_size": 16,
+            "intermediate_size": 16,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 2,
+            "num_key_value_heads": 2,
+            "rope_scaling": {"mrope_section": [1, 1, 2], "rope_type": "default", "type": "default"},
+            "rope_theta": 1000000.0,
+        },
+        vision_config={"depth": 2, "hidden_size": 16, "intermediate_size": 16, "num_heads": 2, "out_hidden_size": 16},
+        hidden_size=16,
+        vocab_size=152064,
+        vision_end_token_id=151653,
+        vision_start_token_id=151652,
+        vision_token_id=151654,
+    )
+    return {
+        "transformer": transformer.eval(),
+        "vae": vae.eval(),
+        "text_encoder": Qwen2_5_VLForConditionalGeneration(config).eval(),
+        "tokenizer": build_qwen_tokenizer(),
+        "scheduler": qwen_image_scheduler(),
+    }
+
+
+def tiny_flux2_klein_components(seed: int = 0, is_distilled: bool = False) -> dict:
+    """Tiny FLUX.2 [klein]: diffusers' fast-test ``Flux2Transformer2DModel`` (one double and one single block, 4D
+    rotary ids, no guidance embedding) over ``AutoencoderKLFlux2`` with one latent channel and 1 px per latent px
+    (4 channels per patchified 2 x 2 token), a two-layer ``Qwen3ForCausalLM`` text encoder over the locally built
+    Qwen-style tokenizer, FLUX.2's ``FlowMatchEulerDiscreteScheduler``. ``is_distilled``: the step-distilled
+    checkpoints (no CFG)."""
+    from diffusers import AutoencoderKLFlux2, Flux2Transformer2DModel
+    from transformers import Qwen3Config, Qwen3ForCausalLM
+
+    torch.manual_seed(seed)
+    transformer = Flux2Transformer2DModel(
+        patch_size=1,
+        in_channels=4,
+        num_layers=1,
+        num_single_layers=1,
+        attention_head_dim=16,
+        num_attention_heads=2,
+        joint_attention_dim=16,
+        timestep_guidance_channels=256,
+        axes_dims_rope=[4, 4, 4, 4],
+        guidance_embeds=False,
+    )
+    config = Qwen3Config(
+        intermediate_size=16,
+        hidden_size=16,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        vocab_size=151936,
+        max_position_embeddings=512,
+    )
+    torch.manual_seed(seed)
+    text_encoder = Qwen3ForCausalLM(config)
+    torch.manual_seed(seed)
+    vae = AutoencoderKLFlux2(
+        sample_size=32,
+        in_channels=3,
+        out_channels=3,
+        down_block_types=("DownEncoderBlock2D",),
+        up_block_types=("UpDecoderBlock2D",),
+        block_out_channels=(4,),
+        layers_per_block=1,
+        latent_channels=1,
+        norm_num_groups=1,
+        use_quant_conv=False,
+        use_post_quant_conv=False,
+    )
+    with torch.no_grad():  # batch-norm statistics of a trained VAE, so the (de)normalisation is not the identity
+        vae.bn.running_mean.copy_(torch.linspace(-0.3, 0.4, vae.bn.num_features))
+        vae.bn.running_var.copy_(torch.linspace(0.5, 2.0, vae.bn.num_features))
+    return {
+        "scheduler": flux2_scheduler(),
+        "text_encoder": text_encoder.eval(),
+        "tokenizer": build_qwen_tokenizer(),
+        "transformer": transformer.eval(),
+        "vae": vae.eval(),
+        "is_distilled": is_distilled,
+    }
+
+
+def flux2_scheduler():
+    """FLUX.2's scheduler (dev and klein): dynamic shifting, the shift ``mu`` the pipelines compute for the image's
+    token count and step count (``compute_empirical_mu``)."""
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    return FlowMatchEulerDiscreteScheduler(
+        num_train_timesteps=1000,
+        shift=3.0,
+        use_dynamic_shifting=True,
+        base_shift=0.5,
+        max_shift=1.15,
+        base_image_seq_len=256,
+        max_image_seq_len=4096,
+        time_shift_type="exponential",
+    )
