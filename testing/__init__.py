@@ -4,8 +4,9 @@
   from configs in-process, with locally built tokenizers (tests, examples and the cost benchmarks run on them).
 - :func:`load_checkpoint_config`: the shipped config.json values of the real checkpoints users load
   (``testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
-  device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, SD3.5, Z-Image, Qwen-Image, Wan,
-  LTX-Video) from one, on the meta device, and :func:`checkpoint_pipeline` the same with random weights on any device.
+  device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, FLUX.2 [klein], SD3.5, Z-Image,
+  Qwen-Image, Wan, LTX-Video) from one, on the meta device, and :func:`checkpoint_pipeline` the same with random
+  weights on any device.
 It sits on the pipelines (it builds diffusers and transformers models); the synthetic layer's demo models use its
 tokenizers and schedulers, and nothing in the core imports it.
 """
@@ -40,6 +41,7 @@ FLOW_PIPELINES = {
     "ltx": ("cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline"),
     "zimage": ("cdgs_gen.pipelines.pipeline_cdgs_z_image_panorama", "CDGSZImagePanoramaPipeline"),
     "qwenimage": ("cdgs_gen.pipelines.pipeline_cdgs_qwen_image_panorama", "CDGSQwenImagePanoramaPipeline"),
+    "flux2klein": ("cdgs_gen.pipelines.pipeline_cdgs_flux2_klein_panorama", "CDGSFlux2KleinPanoramaPipeline"),
 }
 # the UNet / CogVideoX checkpoints -> their CDGS pipeline (checkpoint_pipeline builds them too: plans and counts)
 DENOISER_PIPELINES = {
@@ -104,6 +106,8 @@ def checkpoint_pipeline(name: str, device: str = "meta", transformer_overrides: 
         return cls(**parts, transformer_2=transformer_2, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
     if ck["pipeline"] in ("ltx", "zimage", "qwenimage"):
         return cls(**parts, text_encoder=None, tokenizer=None)
+    if ck["pipeline"] == "flux2klein":
+        return cls(**parts, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
     encoders = {"text_encoder": None, "tokenizer": None, "text_encoder_2": None, "tokenizer_2": None}
     if ck["pipeline"] == "sd3":
         encoders.update(text_encoder_3=None, tokenizer_3=None)

@@ -1,5 +1,6 @@
-"""Tiny components of the families whose text encoders are Qwen models (Z-Image, Qwen-Image, FLUX.2 [klein]), built
-in-process from diffusers' fast-test configs, with a locally built Qwen-style tokenizer (no hub)."""
+"""Tiny components of the families whose text encoders are Qwen models (Z-Image, Qwen-Image), built in-process from
+diffusers' fast-test configs, with a locally built Qwen-style tokenizer (no hub; FLUX.2 [klein]'s, in
+tiny_flux2_components, uses it too)."""
 
 import torch
 
@@ -158,80 +159,3 @@ def tiny_qwen_image_components(seed: int = 0) -> dict:
         "tokenizer": build_qwen_tokenizer(),
         "scheduler": qwen_image_scheduler(),
     }
-
-
-def tiny_flux2_klein_components(seed: int = 0, is_distilled: bool = False) -> dict:
-    """Tiny FLUX.2 [klein]: diffusers' fast-test ``Flux2Transformer2DModel`` (one double and one single block, 4D
-    rotary ids, no guidance embedding) over ``AutoencoderKLFlux2`` with one latent channel and 1 px per latent px
-    (4 channels per patchified 2 x 2 token), a two-layer ``Qwen3ForCausalLM`` text encoder over the locally built
-    Qwen-style tokenizer, FLUX.2's ``FlowMatchEulerDiscreteScheduler``. ``is_distilled``: the step-distilled
-    checkpoints (no CFG)."""
-    from diffusers import AutoencoderKLFlux2, Flux2Transformer2DModel
-    from transformers import Qwen3Config, Qwen3ForCausalLM
-
-    torch.manual_seed(seed)
-    transformer = Flux2Transformer2DModel(
-        patch_size=1,
-        in_channels=4,
-        num_layers=1,
-        num_single_layers=1,
-        attention_head_dim=16,
-        num_attention_heads=2,
-        joint_attention_dim=16,
-        timestep_guidance_channels=256,
-        axes_dims_rope=[4, 4, 4, 4],
-        guidance_embeds=False,
-    )
-    config = Qwen3Config(
-        intermediate_size=16,
-        hidden_size=16,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=2,
-        vocab_size=151936,
-        max_position_embeddings=512,
-    )
-    torch.manual_seed(seed)
-    text_encoder = Qwen3ForCausalLM(config)
-    torch.manual_seed(seed)
-    vae = AutoencoderKLFlux2(
-        sample_size=32,
-        in_channels=3,
-        out_channels=3,
-        down_block_types=("DownEncoderBlock2D",),
-        up_block_types=("UpDecoderBlock2D",),
-        block_out_channels=(4,),
-        layers_per_block=1,
-        latent_channels=1,
-        norm_num_groups=1,
-        use_quant_conv=False,
-        use_post_quant_conv=False,
-    )
-    with torch.no_grad():  # batch-norm statistics of a trained VAE, so the (de)normalisation is not the identity
-        vae.bn.running_mean.copy_(torch.linspace(-0.3, 0.4, vae.bn.num_features))
-        vae.bn.running_var.copy_(torch.linspace(0.5, 2.0, vae.bn.num_features))
-    return {
-        "scheduler": flux2_scheduler(),
-        "text_encoder": text_encoder.eval(),
-        "tokenizer": build_qwen_tokenizer(),
-        "transformer": transformer.eval(),
-        "vae": vae.eval(),
-        "is_distilled": is_distilled,
-    }
-
-
-def flux2_scheduler():
-    """FLUX.2's scheduler (dev and klein): dynamic shifting, the shift ``mu`` the pipelines compute for the image's
-    token count and step count (``compute_empirical_mu``)."""
-    from diffusers import FlowMatchEulerDiscreteScheduler
-
-    return FlowMatchEulerDiscreteScheduler(
-        num_train_timesteps=1000,
-        shift=3.0,
-        use_dynamic_shifting=True,
-        base_shift=0.5,
-        max_shift=1.15,
-        base_image_seq_len=256,
-        max_image_seq_len=4096,
-        time_shift_type="exponential",
-    )

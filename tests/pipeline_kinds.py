@@ -4,6 +4,7 @@ contract tests (``tests/pipelines/test_diffusers_contract.py``, ``test_one_windo
 import torch
 from diffusers import (
     CogVideoXPipeline,
+    Flux2KleinPipeline,
     FluxPipeline,
     LTXPipeline,
     QwenImagePipeline,
@@ -14,6 +15,7 @@ from diffusers import (
     ZImagePipeline,
 )
 
+from cdgs_gen.pipelines.pipeline_cdgs_flux2_klein_panorama import CDGSFlux2KleinPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video import CDGSLTXLongVideoPipeline
@@ -32,6 +34,7 @@ from cdgs_gen.testing.tiny_components import (
     tiny_sdxl_components,
     tiny_wan_components,
 )
+from cdgs_gen.testing.tiny_flux2_components import tiny_flux2_klein_components
 from cdgs_gen.testing.tiny_qwen_components import tiny_qwen_image_components, tiny_zimage_components
 
 
@@ -58,6 +61,12 @@ class Kind:
         kwargs = {**self._inputs, "generator": torch.Generator().manual_seed(seed)}
         kwargs.update(overrides)
         return kwargs
+
+    @staticmethod
+    def returned(pipe, latents):
+        """What ``output_type="latent"`` gives for these search latents (FLUX.2's de-normalised VAE latent)."""
+        returned = getattr(pipe, "_returned_latents", None)
+        return latents if returned is None else returned(latents)
 
     def images(self, out):
         return getattr(out, self.output)
@@ -97,6 +106,10 @@ def _zimage(tmp):
 
 def _qwenimage(tmp):
     return tiny_qwen_image_components()
+
+
+def _flux2klein(tmp):
+    return tiny_flux2_klein_components()
 
 
 KINDS = {
@@ -244,6 +257,25 @@ KINDS = {
         "images",
         "num_images_per_prompt",
         cfg="true_cfg_scale",
+    ),
+    "flux2klein": Kind(
+        "flux2klein",
+        CDGSFlux2KleinPanoramaPipeline,
+        Flux2KleinPipeline,
+        _flux2klein,
+        dict(
+            prompt="a canyon",
+            guidance_scale=4.0,  # CFG against the empty prompt, as the base checkpoints run
+            height=8,
+            width=32,
+            window_size=8,  # the tiny VAE has 1 px per latent px: 7 windows
+            num_inference_steps=4,
+            max_sequence_length=64,
+            text_encoder_out_layers=(1,),  # the tiny Qwen3 has 2 layers
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
     ),
 }
 PANORAMA = ("sd", "sdxl")

@@ -178,10 +178,12 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
     anchors = anchor_kwargs(kind, item)
     if not writes:  # a helper process of one parallel generation: its share of the search, no file
         sink = {"frame_sink": _validation_sink} if kind == "video" and args.stream else {}
-        pipe(item.prompt, generator=generators, **kw, **anchors, **sink, parallel=parallel, output_type="latent")
+        pipe(
+            prompt=item.prompt, generator=generators, **kw, **anchors, **sink, parallel=parallel, output_type="latent"
+        )
         return None
     if kind == "panorama":
-        result = pipe(item.prompt, generator=generators, **kw, **anchors, parallel=parallel)
+        result = pipe(prompt=item.prompt, generator=generators, **kw, **anchors, parallel=parallel)
         final = out / f"{item.id}.png"
         with atomic_path(final) as tmp:
             result.images[0].save(tmp, format="PNG")
@@ -200,13 +202,15 @@ def generate_item(pipe, kind: str, item: Item, args, device: str, out: Path, mod
                     for frame in frames:
                         writer.append_data((np.clip(frame, 0, 1) * 255).round().astype(np.uint8))
 
-                result = pipe(item.prompt, generator=generators, frame_sink=sink, **kw, **anchors, parallel=parallel)
+                result = pipe(
+                    prompt=item.prompt, generator=generators, frame_sink=sink, **kw, **anchors, parallel=parallel
+                )
             finally:
                 writer.close()
     else:
         from diffusers.utils import export_to_video
 
-        result = pipe(item.prompt, generator=generators, **kw, **anchors, parallel=parallel)
+        result = pipe(prompt=item.prompt, generator=generators, **kw, **anchors, parallel=parallel)
         final = out / f"{item.id}.mp4"
         with atomic_path(final) as tmp:
             export_to_video(result.frames[0], str(tmp), fps=args.fps)

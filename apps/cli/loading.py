@@ -41,6 +41,9 @@ _ZIMAGE = Family("panorama", _PIPELINES + "pipeline_cdgs_z_image_panorama", "CDG
 _QWEN_IMAGE = Family("panorama", _PIPELINES + "pipeline_cdgs_qwen_image_panorama", "CDGSQwenImagePanoramaPipeline",
                      "flow-euler", {"height": 1024, "width": 4096, "num_inference_steps": 50,
                                     "guidance_scale": None})  # for guidance-distilled checkpoints only  # fmt: skip
+_FLUX2_KLEIN = Family("panorama", _PIPELINES + "pipeline_cdgs_flux2_klein_panorama", "CDGSFlux2KleinPanoramaPipeline",
+                      "flow-euler", {"height": 1024, "width": 4096, "num_inference_steps": 50,
+                                     "guidance_scale": 4.0})  # fmt: skip
 
 _LTX = Family("video", _PIPELINES + "pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline", "flow-euler",
               {"num_frames": 641, "num_inference_steps": 50, "guidance_scale": 3.0, "fps": 25})  # fmt: skip
@@ -59,6 +62,9 @@ FAMILIES = {
     "CDGSZImagePanoramaPipeline": _ZIMAGE,
     "QwenImagePipeline": _QWEN_IMAGE,  # its true CFG (4.0) runs with a negative prompt: --negative-prompt " "
     "CDGSQwenImagePanoramaPipeline": _QWEN_IMAGE,
+    # FLUX.2 [klein]: the base checkpoints' call; the step-distilled ones run --steps 4 --guidance-scale 1
+    "Flux2KleinPipeline": _FLUX2_KLEIN,
+    "CDGSFlux2KleinPanoramaPipeline": _FLUX2_KLEIN,
     "CogVideoXPipeline": _COGVIDEOX,
     "CDGSLongVideoPipeline": _COGVIDEOX,
     "WanPipeline": _WAN,

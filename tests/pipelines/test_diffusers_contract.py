@@ -39,8 +39,10 @@ def _max_diff(a, b):
 
 
 def test_call_signature_has_the_parameters_diffusers_requires(kind):
-    """diffusers' params / batch_params / required_optional_params are keywords of ``__call__``."""
+    """diffusers' params / batch_params / required_optional_params are keywords of ``__call__``, but for those the
+    parent lacks too (FLUX.2 [klein] has no negative prompt: its negative is the empty prompt)."""
     names = set(inspect.signature(kind.cls.__call__).parameters)
+    parent = set(inspect.signature(kind.parent.__call__).parameters)
     required = {
         "prompt",
         "negative_prompt",
@@ -58,7 +60,7 @@ def test_call_signature_has_the_parameters_diffusers_requires(kind):
         "callback_on_step_end_tensor_inputs",
         kind.per_prompt,
     }
-    assert required <= names, required - names
+    assert required - names <= required - parent, required - names
 
 
 def test_components_function(kind, tmp_path):
@@ -175,7 +177,7 @@ def test_callback_can_zero_the_latents_on_the_last_step(kind, pipe):
         **kind.inputs(output_type="latent", method="multidiffusion", num_candidates=1), callback_on_step_end=callback
     )
     assert calls
-    assert float(kind.images(out).abs().sum()) == 0.0
+    assert torch.equal(kind.images(out), kind.returned(pipe, torch.zeros_like(kind.images(out))))
 
 
 # -- callbacks under the default search (sequential windows, then the harmonisation pass) ---------------------------
@@ -235,7 +237,7 @@ def test_callback_zeroing_the_last_step_zeroes_the_default_output(kind, pipe):
         callback_on_step_end=callback_inputs_change_tensor,
         callback_on_step_end_tensor_inputs=pipe._callback_tensor_inputs,
     )
-    assert float(kind.images(out).abs().sum()) == 0.0
+    assert torch.equal(kind.images(out), kind.returned(pipe, torch.zeros_like(kind.images(out))))
 
 
 def test_callback_latents_are_the_canvas_and_an_unchanged_return_changes_nothing(kind, pipe):
@@ -435,6 +437,10 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
         noise = torch.randn((1, pipe.transformer.config.in_channels, 5, 2, 2), generator=g).permute(0, 2, 1, 3, 4)
     elif kind.name == "ltx":  # LTX draws (B, C, F, h, w) (then packs it)
         noise = torch.randn((1, pipe.transformer.config.in_channels, 4, 8, 8), generator=g).permute(0, 2, 1, 3, 4)
+    elif kind.name == "flux2klein":  # FLUX.2 draws its noise patchified, (B, 4 C, h / 2, w / 2)
+        f = 2 * pipe.vae_scale_factor
+        shape = (1, pipe.transformer.config.in_channels, kind._inputs["height"] // f, kind._inputs["width"] // f)
+        noise = pipe._unpatchify_latents(torch.randn(shape, generator=g))
     else:
         f = pipe.vae_scale_factor
         h, w = kind._inputs["height"] // f, kind._inputs["width"] // f

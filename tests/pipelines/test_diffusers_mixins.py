@@ -43,9 +43,10 @@ NOT_OFFERED = {
     },  # fmt: skip
     "zimage": {"sigmas"},
     "qwenimage": {"sigmas"},
+    "flux2klein": {"sigmas"},
 }
 # the families whose parent keeps `current_timestep` and supports diffusers' cache hooks on its transformer
-TIMESTEPPED = ("video", "flux", "wan", "ltx", "qwenimage")
+TIMESTEPPED = ("video", "flux", "wan", "ltx", "qwenimage", "flux2klein")
 CACHED = ("video", "flux")  # the families diffusers runs the PAB / FasterCache mixins on
 
 
@@ -277,7 +278,7 @@ def test_an_interrupt_returns_the_latents_the_step_callback_last_saw(kind, tmp_p
     population = seen[stop_at - 1]
     b = population.shape[0] // got.shape[0]
     assert b > 1  # the default's population: the output is each prompt's first candidate, unranked
-    expected = population[::b]
+    expected = kind.returned(pipe, population[::b])
     if kind.output == "frames" and expected.shape != got.shape:  # CogVideoX-style (B, F, C, H, W) against the canvas
         expected = expected.permute(0, 2, 1, 3, 4)
     assert got.shape == expected.shape

@@ -28,6 +28,9 @@ COUNTS = [
     ("z_image_turbo", 6_154_908_736, 6e9),  # Z-Image's "6B" single-stream DiT
     # Qwen-Image's "20B" MMDiT: 40,860,802,176 bytes of bf16 weights in the checkpoint's safetensors index
     ("qwen_image", 20_430_401_088, 20e9),
+    ("flux2_klein_4b", 3_875_544_576, 4e9),  # FLUX.2 [klein] 4B, step-distilled
+    ("flux2_klein_base_4b", 3_875_544_576, 4e9),
+    ("flux2_klein_9b", 9_078_581_248, 9e9),
 ]
 
 
@@ -45,7 +48,8 @@ def test_fixtures_build_the_real_architectures(name, exact, published):
 
 def test_the_panorama_families_plan_seven_1024px_windows_at_1024x4096():
     rows = {(r["checkpoint"], r["method"]): r for r in panorama_plans()}
-    for name in ("flux1_dev", "flux1_schnell", "sd35_large", "sd35_medium", "z_image_turbo", "qwen_image"):
+    names = ("flux1_dev", "flux1_schnell", "sd35_large", "sd35_medium", "z_image_turbo", "qwen_image")
+    for name in (*names, "flux2_klein_4b", "flux2_klein_base_4b"):
         cdgs = rows[(name, "cdgs")]
         assert (cdgs["window"], cdgs["stride"], cdgs["windows"]) == (128, 64, 7)
         assert cdgs["tokens per window"] == 4096  # 64 x 64 tokens: FLUX's and SD3's own 1024-px image
@@ -107,6 +111,20 @@ def test_qwen_image_at_its_real_size_is_the_parent_at_one_window_and_rounds_as_i
     args, _ = pipe.resolve_call(prompt="x", negative_prompt=" ", height=1024, width=4100)
     assert (args.width, pipe._window_tokens(args), pipe._latent_channels()) == (4096, 4096, 16)
     assert pipe.vae_scale_factor == 8 and pipe.scheduler.config.shift_terminal == 0.02
+
+
+def test_flux2_klein_checkpoints_carry_their_distilled_flag_and_take_the_parents_one_window():
+    """The step-distilled repos set is_distilled (no CFG: the parent ignores guidance there); the base repos run CFG
+    against the empty prompt. Both at 1024 px are one window with no population; the VAE has 32 channels and 8 px
+    per latent px."""
+    distilled, base = meta_pipeline("flux2_klein_4b"), meta_pipeline("flux2_klein_base_4b")
+    assert distilled.config.is_distilled and not base.config.is_distilled
+    for pipe, steps, g in ((distilled, 4, 1.0), (base, 50, 4.0)):
+        args, config = pipe.resolve_call(prompt="x", num_inference_steps=steps, guidance_scale=g)
+        assert (args.height, args.width, args.window_size, config.population) == (1024, 1024, 128, 1)
+        pipe._guidance_scale = 4.0
+        assert pipe.do_classifier_free_guidance is (pipe is base)
+    assert (base.vae_scale_factor, base._latent_channels()) == (8, 32)
 
 
 def test_the_unet_and_cogvideox_families_plan_at_their_real_sizes():
