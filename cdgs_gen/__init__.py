@@ -38,6 +38,7 @@ _NAMES = {
     "pipelines.pipeline_cdgs_z_image_panorama": ["CDGSZImagePanoramaPipeline"],
     "pipelines.pipeline_cdgs_qwen_image_panorama": ["CDGSQwenImagePanoramaPipeline"],
     "pipelines.pipeline_cdgs_flux2_klein_panorama": ["CDGSFlux2KleinPanoramaPipeline"],
+    "pipelines.pipeline_cdgs_flux2_panorama": ["CDGSFlux2PanoramaPipeline"],
     "pipelines.pipeline_cdgs_wan_long_video": ["CDGSWanLongVideoPipeline"],
     "pipelines.pipeline_cdgs_ltx_long_video": ["CDGSLTXLongVideoPipeline"],
     "pipelines.pipeline_cdgs_long_video": ["CDGSLongVideoPipeline"],
@@ -66,6 +67,7 @@ def __dir__():
 
 __all__ = [
     "CDGSFlux2KleinPanoramaPipeline",
+    "CDGSFlux2PanoramaPipeline",
     "CDGSFluxPanoramaPipeline",
     "CDGSLTXLongVideoPipeline",
     "CDGSLongVideoPipeline",

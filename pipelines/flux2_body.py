@@ -5,7 +5,9 @@
   for its model call with window-local 4D ids ``(t, h, w, l)``, so every window is a whole image to the model.
 * The parents draw their noise patchified; so does this body, in the same order, then unpatchifies it.
 * The shift ``mu`` is the parents' ``compute_empirical_mu`` of one window's token count and the call's step count.
-* ``output_type="latent"`` returns the de-normalised VAE latent, as the parents do; the decode is that latent's.
+* The decode undoes the batch norm, then the VAE decodes (:meth:`_vae_latents`). ``output_type="latent"`` returns
+  the body's latent on [dev] (its parent's packed tokens have no panorama equivalent, as on FLUX.1) and the
+  de-normalised VAE latent on [klein], as its parent does.
 * The parents' first argument is ``image``, their reference images for editing: refused (see :meth:`_check_flux2`).
 """
 
@@ -35,8 +37,8 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
         shape = (population, self.transformer.config.in_channels, args.height // f, args.width // f)
         return self._unpatchify_latents(randn_tensor(shape, generator=generator, device=device, dtype=dtype))
 
-    def _returned_latents(self, latents: torch.Tensor) -> torch.Tensor:
-        """The VAE's own latent, as the parents return it: the batch-norm statistics undone per patchified channel."""
+    def _vae_latents(self, latents: torch.Tensor) -> torch.Tensor:
+        """The VAE's own latent: the batch-norm statistics undone per patchified channel."""
         patches = self._patchify_latents(latents)
         bn = self.vae.bn
         mean = bn.running_mean.view(1, -1, 1, 1).to(patches.device, patches.dtype)
@@ -44,7 +46,7 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
         return self._unpatchify_latents(patches * std + mean)
 
     def _flux2_decode(self, z: torch.Tensor) -> torch.Tensor:
-        return self.vae.decode(self._returned_latents(z).to(self.vae.dtype), return_dict=False)[0]
+        return self.vae.decode(self._vae_latents(z).to(self.vae.dtype), return_dict=False)[0]
 
     def _check_flux2(self, cdgs, prompt_embeds) -> None:
         """FLUX.2's own refusals: reference images, a negative of other tokens than the prompt's, placed prompts."""

@@ -39,6 +39,9 @@ class CDGSFlux2KleinPanoramaPipeline(Flux2PanoramaMixin, Flux2KleinPipeline):
         ```
     """
 
+    def _returned_latents(self, latents: torch.Tensor) -> torch.Tensor:
+        return self._vae_latents(latents)  # the parent returns the de-normalised VAE latent
+
     def check_inputs(
         self,
         prompt,

@@ -4,7 +4,7 @@
   from configs in-process, with locally built tokenizers (tests, examples and the cost benchmarks run on them).
 - :func:`load_checkpoint_config`: the shipped config.json values of the real checkpoints users load
   (``testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
-  device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, FLUX.2 [klein], SD3.5, Z-Image,
+  device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, FLUX.2, SD3.5, Z-Image,
   Qwen-Image, Wan, LTX-Video) from one, on the meta device, and :func:`checkpoint_pipeline` the same with random
   weights on any device.
 It sits on the pipelines (it builds diffusers and transformers models); the synthetic layer's demo models use its
@@ -42,6 +42,7 @@ FLOW_PIPELINES = {
     "zimage": ("cdgs_gen.pipelines.pipeline_cdgs_z_image_panorama", "CDGSZImagePanoramaPipeline"),
     "qwenimage": ("cdgs_gen.pipelines.pipeline_cdgs_qwen_image_panorama", "CDGSQwenImagePanoramaPipeline"),
     "flux2klein": ("cdgs_gen.pipelines.pipeline_cdgs_flux2_klein_panorama", "CDGSFlux2KleinPanoramaPipeline"),
+    "flux2": ("cdgs_gen.pipelines.pipeline_cdgs_flux2_panorama", "CDGSFlux2PanoramaPipeline"),
 }
 # the UNet / CogVideoX checkpoints -> their CDGS pipeline (checkpoint_pipeline builds them too: plans and counts)
 DENOISER_PIPELINES = {
@@ -104,7 +105,7 @@ def checkpoint_pipeline(name: str, device: str = "meta", transformer_overrides: 
             else None
         )
         return cls(**parts, transformer_2=transformer_2, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
-    if ck["pipeline"] in ("ltx", "zimage", "qwenimage"):
+    if ck["pipeline"] in ("ltx", "zimage", "qwenimage", "flux2"):
         return cls(**parts, text_encoder=None, tokenizer=None)
     if ck["pipeline"] == "flux2klein":
         return cls(**parts, text_encoder=None, tokenizer=None, **ck["pipeline_config"])

@@ -110,12 +110,13 @@ def build_flux2_processor(max_length: int = 512):
     )
 
 
-def tiny_flux2_components(seed: int = 0) -> dict:
+def tiny_flux2_components(seed: int = 0, default_layers: bool = False) -> dict:
     """Tiny FLUX.2 [dev]: diffusers' fast-test transformer with its guidance embedding, the VAE above, diffusers'
-    one-layer ``Mistral3ForConditionalGeneration`` over the local Pixtral processor."""
+    one-layer ``Mistral3ForConditionalGeneration`` over the local Pixtral processor. ``default_layers``: 30 text
+    layers, so that the parent's default ``text_encoder_out_layers`` (10, 20, 30) apply."""
     from transformers import Mistral3Config, Mistral3ForConditionalGeneration
 
-    transformer, vae = _tiny_flux2_transformer_and_vae(seed, 16, guidance_embeds=True)
+    transformer, vae = _tiny_flux2_transformer_and_vae(seed, 48 if default_layers else 16, guidance_embeds=True)
     config = Mistral3Config(
         text_config={
             "model_type": "mistral",
@@ -124,7 +125,7 @@ def tiny_flux2_components(seed: int = 0) -> dict:
             "intermediate_size": 37,
             "max_position_embeddings": 512,
             "num_attention_heads": 4,
-            "num_hidden_layers": 1,
+            "num_hidden_layers": 30 if default_layers else 1,
             "num_key_value_heads": 2,
             "rms_norm_eps": 1e-05,
             "rope_theta": 1000000000.0,

@@ -5,6 +5,7 @@ import torch
 from diffusers import (
     CogVideoXPipeline,
     Flux2KleinPipeline,
+    Flux2Pipeline,
     FluxPipeline,
     LTXPipeline,
     QwenImagePipeline,
@@ -16,6 +17,7 @@ from diffusers import (
 )
 
 from cdgs_gen.pipelines.pipeline_cdgs_flux2_klein_panorama import CDGSFlux2KleinPanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_flux2_panorama import CDGSFlux2PanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video import CDGSLTXLongVideoPipeline
@@ -34,7 +36,7 @@ from cdgs_gen.testing.tiny_components import (
     tiny_sdxl_components,
     tiny_wan_components,
 )
-from cdgs_gen.testing.tiny_flux2_components import tiny_flux2_klein_components
+from cdgs_gen.testing.tiny_flux2_components import tiny_flux2_components, tiny_flux2_klein_components
 from cdgs_gen.testing.tiny_qwen_components import tiny_qwen_image_components, tiny_zimage_components
 
 
@@ -110,6 +112,10 @@ def _qwenimage(tmp):
 
 def _flux2klein(tmp):
     return tiny_flux2_klein_components()
+
+
+def _flux2(tmp):
+    return tiny_flux2_components()
 
 
 KINDS = {
@@ -272,6 +278,27 @@ KINDS = {
             num_inference_steps=4,
             max_sequence_length=64,
             text_encoder_out_layers=(1,),  # the tiny Qwen3 has 2 layers
+            output_type="np",
+        ),
+        "images",
+        "num_images_per_prompt",
+    ),
+    "flux2": Kind(
+        "flux2",
+        CDGSFlux2PanoramaPipeline,
+        Flux2Pipeline,
+        _flux2,
+        dict(
+            prompt="a canyon",
+            guidance_scale=4.0,  # the guidance embedding
+            height=8,
+            width=32,
+            window_size=8,
+            num_inference_steps=4,
+            # FLUX.2's system message comes first: the character-level stand-in tokenizer needs the parent's default
+            # length to reach the prompt
+            max_sequence_length=512,
+            text_encoder_out_layers=(1,),  # the tiny Mistral has 1 layer
             output_type="np",
         ),
         "images",

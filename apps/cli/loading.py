@@ -44,6 +44,8 @@ _QWEN_IMAGE = Family("panorama", _PIPELINES + "pipeline_cdgs_qwen_image_panorama
 _FLUX2_KLEIN = Family("panorama", _PIPELINES + "pipeline_cdgs_flux2_klein_panorama", "CDGSFlux2KleinPanoramaPipeline",
                       "flow-euler", {"height": 1024, "width": 4096, "num_inference_steps": 50,
                                      "guidance_scale": 4.0})  # fmt: skip
+_FLUX2 = Family("panorama", _PIPELINES + "pipeline_cdgs_flux2_panorama", "CDGSFlux2PanoramaPipeline", "flow-euler",
+                {"height": 1024, "width": 4096, "num_inference_steps": 50, "guidance_scale": 4.0})  # fmt: skip
 
 _LTX = Family("video", _PIPELINES + "pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline", "flow-euler",
               {"num_frames": 641, "num_inference_steps": 50, "guidance_scale": 3.0, "fps": 25})  # fmt: skip
@@ -65,6 +67,8 @@ FAMILIES = {
     # FLUX.2 [klein]: the base checkpoints' call; the step-distilled ones run --steps 4 --guidance-scale 1
     "Flux2KleinPipeline": _FLUX2_KLEIN,
     "CDGSFlux2KleinPanoramaPipeline": _FLUX2_KLEIN,
+    "Flux2Pipeline": _FLUX2,  # FLUX.2 [dev]
+    "CDGSFlux2PanoramaPipeline": _FLUX2,
     "CogVideoXPipeline": _COGVIDEOX,
     "CDGSLongVideoPipeline": _COGVIDEOX,
     "WanPipeline": _WAN,

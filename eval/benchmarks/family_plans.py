@@ -5,7 +5,7 @@
 Each checkpoint's CDGS pipeline is built from its shipped config on the meta device
 (:func:`cdgs_gen.testing.meta_pipeline`: the real UNet / transformer and VAE, no weights) and the call is resolved by
 the pipeline's own checks (``resolve_call``): SD 2 base at 512x4608 px, SDXL, FLUX.1-dev / schnell, SD3.5 large /
-medium, Z-Image-Turbo, Qwen-Image and FLUX.2 [klein] at 1024x4096 px, CogVideoX-5B at 49 (one native clip) and 349
+medium, Z-Image-Turbo, Qwen-Image and FLUX.2 at 1024x4096 px, CogVideoX-5B at 49 (one native clip) and 349
 frames, Wan 2.1 / 2.2 at 480p from 81 to 321 frames, LTX-Video at 704x480 from 161 to 641 frames. The ``cdgs`` row is
 the pipeline's default, or ``--preset``'s config with ``--set``'s fields on top. The counts come from the real search
 loop on the real plan and the checkpoint's own scheduler (its shift set as the pipeline sets it), with a free stand-in
@@ -32,6 +32,7 @@ PANORAMA_FAMILIES = [
     ("sd35_medium", dict(height=1024, width=4096, num_inference_steps=40)),
     ("z_image_turbo", dict(height=1024, width=4096, num_inference_steps=9, guidance_scale=0.0)),  # the card's call
     ("qwen_image", dict(height=1024, width=4096, num_inference_steps=50, negative_prompt=" ")),  # true CFG at 4
+    ("flux2_dev", dict(height=1024, width=4096, num_inference_steps=50, guidance_scale=4.0)),  # guidance embedding
     ("flux2_klein_4b", dict(height=1024, width=4096, num_inference_steps=4, guidance_scale=1.0)),  # step-distilled
     ("flux2_klein_base_4b", dict(height=1024, width=4096, num_inference_steps=50, guidance_scale=4.0)),
 ]

@@ -411,6 +411,24 @@ def test_the_cli_picks_the_flux2_klein_pipeline_from_model_index(tmp_path):
     assert Image.open(out / row["file"]).size == (256, 16)
 
 
+def test_the_cli_picks_the_flux2_dev_pipeline_from_model_index(tmp_path):
+    from diffusers import Flux2Pipeline
+
+    from cdgs_gen.apps.cli import main
+    from cdgs_gen.apps.cli.loading import FAMILIES
+    from cdgs_gen.testing.tiny_flux2_components import tiny_flux2_components
+
+    assert FAMILIES["Flux2Pipeline"].cls == "CDGSFlux2PanoramaPipeline"
+    model = tmp_path / "flux2"
+    Flux2Pipeline(**tiny_flux2_components(default_layers=True)).save_pretrained(model)
+    prompts = _write(tmp_path / "p.txt", "a harbour\n")
+    out = tmp_path / "out"
+    flags = ["--device", "cpu", "--height", "16", "--width", "256"]
+    assert main(["panorama", "--prompts", str(prompts), "--out", str(out), "--model", str(model), *FAST, *flags]) == 0
+    row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
+    assert Image.open(out / row["file"]).size == (256, 16)
+
+
 def test_the_cli_makes_a_long_wan_video_with_wans_defaults(tmp_path):
     from cdgs_gen.apps.cli import main
 

@@ -77,9 +77,9 @@ def test_one_generation_on_2_or_3_processes_is_bit_identical_to_one_process(tmp_
 
 @pytest.mark.slow  # several processes
 def test_every_family_spread_over_two_processes_is_bit_identical_to_one_process(tmp_path):
-    """SD, SDXL, FLUX, SD3, Z-Image, Qwen-Image, FLUX.2 [klein], CogVideoX, Wan and LTX (tiny random components, made
-    batch-invariant), the default method with two candidates, in both modes: every process returns the one-process
-    latents, scores and counts."""
+    """SD, SDXL, FLUX, SD3, Z-Image, Qwen-Image, FLUX.2 [dev] and [klein], CogVideoX, Wan and LTX (tiny random
+    components, made batch-invariant), the default method with two candidates, in both modes: every process returns
+    the one-process latents, scores and counts."""
     from pipeline_kinds import KINDS
 
     done = _launch(2, "--out", tmp_path, worker=FAMILY_WORKER, timeout=600)

@@ -437,7 +437,7 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
         noise = torch.randn((1, pipe.transformer.config.in_channels, 5, 2, 2), generator=g).permute(0, 2, 1, 3, 4)
     elif kind.name == "ltx":  # LTX draws (B, C, F, h, w) (then packs it)
         noise = torch.randn((1, pipe.transformer.config.in_channels, 4, 8, 8), generator=g).permute(0, 2, 1, 3, 4)
-    elif kind.name == "flux2klein":  # FLUX.2 draws its noise patchified, (B, 4 C, h / 2, w / 2)
+    elif kind.name in ("flux2klein", "flux2"):  # FLUX.2 draws its noise patchified, (B, 4 C, h / 2, w / 2)
         f = 2 * pipe.vae_scale_factor
         shape = (1, pipe.transformer.config.in_channels, kind._inputs["height"] // f, kind._inputs["width"] // f)
         noise = pipe._unpatchify_latents(torch.randn(shape, generator=g))

@@ -44,9 +44,10 @@ NOT_OFFERED = {
     "zimage": {"sigmas"},
     "qwenimage": {"sigmas"},
     "flux2klein": {"sigmas"},
+    "flux2": {"sigmas"},
 }
 # the families whose parent keeps `current_timestep` and supports diffusers' cache hooks on its transformer
-TIMESTEPPED = ("video", "flux", "wan", "ltx", "qwenimage", "flux2klein")
+TIMESTEPPED = ("video", "flux", "wan", "ltx", "qwenimage", "flux2klein", "flux2")
 CACHED = ("video", "flux")  # the families diffusers runs the PAB / FasterCache mixins on
 
 

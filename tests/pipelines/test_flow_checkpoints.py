@@ -31,6 +31,7 @@ COUNTS = [
     ("flux2_klein_4b", 3_875_544_576, 4e9),  # FLUX.2 [klein] 4B, step-distilled
     ("flux2_klein_base_4b", 3_875_544_576, 4e9),
     ("flux2_klein_9b", 9_078_581_248, 9e9),
+    ("flux2_dev", 32_223_281_152, 32e9),  # FLUX.2 [dev]'s "32B"
 ]
 
 
@@ -49,7 +50,7 @@ def test_fixtures_build_the_real_architectures(name, exact, published):
 def test_the_panorama_families_plan_seven_1024px_windows_at_1024x4096():
     rows = {(r["checkpoint"], r["method"]): r for r in panorama_plans()}
     names = ("flux1_dev", "flux1_schnell", "sd35_large", "sd35_medium", "z_image_turbo", "qwen_image")
-    for name in (*names, "flux2_klein_4b", "flux2_klein_base_4b"):
+    for name in (*names, "flux2_dev", "flux2_klein_4b", "flux2_klein_base_4b"):
         cdgs = rows[(name, "cdgs")]
         assert (cdgs["window"], cdgs["stride"], cdgs["windows"]) == (128, 64, 7)
         assert cdgs["tokens per window"] == 4096  # 64 x 64 tokens: FLUX's and SD3's own 1024-px image
