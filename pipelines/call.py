@@ -178,6 +178,8 @@ class CDGSPipelineMixin:
     _guidance_scale_optional = False  # guidance_scale may be None (Qwen-Image's: for a guidance embedding it lacks)
     # (guided, text_branch) -> the guided output a family's parent returns (None: the CFG combination as it is)
     _renormalize_guided = None
+    # why a family takes a batch of prompts only (None: placed prompts / prompt schedules are offered)
+    _batch_prompts_only: str | None = None
     _cdgs_methods: tuple[str, ...] = ()
     _cdgs_preset: str = "panorama"
     _cdgs_scheduler: str = "ddim"
@@ -355,6 +357,8 @@ class CDGSPipelineMixin:
             raise ValueError(f"`max_batch_windows` must be None or a positive int, got {mbw!r}.")
         if args.prompt_layout not in layouts:
             raise ValueError(f"`prompt_layout` must be one of {layouts}, got {args.prompt_layout!r}.")
+        if self._batch_prompts_only is not None and args.prompt_layout != layouts[0]:
+            raise ValueError(f"`prompt_layout` must be {layouts[0]!r} {self._batch_prompts_only}")
         prompt = args.prompt
         if args.prompt_layout != layouts[0] and not (
             isinstance(prompt, (list, tuple)) and len(prompt) >= 1 and all(isinstance(p, str) for p in prompt)

@@ -26,6 +26,7 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
     _latent_multiple = 2  # a token is a 2 x 2 patch of latent px
     _packed_tokens = True
     _linspace_sigmas = True
+    _batch_prompts_only = "on FLUX.2: its prompt embeddings are not interpolated between windows here."
 
     def _schedule_mu(self, tokens: int, num_inference_steps: int) -> float:
         return compute_empirical_mu(image_seq_len=tokens, num_steps=num_inference_steps)
@@ -49,7 +50,7 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
         return self.vae.decode(self._vae_latents(z).to(self.vae.dtype), return_dict=False)[0]
 
     def _check_flux2(self, cdgs, prompt_embeds) -> None:
-        """FLUX.2's own refusals: reference images, a negative of other tokens than the prompt's, placed prompts."""
+        """FLUX.2's own refusals: reference images, a negative of other tokens than the prompt's."""
         if cdgs.image is not None:
             hint = ""
             if isinstance(cdgs.image, str):
@@ -64,8 +65,6 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
                 "`negative_prompt_embeds` must have the tokens and width of `prompt_embeds` (the CFG pair runs as one "
                 f"batch), got {tuple(negative.shape)} against {tuple(prompt_embeds.shape)}."
             )
-        if cdgs.prompt_layout == "width":
-            raise ValueError("`prompt_layout` must be 'batch' on FLUX.2.")
         self._check_cdgs(cdgs)
 
     def _flux2_model_call(self, text_ids: torch.Tensor, embeds_guidance: bool = False):

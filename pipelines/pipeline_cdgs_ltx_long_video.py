@@ -51,6 +51,10 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
     """
 
     _cdgs_scheduler = "flow-euler"
+    _batch_prompts_only = (
+        "for LTX-Video: a prompt schedule interpolates embeddings between prompts, and LTX's attention masks cannot "
+        "be interpolated."
+    )
 
     # the body's names for the VAE factors (LTXPipeline calls them compression ratios)
     @property
@@ -127,11 +131,6 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
         )
         if cdgs is None:
             return
-        if cdgs.prompt_layout != "batch":
-            raise ValueError(
-                "`prompt_layout` must be 'batch' for LTX-Video: a prompt schedule interpolates embeddings between "
-                "prompts, and LTX's attention masks cannot be interpolated."
-            )
         for name in ("decode_timestep", "decode_noise_scale"):
             value = getattr(cdgs, name)
             if value is not None and not (isinstance(value, (int, float)) and 0 <= value <= 1):

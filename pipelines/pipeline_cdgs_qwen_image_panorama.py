@@ -59,6 +59,10 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
     _packed_tokens = True
     _linspace_sigmas = True  # the parent's sigmas, dynamically shifted for one window's tokens
     _guidance_scale_optional = True  # for a guidance-distilled checkpoint only, as on the parent
+    _batch_prompts_only = (
+        "on Qwen-Image: its prompts are token sequences of their own lengths, which cannot be interpolated between "
+        "windows."
+    )
 
     def _renormalize_guided(self, guided: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """The parent's ``comb * |cond| / |comb|``, the norm over each token's channels: each 2 x 2 patch of the
@@ -106,11 +110,6 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
         if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not np.isfinite(scale):
             raise ValueError(
                 f"`true_cfg_scale` must be a finite number (> 1 with a negative prompt: CFG), got {scale!r}."
-            )
-        if cdgs.prompt_layout == "width":
-            raise ValueError(
-                "`prompt_layout` must be 'batch' on Qwen-Image: its prompts are token sequences of their own lengths, "
-                "which cannot be interpolated between windows."
             )
         self._check_cdgs(cdgs)
 

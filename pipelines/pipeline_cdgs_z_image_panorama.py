@@ -58,6 +58,10 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
     _latent_multiple = 2  # the transformer's 2 x 2 patches
     _linspace_sigmas = True  # get_default_z_image_sigmas
     _guidance_offset = 1  # pos + s (pos - neg) is CFG at w = s + 1
+    _batch_prompts_only = (
+        "on Z-Image: its prompts are token sequences of different lengths, which cannot be interpolated between "
+        "windows."
+    )
 
     def _default_window(self) -> int:
         return 1024 // self.vae_scale_factor  # the parent's default 1024-px image
@@ -119,11 +123,6 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
         if not isinstance(cfg_truncation, (int, float)) or isinstance(cfg_truncation, bool):
             raise ValueError(
                 f"`cfg_truncation` must be a number (1.0: guidance at every step), got {cfg_truncation!r}"
-            )
-        if cdgs.prompt_layout == "width":
-            raise ValueError(
-                "`prompt_layout` must be 'batch' on Z-Image: its prompts are token sequences of different lengths, "
-                "which cannot be interpolated between windows."
             )
         self._check_cdgs(cdgs)
 
