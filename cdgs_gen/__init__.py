@@ -40,6 +40,7 @@ _NAMES = {
     "pipelines.pipeline_cdgs_flux2_klein_panorama": ["CDGSFlux2KleinPanoramaPipeline"],
     "pipelines.pipeline_cdgs_flux2_panorama": ["CDGSFlux2PanoramaPipeline"],
     "pipelines.pipeline_cdgs_wan_long_video": ["CDGSWanLongVideoPipeline"],
+    "pipelines.pipeline_cdgs_hunyuan_video15_long_video": ["CDGSHunyuanVideo15LongVideoPipeline"],
     "pipelines.pipeline_cdgs_ltx_long_video": ["CDGSLTXLongVideoPipeline"],
     "pipelines.pipeline_cdgs_long_video": ["CDGSLongVideoPipeline"],
 }
@@ -69,6 +70,7 @@ __all__ = [
     "CDGSFlux2KleinPanoramaPipeline",
     "CDGSFlux2PanoramaPipeline",
     "CDGSFluxPanoramaPipeline",
+    "CDGSHunyuanVideo15LongVideoPipeline",
     "CDGSLTXLongVideoPipeline",
     "CDGSLongVideoPipeline",
     "CDGSPanoramaPipeline",

@@ -408,14 +408,25 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         return {"population": batch * args.num_candidates, "video_anchors": anchors}
 
     def _generate_video(
-        self, args, config: CDGSConfig, cond, uncond, generator, device, model_call, scale_at=None, step_scale=None
+        self,
+        args,
+        config: CDGSConfig,
+        cond,
+        uncond,
+        generator,
+        device,
+        model_call,
+        scale_at=None,
+        step_scale=None,
+        cfg_scale: float | None = None,
     ):
         """Denoise (the core's search over the latent frames) and decode, once the prompts are encoded: ``cond`` /
         ``uncond`` are the prompt embeddings of the two CFG branches, or dicts of per-prompt tensors named as the model
         call reads them (``uncond`` None without CFG);
         ``model_call(model_input, t, row_tensors)`` the pipeline's transformer call on `(N, F, C, h, w)` window rows;
         ``scale_at(t)`` a CFG scale by level (None: the pipeline's ``guidance_scale``) and ``step_scale(i)`` the
-        scale a step-end callback is shown."""
+        scale a step-end callback is shown; ``cfg_scale`` the scores' CFG weight where the family's guidance is not
+        its ``guidance_scale`` argument (HunyuanVideo 1.5's guider)."""
         window, stride = args.window_frames, args.stride
         num_frames, num_candidates = args.num_frames, args.num_candidates
         num_inference_steps, max_batch_windows = args.num_inference_steps, args.max_batch_windows
@@ -453,7 +464,9 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             placement=(window, latent_frames) if time_layout else None,
         )
 
-        predictors = self._predictors(args, conditioning, model_call, use_cfg=do_cfg, scale_at=scale_at)
+        predictors = self._predictors(
+            args, conditioning, model_call, use_cfg=do_cfg, scale_at=scale_at, score_scale=cfg_scale
+        )
         callback_names = {"prompt_embeds": "prompt_embeds", "negative_prompt_embeds": "prompt_embeds"}
 
         def run(noise, anchors, length):

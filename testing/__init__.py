@@ -5,8 +5,8 @@
 - :func:`load_checkpoint_config`: the shipped config.json values of the real checkpoints users load
   (``testing/checkpoints/<name>.json``), to build the real architectures with random weights or on the meta
   device; :func:`meta_pipeline` builds a flow family's CDGS pipeline (FLUX.1, FLUX.2, SD3.5, Z-Image,
-  Qwen-Image, Wan, LTX-Video) from one, on the meta device, and :func:`checkpoint_pipeline` the same with random
-  weights on any device.
+  Qwen-Image, Wan, LTX-Video, HunyuanVideo 1.5) from one, on the meta device, and :func:`checkpoint_pipeline` the
+  same with random weights on any device.
 It sits on the pipelines (it builds diffusers and transformers models); the synthetic layer's demo models use its
 tokenizers and schedulers, and nothing in the core imports it.
 """
@@ -43,6 +43,10 @@ FLOW_PIPELINES = {
     "qwenimage": ("cdgs_gen.pipelines.pipeline_cdgs_qwen_image_panorama", "CDGSQwenImagePanoramaPipeline"),
     "flux2klein": ("cdgs_gen.pipelines.pipeline_cdgs_flux2_klein_panorama", "CDGSFlux2KleinPanoramaPipeline"),
     "flux2": ("cdgs_gen.pipelines.pipeline_cdgs_flux2_panorama", "CDGSFlux2PanoramaPipeline"),
+    "hunyuan15": (
+        "cdgs_gen.pipelines.pipeline_cdgs_hunyuan_video15_long_video",
+        "CDGSHunyuanVideo15LongVideoPipeline",
+    ),
 }
 # the UNet / CogVideoX checkpoints -> their CDGS pipeline (checkpoint_pipeline builds them too: plans and counts)
 DENOISER_PIPELINES = {
@@ -107,6 +111,9 @@ def checkpoint_pipeline(name: str, device: str = "meta", transformer_overrides: 
         return cls(**parts, transformer_2=transformer_2, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
     if ck["pipeline"] in ("ltx", "zimage", "qwenimage", "flux2"):
         return cls(**parts, text_encoder=None, tokenizer=None)
+    if ck["pipeline"] == "hunyuan15":
+        encoders = {"text_encoder": None, "tokenizer": None, "text_encoder_2": None, "tokenizer_2": None}
+        return cls(**parts, **encoders, guider=_build(ck["guider"], device=None))
     if ck["pipeline"] == "flux2klein":
         return cls(**parts, text_encoder=None, tokenizer=None, **ck["pipeline_config"])
     encoders = {"text_encoder": None, "tokenizer": None, "text_encoder_2": None, "tokenizer_2": None}

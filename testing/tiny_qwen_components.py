@@ -1,5 +1,5 @@
-"""Tiny components of the families whose text encoders are Qwen models (Z-Image, Qwen-Image), built in-process from
-diffusers' fast-test configs, with a locally built Qwen-style tokenizer (no hub; FLUX.2 [klein]'s, in
+"""Tiny components of the families whose text encoders are Qwen models (Z-Image, Qwen-Image, HunyuanVideo 1.5), built
+in-process from diffusers' fast-test configs, with a locally built Qwen-style tokenizer (no hub; FLUX.2 [klein]'s, in
 tiny_flux2_components, uses it too)."""
 
 import torch
@@ -158,4 +158,83 @@ def tiny_qwen_image_components(seed: int = 0) -> dict:
         "text_encoder": Qwen2_5_VLForConditionalGeneration(config).eval(),
         "tokenizer": build_qwen_tokenizer(),
         "scheduler": qwen_image_scheduler(),
+    }
+
+
+def tiny_hunyuan_video15_components(seed: int = 0) -> dict:
+    """Tiny HunyuanVideo 1.5: diffusers' fast-test ``HunyuanVideo15Transformer3DModel`` (t2v, one layer) and
+    ``AutoencoderKLHunyuanVideo15`` (4 latent channels, 4x spatial and 2x temporal compression), a two-layer
+    ``Qwen2_5_VLTextModel`` over the local Qwen-style tokenizer, a small T5 encoder over ``ByT5Tokenizer`` (built
+    in-process: byte-level), its CFG guider and the fast test's static-shift scheduler."""
+    from diffusers import (
+        AutoencoderKLHunyuanVideo15,
+        FlowMatchEulerDiscreteScheduler,
+        HunyuanVideo15Transformer3DModel,
+    )
+    from diffusers.guiders import ClassifierFreeGuidance
+    from transformers import ByT5Tokenizer, Qwen2_5_VLTextConfig, Qwen2_5_VLTextModel, T5Config, T5EncoderModel
+
+    torch.manual_seed(seed)
+    transformer = HunyuanVideo15Transformer3DModel(
+        in_channels=9,
+        out_channels=4,
+        num_attention_heads=2,
+        attention_head_dim=8,
+        num_layers=1,
+        num_refiner_layers=1,
+        mlp_ratio=2.0,
+        patch_size=1,
+        patch_size_t=1,
+        text_embed_dim=16,
+        text_embed_2_dim=32,
+        image_embed_dim=12,
+        rope_axes_dim=(2, 2, 4),
+        target_size=16,
+        task_type="t2v",
+    )
+    torch.manual_seed(seed)
+    vae = AutoencoderKLHunyuanVideo15(
+        in_channels=3,
+        out_channels=3,
+        latent_channels=4,
+        block_out_channels=(16, 16),
+        layers_per_block=1,
+        spatial_compression_ratio=4,
+        temporal_compression_ratio=2,
+        downsample_match_channel=False,
+        upsample_match_channel=False,
+    )
+    torch.manual_seed(seed)
+    qwen = Qwen2_5_VLTextConfig(
+        hidden_size=16,
+        intermediate_size=16,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        rope_scaling={"mrope_section": [1, 1, 2], "rope_type": "default", "type": "default"},
+        rope_theta=1000000.0,
+    )
+    text_encoder = Qwen2_5_VLTextModel(qwen)
+    torch.manual_seed(seed)
+    t5 = T5Config(
+        vocab_size=1103,
+        d_model=32,  # the transformer's text_embed_2_dim
+        d_kv=8,
+        d_ff=37,
+        num_layers=2,
+        num_heads=4,
+        relative_attention_num_buckets=8,
+        decoder_start_token_id=0,
+        pad_token_id=0,
+        eos_token_id=1,
+    )
+    return {
+        "transformer": transformer.eval(),
+        "vae": vae.eval(),
+        "scheduler": FlowMatchEulerDiscreteScheduler(shift=7.0),
+        "text_encoder": text_encoder.eval(),
+        "text_encoder_2": T5EncoderModel(t5).eval(),
+        "tokenizer": build_qwen_tokenizer(),
+        "tokenizer_2": ByT5Tokenizer(),
+        "guider": ClassifierFreeGuidance(guidance_scale=1.0),
     }

@@ -82,7 +82,8 @@ def run(kind_name: str, folder: Path, parallel) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--kinds", default=",".join(KINDS))
+    # the heavy kinds (HunyuanVideo 1.5: the video body Wan's run covers) stay out of the two-process run
+    parser.add_argument("--kinds", default=",".join(name for name, kind in KINDS.items() if not kind.slow))
     args = parser.parse_args()
     rank, world, _ = join_process_group("cpu")
     assert world == 2, "run with --nproc_per_node 2"

@@ -1,12 +1,14 @@
 """The seven CDGS pipelines, each with its diffusers parent, tiny random components and a small call: the registry the
 contract tests (``tests/pipelines/test_diffusers_contract.py``, ``test_one_window.py``) run every check on."""
 
+import pytest
 import torch
 from diffusers import (
     CogVideoXPipeline,
     Flux2KleinPipeline,
     Flux2Pipeline,
     FluxPipeline,
+    HunyuanVideo15Pipeline,
     LTXPipeline,
     QwenImagePipeline,
     StableDiffusion3Pipeline,
@@ -19,6 +21,7 @@ from diffusers import (
 from cdgs_gen.pipelines.pipeline_cdgs_flux2_klein_panorama import CDGSFlux2KleinPanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_flux2_panorama import CDGSFlux2PanoramaPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_flux_panorama import CDGSFluxPanoramaPipeline
+from cdgs_gen.pipelines.pipeline_cdgs_hunyuan_video15_long_video import CDGSHunyuanVideo15LongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_ltx_long_video import CDGSLTXLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
@@ -37,19 +40,26 @@ from cdgs_gen.testing.tiny_components import (
     tiny_wan_components,
 )
 from cdgs_gen.testing.tiny_flux2_components import tiny_flux2_components, tiny_flux2_klein_components
-from cdgs_gen.testing.tiny_qwen_components import tiny_qwen_image_components, tiny_zimage_components
+from cdgs_gen.testing.tiny_qwen_components import (
+    tiny_hunyuan_video15_components,
+    tiny_qwen_image_components,
+    tiny_zimage_components,
+)
 
 
 class Kind:
     """How to build one pipeline kind and call it small: ``components(tmp)``, call arguments, its output field and
     its outputs-per-prompt argument."""
 
-    def __init__(self, name, cls, parent, components, inputs, output, per_prompt, extra=None, cfg="guidance_scale"):
+    def __init__(
+        self, name, cls, parent, components, inputs, output, per_prompt, extra=None, cfg="guidance_scale", slow=False
+    ):
         self.name, self.cls, self.parent = name, cls, parent
         self._components, self._inputs = components, inputs
         self.output, self.per_prompt = output, per_prompt
         self.extra = extra or {}
         self.cfg = cfg  # the argument that weighs the CFG pair (Qwen-Image's true_cfg_scale)
+        self.slow = slow  # its contract cases run in the slow tier (a parent whose every call is heavy)
 
     def components(self, tmp_path):
         return self._components(tmp_path)
@@ -116,6 +126,12 @@ def _flux2klein(tmp):
 
 def _flux2(tmp):
     return tiny_flux2_components()
+
+
+def _hunyuan15(tmp):
+    parts = tiny_hunyuan_video15_components()
+    parts["guider"] = parts["guider"].new(guidance_scale=4.0)  # CFG on, as the real checkpoints' guider (6.0)
+    return parts
 
 
 KINDS = {
@@ -189,6 +205,26 @@ KINDS = {
         ),
         "frames",
         "num_videos_per_prompt",
+    ),
+    "hunyuan15": Kind(
+        "hunyuan15",
+        CDGSHunyuanVideo15LongVideoPipeline,
+        HunyuanVideo15Pipeline,
+        _hunyuan15,
+        dict(
+            prompt="a fox",
+            negative_prompt="blur",
+            height=16,
+            width=16,
+            num_frames=17,  # 9 latent frames (2x temporal): windows of 5
+            window_frames=5,  # stride 3
+            num_inference_steps=3,
+            output_type="np",
+        ),
+        "frames",
+        "num_videos_per_prompt",
+        # every model call carries the parent's 729 image-embedding and 1,000 + 256 text tokens: about 0.25 s a row
+        slow=True,
     ),
     "ltx": Kind(
         "ltx",
@@ -306,3 +342,8 @@ KINDS = {
     ),
 }
 PANORAMA = ("sd", "sdxl")
+
+
+def kind_params() -> list:
+    """Every kind as a pytest parameter, the heavy ones marked slow (the fast tier stays under its budget)."""
+    return [pytest.param(name, marks=pytest.mark.slow) if kind.slow else name for name, kind in KINDS.items()]

@@ -46,6 +46,10 @@ _FLUX2_KLEIN = Family("panorama", _PIPELINES + "pipeline_cdgs_flux2_klein_panora
                                      "guidance_scale": 4.0})  # fmt: skip
 _FLUX2 = Family("panorama", _PIPELINES + "pipeline_cdgs_flux2_panorama", "CDGSFlux2PanoramaPipeline", "flow-euler",
                 {"height": 1024, "width": 4096, "num_inference_steps": 50, "guidance_scale": 4.0})  # fmt: skip
+_HUNYUAN_VIDEO15 = Family("video", _PIPELINES + "pipeline_cdgs_hunyuan_video15_long_video",
+                          "CDGSHunyuanVideo15LongVideoPipeline", "flow-euler",
+                          {"num_frames": 481, "num_inference_steps": 50, "guidance_scale": None,
+                           "fps": 24})  # guidance None: the checkpoint's guider  # fmt: skip
 
 _LTX = Family("video", _PIPELINES + "pipeline_cdgs_ltx_long_video", "CDGSLTXLongVideoPipeline", "flow-euler",
               {"num_frames": 641, "num_inference_steps": 50, "guidance_scale": 3.0, "fps": 25})  # fmt: skip
@@ -71,6 +75,8 @@ FAMILIES = {
     "CDGSFlux2PanoramaPipeline": _FLUX2,
     "CogVideoXPipeline": _COGVIDEOX,
     "CDGSLongVideoPipeline": _COGVIDEOX,
+    "HunyuanVideo15Pipeline": _HUNYUAN_VIDEO15,
+    "CDGSHunyuanVideo15LongVideoPipeline": _HUNYUAN_VIDEO15,
     "WanPipeline": _WAN,
     "CDGSWanLongVideoPipeline": _WAN,
     "LTXPipeline": _LTX,

@@ -47,6 +47,7 @@ VIDEO_FAMILIES = (
         ("ltx_video_0_9", dict(num_frames=frames, height=480, width=704, num_inference_steps=50))
         for frames in (161, 641)
     ]
+    + [("hunyuan_video15_480p_t2v", dict(num_frames=frames, num_inference_steps=50)) for frames in (121, 481)]
 )
 
 

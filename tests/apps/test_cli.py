@@ -429,6 +429,28 @@ def test_the_cli_picks_the_flux2_dev_pipeline_from_model_index(tmp_path):
     assert Image.open(out / row["file"]).size == (256, 16)
 
 
+@pytest.mark.slow  # the tiny HunyuanVideo 1.5 still carries its parent's 2,000 conditioning tokens per call
+def test_the_cli_picks_the_hunyuan_video15_pipeline_from_model_index(tmp_path):
+    """A saved HunyuanVideo 1.5 folder loads CDGSHunyuanVideo15LongVideoPipeline; no --guidance-scale leaves the
+    checkpoint's guider in charge."""
+    from diffusers import HunyuanVideo15Pipeline
+
+    from cdgs_gen.apps.cli import main
+    from cdgs_gen.apps.cli.loading import FAMILIES
+    from cdgs_gen.testing.tiny_qwen_components import tiny_hunyuan_video15_components
+
+    assert FAMILIES["HunyuanVideo15Pipeline"].cls == "CDGSHunyuanVideo15LongVideoPipeline"
+    model = tmp_path / "hunyuan"
+    HunyuanVideo15Pipeline(**tiny_hunyuan_video15_components()).save_pretrained(model)
+    prompts = _write(tmp_path / "p.txt", "a fox\n")
+    out = tmp_path / "out"
+    flags = ["--device", "cpu", "--height", "16", "--width", "16", "--num-frames", "161"]
+    code = main(["video", "--prompts", str(prompts), "--out", str(out), "--model", str(model), *FAST, *flags])
+    assert code == 0
+    row = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
+    assert row["scheduler"] == "FlowMatchEulerDiscreteScheduler"
+
+
 def test_the_cli_makes_a_long_wan_video_with_wans_defaults(tmp_path):
     from cdgs_gen.apps.cli import main
 

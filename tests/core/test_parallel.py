@@ -85,7 +85,7 @@ def test_every_family_spread_over_two_processes_is_bit_identical_to_one_process(
     done = _launch(2, "--out", tmp_path, worker=FAMILY_WORKER, timeout=600)
     assert done.returncode == 0, done.stderr[-4000:]
     results = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
-    for name in KINDS:
+    for name in (name for name, kind in KINDS.items() if not kind.slow):
         ref = results[0][f"{name}/one"]
         assert torch.equal(results[1][f"{name}/one"]["latents"], ref["latents"]), name  # the same call everywhere
         assert ref["scores"] is not None and ref["evaluations"], name  # the search ran: candidates ranked

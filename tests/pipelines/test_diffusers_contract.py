@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGCutoffCallback, SDXLCFGCutoffCallback
-from pipeline_kinds import KINDS, PANORAMA  # noqa: E402  (tests/ is on the path, as for helpers)
+from pipeline_kinds import KINDS, PANORAMA, kind_params  # noqa: E402  (tests/ is on the path, as for helpers)
 
 from cdgs_gen import CDGSConfig
 
 
-@pytest.fixture(params=list(KINDS))
+@pytest.fixture(params=kind_params())
 def kind(request):
     return KINDS[request.param]
 
@@ -435,6 +435,8 @@ def test_latents_argument_is_the_starting_noise(kind, pipe):
         noise = torch.randn(shape, generator=g) * pipe.scheduler.init_noise_sigma
     elif kind.name == "wan":  # Wan draws (B, C, F, h, w); the long-video latents are (B, F, C, h, w)
         noise = torch.randn((1, pipe.transformer.config.in_channels, 5, 2, 2), generator=g).permute(0, 2, 1, 3, 4)
+    elif kind.name == "hunyuan15":  # HunyuanVideo 1.5 draws (B, C, F, h, w) too: 9 latent frames of 4 x 4
+        noise = torch.randn((1, pipe.vae.config.latent_channels, 9, 4, 4), generator=g).permute(0, 2, 1, 3, 4)
     elif kind.name == "ltx":  # LTX draws (B, C, F, h, w) (then packs it)
         noise = torch.randn((1, pipe.transformer.config.in_channels, 4, 8, 8), generator=g).permute(0, 2, 1, 3, 4)
     elif kind.name in ("flux2klein", "flux2"):  # FLUX.2 draws its noise patchified, (B, 4 C, h / 2, w / 2)

@@ -14,7 +14,7 @@ import logging
 import pytest
 import torch
 from diffusers import FasterCacheConfig, PyramidAttentionBroadcastConfig
-from pipeline_kinds import KINDS
+from pipeline_kinds import KINDS, kind_params
 
 # The parent's __call__ parameters a CDGS pipeline does not take, and why (anything else missing is a failure).
 NOT_OFFERED = {
@@ -45,6 +45,7 @@ NOT_OFFERED = {
     "qwenimage": {"sigmas"},
     "flux2klein": {"sigmas"},
     "flux2": {"sigmas"},
+    "hunyuan15": {"sigmas"},
 }
 # the families whose parent keeps `current_timestep` and supports diffusers' cache hooks on its transformer
 TIMESTEPPED = ("video", "flux", "wan", "ltx", "qwenimage", "flux2klein", "flux2")
@@ -77,7 +78,7 @@ def _interrupted_at(pipe, call, stop_at: int):
     return out, len(calls)
 
 
-@pytest.fixture(params=list(KINDS))
+@pytest.fixture(params=kind_params())
 def kind(request):
     return KINDS[request.param]
 

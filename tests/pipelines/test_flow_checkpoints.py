@@ -32,6 +32,7 @@ COUNTS = [
     ("flux2_klein_base_4b", 3_875_544_576, 4e9),
     ("flux2_klein_9b", 9_078_581_248, 9e9),
     ("flux2_dev", 32_223_281_152, 32e9),  # FLUX.2 [dev]'s "32B"
+    ("hunyuan_video15_480p_t2v", 8_326_608_160, 8.3e9),  # HunyuanVideo 1.5's "8.3B"
 ]
 
 
@@ -126,6 +127,19 @@ def test_flux2_klein_checkpoints_carry_their_distilled_flag_and_take_the_parents
         pipe._guidance_scale = 4.0
         assert pipe.do_classifier_free_guidance is (pipe is base)
     assert (base.vae_scale_factor, base._latent_channels()) == (8, 32)
+
+
+def test_hunyuan_video15_plans_native_clip_windows_and_reads_its_guider():
+    """HunyuanVideo 1.5 480p: 121 frames (31 latent) are one window, the parent's sampler; 481 frames are 7 windows
+    of the native clip at stride 16; the default frame is 480 x 848 (16:9 at the 640 target); the guider's 6.0 is the
+    CFG weight, and a call's guidance_scale overrides it."""
+    pipe = meta_pipeline("hunyuan_video15_480p_t2v")
+    args, config = pipe.resolve_call(prompt="x", num_frames=121)
+    assert (args.window_frames, config.population, args.height, args.width) == (31, 1, 480, 848)
+    rows = {(r["checkpoint"], r["size"].split(" ")[0], r["method"]): r for r in video_plans()}
+    long = rows[("hunyuan_video15_480p_t2v", "481", "cdgs")]
+    assert (long["window"], long["stride"], long["windows"]) == (31, 16, 7)
+    assert pipe._cfg_weight(None) == (True, 6.0) and pipe._cfg_weight(1.0) == (False, 1.0)
 
 
 def test_the_unet_and_cogvideox_families_plan_at_their_real_sizes():

@@ -3,7 +3,7 @@ through no more model evaluations -- on every pipeline; best-of-N stays availabl
 
 import pytest
 import torch
-from pipeline_kinds import KINDS
+from pipeline_kinds import KINDS, kind_params
 
 
 def _native(kind, pipe) -> dict:
@@ -33,7 +33,7 @@ def _counted(model):
     return calls
 
 
-@pytest.fixture(params=list(KINDS))
+@pytest.fixture(params=kind_params())
 def kind(request):
     return KINDS[request.param]
 
