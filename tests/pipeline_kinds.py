@@ -339,6 +339,9 @@ KINDS = {
         ),
         "images",
         "num_images_per_prompt",
+        # every call encodes and attends to 512 text tokens: its contract cases run in the slow tier (the latent
+        # layout they would test is [klein]'s, whose cases run in the fast one)
+        slow=True,
     ),
 }
 PANORAMA = ("sd", "sdxl")
