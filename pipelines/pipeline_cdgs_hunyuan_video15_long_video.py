@@ -78,7 +78,10 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
 
     def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
         sigmas = np.linspace(1.0, 0.0, num_inference_steps + 1)[:-1]  # the parent's
-        flow_schedule(scheduler, num_inference_steps, 1, sigmas, device)
+        # the shift is static on the shipped scheduler; a dynamic one is shifted for one window's tokens
+        s = self.vae_scale_factor_spatial
+        tokens = args.window_frames * (args.height // s) * (args.width // s)
+        flow_schedule(scheduler, num_inference_steps, tokens, sigmas, device)
 
     def _encode_clip(self, clip: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return z * self.vae.config.scaling_factor
