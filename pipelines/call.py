@@ -169,9 +169,9 @@ class CDGSPipelineMixin:
     A subclass sets ``_cdgs_methods`` (the ``method`` values it offers), ``_cdgs_preset`` (the
     :meth:`CDGSConfig.preset` its defaults come from), ``_cdgs_scheduler`` (the scheduler built when the loaded one
     cannot be resampled with) and ``_cdgs_outputs`` (the name of its outputs-per-prompt argument), and implements
-    ``_cdgs_defaults(args)`` (fills the geometry a call left None), ``_check_cdgs(args)`` (its own checks, called
-    from its ``check_inputs``; they only read) and ``_prepare_cdgs(args) -> dict`` (what the call derives once its
-    inputs are checked: ``population`` and the anchors).
+    ``_cdgs_defaults(args)`` (fills the geometry a call left None), ``_check_cdgs(args)`` (its own checks, run
+    by ``check_inputs(cdgs=args)``; they only read) and ``_prepare_cdgs(args) -> dict`` (what the call derives once
+    its inputs are checked: ``population`` and the anchors).
     """
 
     _guidance_offset = 0  # the CFG weight is guidance_scale + this (1 on Z-Image: its guidance is pos + s (pos - neg))
@@ -201,14 +201,13 @@ class CDGSPipelineMixin:
         self._cdgs_defaults(args)
         # the parent's own input errors first (its check_inputs, and what its __call__ checks before any work), as a
         # diffusers user and diffusers' tests expect; then the search's and the composition's
-        names = [n for n in inspect.signature(self.check_inputs).parameters if n != "cdgs"]
-        self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=None)
+        self._parent_check_inputs(args)
         self._check_as_the_parent_call(args)
         config = self._search_config(args)
         if self._cdgs_num_windows(args) == 1:  # nothing to compose: the default is the parent's sampler
             config = config.at_one_window()
             args.num_candidates = config.population
-        self.check_inputs(**{n: getattr(args, n, None) for n in names}, cdgs=args)
+        self.check_inputs(cdgs=args)
         try:
             self._check_schedule_fits(args, config)
         except ValueError as error:
@@ -228,6 +227,43 @@ class CDGSPipelineMixin:
         prepared = self._prepare_cdgs(args)
         search_group = self._search_group(args, prepared["population"])
         return ResolvedCall(**vars(args), **prepared, search_group=search_group), config
+
+    def check_inputs(self, *args, cdgs=None, **kwargs):
+        """The diffusers parent's ``check_inputs``, its signature unchanged; given ``cdgs`` (a call's resolved
+        arguments) the CDGS checks instead: :meth:`_check_cdgs`, the body's and the family's (checks only read)."""
+        if cdgs is not None:
+            return self._check_cdgs(cdgs)
+        parent = getattr(super(), "check_inputs", None)  # Z-Image's parent has none: its __call__ checks
+        if parent is not None:
+            parent(*args, **kwargs)
+
+    def _parent_check_inputs(self, args) -> None:
+        """The parent's ``check_inputs`` on the call's arguments, each by the name the parent gives it."""
+        parent = getattr(super(), "check_inputs", None)
+        if parent is not None:
+            self.check_inputs(**{n: getattr(args, n, None) for n in inspect.signature(parent).parameters})
+
+    def _check_cdgs(self, args) -> None:
+        """The CDGS checks of a call (a body adds its own, a family its own on top, each calling ``super()``)."""
+
+    def _start_call_state(self, args) -> None:
+        """The call state the parents keep on the pipeline (read by their properties, callbacks and cache hooks)."""
+        self._guidance_scale = args.guidance_scale
+        for name in ("attention_kwargs", "joint_attention_kwargs"):  # the family's (its parent's) name for them
+            if hasattr(args, name):
+                setattr(self, f"_{name}", getattr(args, name))
+        self._current_timestep = None
+        self._interrupt = False
+
+    def _check_callback_names(self, args) -> None:
+        """The parents' refusal of step-end callback names they do not offer, in their words (for a family whose
+        parent's ``check_inputs`` does not make it)."""
+        names = args.callback_on_step_end_tensor_inputs or []
+        if any(n not in self._callback_tensor_inputs for n in names):
+            raise ValueError(
+                f"`callback_on_step_end_tensor_inputs` has to be in {self._callback_tensor_inputs}, but found "
+                f"{[n for n in names if n not in self._callback_tensor_inputs]}"
+            )
 
     def _check_as_the_parent_call(self, args) -> None:
         """What the parent's ``__call__`` refuses before any work beyond its ``check_inputs`` (a family with such a
@@ -387,6 +423,14 @@ class CDGSPipelineMixin:
         CFG), computed in the predictor. ``score_scale``: the scores' scale when ``inversion_guidance_scale`` is None
         (default the call's ``guidance_scale``)."""
         caches = ModelCaches(getattr(self, "transformer", None) or getattr(self, "unet", None))
+        family_call = model_call
+
+        def model_call(model_in, t, kw):
+            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
+            # call, the scores' included
+            self._current_timestep = t
+            return family_call(model_in, t, kw)
+
         predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches, scale_at=scale_at)
         g = args.inversion_guidance_scale
         if g == "sampling":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from collections.abc import Callable
 
 import torch
@@ -47,6 +48,11 @@ class RowConditioning:
     """
 
     def __init__(self, tensors: dict, negative: dict | None, num_candidates: int, placement=None):
+        if (
+            negative is not None
+        ):  # one negative prompt for a batch of prompts, as the parents take it: its row repeated
+            rows = {k: v.shape[0] for k, v in tensors.items()}
+            negative = {k: v.expand(rows.get(k, 1), *v.shape[1:]) if len(v) == 1 else v for k, v in negative.items()}
         self.tensors, self.negative = tensors, negative
         self.num_candidates = num_candidates
         self.placement = placement
@@ -260,6 +266,58 @@ def make_cfg_predictor(
         return guided
 
     return predict
+
+
+def _token_rows(embeds, mask) -> tuple[torch.Tensor, torch.Tensor]:
+    """`(N, L, D)` embeds and their `(N, L)` mask (None: every token), or a list of `(L_i, D)` per-prompt embeds
+    (Z-Image's) -> `(N, L, D)` rows zero-padded to the longest and their boolean mask."""
+    if isinstance(embeds, torch.Tensor):
+        full = torch.ones(embeds.shape[:2], dtype=torch.bool, device=embeds.device)
+        return embeds, full if mask is None else mask.bool()
+    longest = max(e.shape[0] for e in embeds)
+    rows = embeds[0].new_zeros(len(embeds), longest, embeds[0].shape[-1])
+    mask = torch.zeros(len(embeds), longest, dtype=torch.bool, device=embeds[0].device)
+    for i, e in enumerate(embeds):
+        rows[i, : e.shape[0]], mask[i, : e.shape[0]] = e, True
+    return rows, mask
+
+
+def masked_text_rows(*texts) -> list[dict]:
+    """Prompt embeddings of their own token lengths as row tensors: each ``(embeds, mask)`` of ``texts`` (see
+    :func:`_token_rows`) -> ``{"prompt_embeds": (N, L, D), "prompt_mask": (N, L)}``, all padded with masked zeros
+    to one length ``L``, so that a CFG pair of two lengths runs as one batch (a text's tokens keep their
+    positions; the padding is masked)."""
+    rows = [_token_rows(embeds, mask) for embeds, mask in texts]
+    length = max(r.shape[1] for r, _ in rows)
+    pad = torch.nn.functional.pad
+    return [
+        {"prompt_embeds": pad(r, (0, 0, 0, length - r.shape[1])), "prompt_mask": pad(m, (0, length - m.shape[1]))}
+        for r, m in rows
+    ]
+
+
+def guider_cfg(guider, guidance_scale: float | None = None) -> tuple[bool, float]:
+    """A diffusers ``ClassifierFreeGuidance`` guider (see :func:`check_cfg_guider`) as the shared predictor's CFG:
+    whether it runs and its weight ``w`` on ``uncond + w (cond - uncond)``, by the guider's rule (off when disabled or
+    at the identity scale; ``use_original_formulation``'s ``cond + s (cond - uncond)`` is ``w = s + 1``).
+    ``guidance_scale`` overrides the guider's scale (None: the guider's)."""
+    scale = float(guider.guidance_scale if guidance_scale is None else guidance_scale)
+    original = bool(guider.use_original_formulation)
+    on = bool(guider._enabled) and not math.isclose(scale, 0.0 if original else 1.0)  # the guider's own test
+    return on, scale + 1 if original else scale
+
+
+def check_cfg_guider(guider) -> None:
+    """The guiders the shared predictor mirrors: ``ClassifierFreeGuidance`` over every step (its rescale is the
+    pipeline's ``guidance_rescale``); another guider, or one that starts or stops part-way, is refused."""
+    from diffusers.guiders import ClassifierFreeGuidance
+
+    start, stop = getattr(guider, "_start", None), getattr(guider, "_stop", None)
+    if type(guider) is not ClassifierFreeGuidance or (start, stop) != (0.0, 1.0):
+        raise ValueError(
+            "`guider` must be a ClassifierFreeGuidance over every step (start 0, stop 1) for the CDGS pipeline, got "
+            f"{type(guider).__name__} (start {start}, stop {stop})."
+        )
 
 
 def prompt_batch_size(prompt, prompt_embeds, placed: bool) -> int:

@@ -77,9 +77,8 @@ class FlowPanoramaMixin(CDGSPanoramaMixin):
     _packed_tokens = False
 
     def _latent_channels(self) -> int:
-        if self._packed_tokens:
-            return self.transformer.config.in_channels // 4  # a packed token holds 2 x 2 latent pixels
-        return super()._latent_channels()
+        # a packed token holds 2 x 2 latent pixels
+        return self.transformer.config.in_channels // (4 if self._packed_tokens else 1)
 
     def _round_size_as_the_parent(self, args) -> None:
         """The packing parents round a height or width that is not a multiple of 16 px down to one, with a
@@ -126,7 +125,13 @@ class FlowPanoramaMixin(CDGSPanoramaMixin):
         flow_schedule(scheduler, num_inference_steps, tokens, sigmas, device, mu=mu)
 
     def _flow_decode(self, z):
-        """The flow VAEs' decode: ``z / scaling_factor + shift_factor``."""
+        """The flow VAEs' decode: ``z / scaling_factor + shift_factor``; a one-frame video VAE's (Qwen-Image's, with
+        ``latents_mean`` / ``latents_std``): ``z * std + mean`` per channel, as frame 0 of a clip."""
         config = self.vae.config
+        if getattr(config, "latents_mean", None) is not None:
+            mean = torch.tensor(config.latents_mean).view(1, -1, 1, 1, 1).to(z.device, self.vae.dtype)
+            inverse_std = 1.0 / torch.tensor(config.latents_std).view(1, -1, 1, 1, 1).to(z.device, self.vae.dtype)
+            clip = z.to(self.vae.dtype).unsqueeze(2) / inverse_std + mean  # the parent's arithmetic
+            return self.vae.decode(clip, return_dict=False)[0][:, :, 0]
         z = z.to(self.vae.dtype) / config.scaling_factor + (config.shift_factor or 0.0)
         return self.vae.decode(z, return_dict=False)[0]

@@ -8,7 +8,7 @@
 * The decode undoes the batch norm, then the VAE decodes (:meth:`_vae_latents`). ``output_type="latent"`` returns
   the body's latent on [dev] (its parent's packed tokens have no panorama equivalent, as on FLUX.1) and the
   de-normalised VAE latent on [klein], as its parent does.
-* The parents' first argument is ``image``, their reference images for editing: refused (see :meth:`_check_flux2`).
+* The parents' first argument is ``image``, their reference images for editing: refused (see :meth:`_check_cdgs`).
 """
 
 from __future__ import annotations
@@ -49,8 +49,10 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
     def _flux2_decode(self, z: torch.Tensor) -> torch.Tensor:
         return self.vae.decode(self._vae_latents(z).to(self.vae.dtype), return_dict=False)[0]
 
-    def _check_flux2(self, cdgs, prompt_embeds) -> None:
-        """FLUX.2's own refusals: reference images, a negative of other tokens than the prompt's."""
+    def _check_cdgs(self, cdgs) -> None:
+        """FLUX.2's own refusals (reference images, a negative of other tokens than the prompt's), then the
+        panorama's."""
+        prompt_embeds = cdgs.prompt_embeds
         if cdgs.image is not None:
             hint = ""
             if isinstance(cdgs.image, str):
@@ -65,7 +67,7 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
                 "`negative_prompt_embeds` must have the tokens and width of `prompt_embeds` (the CFG pair runs as one "
                 f"batch), got {tuple(negative.shape)} against {tuple(prompt_embeds.shape)}."
             )
-        self._check_cdgs(cdgs)
+        super()._check_cdgs(cdgs)
 
     def _flux2_model_call(self, text_ids: torch.Tensor, embeds_guidance: bool = False):
         """The window's transformer call: ``text_ids`` one prompt's `(1, L, 4)` ids (every prompt's are the same);
@@ -73,7 +75,6 @@ class Flux2PanoramaMixin(FlowPanoramaMixin):
         step-end callback may change it."""
 
         def transformer_call(model_in, t, kw):
-            self._current_timestep = t  # what the cache hooks' current_timestep_callback reads
             n = model_in.shape[0]
             patches = self._patchify_latents(model_in)
             embedded = None

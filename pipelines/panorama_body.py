@@ -271,6 +271,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     _latent_multiple = 1
     # ``return_dict=False`` gives the parent's tuple: ``(images, nsfw_content_detected)`` for SD / SDXL
     _tuple_has_nsfw = True
+    # the parent's other prompt arguments (each text encoder's own), placed as ``prompt`` is under a width layout
+    _secondary_prompts: tuple[str, ...] = ()
 
     # -- what a backbone changes (the SD / SDXL UNet's by default) ------------------------------------------------
     def _window_model(self):
@@ -338,6 +340,11 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
     def _check_cdgs(self, args) -> None:
         """The checks both panorama pipelines add to their parent's; each error names the argument and what is
         allowed (the search knobs are checked once, by :class:`CDGSConfig`)."""
+        for name in self._secondary_prompts:
+            other, prompt = getattr(args, name), args.prompt
+            placed = isinstance(other, list) and isinstance(prompt, list) and len(other) == len(prompt)
+            if args.prompt_layout == "width" and other is not None and not placed:
+                raise ValueError(f"with `prompt_layout='width'`, `{name}` must be None or a list as long as `prompt`.")
         negatives = (
             getattr(args, "negative_ip_adapter_image", None),
             getattr(args, "negative_ip_adapter_image_embeds", None),
@@ -410,12 +417,11 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
 
     def _start_panorama(self, args) -> int:
         """The parent's call state (guidance, rescale, clip skip, attention kwargs) and the prompt batch size."""
-        self._guidance_scale = args.guidance_scale
+        self._start_call_state(args)
         self._guidance_rescale = getattr(args, "guidance_rescale", 0.0)
         self._clip_skip = getattr(args, "clip_skip", None)
         self._cross_attention_kwargs = getattr(args, "cross_attention_kwargs", None)
         self._denoising_end = None  # SDXL's; not offered (every window denoises to the end)
-        self._interrupt = False
         return prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
 
     def _placement(self, args):
@@ -431,7 +437,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         model_call: Callable,
         decode: Callable[[torch.Tensor], torch.Tensor],
         latent_dtype: torch.dtype,
-        callback_names: dict[str, str],
+        callback_names: dict[str, str] | None = None,
         use_cfg: bool | None = None,
         cfg_scale: float | None = None,
         scale_at: Callable | None = None,
@@ -441,7 +447,9 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         pipeline passes its own conditioning by name), ``decode`` its VAE decode. ``use_cfg`` / ``cfg_scale`` fix
         classifier-free guidance for the call (FLUX's true CFG) instead of the parent's ``do_classifier_free_guidance``
         and ``guidance_scale`` (which FLUX spends on its guidance embedding); ``scale_at(t)`` is the sampling scale by
-        level where the family's guidance is not the parent's ``guidance_scale`` as it stands (Z-Image's ``s + 1``)."""
+        level where the family's guidance is not the parent's ``guidance_scale`` as it stands (Z-Image's ``s + 1``).
+        ``callback_names``: a step-end callback's names for the row tensors (default ``prompt_embeds`` only)."""
+        callback_names = callback_names or {"prompt_embeds": "prompt_embeds"}
         device = self._execution_device
         self._set_schedule(self.scheduler, args.num_inference_steps, args, device)
         self._num_timesteps = len(self.scheduler.timesteps)
@@ -468,6 +476,7 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         result = self._run_search(
             args, config, predictors, latents, compositor, conditioning, callback_names, generator, guidance, anchors
         )
+        self._current_timestep = None  # as the parents, once the loop is done
         has_nsfw = None
         if args.output_type == "latent":
             image = self._returned_latents(result.latents)

@@ -1,8 +1,8 @@
 """CDGSFlux2KleinPanoramaPipeline: wide panoramas from FLUX.2 [klein] checkpoints (4B / 9B, base and step-distilled)
 by guided search.
 
-Subclasses the living ``Flux2KleinPipeline`` (Qwen3 prompt encoding, LoRA loaders, CPU offload); ``check_inputs``
-and ``__call__`` are the pipeline's. The latent layout is FLUX.2's, shared with [dev]
+Subclasses the living ``Flux2KleinPipeline`` (Qwen3 prompt encoding, LoRA loaders, CPU offload); ``__call__`` is
+the pipeline's. The latent layout is FLUX.2's, shared with [dev]
 (:class:`~cdgs_gen.pipelines.flux2_body.Flux2PanoramaMixin`); what [klein] adds is CFG against the empty prompt (the
 parent's negative), on for ``guidance_scale > 1`` unless the checkpoint is step-distilled (``is_distilled``).
 
@@ -41,23 +41,6 @@ class CDGSFlux2KleinPanoramaPipeline(Flux2PanoramaMixin, Flux2KleinPipeline):
 
     def _returned_latents(self, latents: torch.Tensor) -> torch.Tensor:
         return self._vae_latents(latents)  # the parent returns the de-normalised VAE latent
-
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        prompt_embeds=None,
-        callback_on_step_end_tensor_inputs=None,
-        guidance_scale=None,
-        cdgs=None,
-    ):
-        """The parent's checks, then (given ``cdgs``, the call) the panorama's and FLUX.2's own."""
-        if cdgs is None:
-            return super().check_inputs(
-                prompt, height, width, prompt_embeds, callback_on_step_end_tensor_inputs, guidance_scale
-            )
-        self._check_flux2(cdgs, prompt_embeds)
 
     @torch.no_grad()
     def __call__(
@@ -121,8 +104,6 @@ class CDGSFlux2KleinPanoramaPipeline(Flux2PanoramaMixin, Flux2KleinPipeline):
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)
-        self._attention_kwargs = attention_kwargs
-        self._current_timestep = None
         device = self._execution_device
         encode = dict(
             device=device, max_sequence_length=max_sequence_length, text_encoder_out_layers=text_encoder_out_layers
@@ -132,10 +113,10 @@ class CDGSFlux2KleinPanoramaPipeline(Flux2PanoramaMixin, Flux2KleinPipeline):
         if self.do_classifier_free_guidance:
             empty = [""] * len(prompt) if isinstance(prompt, list) else ""  # the parent's negative prompt
             uncond, _ = self.encode_prompt(prompt=empty, prompt_embeds=negative_prompt_embeds, **encode)
-            negative = {"prompt_embeds": uncond.expand(cond.shape[0], *uncond.shape[1:])}
+            negative = {"prompt_embeds": uncond}  # one row for a batch of prompt embeds: repeated by the rows
         conditioning = RowConditioning({"prompt_embeds": cond}, negative, args.num_candidates)
 
-        output = self._generate_panorama(
+        return self._generate_panorama(
             args,
             config,
             batch_size,
@@ -143,7 +124,4 @@ class CDGSFlux2KleinPanoramaPipeline(Flux2PanoramaMixin, Flux2KleinPipeline):
             model_call=self._flux2_model_call(text_ids[:1]),  # every prompt's ids: (0, 0, 0, token)
             decode=self._flux2_decode,
             latent_dtype=cond.dtype,
-            callback_names={"prompt_embeds": "prompt_embeds"},
         )
-        self._current_timestep = None
-        return output

@@ -1,7 +1,7 @@
 """CDGSFlux2PanoramaPipeline: wide panoramas from FLUX.2 [dev] by guided search.
 
 Subclasses the living ``Flux2Pipeline`` (Mistral Small 3 prompt encoding and its caption upsampling, LoRA loaders,
-CPU offload); ``check_inputs`` and ``__call__`` are the pipeline's. The latent layout is FLUX.2's, shared with
+CPU offload); ``__call__`` is the pipeline's. The latent layout is FLUX.2's, shared with
 [klein] (:class:`~cdgs_gen.pipelines.flux2_body.Flux2PanoramaMixin`); what [dev] adds is its guidance embedding
 (``guidance_scale``, no CFG batch) and its text encoder.
 
@@ -37,14 +37,6 @@ class CDGSFlux2PanoramaPipeline(Flux2PanoramaMixin, Flux2Pipeline):
         >>> out.images[0].save("pano.png")
         ```
     """
-
-    def check_inputs(
-        self, prompt, height, width, prompt_embeds=None, callback_on_step_end_tensor_inputs=None, cdgs=None
-    ):
-        """The parent's checks, then (given ``cdgs``, the call) the panorama's and FLUX.2's own."""
-        if cdgs is None:
-            return super().check_inputs(prompt, height, width, prompt_embeds, callback_on_step_end_tensor_inputs)
-        self._check_flux2(cdgs, prompt_embeds)
 
     @torch.no_grad()
     def __call__(
@@ -110,8 +102,6 @@ class CDGSFlux2PanoramaPipeline(Flux2PanoramaMixin, Flux2Pipeline):
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)
-        self._attention_kwargs = attention_kwargs
-        self._current_timestep = None
         device = self._execution_device
         if caption_upsample_temperature:
             prompt = self.upsample_prompt(prompt, images=None, temperature=caption_upsample_temperature, device=device)
@@ -123,7 +113,7 @@ class CDGSFlux2PanoramaPipeline(Flux2PanoramaMixin, Flux2Pipeline):
             text_encoder_out_layers=text_encoder_out_layers,
         )
         conditioning = RowConditioning({"prompt_embeds": cond}, None, args.num_candidates)
-        output = self._generate_panorama(
+        return self._generate_panorama(
             args,
             config,
             batch_size,
@@ -131,8 +121,5 @@ class CDGSFlux2PanoramaPipeline(Flux2PanoramaMixin, Flux2Pipeline):
             model_call=self._flux2_model_call(text_ids[:1], embeds_guidance=True),
             decode=self._flux2_decode,
             latent_dtype=cond.dtype,
-            callback_names={"prompt_embeds": "prompt_embeds"},
             use_cfg=False,
         )
-        self._current_timestep = None
-        return output

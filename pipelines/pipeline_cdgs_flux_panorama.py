@@ -1,15 +1,12 @@
 """CDGSFluxPanoramaPipeline: coherent wide panoramas from FLUX.1 checkpoints by guided compositional search.
 
 Subclasses the living ``FluxPipeline`` (CLIP + T5 prompt encoding, LoRA loaders, CPU offload, VAE slicing / tiling);
-only ``check_inputs`` and ``__call__`` are overridden and the panorama body is the one the Stable Diffusion pipelines
-share (:class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`). The differences FLUX needs live in a few hooks:
+only ``__call__`` is overridden (``check_inputs`` is the body's: the parent's, then the CDGS checks) and the panorama
+body is the flow-matching one (:class:`~cdgs_gen.pipelines.flow_body.FlowPanoramaMixin`). What FLUX brings:
 
 * the core composes the *unpacked* latent `(B, 16, H / 8, W / 8)`; each window is packed into FLUX's 2 x 2-patch
-  token sequence only for its model call, with window-local ``img_ids`` (rows and columns counted from the window's
-  corner), so every window is a whole image to the model, as a 1024-px FLUX image is;
-* the schedule is FluxPipeline's (sigmas ``linspace(1, 1 / T, T)`` on ``FlowMatchEulerDiscreteScheduler``) with the
-  dynamic shift ``mu`` computed for one *window's* sequence length, the length the model is asked at (the
-  panorama's would shift the schedule for a sequence no model call ever sees);
+  tokens for its model call with window-local ``img_ids``, so every window is a whole image to the model;
+* FluxPipeline's sigmas ``linspace(1, 1 / T, T)``, shifted for one *window's* sequence length (the model's);
 * FLUX.1-dev's distilled guidance is the ``guidance`` embedding (``guidance_scale``, no CFG batch); schnell has none;
   ``true_cfg_scale > 1`` with a ``negative_prompt`` runs true classifier-free guidance, as the parent does;
 * the decode is FLUX's ``z / scaling_factor + shift_factor``.
@@ -48,6 +45,7 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
     _latent_multiple = 2  # 2 x 2 latent pixels packed per token
     _packed_tokens = True
     _linspace_sigmas = True  # FluxPipeline's sigmas
+    _secondary_prompts = ("prompt_2",)
 
     def _check_as_the_parent_call(self, args) -> None:
         """FluxPipeline's ``__call__`` refuses true CFG on prompt and negative embeds of different shapes."""
@@ -63,50 +61,11 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
                 f"`prompt_embeds` {tuple(embeds.shape)} != `negative_prompt_embeds` {tuple(negative_embeds.shape)}."
             )
 
-    def check_inputs(
-        self,
-        prompt,
-        prompt_2,
-        height,
-        width,
-        negative_prompt=None,
-        negative_prompt_2=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        pooled_prompt_embeds=None,
-        negative_pooled_prompt_embeds=None,
-        callback_on_step_end_tensor_inputs=None,
-        max_sequence_length=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's shared ones, ``prompt_2``'s
-        placement and ``true_cfg_scale``."""
-        super().check_inputs(
-            prompt,
-            prompt_2,
-            height,
-            width,
-            negative_prompt,
-            negative_prompt_2,
-            prompt_embeds,
-            negative_prompt_embeds,
-            pooled_prompt_embeds,
-            negative_pooled_prompt_embeds,
-            callback_on_step_end_tensor_inputs,
-            max_sequence_length,
-        )
-        if cdgs is None:
-            return
-        scale = cdgs.true_cfg_scale
+    def _check_cdgs(self, args) -> None:
+        scale = args.true_cfg_scale
         if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not np.isfinite(scale) or scale < 1:
             raise ValueError(f"`true_cfg_scale` must be a finite number >= 1, got {scale!r}.")
-        if (
-            cdgs.prompt_layout == "width"
-            and prompt_2 is not None
-            and not (isinstance(prompt_2, list) and isinstance(prompt, list) and len(prompt_2) == len(prompt))
-        ):
-            raise ValueError("with `prompt_layout='width'`, `prompt_2` must be None or a list as long as `prompt`.")
-        self._check_cdgs(cdgs)
+        super()._check_cdgs(args)
 
     @torch.no_grad()
     def __call__(
@@ -181,46 +140,31 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)
-        self._joint_attention_kwargs = joint_attention_kwargs or {}
-        self._current_timestep = None
         device = self._execution_device
-        lora_scale = self._joint_attention_kwargs.get("scale", None)
         has_negative = negative_prompt is not None or (
             negative_prompt_embeds is not None and negative_pooled_prompt_embeds is not None
         )
         true_cfg = true_cfg_scale > 1 and has_negative
+        lora_scale = (joint_attention_kwargs or {}).get("scale", None)
+        encode = dict(device=device, num_images_per_prompt=1, max_sequence_length=max_sequence_length)
+        encode.update(lora_scale=lora_scale)
         cond, pooled, text_ids = self.encode_prompt(
-            prompt=prompt,
-            prompt_2=prompt_2,
-            prompt_embeds=prompt_embeds,
-            pooled_prompt_embeds=pooled_prompt_embeds,
-            device=device,
-            num_images_per_prompt=1,
-            max_sequence_length=max_sequence_length,
-            lora_scale=lora_scale,
+            prompt, prompt_2, prompt_embeds=prompt_embeds, pooled_prompt_embeds=pooled_prompt_embeds, **encode
         )
-        positive = {"prompt_embeds": cond, "pooled_projections": pooled}
-        negative = None
+        positive, negative = {"prompt_embeds": cond, "pooled_projections": pooled}, None
         if true_cfg:
             uncond, uncond_pooled, _ = self.encode_prompt(
-                prompt=negative_prompt,
-                prompt_2=negative_prompt_2,
+                negative_prompt,
+                negative_prompt_2,
                 prompt_embeds=negative_prompt_embeds,
                 pooled_prompt_embeds=negative_pooled_prompt_embeds,
-                device=device,
-                num_images_per_prompt=1,
-                max_sequence_length=max_sequence_length,
-                lora_scale=lora_scale,
+                **encode,
             )
-            if uncond.shape[0] != cond.shape[0]:  # one negative prompt for a batch of prompts
-                uncond, uncond_pooled = (t.expand(cond.shape[0], *t.shape[1:]) for t in (uncond, uncond_pooled))
             negative = {"prompt_embeds": uncond, "pooled_projections": uncond_pooled}
         conditioning = RowConditioning(positive, negative, args.num_candidates, placement=self._placement(args))
         embeds_guidance = bool(self.transformer.config.guidance_embeds)
 
         def transformer_call(model_in, t, kw):
-            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees this call's level
-            self._current_timestep = t
             n, c, h, w = model_in.shape
             packed = self._pack_latents(model_in, n, c, h, w)
             # window-local positions: the window is a whole image to the model
@@ -237,13 +181,13 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
                 encoder_hidden_states=kw["prompt_embeds"],
                 txt_ids=text_ids,
                 img_ids=img_ids,
-                joint_attention_kwargs=self._joint_attention_kwargs,
+                joint_attention_kwargs=self.joint_attention_kwargs,
                 return_dict=False,
             )[0]
             f = self.vae_scale_factor
             return self._unpack_latents(out, h * f, w * f, f)
 
-        output = self._generate_panorama(
+        return self._generate_panorama(
             args,
             config,
             batch_size,
@@ -251,9 +195,6 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
             model_call=transformer_call,
             decode=self._flow_decode,
             latent_dtype=cond.dtype,
-            callback_names={"prompt_embeds": "prompt_embeds"},
             use_cfg=true_cfg,
             cfg_scale=float(true_cfg_scale) if true_cfg else None,
         )
-        self._current_timestep = None  # as the parent, once the loop is done
-        return output

@@ -1,19 +1,12 @@
 """CDGSHunyuanVideo15LongVideoPipeline: long videos from HunyuanVideo 1.5 by temporal composition with guided search.
 
 Subclasses the living ``HunyuanVideo15Pipeline`` (Qwen2.5-VL and ByT5 prompt encoding, the causal 16x VAE, CPU
-offload); ``check_inputs`` and ``__call__`` are the pipeline's and the long-video body is the one CogVideoX, Wan and
-LTX-Video run (:class:`~cdgs_gen.pipelines.video_body.CDGSVideoMixin`). What HunyuanVideo 1.5 brings:
-
-* its transformer takes the latent with its (zero) image-condition latent and mask beside it (``2 C + 1``
-  channels) and zero image embeddings, as the parent's text-to-video call gives them, and four text tensors: the
-  MLLM's and the glyph (ByT5) embeddings with their masks; each window gets them by row;
-* its guidance is a ``guider`` component (``ClassifierFreeGuidance``): its scale, formulation and rescale are read
-  from it, and ``guidance_scale`` (an argument the parent does not have) overrides its scale for one call; the CFG
-  pair runs as one batch;
-* the schedule is the parent's sigmas ``linspace(1, 0, T + 1)[:-1]`` on the static shift of its scheduler; latents are
-  ``z * scaling_factor`` both ways; the window is the native 121-frame clip (31 latent frames).
-
-Absolute imports only.
+offload); ``__call__`` is the pipeline's, on the long-video body (``video_body.CDGSVideoMixin``). What HunyuanVideo 1.5
+brings: the latent with its zero image condition and mask beside it (2C + 1 channels) and zero image embeddings, as the
+parent's text-to-video call gives them, and four text tensors (the MLLM's and the glyph ByT5's embeddings, with masks),
+by row; its guidance is the ``guider`` component's (``ClassifierFreeGuidance``: scale, formulation, rescale),
+``guidance_scale`` overriding its scale for one call; the parent's sigmas ``linspace(1, 0, T + 1)[:-1]``; latents ``z *
+scaling_factor`` both ways; the native 121-frame window. Absolute imports only.
 """
 
 from __future__ import annotations
@@ -23,11 +16,9 @@ from typing import Any
 import numpy as np
 import torch
 from diffusers import HunyuanVideo15Pipeline
-from diffusers.guiders import ClassifierFreeGuidance
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.call import candidate_generators
-from cdgs_gen.pipelines.conditioning import prompt_batch_size
+from cdgs_gen.pipelines.conditioning import check_cfg_guider, guider_cfg
 from cdgs_gen.pipelines.flow_body import flow_schedule
 from cdgs_gen.pipelines.video_body import CDGSLongVideoPipelineOutput, CDGSVideoMixin
 
@@ -50,6 +41,8 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
     """
 
     _cdgs_scheduler = "flow-euler"
+    _native_frames = HUNYUAN_NATIVE_FRAMES
+    _channels_first_noise = True
     _callback_tensor_inputs = ["latents", "prompt_embeds", "negative_prompt_embeds"]
     _guidance_scale_optional = True  # None: the guider's scale
 
@@ -64,24 +57,15 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
     def _latent_channels(self) -> int:
         return self.vae.config.latent_channels
 
-    def _temporal_patch(self) -> int | None:
-        p_t = int(self.transformer.config.patch_size_t)
-        return None if p_t == 1 else p_t
-
     def _default_size(self) -> tuple[int, int]:
         return self.video_processor.calculate_default_height_width(
             self.default_aspect_ratio[1], self.default_aspect_ratio[0], self.target_size
         )
 
-    def native_latent_frames(self) -> int:
-        return (HUNYUAN_NATIVE_FRAMES - 1) // self.vae_scale_factor_temporal + 1
-
     def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
         sigmas = np.linspace(1.0, 0.0, num_inference_steps + 1)[:-1]  # the parent's
         # the shift is static on the shipped scheduler; a dynamic one is shifted for one window's tokens
-        s = self.vae_scale_factor_spatial
-        tokens = args.window_frames * (args.height // s) * (args.width // s)
-        flow_schedule(scheduler, num_inference_steps, tokens, sigmas, device)
+        flow_schedule(scheduler, num_inference_steps, self._window_positions(args), sigmas, device)
 
     def _encode_clip(self, clip: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return z * self.vae.config.scaling_factor
@@ -90,58 +74,11 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
         z = z.permute(0, 2, 1, 3, 4).to(self.vae.dtype) / self.vae.config.scaling_factor  # (B, C, F, h, w)
         return self.vae.decode(z, return_dict=False)[0]
 
-    def _initial_latents(self, population: int, num_frames: int, args, dtype, device, generator, latents=None):
-        if latents is not None:
-            return latents.to(device=device, dtype=dtype)
-        noise = self.prepare_latents(
-            population, self._latent_channels(), args.height, args.width, num_frames, dtype, device, generator
-        )
-        return noise.permute(0, 2, 1, 3, 4)
-
-    def _cfg_weight(self, guidance_scale: float | None) -> tuple[bool, float]:
-        """Whether CFG runs and its weight on ``uncond + w (cond - uncond)``: the guider's rule (off when disabled or
-        at the identity scale; ``use_original_formulation``'s ``cond + s (cond - uncond)`` is ``w = s + 1``)."""
-        g = self.guider
-        scale = float(g.guidance_scale if guidance_scale is None else guidance_scale)
-        original = bool(g.use_original_formulation)
-        on = bool(g._enabled) and not np.isclose(scale, 0.0 if original else 1.0)
-        return on, scale + 1 if original else scale
-
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        negative_prompt=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        prompt_embeds_mask=None,
-        negative_prompt_embeds_mask=None,
-        prompt_embeds_2=None,
-        prompt_embeds_mask_2=None,
-        negative_prompt_embeds_2=None,
-        negative_prompt_embeds_mask_2=None,
-        callback_on_step_end_tensor_inputs=None,
-        cdgs=None,
-    ):
-        """The parent's checks, then (given ``cdgs``, the call) the callback names, the guider and the long video's."""
-        if cdgs is None:
-            texts = (prompt_embeds, negative_prompt_embeds, prompt_embeds_mask, negative_prompt_embeds_mask)
-            seconds = (prompt_embeds_2, prompt_embeds_mask_2, negative_prompt_embeds_2, negative_prompt_embeds_mask_2)
-            return super().check_inputs(prompt, height, width, negative_prompt, *texts, *seconds)
-        names = callback_on_step_end_tensor_inputs or []
-        if any(n not in self._callback_tensor_inputs for n in names):
-            raise ValueError(
-                f"`callback_on_step_end_tensor_inputs` has to be in {self._callback_tensor_inputs}, but found "
-                f"{[n for n in names if n not in self._callback_tensor_inputs]}"
-            )
-        g = self.guider
-        if type(g) is not ClassifierFreeGuidance or (g._start, g._stop) != (0.0, 1.0):
-            raise ValueError(
-                "`guider` must be a ClassifierFreeGuidance over every step (start 0, stop 1) for the CDGS pipeline, "
-                f"got {type(g).__name__} (start {getattr(g, '_start', None)}, stop {getattr(g, '_stop', None)})."
-            )
-        self._check_cdgs(cdgs)
+    def _check_cdgs(self, args) -> None:
+        """The callback names and the guider (what the parent's ``__call__`` does not check), then the long video's."""
+        self._check_callback_names(args)
+        check_cfg_guider(self.guider)
+        super()._check_cdgs(args)
 
     @torch.no_grad()
     def __call__(
@@ -196,49 +133,40 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
         callback_on_prune=None,
     ):
         r"""Generates long HunyuanVideo 1.5 videos (continuing ``video``, from ``image``, through ``keyframes``, or
-        streamed).
-
-        Arguments are those of ``HunyuanVideo15Pipeline`` (``sigmas`` is not offered) plus the long-video ones of
-        ``CDGSLongVideoPipeline.__call__``, the step-end callbacks and ``guidance_scale`` (None: the ``guider``'s
-        scale; a number: that scale for this call). ``num_frames`` is any 4k+1 (default 481, four native clips); the
-        window is the native clip (121 frames = 31 latent frames), the stride half of it; height / width default to
-        the parent's (16:9 at the transformer's target size). ``latents`` and the latents a step-end callback sees are
-        `(batch * num_candidates, F_latent, C, h, w)`.
+        streamed). Arguments are those of ``HunyuanVideo15Pipeline`` (``sigmas`` is not offered) plus the long-video
+        ones of ``CDGSLongVideoPipeline.__call__``, the step-end callbacks and ``guidance_scale`` (None: the
+        ``guider``'s scale; a number: that scale for this call). ``num_frames`` is any 4k+1 (default 481, four native
+        clips); the window is the native clip (121 frames = 31 latent frames), the stride half of it; height / width
+        default to the parent's (16:9 at the transformer's target size). ``latents`` and the latents a step-end
+        callback sees are `(batch * num_candidates, F_latent, C, h, w)`.
 
         Returns:
             :class:`~cdgs_gen.pipelines.video_body.CDGSLongVideoPipelineOutput`, or ``(frames,)`` when
             ``return_dict=False`` (as the parent).
         """
         args, config = self._begin_call(locals())
-        do_cfg, weight = self._cfg_weight(guidance_scale)
+        device = self._start_video(args)
+        do_cfg, weight = guider_cfg(self.guider, guidance_scale)
         self._guidance_scale = weight
-        self._attention_kwargs = attention_kwargs
-        self._current_timestep = None
-        self._interrupt = False
-        batch_size = prompt_batch_size(prompt, prompt_embeds, prompt_layout == "time")
-        generator = candidate_generators(generator, batch_size, num_videos_per_prompt, args.num_candidates)
-        device = self._execution_device
         # the rows the encoder makes: one per prompt (a prompt schedule's included) or per given embedding
         rows = len(prompt) if isinstance(prompt, list) else 1 if prompt_embeds is None else prompt_embeds.shape[0]
         encode = dict(device=device, dtype=self.transformer.dtype, batch_size=rows, num_videos_per_prompt=1)
-        texts = dict(prompt_embeds=prompt_embeds, prompt_embeds_mask=prompt_embeds_mask)
-        texts.update(prompt_embeds_2=prompt_embeds_2, prompt_embeds_mask_2=prompt_embeds_mask_2)
-        cond = dict(zip(TEXT_KEYS, self.encode_prompt(prompt, **encode, **texts)))
+        given = ("prompt_embeds", "prompt_embeds_mask", "prompt_embeds_2", "prompt_embeds_mask_2")
+
+        def encoded(text, *embeds):  # the four text tensors by row, as the encoder returns them
+            return dict(zip(TEXT_KEYS, self.encode_prompt(text, **encode, **dict(zip(given, embeds)))))
+
+        cond = encoded(prompt, prompt_embeds, prompt_embeds_mask, prompt_embeds_2, prompt_embeds_mask_2)
         uncond = None
-        if do_cfg:
-            negatives = dict(prompt_embeds=negative_prompt_embeds, prompt_embeds_mask=negative_prompt_embeds_mask)
-            negatives.update(
-                prompt_embeds_2=negative_prompt_embeds_2, prompt_embeds_mask_2=negative_prompt_embeds_mask_2
-            )
-            if isinstance(negative_prompt, str):  # one negative prompt for every prompt
-                negative_prompt = [negative_prompt] * rows
-            uncond = dict(zip(TEXT_KEYS, self.encode_prompt(negative_prompt, **encode, **negatives)))
+        if do_cfg:  # one negative prompt for every prompt, or one each
+            negative = [negative_prompt] * rows if isinstance(negative_prompt, str) else negative_prompt
+            negatives = (negative_prompt_embeds, negative_prompt_embeds_mask, negative_prompt_embeds_2)
+            uncond = encoded(negative, *negatives, negative_prompt_embeds_mask_2)
         image_embeds = torch.zeros(
             1, self.vision_num_semantic_tokens, self.vision_states_dim, dtype=self.transformer.dtype, device=device
         )
 
         def transformer_call(model_in, t, kw):
-            self._current_timestep = t
             hidden = model_in.permute(0, 2, 1, 3, 4).to(self.transformer.dtype)  # (N, C, F, h, w)
             n, _, f, h, w = hidden.shape
             condition = hidden.new_zeros(n, hidden.shape[1] + 1, f, h, w)  # the t2v call's image latent and mask
@@ -260,9 +188,6 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
             config,
             cond,
             uncond,
-            generator,
-            device,
             model_call=transformer_call,
-            scale_at=lambda t: self._guidance_scale,
             cfg_scale=weight,
         )

@@ -1,7 +1,7 @@
 """CDGSLongVideoPipeline: long, subject-consistent videos from CogVideoX by temporal composition with guided search.
 
 Subclasses the living ``CogVideoXPipeline`` (T5 prompt encoding, the causal VAE, LoRA loading, CPU offload); only
-``check_inputs`` and ``__call__`` are overridden and the denoising is the domain-agnostic core. Windows run along
+``__call__`` is overridden and the denoising is the domain-agnostic core. Windows run along
 the latent frames; each window is a native-length clip that sees positions 0..L-1, as in training (2B: sin-cos
 positions recomputed by the patch embedding for the window; 5B / 1.5: rotary embeddings built once for the window).
 
@@ -20,8 +20,6 @@ import torch
 from diffusers import CogVideoXPipeline
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.call import candidate_generators
-from cdgs_gen.pipelines.conditioning import prompt_batch_size
 from cdgs_gen.pipelines.video_body import (  # noqa: F401  (the output class and the CFG rule: public names here)
     CDGSLongVideoPipelineOutput,
     CDGSVideoMixin,
@@ -41,31 +39,6 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         >>> export_to_video(out.frames[0], "long.mp4", fps=8)
         ```
     """
-
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        negative_prompt,
-        callback_on_step_end_tensor_inputs,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the long video's: 4k+1 frames, windows
-        that fit, layout, first-latent weight, scheduler."""
-        super().check_inputs(
-            prompt,
-            height,
-            width,
-            negative_prompt,
-            callback_on_step_end_tensor_inputs,
-            prompt_embeds,
-            negative_prompt_embeds,
-        )
-        if cdgs is not None:
-            self._check_cdgs(cdgs)
 
     @torch.no_grad()
     def __call__(
@@ -175,27 +148,11 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             :class:`CDGSLongVideoPipelineOutput`, or ``(frames,)`` when ``return_dict=False`` (as the parent).
         """
         args, config = self._begin_call(locals())
-        num_candidates = args.num_candidates
-        self._guidance_scale = guidance_scale
-        self._attention_kwargs = attention_kwargs
-        self._current_timestep = None
-        self._interrupt = False
-
-        time_layout = prompt_layout == "time"
-        batch_size = prompt_batch_size(prompt, prompt_embeds, time_layout)
-        generator = candidate_generators(generator, batch_size, num_videos_per_prompt, num_candidates)
-        device = self._execution_device
+        device = self._start_video(args)
         do_cfg = guidance_scale > 1.0
-        cond, uncond = self.encode_prompt(
-            prompt,
-            negative_prompt,
-            do_cfg,
-            num_videos_per_prompt=1,
-            prompt_embeds=prompt_embeds,
-            negative_prompt_embeds=negative_prompt_embeds,
-            max_sequence_length=max_sequence_length,
-            device=device,
-        )
+        given = dict(prompt_embeds=prompt_embeds, negative_prompt_embeds=negative_prompt_embeds, device=device)
+        given["max_sequence_length"] = max_sequence_length
+        cond, uncond = self.encode_prompt(prompt, negative_prompt, do_cfg, num_videos_per_prompt=1, **given)
         window, cfg = args.window_frames, self.transformer.config
         rotary = (
             self._prepare_rotary_positional_embeddings(args.height, args.width, window, device)
@@ -204,9 +161,6 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         )
 
         def transformer_call(model_in, t, kw):
-            # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
-            # call, the curvature scores' included
-            self._current_timestep = t
             model_in = model_in.to(self.transformer.dtype)
             timestep = torch.as_tensor(t, device=model_in.device).expand(model_in.shape[0])
             return self.transformer(
@@ -236,8 +190,6 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             config,
             cond,
             uncond if do_cfg else None,
-            generator,
-            device,
             model_call=transformer_call,
             scale_at=scale_at,
             step_scale=step_scale,

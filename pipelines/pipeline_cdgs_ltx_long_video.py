@@ -1,22 +1,20 @@
 """CDGSLTXLongVideoPipeline: long videos from LTX-Video by temporal composition with guided search.
 
 Subclasses the living ``LTXPipeline`` (T5 prompt encoding with attention masks, the LTX VAE, LoRA loading, CPU
-offload); only ``check_inputs`` and ``__call__`` are overridden and the long-video body is the one every long-video
-pipeline shares (:class:`~cdgs_gen.pipelines.video_body.CDGSVideoMixin`). What LTX changes lives in the body's hooks:
+offload); only ``__call__`` is overridden, on the long-video body
+(:class:`~cdgs_gen.pipelines.video_body.CDGSVideoMixin`). What LTX brings:
 
-* windows run along the latent frames of LTX's VAE (8x temporal, 32x spatial: 8k+1 pixel frames); the body keeps
-  `(B, F, C, h, w)` latents and each window is packed into LTX's token sequence only for its call, with the
-  window's own ``num_frames`` / ``height`` / ``width`` for the transformer's rotary positions (positions 0..L-1 of a
+* windows along the latent frames of LTX's VAE (8x temporal, 32x spatial: 8k+1 pixel frames), each packed into LTX's
+  tokens for its call with the window's own ``num_frames`` / ``height`` / ``width`` (rotary positions 0..L-1 of a
   native clip) and the parent's ``rope_interpolation_scale`` (temporal compression / ``frame_rate``);
-* the schedule is LTXPipeline's (sigmas ``linspace(1, 1 / T, T)``, the dynamic shift of one window's sequence
-  length: the length the model sees);
-* latents are normalised with the VAE's ``latents_mean`` / ``latents_std`` and scaling factor both ways; a
-  timestep-conditioned VAE (LTX 0.9.1+) decodes at ``decode_timestep`` with ``decode_noise_scale`` noise, as the
-  parent does (the noise from a generator seeded 0: the same for every output);
-* CFG with ``guidance_rescale`` as the parent, the attention masks per row.
+* LTXPipeline's sigmas ``linspace(1, 1 / T, T)``, shifted for one window's sequence length (the model's);
+* latents normalised with the VAE's ``latents_mean`` / ``latents_std`` and scaling factor both ways; a
+  timestep-conditioned VAE (LTX 0.9.1+) decodes at ``decode_timestep`` with ``decode_noise_scale`` noise from a
+  generator seeded 0, as the parent;
+* CFG with ``guidance_rescale`` as the parent, the attention masks per row; no prompt schedule
+  (``prompt_layout="time"``): LTX's attention masks cannot be interpolated between prompts.
 
-``prompt_layout="time"`` (a prompt schedule) is not offered: its embeddings are interpolated between prompts, and
-LTX's attention masks cannot be. Absolute imports only.
+Absolute imports only.
 """
 
 from __future__ import annotations
@@ -29,8 +27,6 @@ from diffusers import LTXPipeline
 from diffusers.utils.torch_utils import randn_tensor
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.call import candidate_generators
-from cdgs_gen.pipelines.conditioning import prompt_batch_size
 from cdgs_gen.pipelines.flow_body import flow_schedule
 from cdgs_gen.pipelines.video_body import CDGSLongVideoPipelineOutput, CDGSVideoMixin
 
@@ -51,6 +47,7 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
     """
 
     _cdgs_scheduler = "flow-euler"
+    _native_frames = LTX_NATIVE_FRAMES
     _batch_prompts_only = (
         "for LTX-Video: a prompt schedule interpolates embeddings between prompts, and LTX's attention masks cannot "
         "be interpolated."
@@ -65,22 +62,12 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
     def vae_scale_factor_spatial(self) -> int:
         return self.vae_spatial_compression_ratio
 
-    def _temporal_patch(self) -> int | None:
-        p_t = int(self.transformer.config.patch_size_t)
-        return None if p_t == 1 else p_t
-
     def _default_size(self) -> tuple[int, int]:
         return 512, 704  # LTXPipeline's defaults
 
-    def native_latent_frames(self) -> int:
-        return (LTX_NATIVE_FRAMES - 1) // self.vae_scale_factor_temporal + 1
-
     def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
-        s = self.vae_scale_factor_spatial
-        height, width = (args.height or 512) // s, (args.width or 704) // s
-        window = args.window_frames if isinstance(args.window_frames, int) else self.native_latent_frames()
-        sigmas = np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)
-        flow_schedule(scheduler, num_inference_steps, window * height * width, sigmas, device)
+        sigmas = np.linspace(1.0, 1 / num_inference_steps, num_inference_steps)  # the parent's, shifted per window
+        flow_schedule(scheduler, num_inference_steps, self._window_positions(args), sigmas, device)
 
     def _encode_clip(self, clip: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self._normalize_latents(z, self.vae.latents_mean, self.vae.latents_std, self.vae.config.scaling_factor)
@@ -90,10 +77,8 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
         z = self._denormalize_latents(z, self.vae.latents_mean, self.vae.latents_std, self.vae.config.scaling_factor)
         timestep = None
         if self.vae.config.timestep_conditioning:
-            generator = torch.Generator(device=z.device).manual_seed(0)
-            noise = randn_tensor(z.shape, generator=generator, device=z.device, dtype=z.dtype)
-            scale = self._decode_noise_scale
-            z = (1 - scale) * z + scale * noise
+            noise = randn_tensor(z.shape, torch.Generator(device=z.device).manual_seed(0), z.device, z.dtype)
+            z = (1 - self._decode_noise_scale) * z + self._decode_noise_scale * noise  # seeded 0, as the parent
             timestep = torch.full((z.shape[0],), self._decode_timestep, device=z.device, dtype=z.dtype)
         return self.vae.decode(z.to(self.vae.dtype), timestep, return_dict=False)[0]
 
@@ -106,36 +91,12 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
         # the parent draws this unpacked float32 noise, then packs it
         return randn_tensor(shape, generator=generator, device=device, dtype=torch.float32).permute(0, 2, 1, 3, 4)
 
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        callback_on_step_end_tensor_inputs=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        prompt_attention_mask=None,
-        negative_prompt_attention_mask=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the long video's shared ones."""
-        super().check_inputs(
-            prompt,
-            height,
-            width,
-            callback_on_step_end_tensor_inputs,
-            prompt_embeds,
-            negative_prompt_embeds,
-            prompt_attention_mask,
-            negative_prompt_attention_mask,
-        )
-        if cdgs is None:
-            return
+    def _check_cdgs(self, args) -> None:
         for name in ("decode_timestep", "decode_noise_scale"):
-            value = getattr(cdgs, name)
+            value = getattr(args, name)
             if value is not None and not (isinstance(value, (int, float)) and 0 <= value <= 1):
                 raise ValueError(f"`{name}` must be a number in [0, 1] (one for every output), got {value!r}.")
-        self._check_cdgs(cdgs)
+        super()._check_cdgs(args)
 
     @torch.no_grad()
     def __call__(
@@ -204,48 +165,28 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
             ``return_dict=False`` (as the parent).
         """
         args, config = self._begin_call(locals())
-        self._guidance_scale = guidance_scale
+        device = self._start_video(args)
         self._guidance_rescale = guidance_rescale
-        self._attention_kwargs = attention_kwargs
-        self._current_timestep = None
-        self._interrupt = False
         self._decode_timestep = float(decode_timestep)
         self._decode_noise_scale = float(decode_timestep if decode_noise_scale is None else decode_noise_scale)
-
-        batch_size = prompt_batch_size(prompt, prompt_embeds, False)
-        generator = candidate_generators(generator, batch_size, num_videos_per_prompt, args.num_candidates)
-        device = self._execution_device
-        cond, cond_mask, uncond, uncond_mask = self.encode_prompt(
-            prompt=prompt,
-            negative_prompt=negative_prompt,
-            do_classifier_free_guidance=self.do_classifier_free_guidance,
-            num_videos_per_prompt=1,
-            prompt_embeds=prompt_embeds,
-            negative_prompt_embeds=negative_prompt_embeds,
-            prompt_attention_mask=prompt_attention_mask,
-            negative_prompt_attention_mask=negative_prompt_attention_mask,
-            max_sequence_length=max_sequence_length,
-            device=device,
-        )
+        given = dict(prompt_embeds=prompt_embeds, negative_prompt_embeds=negative_prompt_embeds, device=device)
+        given.update(prompt_attention_mask=prompt_attention_mask, max_sequence_length=max_sequence_length)
+        given["negative_prompt_attention_mask"] = negative_prompt_attention_mask
+        cfg = self.do_classifier_free_guidance
+        cond, cond_mask, uncond, uncond_mask = self.encode_prompt(prompt, negative_prompt, cfg, 1, **given)
         positive = {"prompt_embeds": cond, "prompt_attention_mask": cond_mask}
         negative = {"prompt_embeds": uncond, "prompt_attention_mask": uncond_mask}
         p, p_t = self.transformer_spatial_patch_size, self.transformer_temporal_patch_size
-        rope_interpolation_scale = (
-            self.vae_temporal_compression_ratio / frame_rate,
-            self.vae_spatial_compression_ratio,
-            self.vae_spatial_compression_ratio,
-        )
+        spatial = self.vae_spatial_compression_ratio
+        rope_interpolation_scale = (self.vae_temporal_compression_ratio / frame_rate, spatial, spatial)
 
         def transformer_call(model_in, t, kw):
-            self._current_timestep = t
             hidden = model_in.permute(0, 2, 1, 3, 4)  # (N, C, F, h, w)
             n, _, f, h, w = hidden.shape
-            packed = self._pack_latents(hidden, p, p_t).to(kw["prompt_embeds"].dtype)
-            timestep = torch.as_tensor(t, device=hidden.device).expand(n)
             out = self.transformer(
-                hidden_states=packed,
+                hidden_states=self._pack_latents(hidden, p, p_t).to(kw["prompt_embeds"].dtype),
                 encoder_hidden_states=kw["prompt_embeds"],
-                timestep=timestep,
+                timestep=torch.as_tensor(t, device=hidden.device).expand(n),
                 encoder_attention_mask=kw["prompt_attention_mask"],
                 num_frames=f // p_t,
                 height=h // p,
@@ -256,12 +197,4 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
             )[0].float()
             return self._unpack_latents(out, f // p_t, h // p, w // p, p, p_t).permute(0, 2, 1, 3, 4)
 
-        return self._generate_video(
-            args,
-            config,
-            positive,
-            negative if self.do_classifier_free_guidance else None,
-            generator,
-            device,
-            model_call=transformer_call,
-        )
+        return self._generate_video(args, config, positive, negative if cfg else None, model_call=transformer_call)

@@ -1,10 +1,11 @@
 """CDGSPanoramaPipeline: coherent wide panoramas from Stable Diffusion 1.x / 2.x by guided compositional search.
 
 Subclasses the living ``StableDiffusionPipeline`` and inherits its prompt encoding, latent preparation, VAE,
-safety checker, LoRA / textual-inversion loaders, CPU offload and VAE slicing / tiling; only ``check_inputs`` and
-``__call__`` are overridden. The panorama body shared with the SDXL sibling is
-:class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`, and the denoising is the domain-agnostic core
-(:func:`cdgs_gen.guided_search`). Absolute imports only, so the file also loads as a diffusers ``custom_pipeline``.
+safety checker, LoRA / textual-inversion loaders, CPU offload and VAE slicing / tiling; only ``__call__`` is
+overridden (``check_inputs`` is the body's: the parent's checks, then the CDGS ones). The panorama body shared with
+the SDXL sibling is :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`, and the denoising is the
+domain-agnostic core (:func:`cdgs_gen.guided_search`). Absolute imports only, so the file also loads as a diffusers
+``custom_pipeline``.
 """
 
 from __future__ import annotations
@@ -32,37 +33,6 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         >>> out.images[0].save("pano.png")
         ```
     """
-
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        callback_steps,
-        negative_prompt=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        ip_adapter_image=None,
-        ip_adapter_image_embeds=None,
-        callback_on_step_end_tensor_inputs=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's: sizes on the latent grid,
-        windows that fit, layout, decode and SyncDiffusion settings."""
-        super().check_inputs(
-            prompt,
-            height,
-            width,
-            callback_steps,
-            negative_prompt,
-            prompt_embeds,
-            negative_prompt_embeds,
-            ip_adapter_image,
-            ip_adapter_image_embeds,
-            callback_on_step_end_tensor_inputs,
-        )
-        if cdgs is not None:
-            self._check_cdgs(cdgs)
 
     @torch.no_grad()
     def __call__(

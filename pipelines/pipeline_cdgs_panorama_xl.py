@@ -1,7 +1,7 @@
 """CDGSPanoramaXLPipeline: coherent wide panoramas from SDXL checkpoints by guided compositional search.
 
 Subclasses the living ``StableDiffusionXLPipeline`` (two text encoders, pooled embeddings, LoRA loaders, CPU
-offload, VAE upcasting); only ``check_inputs`` and ``__call__`` are overridden and the panorama body is shared with
+offload, VAE upcasting); only ``__call__`` is overridden and the panorama body is shared with
 :class:`~cdgs_gen.pipelines.pipeline_cdgs_panorama.CDGSPanoramaPipeline` through
 :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaMixin`. Each window gets SDXL's added conditioning (pooled
 text embeds and size / crop time ids) for its own size: a window is a whole 1024-px image to the model. Absolute
@@ -33,51 +33,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         ```
     """
 
-    def check_inputs(
-        self,
-        prompt,
-        prompt_2,
-        height,
-        width,
-        callback_steps,
-        negative_prompt=None,
-        negative_prompt_2=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        pooled_prompt_embeds=None,
-        negative_pooled_prompt_embeds=None,
-        ip_adapter_image=None,
-        ip_adapter_image_embeds=None,
-        callback_on_step_end_tensor_inputs=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's, shared with the SD
-        pipeline, and ``prompt_2``'s placement."""
-        super().check_inputs(
-            prompt,
-            prompt_2,
-            height,
-            width,
-            callback_steps,
-            negative_prompt,
-            negative_prompt_2,
-            prompt_embeds,
-            negative_prompt_embeds,
-            pooled_prompt_embeds,
-            negative_pooled_prompt_embeds,
-            ip_adapter_image,
-            ip_adapter_image_embeds,
-            callback_on_step_end_tensor_inputs,
-        )
-        if cdgs is None:
-            return
-        if (
-            cdgs.prompt_layout == "width"
-            and prompt_2 is not None
-            and not (isinstance(prompt_2, list) and isinstance(prompt, list) and len(prompt_2) == len(prompt))
-        ):
-            raise ValueError("with `prompt_layout='width'`, `prompt_2` must be None or a list as long as `prompt`.")
-        self._check_cdgs(cdgs)
+    _secondary_prompts = ("prompt_2",)
 
     @torch.no_grad()
     def __call__(

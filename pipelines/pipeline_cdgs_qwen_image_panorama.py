@@ -1,17 +1,16 @@
 """CDGSQwenImagePanoramaPipeline: wide panoramas from Qwen-Image checkpoints by guided search.
 
 Subclasses the living ``QwenImagePipeline`` (Qwen2.5-VL prompt encoding, LoRA loaders, CPU offload, VAE tiling);
-``check_inputs`` and ``__call__`` are the pipeline's, and the panorama body is the one FLUX.1, SD3 and Z-Image share
-(:class:`~cdgs_gen.pipelines.flow_body.FlowPanoramaMixin`). What Qwen-Image brings:
+``__call__`` is the pipeline's, on the flow panorama body (:class:`~cdgs_gen.pipelines.flow_body.FlowPanoramaMixin`).
+What Qwen-Image brings:
 
-* FLUX's layout: 2 x 2 latent px packed per token, the noise drawn unpacked, sizes off the 16-px grid rounded down
-  with the parent's warning; each window is packed for its call with window-local ``img_shapes``, so every window
-  is a whole image to the model;
+* FLUX's layout (2 x 2 latent px per token, the noise drawn unpacked, sizes off the 16-px grid rounded down with the
+  parent's warning); each window is packed with window-local ``img_shapes``: a whole image to the model;
 * prompts padded with a mask (its ``prompt_embeds_mask``; None where every token counts, as the parent passes it),
   the CFG pair padded to one length so that it batches (the padding is masked: the text positions are unchanged);
 * true CFG (``true_cfg_scale > 1`` with a negative prompt) with the parent's rescale of the guided velocity to the
   text branch's norm per token (:meth:`_renormalize_guided`);
-* the decode of its one-frame video VAE: ``z * std + mean`` per channel, frame 0.
+* the decode of its one-frame video VAE: ``z * std + mean`` per channel, frame 0 (the flow body's).
 
 Absolute imports only, so the file also loads as a diffusers ``custom_pipeline``.
 """
@@ -26,21 +25,13 @@ from diffusers import QwenImagePipeline
 from diffusers.utils import logging
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.conditioning import RowConditioning
+from cdgs_gen.pipelines.conditioning import RowConditioning, masked_text_rows
 from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS, FlowPanoramaMixin
 from cdgs_gen.pipelines.panorama_body import CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSQwenImagePanoramaPipeline", "CDGSPanoramaPipelineOutput", "FLOW_PANORAMA_METHODS"]
 
 logger = logging.get_logger(__name__)
-
-
-def padded(embeds: torch.Tensor, mask: torch.Tensor | None, length: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """`(N, L, D)` embeds and their mask (None: every token) -> both padded with masked zeros to ``length`` tokens."""
-    n, tokens, _ = embeds.shape
-    mask = torch.ones(n, tokens, dtype=torch.bool, device=embeds.device) if mask is None else mask.bool()
-    extra = length - tokens
-    return torch.nn.functional.pad(embeds, (0, 0, 0, extra)), torch.nn.functional.pad(mask, (0, extra))
 
 
 class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
@@ -59,10 +50,7 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
     _packed_tokens = True
     _linspace_sigmas = True  # the parent's sigmas, dynamically shifted for one window's tokens
     _guidance_scale_optional = True  # for a guidance-distilled checkpoint only, as on the parent
-    _batch_prompts_only = (
-        "on Qwen-Image: its prompts are token sequences of their own lengths, which cannot be interpolated between "
-        "windows."
-    )
+    _batch_prompts_only = "on Qwen-Image: its prompts are token sequences of their own lengths, not interpolated."
 
     def _renormalize_guided(self, guided: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """The parent's ``comb * |cond| / |comb|``, the norm over each token's channels: each 2 x 2 patch of the
@@ -78,40 +66,13 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
         if self.transformer.config.guidance_embeds and args.guidance_scale is None:
             raise ValueError("guidance_scale is required for guidance-distilled model.")
 
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        negative_prompt=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        prompt_embeds_mask=None,
-        negative_prompt_embeds_mask=None,
-        callback_on_step_end_tensor_inputs=None,
-        max_sequence_length=None,
-        cdgs=None,
-    ):
-        """The parent's checks, then (given ``cdgs``, the call) ``true_cfg_scale`` and the panorama's own."""
-        if cdgs is None:
-            return super().check_inputs(
-                prompt,
-                height,
-                width,
-                negative_prompt,
-                prompt_embeds,
-                negative_prompt_embeds,
-                prompt_embeds_mask,
-                negative_prompt_embeds_mask,
-                callback_on_step_end_tensor_inputs,
-                max_sequence_length,
-            )
-        scale = cdgs.true_cfg_scale
+    def _check_cdgs(self, args) -> None:
+        scale = args.true_cfg_scale
         if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not np.isfinite(scale):
             raise ValueError(
                 f"`true_cfg_scale` must be a finite number (> 1 with a negative prompt: CFG), got {scale!r}."
             )
-        self._check_cdgs(cdgs)
+        super()._check_cdgs(args)
 
     @torch.no_grad()
     def __call__(
@@ -179,8 +140,6 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)
-        self._attention_kwargs = attention_kwargs or {}
-        self._current_timestep = None
         device = self._execution_device
         has_negative = negative_prompt is not None or negative_prompt_embeds is not None
         if true_cfg_scale > 1 and not has_negative:  # the parent's words
@@ -190,31 +149,16 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
             )
         true_cfg = true_cfg_scale > 1 and has_negative
         encode = dict(device=device, num_images_per_prompt=1, max_sequence_length=max_sequence_length)
-        cond, cond_mask = self.encode_prompt(
-            prompt, prompt_embeds=prompt_embeds, prompt_embeds_mask=prompt_embeds_mask, **encode
-        )
-        length = cond.shape[1]
+        given = dict(prompt_embeds=prompt_embeds, prompt_embeds_mask=prompt_embeds_mask)
+        texts = [self.encode_prompt(prompt, **given, **encode)]
         if true_cfg:
-            uncond, uncond_mask = self.encode_prompt(
-                negative_prompt,
-                prompt_embeds=negative_prompt_embeds,
-                prompt_embeds_mask=negative_prompt_embeds_mask,
-                **encode,
-            )
-            if uncond.shape[0] != cond.shape[0]:  # one negative prompt for a batch of prompts
-                uncond = uncond.expand(cond.shape[0], *uncond.shape[1:])
-                uncond_mask = None if uncond_mask is None else uncond_mask.expand(cond.shape[0], -1)
-            length = max(length, uncond.shape[1])
-        rows, mask = padded(cond, cond_mask, length)
-        positive, negative = {"prompt_embeds": rows, "prompt_mask": mask}, None
-        if true_cfg:
-            rows, mask = padded(uncond, uncond_mask, length)
-            negative = {"prompt_embeds": rows, "prompt_mask": mask}
-        conditioning = RowConditioning(positive, negative, args.num_candidates)
+            negatives = dict(prompt_embeds=negative_prompt_embeds, prompt_embeds_mask=negative_prompt_embeds_mask)
+            texts.append(self.encode_prompt(negative_prompt, **negatives, **encode))
+        rows = masked_text_rows(*texts)  # the CFG pair padded to one length, so that it batches
+        conditioning = RowConditioning(rows[0], rows[1] if true_cfg else None, args.num_candidates)
         guidance = guidance_scale if self.transformer.config.guidance_embeds else None
 
         def transformer_call(model_in, t, kw):
-            self._current_timestep = t  # what the cache hooks' current_timestep_callback reads
             n, c, h, w = model_in.shape
             mask = kw["prompt_mask"]
             embedded = None if guidance is None else torch.full((n,), float(guidance), device=model_in.device)
@@ -231,25 +175,14 @@ class CDGSQwenImagePanoramaPipeline(FlowPanoramaMixin, QwenImagePipeline):
             f = self.vae_scale_factor
             return self._unpack_latents(out, h * f, w * f, f)[:, :, 0]
 
-        def decode(z):
-            config = self.vae.config
-            mean = torch.tensor(config.latents_mean).view(1, -1, 1, 1, 1).to(z.device, self.vae.dtype)
-            inverse_std = 1.0 / torch.tensor(config.latents_std).view(1, -1, 1, 1, 1).to(z.device, self.vae.dtype)
-            return self.vae.decode(z.to(self.vae.dtype).unsqueeze(2) / inverse_std + mean, return_dict=False)[0][
-                :, :, 0
-            ]
-
-        output = self._generate_panorama(
+        return self._generate_panorama(
             args,
             config,
             batch_size,
             conditioning,
             model_call=transformer_call,
-            decode=decode,
-            latent_dtype=cond.dtype,
-            callback_names={"prompt_embeds": "prompt_embeds"},
+            decode=self._flow_decode,
+            latent_dtype=rows[0]["prompt_embeds"].dtype,
             use_cfg=true_cfg,
             cfg_scale=float(true_cfg_scale) if true_cfg else 1.0,
         )
-        self._current_timestep = None
-        return output

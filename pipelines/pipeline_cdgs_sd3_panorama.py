@@ -1,7 +1,7 @@
 """CDGSSD3PanoramaPipeline: coherent wide panoramas from Stable Diffusion 3 / 3.5 checkpoints by guided search.
 
 Subclasses the living ``StableDiffusion3Pipeline`` (its three text encoders, LoRA loaders, CPU offload, VAE slicing /
-tiling); only ``check_inputs`` and ``__call__`` are overridden and the panorama body is the one every panorama
+tiling); only ``__call__`` is overridden and the panorama body is the one every panorama
 pipeline shares, with the flow backbones' hooks (:class:`~cdgs_gen.pipelines.flow_body.FlowPanoramaMixin`):
 
 * windows over the latent `(B, 16, H / 8, W / 8)` in multiples of the transformer's ``patch_size``; SD3's patch
@@ -43,59 +43,11 @@ class CDGSSD3PanoramaPipeline(FlowPanoramaMixin, StableDiffusion3Pipeline):
         ```
     """
 
+    _secondary_prompts = ("prompt_2", "prompt_3")
+
     @property
     def _latent_multiple(self) -> int:
         return int(self.transformer.config.patch_size)
-
-    def _latent_channels(self) -> int:
-        return self.transformer.config.in_channels
-
-    def check_inputs(
-        self,
-        prompt,
-        prompt_2,
-        prompt_3,
-        height,
-        width,
-        negative_prompt=None,
-        negative_prompt_2=None,
-        negative_prompt_3=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        pooled_prompt_embeds=None,
-        negative_pooled_prompt_embeds=None,
-        callback_on_step_end_tensor_inputs=None,
-        max_sequence_length=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the panorama's shared ones and the placement
-        of ``prompt_2`` / ``prompt_3``."""
-        super().check_inputs(
-            prompt,
-            prompt_2,
-            prompt_3,
-            height,
-            width,
-            negative_prompt,
-            negative_prompt_2,
-            negative_prompt_3,
-            prompt_embeds,
-            negative_prompt_embeds,
-            pooled_prompt_embeds,
-            negative_pooled_prompt_embeds,
-            callback_on_step_end_tensor_inputs,
-            max_sequence_length,
-        )
-        if cdgs is None:
-            return
-        for name, other in (("prompt_2", prompt_2), ("prompt_3", prompt_3)):
-            if (
-                cdgs.prompt_layout == "width"
-                and other is not None
-                and not (isinstance(other, list) and isinstance(prompt, list) and len(other) == len(prompt))
-            ):
-                raise ValueError(f"with `prompt_layout='width'`, `{name}` must be None or a list as long as `prompt`.")
-        self._check_cdgs(cdgs)
 
     @torch.no_grad()
     def __call__(
@@ -164,7 +116,6 @@ class CDGSSD3PanoramaPipeline(FlowPanoramaMixin, StableDiffusion3Pipeline):
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)
-        self._joint_attention_kwargs = joint_attention_kwargs
         self._skip_layer_guidance_scale = 0.0
         lora_scale = joint_attention_kwargs.get("scale", None) if joint_attention_kwargs is not None else None
         cond, uncond, pooled, uncond_pooled = self.encode_prompt(

@@ -1,21 +1,20 @@
 """CDGSWanLongVideoPipeline: long videos from Wan 2.1 / 2.2 by temporal composition with guided search.
 
 Subclasses the living ``WanPipeline`` (UMT5 prompt encoding, the causal Wan VAE, LoRA loading, CPU offload); only
-``check_inputs`` and ``__call__`` are overridden and the long-video body is the one the CogVideoX pipeline runs
-(:class:`~cdgs_gen.pipelines.video_body.CDGSVideoMixin`). What Wan changes lives in the body's hooks:
+``__call__`` is overridden, on the long-video body (:class:`~cdgs_gen.pipelines.video_body.CDGSVideoMixin`). What Wan
+brings:
 
-* windows run along the causal VAE's latent frames (4x temporal, 8x spatial; Wan 2.2 TI2V-5B's VAE 4x / 16x); the
-  body keeps `(B, F, C, h, w)` latents and each model call hands Wan its `(N, C, F, h, w)` layout. Wan's rotary
-  positions are computed by the transformer from its input's size, so every window sees positions 0..L-1 (a
+* the causal VAE's latent frames (4x temporal, 8x spatial; Wan 2.2 TI2V-5B's VAE 4x / 16x), handed to the model in its
+  `(N, C, F, h, w)` layout; Wan's rotary positions come from its input's size, so every window sees positions 0..L-1 (a
   whole native clip, as in training);
 * Wan 2.2 A14B's pair of experts: inside every window evaluation the transformer for its level is chosen by the
   checkpoint's ``boundary_ratio`` (``transformer`` at ``t >= boundary_ratio * num_train_timesteps``, else
   ``transformer_2``), with ``guidance_scale`` / ``guidance_scale_2``, as the parent does at every step;
-* ``expand_timesteps`` (TI2V-5B) gives every token of the window its timestep;
-* latents are normalised with the VAE's ``latents_mean`` / ``latents_std``, both ways (anchors encoded, output
-  decoded), as the parent and its image-to-video sibling do;
-* the transformer is called inside diffusers' ``cache_context`` per row group (the body's ``ModelCaches``), so a
-  cache hook enabled on ``transformer`` works; one on ``transformer_2`` is refused in one line.
+* ``expand_timesteps`` (TI2V-5B): every token of the window gets its timestep;
+* latents normalised with the VAE's ``latents_mean`` / ``latents_std`` both ways, as the parent and its image-to-video
+  sibling;
+* a cache hook enabled on ``transformer`` works (per row group, the body's ``ModelCaches``); one on ``transformer_2``
+  is refused in one line.
 
 Absolute imports only.
 """
@@ -28,8 +27,6 @@ import torch
 from diffusers import WanPipeline
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.call import candidate_generators
-from cdgs_gen.pipelines.conditioning import prompt_batch_size
 from cdgs_gen.pipelines.video_body import CDGSLongVideoPipelineOutput, CDGSVideoMixin
 
 __all__ = ["CDGSWanLongVideoPipeline", "CDGSLongVideoPipelineOutput"]
@@ -50,6 +47,9 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
     """
 
     _cdgs_scheduler = "unipc"
+    _native_frames = WAN_NATIVE_FRAMES
+    _channels_first_noise = True
+    _noise_dtype = torch.float32  # the parent draws float32 noise whatever the model's dtype
 
     # -- the body's hooks ------------------------------------------------------------------------------------------
     def _experts(self) -> list:
@@ -58,15 +58,11 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
     def _latent_channels(self) -> int:
         return self._experts()[0].config.in_channels
 
-    def _temporal_patch(self) -> int | None:
-        p_t = int(self._experts()[0].config.patch_size[0])
-        return None if p_t == 1 else p_t
+    def _temporal_patch(self) -> int:
+        return int(self._experts()[0].config.patch_size[0])
 
     def _default_size(self) -> tuple[int, int]:
         return 480, 832  # WanPipeline's defaults (480p)
-
-    def native_latent_frames(self) -> int:
-        return (WAN_NATIVE_FRAMES - 1) // self.vae_scale_factor_temporal + 1
 
     def _latent_statistics(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         cfg = self.vae.config
@@ -83,41 +79,7 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
         mean, std = self._latent_statistics(z)
         return self.vae.decode(z * std + mean, return_dict=False)[0]
 
-    def _initial_latents(self, population: int, num_frames: int, args, dtype, device, generator, latents=None):
-        if latents is not None:
-            return latents.to(device=device, dtype=torch.float32)
-        # the parent draws (B, C, F, h, w) in float32 whatever the model's dtype
-        noise = self.prepare_latents(
-            population, self._latent_channels(), args.height, args.width, num_frames, torch.float32, device, generator
-        )
-        return noise.permute(0, 2, 1, 3, 4)
-
-    def check_inputs(
-        self,
-        prompt,
-        negative_prompt,
-        height,
-        width,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        callback_on_step_end_tensor_inputs=None,
-        guidance_scale_2=None,
-        cdgs=None,
-    ):
-        """The parent's checks, plus (given ``cdgs``, a call's arguments) the long video's shared ones and the
-        experts' cache hooks."""
-        super().check_inputs(
-            prompt,
-            negative_prompt,
-            height,
-            width,
-            prompt_embeds,
-            negative_prompt_embeds,
-            callback_on_step_end_tensor_inputs,
-            guidance_scale_2,
-        )
-        if cdgs is None:
-            return
+    def _check_cdgs(self, args) -> None:
         if self.transformer is None:
             raise ValueError("`transformer` is None: the CDGS Wan pipeline needs the (high-noise) transformer.")
         if self.transformer_2 is not None and getattr(self.transformer_2, "is_cache_enabled", False):
@@ -125,7 +87,7 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
                 "a cache hook is enabled on `transformer_2`; the CDGS Wan pipeline keeps per-window cache states for "
                 "`transformer` only: call `pipe.transformer_2.disable_cache()`."
             )
-        self._check_cdgs(cdgs)
+        super()._check_cdgs(args)
 
     @torch.no_grad()
     def __call__(
@@ -191,26 +153,12 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
         if self.config.boundary_ratio is not None and guidance_scale_2 is None:
             guidance_scale_2 = guidance_scale  # the parent's default
         args, config = self._begin_call(locals())
-        self._guidance_scale = guidance_scale
+        device = self._start_video(args)
         self._guidance_scale_2 = guidance_scale_2
-        self._attention_kwargs = attention_kwargs
-        self._current_timestep = None
-        self._interrupt = False
-
-        batch_size = prompt_batch_size(prompt, prompt_embeds, prompt_layout == "time")
-        generator = candidate_generators(generator, batch_size, num_videos_per_prompt, args.num_candidates)
-        device = self._execution_device
         do_cfg = guidance_scale > 1.0
-        cond, uncond = self.encode_prompt(
-            prompt=prompt,
-            negative_prompt=negative_prompt,
-            do_classifier_free_guidance=do_cfg,
-            num_videos_per_prompt=1,
-            prompt_embeds=prompt_embeds,
-            negative_prompt_embeds=negative_prompt_embeds,
-            max_sequence_length=max_sequence_length,
-            device=device,
-        )
+        given = dict(prompt_embeds=prompt_embeds, negative_prompt_embeds=negative_prompt_embeds, device=device)
+        given["max_sequence_length"] = max_sequence_length
+        cond, uncond = self.encode_prompt(prompt, negative_prompt, do_cfg, 1, **given)
         ratio = self.config.boundary_ratio
         boundary = None if ratio is None else ratio * self.scheduler.config.num_train_timesteps
 
@@ -224,7 +172,6 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
         p_t, p_h, p_w = self._experts()[0].config.patch_size
 
         def transformer_call(model_in, t, kw):
-            self._current_timestep = t
             model, _ = expert(t)
             hidden = model_in.permute(0, 2, 1, 3, 4).to(model.dtype)  # (N, C, F, h, w)
             n, _, f, h, w = hidden.shape
@@ -240,23 +187,13 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
             )[0]
             return out.float().permute(0, 2, 1, 3, 4)
 
-        scale_at = step_scale = None
-        if boundary is not None:  # each expert's CFG scale, where the branches are combined
-
-            def scale_at(t):
-                return expert(t)[1]
-
-            def step_scale(i):
-                return expert(self.scheduler.timesteps[i])[1]
-
+        two = boundary is not None  # each expert's CFG scale, where the branches are combined
         return self._generate_video(
             args,
             config,
             cond,
             uncond if do_cfg else None,
-            generator,
-            device,
             model_call=transformer_call,
-            scale_at=scale_at,
-            step_scale=step_scale,
+            scale_at=(lambda t: expert(t)[1]) if two else None,
+            step_scale=(lambda i: expert(self.scheduler.timesteps[i])[1]) if two else None,
         )

@@ -1,9 +1,8 @@
 """CDGSZImagePanoramaPipeline: wide panoramas from Z-Image checkpoints (Z-Image, Z-Image-Turbo) by guided search.
 
 Subclasses the living ``ZImagePipeline`` (Qwen3 prompt encoding, LoRA loaders, single-file loading, CPU offload);
-``check_inputs`` (the parent has none: its ``__call__`` checks the sizes) and ``__call__`` are the pipeline's, and
-the panorama body is the one FLUX.1 and SD3 share (:class:`~cdgs_gen.pipelines.flow_body.FlowPanoramaMixin`). What
-Z-Image brings:
+``__call__`` is the pipeline's (with the checks the parent's makes: it has no ``check_inputs``), and the panorama body
+is the one FLUX.1 and SD3 share (:class:`~cdgs_gen.pipelines.flow_body.FlowPanoramaMixin`). What Z-Image brings:
 
 * its prompts are token sequences of their own lengths (a list of `(L_i, D)` tensors): the rows carry them padded
   with a mask, and each window's model call hands the transformer the list it expects; the transformer patches
@@ -25,22 +24,11 @@ import torch
 from diffusers import ZImagePipeline
 
 from cdgs_gen import CDGSConfig, SearchGroup
-from cdgs_gen.pipelines.conditioning import RowConditioning
+from cdgs_gen.pipelines.conditioning import RowConditioning, masked_text_rows
 from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS, FlowPanoramaMixin
 from cdgs_gen.pipelines.panorama_body import CDGSPanoramaPipelineOutput
 
 __all__ = ["CDGSZImagePanoramaPipeline", "CDGSPanoramaPipelineOutput", "FLOW_PANORAMA_METHODS"]
-
-
-def padded_rows(embeds: list[torch.Tensor], longest: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Z-Image's per-prompt `(L_i, D)` embeddings -> `(N, L, D)` zero-padded rows and their `(N, L)` mask (``L``:
-    ``longest``, default the longest prompt's)."""
-    longest = longest or max(e.shape[0] for e in embeds)
-    rows = embeds[0].new_zeros(len(embeds), longest, embeds[0].shape[-1])
-    mask = torch.zeros(len(embeds), longest, dtype=torch.bool, device=embeds[0].device)
-    for i, e in enumerate(embeds):
-        rows[i, : e.shape[0]], mask[i, : e.shape[0]] = e, True
-    return rows, mask
 
 
 class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
@@ -58,73 +46,49 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
     _latent_multiple = 2  # the transformer's 2 x 2 patches
     _linspace_sigmas = True  # get_default_z_image_sigmas
     _guidance_offset = 1  # pos + s (pos - neg) is CFG at w = s + 1
-    _batch_prompts_only = (
-        "on Z-Image: its prompts are token sequences of different lengths, which cannot be interpolated between "
-        "windows."
-    )
+    _batch_prompts_only = "on Z-Image: its prompts are token sequences of their own lengths, not interpolated."
 
     def _default_window(self) -> int:
         return 1024 // self.vae_scale_factor  # the parent's default 1024-px image
 
-    def _latent_channels(self) -> int:
-        return self.transformer.config.in_channels
-
-    def check_inputs(
-        self,
-        prompt,
-        height,
-        width,
-        negative_prompt=None,
-        prompt_embeds=None,
-        negative_prompt_embeds=None,
-        guidance_scale=None,
-        cfg_normalization=False,
-        cfg_truncation=1.0,
-        callback_on_step_end_tensor_inputs=None,
-        cdgs=None,
-    ):
-        """What the parent's ``__call__`` refuses (sizes off its 16-px grid, embeds without their negatives under
-        CFG), the callback names, and (given ``cdgs``) the panorama's shared checks and Z-Image's own."""
+    def _check_as_the_parent_call(self, args) -> None:
+        """What the parent's ``__call__`` refuses (it has no ``check_inputs``): sizes off its 16-px grid, embeds
+        without their negatives under CFG; and the callback names."""
         grid = self.vae_scale_factor * 2
-        for name, value in (("Height", height), ("Width", width)):
+        for name, value in (("Height", args.height), ("Width", args.width)):
             if isinstance(value, int) and value % grid != 0:
                 raise ValueError(
                     f"{name} must be divisible by {grid} (got {value}). Please adjust the {name.lower()} to a "
                     f"multiple of {grid}."
                 )
-        if prompt is None and prompt_embeds is None:
+        if args.prompt is None and args.prompt_embeds is None:
             raise ValueError("Provide either `prompt` or `prompt_embeds`; both are None.")
-        cfg = isinstance(guidance_scale, (int, float)) and guidance_scale > 0
-        if prompt_embeds is not None and prompt is None and cfg and negative_prompt_embeds is None:
+        cfg = isinstance(args.guidance_scale, (int, float)) and args.guidance_scale > 0
+        if args.prompt_embeds is not None and args.prompt is None and cfg and args.negative_prompt_embeds is None:
             raise ValueError(
                 "When `prompt_embeds` is provided without `prompt`, `negative_prompt_embeds` must also be provided "
                 "for classifier-free guidance."
             )
-        names = callback_on_step_end_tensor_inputs or []
-        if any(n not in self._callback_tensor_inputs for n in names):
-            raise ValueError(
-                f"`callback_on_step_end_tensor_inputs` has to be in {self._callback_tensor_inputs}, but found "
-                f"{[n for n in names if n not in self._callback_tensor_inputs]}"
-            )
-        if cdgs is None:
-            return
-        for name, embeds in (("prompt_embeds", prompt_embeds), ("negative_prompt_embeds", negative_prompt_embeds)):
+        self._check_callback_names(args)
+
+    def _check_cdgs(self, args) -> None:
+        for name in ("prompt_embeds", "negative_prompt_embeds"):
+            embeds = getattr(args, name)
             if embeds is not None and not (
                 isinstance(embeds, (list, tuple))
                 and embeds
                 and all(isinstance(e, torch.Tensor) and e.ndim == 2 for e in embeds)
             ):
                 raise ValueError(f"`{name}` must be a list of (tokens, dim) tensors, one per prompt, as the parent's.")
-        if cfg_normalization not in (False, 0, None):
+        if args.cfg_normalization not in (False, 0, None):
             raise ValueError(
-                f"`cfg_normalization` must be False, got {cfg_normalization!r}: it renormalises the guided "
+                f"`cfg_normalization` must be False, got {args.cfg_normalization!r}: it renormalises the guided "
                 "prediction over the whole image, which no window sees."
             )
-        if not isinstance(cfg_truncation, (int, float)) or isinstance(cfg_truncation, bool):
-            raise ValueError(
-                f"`cfg_truncation` must be a number (1.0: guidance at every step), got {cfg_truncation!r}"
-            )
-        self._check_cdgs(cdgs)
+        truncation = args.cfg_truncation
+        if not isinstance(truncation, (int, float)) or isinstance(truncation, bool):
+            raise ValueError(f"`cfg_truncation` must be a number (1.0: guidance at every step), got {truncation!r}")
+        super()._check_cdgs(args)
 
     @torch.no_grad()
     def __call__(
@@ -191,7 +155,6 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)
-        self._joint_attention_kwargs = joint_attention_kwargs
         self._cfg_normalization, self._cfg_truncation = cfg_normalization, cfg_truncation
         device = self._execution_device
         if prompt_embeds is not None and prompt is None:  # as the parent: the embeds as given, nothing encoded
@@ -207,15 +170,8 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
                 max_sequence_length=max_sequence_length,
             )
         cfg = self.do_classifier_free_guidance
-        # both branches' rows padded to one length, so that a CFG pair batches
-        longest = max(e.shape[0] for e in list(cond) + (list(uncond) if cfg else []))
-        rows, mask = padded_rows(cond, longest)
-        positive = {"prompt_embeds": rows, "prompt_mask": mask}
-        negative = None
-        if cfg:
-            rows, mask = padded_rows(uncond, longest)
-            negative = {"prompt_embeds": rows, "prompt_mask": mask}
-        conditioning = RowConditioning(positive, negative, args.num_candidates)
+        rows = masked_text_rows((cond, None), *([(uncond, None)] if cfg else []))  # one length: the CFG pair batches
+        conditioning = RowConditioning(rows[0], rows[1] if cfg else None, args.num_candidates)
 
         def guidance_at(t) -> float:
             # the parent's cfg_truncation: no guidance once 1 - t / 1000 passes it (w = 1 is the positive branch)
@@ -240,6 +196,5 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
             model_call=transformer_call,
             decode=self._flow_decode,
             latent_dtype=torch.float32,
-            callback_names={"prompt_embeds": "prompt_embeds"},
             scale_at=guidance_at,
         )

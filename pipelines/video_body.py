@@ -13,7 +13,7 @@ from diffusers.utils import BaseOutput, logging
 
 from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
 from cdgs_gen.config import METHODS_BY_KIND
-from cdgs_gen.pipelines.call import CDGSPipelineMixin, noise_scale_for_parent
+from cdgs_gen.pipelines.call import CDGSPipelineMixin, candidate_generators, noise_scale_for_parent
 from cdgs_gen.pipelines.conditioning import RowConditioning, prompt_batch_size
 from cdgs_gen.pipelines.panorama_body import image_pixels, vae_tiling
 
@@ -161,6 +161,10 @@ class CDGSVideoMixin(CDGSPipelineMixin):
     _cdgs_preset = "video"
     _cdgs_scheduler = "cogvideox-ddim"
     _cdgs_outputs = "num_videos_per_prompt"
+    # the native clip in pixel frames, where the transformer's config does not give it (CogVideoX's sample_frames)
+    _native_frames: int | None = None
+    _channels_first_noise = False  # the parent draws `(B, C, F, h, w)` noise (see _initial_latents)
+    _noise_dtype: torch.dtype | None = None  # the dtype the parent draws its noise in (None: the model's)
 
     # -- what a backbone changes (CogVideoX's by default) -----------------------------------------------------------
     # The body keeps latents as `(B, F, C, h, w)`, CogVideoX's layout; a backbone with another layout (Wan's
@@ -182,9 +186,9 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         patch = self.transformer.config.patch_size
         return int(patch[-1] if isinstance(patch, (list, tuple)) else patch)
 
-    def _temporal_patch(self) -> int | None:
-        """Latent frames per temporal patch of the transformer (windows are multiples of it); None for 1."""
-        return self.transformer.config.patch_size_t
+    def _temporal_patch(self) -> int:
+        """Latent frames per temporal patch of the transformer (windows are multiples of it; 1: any length)."""
+        return int(self.transformer.config.patch_size_t or 1)
 
     def _default_size(self) -> tuple[int, int]:
         """The model's own frame size in px (height, width)."""
@@ -193,7 +197,17 @@ class CDGSVideoMixin(CDGSPipelineMixin):
 
     def _initial_latents(self, population: int, num_frames: int, args, dtype, device, generator, latents=None):
         """`(population, F, C, h, w)` starting noise for ``num_frames`` pixel frames (or the caller's ``latents``), as
-        the parent draws it."""
+        the parent draws it: CogVideoX's ``prepare_latents`` by default; with ``_channels_first_noise`` a parent's
+        that draws `(B, C, F, h, w)` from ``prepare_latents(batch, C, height, width, frames, ...)`` (Wan's,
+        HunyuanVideo 1.5's), in ``_noise_dtype`` where the parent fixes one."""
+        if self._channels_first_noise:
+            dtype = self._noise_dtype or dtype
+            if latents is not None:
+                return latents.to(device=device, dtype=dtype)
+            noise = self.prepare_latents(
+                population, self._latent_channels(), args.height, args.width, num_frames, dtype, device, generator
+            )
+            return noise.permute(0, 2, 1, 3, 4)
         noise_scale_for_parent(self.scheduler)
         return self.prepare_latents(
             population, self._latent_channels(), num_frames, args.height, args.width, dtype, device, generator, latents
@@ -308,10 +322,18 @@ class CDGSVideoMixin(CDGSPipelineMixin):
 
     def native_latent_frames(self) -> int:
         """Latent frames of the model's native clip (13 for 49-frame models), a multiple of ``patch_size_t``."""
-        cfg = self.transformer.config
-        frames = (cfg.sample_frames - 1) // self.vae_scale_factor_temporal + 1
-        p_t = cfg.patch_size_t
-        return frames if not p_t else -(-frames // p_t) * p_t
+        frames = self._native_frames or self.transformer.config.sample_frames
+        frames = (frames - 1) // self.vae_scale_factor_temporal + 1
+        p_t = self._temporal_patch()
+        return -(-frames // p_t) * p_t
+
+    def _window_positions(self, args) -> int:
+        """Latent positions in one window (frames x h x w, at the default size where the call gives none): the
+        sequence length a patch-1 transformer sees, which a dynamically shifted schedule is shifted for."""
+        s = self.vae_scale_factor_spatial
+        default_height, default_width = self._default_size()
+        window = args.window_frames if isinstance(args.window_frames, int) else self.native_latent_frames()
+        return window * ((args.height or default_height) // s) * ((args.width or default_width) // s)
 
     def _cdgs_defaults(self, args) -> None:
         """The window is the native clip, the stride half of it (rounded up); height and width the model's."""
@@ -324,7 +346,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             if isinstance(frames, int) and not isinstance(frames, bool) and frames >= 1:
                 latent_frames = (frames - 1) // temporal + 1
                 p_t = self._temporal_patch()
-                shorter = latent_frames if not p_t else latent_frames // p_t * p_t
+                shorter = latent_frames // p_t * p_t
                 if (
                     1 <= shorter < args.window_frames
                 ):  # a video shorter than the native clip: one window, as the parent
@@ -364,7 +386,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
                 f"gives {latent_frames}), got {window!r}."
             )
         p_t = self._temporal_patch()
-        if p_t and window % p_t:
+        if window % p_t:
             raise ValueError(
                 f"`window_frames` must be a multiple of the transformer's patch_size_t={p_t}, got {window}."
             )
@@ -407,14 +429,18 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             self._check_streaming(args, batch, anchors)
         return {"population": batch * args.num_candidates, "video_anchors": anchors}
 
+    def _start_video(self, args):
+        """The parent's call state; returns the execution device (what every long-video ``__call__`` does once its
+        arguments are checked)."""
+        self._start_call_state(args)
+        return self._execution_device
+
     def _generate_video(
         self,
         args,
         config: CDGSConfig,
         cond,
         uncond,
-        generator,
-        device,
         model_call,
         scale_at=None,
         step_scale=None,
@@ -437,6 +463,8 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "time"),
         )
         time_layout, do_cfg = args.prompt_layout == "time", uncond is not None
+        device = self._execution_device
+        generator = candidate_generators(args.generator, batch_size, args.num_videos_per_prompt, num_candidates)
         self._set_schedule(self.scheduler, num_inference_steps, args, device)
         self._num_timesteps = len(self.scheduler.timesteps)
         latent_frames = (num_frames - 1) // self.vae_scale_factor_temporal + 1

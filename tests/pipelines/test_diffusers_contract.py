@@ -5,6 +5,7 @@ Each check states the behaviour diffusers' mixin pins down and asserts it on our
 (the default) unless the check is about something else.
 """
 
+import functools
 import inspect
 import io
 
@@ -161,6 +162,31 @@ def test_callback_inputs(kind, pipe):
     assert seen and all(s == set(names) for s in seen)
     with pytest.raises(ValueError, match="callback_on_step_end_tensor_inputs"):
         pipe(**kind.inputs(), callback_on_step_end=callback, callback_on_step_end_tensor_inputs=["not_a_tensor"])
+
+
+def test_check_inputs_is_the_parents_with_the_calls_arguments(kind, pipe, monkeypatch):
+    """A family file declares no ``check_inputs``: the body's is the parent's, with its signature, and a call hands it
+    the call's own arguments by the parent's names before any CDGS check (Z-Image's parent has none to call)."""
+    assert "check_inputs" not in vars(type(pipe))
+    owner = kind.parent
+    parent = getattr(owner, "check_inputs", None)
+    if parent is None:
+        assert kind.name == "zimage"
+        return
+    seen = {}
+
+    @functools.wraps(parent)
+    def spy(self, *args, **kwargs):
+        seen.update(inspect.signature(parent).bind(self, *args, **kwargs).arguments)
+        return parent(self, *args, **kwargs)
+
+    monkeypatch.setattr(owner, "check_inputs", spy)
+    call = kind.inputs(num_inference_steps=2, output_type="latent")
+    pipe(**call)
+    assert seen["prompt"] == call["prompt"]
+    sizes = [n for n in ("height", "width") if n in call]
+    assert sizes and all(seen[n] == call[n] for n in sizes)
+    assert set(seen) == set(inspect.signature(parent).parameters)  # every one of the parent's names, none other
 
 
 def test_callback_can_zero_the_latents_on_the_last_step(kind, pipe):

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from cdgs_gen.eval.benchmarks.family_plans import panorama_plans, video_plans
+from cdgs_gen.pipelines.conditioning import guider_cfg
 from cdgs_gen.testing import checkpoint_pipeline, meta_pipeline
 
 
@@ -139,7 +140,7 @@ def test_hunyuan_video15_plans_native_clip_windows_and_reads_its_guider():
     rows = {(r["checkpoint"], r["size"].split(" ")[0], r["method"]): r for r in video_plans()}
     long = rows[("hunyuan_video15_480p_t2v", "481", "cdgs")]
     assert (long["window"], long["stride"], long["windows"]) == (31, 16, 7)
-    assert pipe._cfg_weight(None) == (True, 6.0) and pipe._cfg_weight(1.0) == (False, 1.0)
+    assert guider_cfg(pipe.guider) == (True, 6.0) and guider_cfg(pipe.guider, 1.0) == (False, 1.0)
 
 
 def test_the_unet_and_cogvideox_families_plan_at_their_real_sizes():

@@ -7,9 +7,10 @@ import pytest
 import torch
 from diffusers import QwenImagePipeline
 
+from cdgs_gen.pipelines.conditioning import masked_text_rows
 from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS
 from cdgs_gen.pipelines.panorama_body import PlacedImage, vae_encode
-from cdgs_gen.pipelines.pipeline_cdgs_qwen_image_panorama import CDGSQwenImagePanoramaPipeline, padded
+from cdgs_gen.pipelines.pipeline_cdgs_qwen_image_panorama import CDGSQwenImagePanoramaPipeline
 from cdgs_gen.testing.tiny_qwen_components import tiny_qwen_image_components
 
 # the parent keeps max_sequence_length tokens after dropping 34 (the real tokenizer's system prompt): the stand-in
@@ -95,12 +96,14 @@ def test_prompt_embeds_and_masks_as_the_parent_takes_them_give_the_prompts_outpu
 
 
 def test_padding_keeps_the_tokens_and_masks_the_rest():
-    embeds = torch.randn(2, 3, 4)
-    rows, mask = padded(embeds, None, 5)
+    """A CFG pair of 3 and 5 tokens: both padded to 5 with masked zeros, a given mask kept, None meaning all."""
+    embeds, longer = torch.randn(2, 3, 4), torch.randn(2, 5, 4)
+    short, long = masked_text_rows((embeds, None), (longer, torch.tensor([[1, 1, 1, 1, 0], [1] * 5])))
+    rows, mask = short["prompt_embeds"], short["prompt_mask"]
     assert rows.shape == (2, 5, 4) and mask.sum(1).tolist() == [3, 3]
     assert torch.equal(rows[:, :3], embeds) and rows[:, 3:].abs().sum() == 0
-    _, mask = padded(embeds, torch.tensor([[1, 1, 0], [1, 1, 1]]), 4)
-    assert mask.tolist() == [[True, True, False, False], [True, True, True, False]]
+    assert torch.equal(long["prompt_embeds"], longer)
+    assert long["prompt_mask"].tolist() == [[True, True, True, True, False], [True] * 5]
 
 
 def test_windows_see_window_sized_token_sequences_at_window_local_positions(pipe, monkeypatch):

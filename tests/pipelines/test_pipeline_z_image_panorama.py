@@ -5,8 +5,9 @@ import pytest
 import torch
 from diffusers import ZImagePipeline
 
+from cdgs_gen.pipelines.conditioning import masked_text_rows
 from cdgs_gen.pipelines.flow_body import FLOW_PANORAMA_METHODS
-from cdgs_gen.pipelines.pipeline_cdgs_z_image_panorama import CDGSZImagePanoramaPipeline, padded_rows
+from cdgs_gen.pipelines.pipeline_cdgs_z_image_panorama import CDGSZImagePanoramaPipeline
 from cdgs_gen.testing.tiny_qwen_components import tiny_zimage_components
 
 COMMON = dict(num_inference_steps=4, max_sequence_length=32)
@@ -80,7 +81,8 @@ def test_prompt_embeds_as_the_parent_takes_them_give_the_prompts_output(pipe):
 
 def test_padded_rows_keep_each_prompts_tokens_and_mark_the_rest():
     a, b = torch.randn(3, 4), torch.randn(5, 4)
-    rows, mask = padded_rows([a, b])
+    (padded,) = masked_text_rows(([a, b], None))
+    rows, mask = padded["prompt_embeds"], padded["prompt_mask"]
     assert rows.shape == (2, 5, 4) and mask.sum(1).tolist() == [3, 5]
     assert torch.equal(rows[0][mask[0]], a) and torch.equal(rows[1][mask[1]], b)
     assert rows[0, 3:].abs().sum() == 0
