@@ -92,8 +92,12 @@ class CDGSConfig:
             candidate to take it from, paying each switch's overlap disagreement; the K cheapest distinct splices
             survive; see :func:`~cdgs_gen.pruning.splice_paths`).
         prune_score: what a prune ranks by: ``"curvature"`` (the paper's inversion curvature, P model calls per
-            window) or ``"disagreement"`` (how much neighbouring windows' Tweedie estimates disagree on their overlaps:
-            read from the step's own model outputs, no extra model call).
+            window) or ``"disagreement"`` (no extra model call, read from the search's own model outputs: in the
+            parallel compositions how much neighbouring windows' Tweedie estimates disagree on their overlaps; in the
+            sequential one how much each window's Tweedie estimates disagree with the finished positions it holds,
+            summed over its evaluations below the noisiest level, which the final ranking then reads too with
+            ``rank_by="prunes"``; it wants ``harmonize_tolerance=None``). Cheaper at few steps, and weaker: with a
+            trained network it keeps fewer seeds coherent than the curvature (docs/cost.md, stop 43).
         prune_every: prune on every k-th step inside [exploration_end, pruning_end).
         composition: None (``"sequential"`` for ``cdgs``, ``"overlap"`` for the others), ``"overlap"`` (average
             overlapping windows, MultiDiffusion), ``"spot"`` (non-overlapping
@@ -416,6 +420,14 @@ class CDGSConfig:
         w = self.reconstruction_weight
         if not (isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0):
             raise ValueError(f"`reconstruction_weight` must be a finite number > 0, got {w!r}.")
+        free = self.prune_score == "disagreement" and self.effective_composition == "sequential"
+        if free and self.rank_by == "prunes" and self.renders_best_first:
+            raise ValueError(
+                f"`harmonize_tolerance`={self.harmonize_tolerance!r} compares a rendered candidate's score before and "
+                "after the pass, and with prune_score='disagreement' the sequential search's scores are its windows' "
+                "disagreements with what they held, which the pass has not: set harmonize_tolerance=None (the winner "
+                "alone is rendered) or rank_by='inversion'."
+            )
         return self
 
     @property

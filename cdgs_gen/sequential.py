@@ -5,7 +5,7 @@ final ranking."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from diffusers.utils.torch_utils import randn_tensor
@@ -72,6 +72,9 @@ class _Window:
     where: tuple
     held: torch.BoolTensor
     held_values: torch.Tensor
+    # ``prune_score="disagreement"``: `(N,)` per model evaluation of the window, its Tweedie estimate's disagreement
+    # with the held positions (:func:`held_disagreement`)
+    disagreements: list = field(default_factory=list)
 
     @property
     def anchor(self) -> Anchors:
@@ -186,17 +189,31 @@ def _denoise_window(
     return x, pop.interrupted(hooks.interrupt)
 
 
+def held_disagreement(x0: torch.Tensor, window: _Window) -> torch.Tensor:
+    """`(N,)` how much each row's Tweedie estimate ``x0`` of the window disagrees with the finished positions it holds:
+    the mean squared difference over the held positions (0 for a window that holds none)."""
+    held = window.held.to(torch.float64)
+    error = (x0.to(torch.float64) - window.held_values.to(x0.device, torch.float64)) ** 2 * held
+    return error.flatten(1).sum(1) / held.flatten(1).sum(1).clamp(min=1.0)
+
+
 def _window_step(predict, x, i, t, resample, window: _Window, scheduler, compositor, config, generator):
     """Step ``i`` of one window: U(t) = ``resample`` evaluations, each followed by the step and the held positions
-    inpainted at the next level, and (but the last) a jump back to level ``i`` by the exact forward kernel."""
+    inpainted at the next level, and (but the last) a jump back to level ``i`` by the exact forward kernel. With
+    ``prune_score="disagreement"`` each evaluation below the noisiest level records the window's disagreement with
+    its held positions (at the noisiest level they are noise to the model too)."""
     anchor = window.anchor
     for u in range(resample):
+        model_in = scheduler.model_input(x, i)
         if config.held_positions == "reconstruction":
             out = reconstruction_guided_output(
                 predict, x, i, t, window.rows, anchor, scheduler, compositor, config.reconstruction_weight
             )
         else:
-            out = compositor.evaluate(predict, scheduler.model_input(x, i), t, window.rows)
+            out = compositor.evaluate(predict, model_in, t, window.rows)
+        if config.prune_score == "disagreement" and i > 0:
+            x0 = scheduler.predict_x0(out, model_in, scheduler.abar(i))
+            window.disagreements.append(held_disagreement(x0, window))
         x_next = anchor.inpaint(scheduler.step(out, i, x, generator, eta=config.eta), i + 1, scheduler, generator)
         if u < resample - 1:
             x = scheduler.renoise(x_next, i, generator)
@@ -241,11 +258,19 @@ def _show_canvas(step_callback, i, t, x, window: _Window, canvas: _Canvas) -> to
 
 
 def _score_window(canvas: _Canvas, window: _Window, scheduler, compositor, config, hooks, pop, phase: str) -> None:
-    """The curvature of every candidate's newest finished window (Eq. 4, over the prunes' inversion levels of the
-    sampling schedule), appended to the candidates' window scores; counted as ``phase``."""
+    """The score of every candidate's newest finished window, appended to the candidates' window scores: its
+    curvature (Eq. 4, over the prunes' inversion levels of the sampling schedule; counted as ``phase``), or with
+    ``prune_score="disagreement"`` its summed disagreement with the positions it held, read from its own model
+    evaluations (no model call)."""
     pop.at(phase, window.k * scheduler.num_steps + scheduler.num_steps - 1)
-    windows = canvas.clean[window.where]
-    g = curvature(hooks.score_predict, windows, window.rows, scheduler, compositor, config, "prune", count_as=phase)
+    if config.prune_score == "disagreement":
+        zero = torch.zeros(window.held.shape[0], dtype=torch.float64, device=canvas.clean.device)
+        g = torch.stack(window.disagreements).sum(0) if window.disagreements else zero
+    else:
+        windows = canvas.clean[window.where]
+        g = curvature(
+            hooks.score_predict, windows, window.rows, scheduler, compositor, config, "prune", count_as=phase
+        )
     canvas.window_scores = torch.cat([canvas.window_scores, pop.gather(g).double()[:, None]], dim=1)
 
 

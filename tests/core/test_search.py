@@ -520,3 +520,61 @@ def test_the_default_ranking_scores_a_candidate_by_its_worst_window():
     assert result.scores.shape == (1, 1)
     assert torch.allclose(result.scores[0, 0].double(), per_window[0].amax().double(), rtol=1e-5)
     assert per_window[0].sum() > per_window[0].amax() * 1.5  # the sum would be a different number
+
+
+# -- the free score of the sequential search (prune_score="disagreement") -------------------------------------------
+
+
+def test_held_disagreement_is_the_mean_squared_difference_on_the_held_positions():
+    from cdgs_gen.sequential import _Window, held_disagreement
+
+    held = torch.tensor([[True, True, False, False], [False, False, False, False]])
+    values = torch.tensor([[1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    window = _Window(0, 0, None, (), held, values)
+    x0 = torch.tensor([[1.5, -1.0, 9.0, -9.0], [3.0, 3.0, 3.0, 3.0]])
+    # row 0: ((0.5)^2 + 0^2) / 2 over its two held positions, the free ones ignored; row 1 holds none: 0
+    assert held_disagreement(x0, window).tolist() == [0.125, 0.0]
+
+
+def test_the_sequential_disagreement_score_prunes_without_a_model_call_and_finds_chains(quiet):
+    """On the toy chain at 4 steps (10 signs, windows of 2 at stride 1, each holding its left neighbour), pruning and
+    ranking by how far each window's Tweedie estimates stray from the position it holds costs no model call, and
+    keeps the chain coherent where one candidate, or ten neither pruned nor ranked, mostly do not."""
+    chain = ToyChain(10)
+    trials, b = 40, 10
+    free = dict(prune_score="disagreement", harmonize_tolerance=None, harmonize_from=1.0)
+    configs = {
+        "one": CDGSConfig(method="sequential", num_candidates=1),
+        "unranked": CDGSConfig(num_candidates=b, elite_fraction=1.0, final_scoring="never", **free),
+        "free": CDGSConfig(num_candidates=b, **free),
+    }
+    rates, phases = {}, {}
+    for name, cfg in configs.items():
+        x = torch.randn(trials * cfg.population, 10, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        res, _ = _search(
+            lambda s: chain.denoiser(s.alphas_cumprod),
+            x,
+            DDIMScheduler,
+            cfg,
+            1,
+            {1: plan_windows(10, 2, 1)},
+            steps=4,
+            eta=1.0,
+            quiet=quiet,
+            anchors=chain.anchors(),
+            scheduler_config={"beta_schedule": "squaredcos_cap_v2"},
+        )
+        rates[name] = chain.success(res.latents).float().mean().item()
+        phases[name] = set(res.stats.by_phase)
+    assert phases["free"] == {"sample"}  # no prune, score or final-ranking evaluation
+    assert rates["one"] < 0.5 and rates["unranked"] < 0.5 and rates["free"] > 0.9, rates
+
+
+def test_the_free_sequential_score_refuses_a_best_first_pass():
+    """Best-first rendering compares a candidate's score before and after the pass; the pass has no held positions to
+    disagree with, so the free sequential score asks for the winner alone (or a ranking by inversion)."""
+    with pytest.raises(ValueError, match="`harmonize_tolerance`=2.0 .* harmonize_tolerance=None"):
+        CDGSConfig(prune_score="disagreement")
+    assert not CDGSConfig(prune_score="disagreement", harmonize_tolerance=None).renders_best_first
+    CDGSConfig(prune_score="disagreement", rank_by="inversion")  # ranked again by inversion: allowed
+    CDGSConfig(method="multidiffusion", prune_score="disagreement")  # the parallel compositions' own free score
