@@ -34,15 +34,14 @@ class CDGSConfig:
 
     The defaults were chosen on the synthetic worlds (``cost_bench``, ``length_bench``, docs/cost.md): ``cdgs``
     generates the windows in sequence, each continuing the finished ones, on 0.3 of the schedule's levels, with a
-    population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of
-    the schedule, and no resampling; then the candidate whose worst window curves least is harmonised from 0.8 of
-    the schedule by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored again, and the
-    next one is rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every seed
-    in twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for
-    about 2.5x multidiffusion's evaluations. At a size that fits one window the call is the diffusers parent's
-    (:meth:`at_one_window`). :meth:`full_search` is the default before stop 39 (every level, every candidate
-    harmonised and ranked again: about 8x); :meth:`short_search` renders the winner alone at U = 1 (about 2x);
-    :meth:`paper_panorama` and :meth:`paper_video` are the paper's (parallel composition, U_T = 10, P = T/2).
+    population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of the
+    schedule, and no resampling; then the candidate whose worst window curves least is harmonised from 0.8 of the
+    schedule by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored again, and the next
+    one is rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every seed in
+    twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for about 2.5x
+    multidiffusion's evaluations. At a size that fits one window the call is the diffusers parent's
+    (:meth:`at_one_window`). Presets: :meth:`full_search` (the default before stop 39, about 8x), :meth:`short_search`
+    (about 2x), :meth:`paper_panorama` / :meth:`paper_video` (the paper's).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -62,12 +61,9 @@ class CDGSConfig:
         inversion_steps: P as a count (default 4); overrides ``inversion_fraction`` unless None.
         inversion_depth: the fraction of the schedule the P inversion levels of a prune span, from the clean end,
             evenly spaced (default 0.3: P = 4 levels 49, 44, 39, 34 of T = 50, 29, 26, 23, 20 of T = 30); None: P
-            consecutive steps from the clean end (the paper's, and this package's previous default with P = 3). A
-            window whose new part switched style from the part it holds is a coarse feature, decided at high noise;
-            three steps at the clean end see only fine detail, where a trained network's curvature did not tell
-            such a window from a good one (the flow-trained panorama at 4x,
-            ``python -m cdgs_gen.eval.benchmarks.candidates_bench``); over half the schedule the epsilon-trained
-            video network's curvature was too noisy to rank by (docs/results.md).
+            consecutive steps from the clean end (the paper's, and this package's previous default with P = 3): a
+            style switch is decided at high noise, which three clean-end steps do not see, and over half the
+            schedule a trained network's curvature was too noisy to rank by (``candidates_bench``, docs/results.md).
         final_inversion_depth: the same for the final ranking (default None: P consecutive steps from the clean
             end). The prunes have fixed every candidate's layout by then; what is left to choose between the
             harmonised candidates is fine detail, the seams, which the clean end sees and a deep inversion dilutes
@@ -91,13 +87,10 @@ class CDGSConfig:
             candidates) or ``"window"`` (splice: a dynamic programme along the chain of windows picks, per window, the
             candidate to take it from, paying each switch's overlap disagreement; the K cheapest distinct splices
             survive; see :func:`~cdgs_gen.pruning.splice_paths`).
-        prune_score: what a prune ranks by: ``"curvature"`` (the paper's inversion curvature, P model calls per
-            window) or ``"disagreement"`` (no extra model call, read from the search's own model outputs: in the
-            parallel compositions how much neighbouring windows' Tweedie estimates disagree on their overlaps; in the
-            sequential one how much each window's Tweedie estimates disagree with the finished positions it holds,
-            summed over its evaluations below the noisiest level, which the final ranking then reads too with
-            ``rank_by="prunes"``; it wants ``harmonize_tolerance=None``). Cheaper at few steps, and weaker: with a
-            trained network it keeps fewer seeds coherent than the curvature (docs/cost.md, stop 43).
+        prune_score: ``"curvature"`` (the paper's inversion curvature, P model calls per window) or
+            ``"disagreement"`` (no model call: neighbouring windows' Tweedie estimates' disagreement on their overlaps;
+            in the sequential search, with ``harmonize_tolerance=None``, each window's with the positions it holds,
+            which ``rank_by="prunes"`` ranks by too; weaker than the curvature on trained networks, docs/cost.md).
         prune_every: prune on every k-th step inside [exploration_end, pruning_end).
         composition: None (``"sequential"`` for ``cdgs``, ``"overlap"`` for the others), ``"overlap"`` (average
             overlapping windows, MultiDiffusion), ``"spot"`` (non-overlapping
@@ -421,12 +414,10 @@ class CDGSConfig:
         if not (isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0):
             raise ValueError(f"`reconstruction_weight` must be a finite number > 0, got {w!r}.")
         free = self.prune_score == "disagreement" and self.effective_composition == "sequential"
-        if free and self.rank_by == "prunes" and self.renders_best_first:
+        if free and self.rank_by == "prunes" and self.renders_best_first:  # the pass holds nothing to disagree with
             raise ValueError(
-                f"`harmonize_tolerance`={self.harmonize_tolerance!r} compares a rendered candidate's score before and "
-                "after the pass, and with prune_score='disagreement' the sequential search's scores are its windows' "
-                "disagreements with what they held, which the pass has not: set harmonize_tolerance=None (the winner "
-                "alone is rendered) or rank_by='inversion'."
+                f"`harmonize_tolerance`={self.harmonize_tolerance!r} rescores after the pass, which prune_score="
+                "'disagreement' cannot in the sequential search: set harmonize_tolerance=None or rank_by='inversion'."
             )
         return self
 
@@ -576,19 +567,12 @@ class CDGSConfig:
     def harmonization(self) -> CDGSConfig:
         """The parallel composition the harmonisation pass runs: overlap averaging, U = ``harmonize_resample`` at
         every step, no pruning (the search has chosen the layout)."""
-        return replace(
-            self,
-            method="resample",
-            composition="overlap",
-            max_resample=self.harmonize_resample,
-            resample_schedule="constant",
-            resample_between=None,
-            harmonize_from=None,
-            harmonize_candidates=None,
-            search_fraction=None,
-            blend=self.blend or "feathered",
-            moving_windows=True if self.moving_windows is None else self.moving_windows,
-        ).validated()
+        overlap = dict(method="resample", composition="overlap", resample_schedule="constant", resample_between=None)
+        ours = dict(harmonize_from=None, harmonize_candidates=None, search_fraction=None)  # the pass's own: none
+        moving = True if self.moving_windows is None else self.moving_windows
+        blend = self.blend or "feathered"
+        changes = dict(max_resample=self.harmonize_resample, blend=blend, moving_windows=moving)
+        return replace(self, **overlap, **ours, **changes).validated()
 
     def scores_final(self) -> bool:
         return self.final_scoring == "always" or (self.final_scoring == "auto" and self.population > self.num_outputs)
