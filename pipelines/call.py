@@ -239,9 +239,9 @@ class CDGSPipelineMixin:
 
     def _parent_check_inputs(self, args) -> None:
         """The parent's ``check_inputs`` on the call's arguments, each by the name the parent gives it."""
-        parent = getattr(super(), "check_inputs", None)
+        parent = getattr(super(), "check_inputs", None)  # bound: its parameters are the parent's names
         if parent is not None:
-            self.check_inputs(**{n: getattr(args, n, None) for n in inspect.signature(parent).parameters})
+            parent(**{n: getattr(args, n, None) for n in inspect.signature(parent).parameters})
 
     def _check_cdgs(self, args) -> None:
         """The CDGS checks of a call (a body adds its own, a family its own on top, each calling ``super()``)."""
@@ -425,7 +425,7 @@ class CDGSPipelineMixin:
         caches = ModelCaches(getattr(self, "transformer", None) or getattr(self, "unet", None))
         family_call = model_call
 
-        def model_call(model_in, t, kw):
+        def model_call(model_in, t, kw):  # the family's call, with the level it is asked at recorded first
             # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
             # call, the scores' included
             self._current_timestep = t

@@ -48,9 +48,8 @@ class RowConditioning:
     """
 
     def __init__(self, tensors: dict, negative: dict | None, num_candidates: int, placement=None):
-        if (
-            negative is not None
-        ):  # one negative prompt for a batch of prompts, as the parents take it: its row repeated
+        # one negative prompt for a batch of prompts, as the parents take it: its row repeated
+        if negative is not None:
             rows = {k: v.shape[0] for k, v in tensors.items()}
             negative = {k: v.expand(rows.get(k, 1), *v.shape[1:]) if len(v) == 1 else v for k, v in negative.items()}
         self.tensors, self.negative = tensors, negative
