@@ -15,7 +15,8 @@ _NAMES = {
     "config": ["METHODS", "CDGSConfig"],
     "resolve": ["ResolvedSearch", "check_knobs_act", "resolve_search", "search_from_options"],
     "parallel": ["PARALLEL_MODES", "SearchGroup", "join_process_group", "leave_process_group"],
-    "population": ["Anchors", "SearchHooks", "SearchResult", "StepRecord", "score_candidates"],
+    "anchors": ["Anchors"],
+    "population": ["SearchHooks", "SearchResult", "StepRecord", "score_candidates"],
     "pruning": ["aggregate_scores", "inversion_curvature", "refill_counts", "refill_index"],
     "resampling": [
         "ResamplingScheduler",

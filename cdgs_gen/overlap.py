@@ -191,7 +191,7 @@ def parallel_steps(
             if u < resample - 1:
                 x_next = scheduler.step(out, i, x, generator, eta=config.eta)
                 if anchors is not None:
-                    x_next = anchors.inpaint(x_next, i + 1, scheduler, generator)
+                    x_next = anchors.inpaint(x_next, i + 1, scheduler, generator, first)
                 x = scheduler.renoise(x_next, i, generator)
                 scheduler.reset_history()
         if hooks.estimate_callback is not None:
@@ -228,7 +228,7 @@ def parallel_steps(
             x_next = torch.where(copies.reshape(shape), diverged, x_next)
         x = x_next
         if anchors is not None:
-            x = anchors.inpaint(x, i + 1, scheduler, generator)
+            x = anchors.inpaint(x, i + 1, scheduler, generator, first)
         if step_callback is not None:
             changed = step_callback(i, t, x)
             if changed is not None:

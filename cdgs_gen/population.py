@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
+from .anchors import Anchors  # noqa: F401  (re-exported: the search's names)
 from .compositor import EvaluationStats, WindowCompositor, WindowPredictor
 from .config import COMPOSITIONS, METHODS, CDGSConfig  # noqa: F401  (re-exported: the search's names)
 from .parallel import SearchGroup
@@ -20,32 +21,8 @@ from .pruning import (
     row_digest,
 )
 from .resampling import (
-    Generator,
     ResamplingScheduler,
 )
-
-
-@dataclass
-class Anchors:
-    """Fixed clean values at some positions (e.g. the start and goal of a chain), inpainted at every level.
-
-    Attributes:
-        mask: bool tensor broadcastable to the latent, True where the value is fixed.
-        values: clean values broadcastable to the latent (only read where ``mask`` is True).
-    """
-
-    mask: torch.Tensor
-    values: torch.Tensor
-
-    def hold(self, sample: torch.Tensor) -> torch.Tensor:
-        """The anchored positions set to their clean values exactly."""
-        return torch.where(self.mask.to(sample.device), self.values.to(sample).expand_as(sample), sample)
-
-    def inpaint(self, sample: torch.Tensor, level: int, scheduler: ResamplingScheduler, generator: Generator):
-        """Replaces the anchored positions by the anchors forward-noised to ``level`` (matched noise)."""
-        clean = self.values.to(sample).expand_as(sample)
-        noisy = scheduler.add_noise(clean, level, generator)
-        return torch.where(self.mask.to(sample.device), noisy, sample)
 
 
 @dataclass

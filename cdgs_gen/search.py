@@ -112,9 +112,16 @@ def guided_search(
     hooks = replace(hooks, progress_bar=hooks.progress_bar or default_progress, score_predict=score_predict or predict)
     if group is not None and not isinstance(group, SearchGroup):
         raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
+    sequential = config.effective_composition == "sequential"
+    if anchors is not None and anchors.release is not None and sequential and config.effective_harmonize_from >= 1:
+        raise ValueError(
+            "anchors with a blend (`release`) are re-rendered by a parallel composition; the sequential "
+            "composition without a harmonisation pass (harmonize_from=1) holds every anchored position: "
+            "set harmonize_from below 1, or leave the blend out."
+        )
     pop = Population(group, latents.shape[0])
     # one loop per composition: every window at every step, or the windows in sequence (then the harmonisation pass)
-    generation = sequential_generation if config.effective_composition == "sequential" else parallel_generation
+    generation = sequential_generation if sequential else parallel_generation
     if group is None:
         # a run of its own: fresh statistics, nothing written onto the caller's compositor
         return generation(predict, latents, scheduler, compositor.for_run(), config, generator, anchors, hooks, pop)

@@ -51,7 +51,7 @@ class _Canvas:
         clean = torch.zeros_like(latents)
         if anchors is not None:
             finished = finished | anchors.mask.to(latents.device).expand_as(finished)
-            clean = anchors.hold(clean)
+            clean = anchors.place(clean)
         scores = torch.zeros(latents.shape[0], 0, dtype=torch.float64, device=latents.device)
         return cls(latents, clean, finished, scores)
 
