@@ -154,6 +154,32 @@ def call_arguments(frame_locals: dict) -> SimpleNamespace:
     return SimpleNamespace(**{k: v for k, v in frame_locals.items() if k not in ("self", "__class__")})
 
 
+def blend_positions(blend, step: int, unit: str, extents: list[int], config: CDGSConfig) -> int:
+    """``anchor_blend`` (``unit``: px or frames, ``step`` of them per latent position) as latent positions, refused in
+    one line when out of range: an int >= 0 on the latent grid, with anchors to blend (``extents``: each anchor's
+    latent size across the borders it may have), each keeping an exact core, and a composition that re-renders."""
+    if not isinstance(blend, int) or isinstance(blend, bool) or blend < 0 or blend % step:
+        raise ValueError(
+            f"`anchor_blend` must be an int >= 0 {unit}, a multiple of {step} (one latent position), got {blend!r}."
+        )
+    if blend == 0:
+        return 0
+    if not extents:
+        raise ValueError(f"`anchor_blend`={blend} was given without an anchor to blend (pass `image` / `video`).")
+    most = (min(extents) - 1) // 2 * step  # both borders blended, one latent position still exact
+    if blend > most:
+        raise ValueError(
+            f"`anchor_blend` {blend} {unit} must be at most {most} here: the smallest anchor is {min(extents) * step} "
+            f"{unit} across, and blending it from both sides must leave part of it exact."
+        )
+    if config.effective_composition == "sequential" and config.effective_harmonize_from >= 1:
+        raise ValueError(
+            f"`anchor_blend` is re-rendered by a parallel composition; method={config.method!r} without a "
+            "harmonisation pass holds every anchored position: use the default method, or anchor_blend=0."
+        )
+    return blend // step
+
+
 class ResolvedCall(SimpleNamespace):
     """A call once :meth:`CDGSPipelineMixin._begin_call` has resolved it: every argument of the signature with its
     default filled, plus what the call derived (``population``, the anchors, ``search_group``). Read-only: the
@@ -225,6 +251,10 @@ class CDGSPipelineMixin:
             if hook is not None and not callable(hook):
                 raise ValueError(f"`{name}` must be None or a callable {signature}, got {type(hook).__name__}.")
         prepared = self._prepare_cdgs(args)
+        step, unit = self._anchor_blend_unit()  # px or frames per latent position
+        prepared["blend_positions"] = blend_positions(
+            getattr(args, "anchor_blend", 0), step, unit, prepared.pop("anchor_extents", []), config
+        )
         search_group = self._search_group(args, prepared["population"])
         return ResolvedCall(**vars(args), **prepared, search_group=search_group), config
 

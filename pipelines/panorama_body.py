@@ -412,8 +412,14 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
         batch = prompt_batch_size(args.prompt, args.prompt_embeds, args.prompt_layout == "width")
         # FLUX.2's `image` is its parent's reference images, refused in its check_inputs: it has no image_position
         position = getattr(args, "image_position", None)
-        placed = place_images(args.image, position, args.height, args.width, self.vae_scale_factor)
-        return {"population": batch * args.num_candidates, "placed_images": placed}
+        factor = self.vae_scale_factor
+        placed = place_images(args.image, position, args.height, args.width, factor)
+        # an image's extent across its borders: its width, and its height too when it is lower than the panorama
+        extents = [min(w, h if h < args.height else w) // factor for h, w in (image.size for image in placed)]
+        return {"population": batch * args.num_candidates, "placed_images": placed, "anchor_extents": extents}
+
+    def _anchor_blend_unit(self) -> tuple[int, str]:
+        return self.vae_scale_factor, "px"
 
     def _start_panorama(self, args) -> int:
         """The parent's call state (guidance, rescale, clip skip, attention kwargs) and the prompt batch size."""
@@ -464,6 +470,9 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
             anchors = image_anchors(
                 self.vae, args.placed_images, latents.shape, self.vae_scale_factor, device, latents.dtype
             )
+            if args.blend_positions:
+                wraps = (-1,) if args.circular_padding else ()
+                anchors = anchors.blended(args.blend_positions, dims=(-2, -1), circular=wraps)
 
         if scale_at is None and cfg_scale is not None:
             scale_at = lambda t: cfg_scale  # noqa: E731

@@ -115,6 +115,7 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
         inversion_guidance_scale: float | str | None = None,
         image=None,
         image_position: int | str | list | None = None,
+        anchor_blend: int = 0,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
         callback_on_prune=None,
@@ -135,8 +136,7 @@ class CDGSFluxPanoramaPipeline(FlowPanoramaMixin, FluxPipeline):
           scores are measured with), else it has nothing to set (the guidance embedding is the sampler's).
 
         Returns:
-            :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or ``(images,)`` when
-            ``return_dict=False`` (as the parent).
+            :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or ``(images,)`` as the parent.
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)

@@ -126,6 +126,7 @@ class CDGSHunyuanVideo15LongVideoPipeline(CDGSVideoMixin, HunyuanVideo15Pipeline
         video=None,
         image=None,
         keyframes: dict | None = None,
+        anchor_blend: int = 0,
         frame_sink=None,
         stream_chunk_frames: int | None = None,
         parallel: str | SearchGroup | None = None,

@@ -82,6 +82,7 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
         video=None,
         image=None,
         keyframes: dict | None = None,
+        anchor_blend: int = 0,
         frame_sink=None,
         stream_chunk_frames: int | None = None,
         parallel: str | SearchGroup | None = None,
@@ -126,6 +127,8 @@ class CDGSLongVideoPipeline(CDGSVideoMixin, CogVideoXPipeline):
             image: a first frame to start from (a one-frame ``video``); not with ``video``.
             keyframes: frame index -> image, frames at 0 or multiples of 4 (one latent each; a keyframe at 4k is
                 held over frames 4k-3..4k, the frames that latent stands for in the causal VAE).
+            anchor_blend: frames of ``video`` next to the generated ones that are re-rendered with them (a multiple of
+                4: whole latent frames), held for a ramp of the levels and then generated. 0 (default): all held.
             frame_sink: streaming: a callable that receives the video's frames, an `(F, H, W, 3)` float array in
                 [0, 1] at a time, as soon as they are final (e.g. a video writer's append). The video is generated in
                 chunks, each holding the previous chunk's last latent frames as anchors, so memory stays flat however

@@ -145,6 +145,7 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
         video=None,
         image=None,
         keyframes: dict | None = None,
+        anchor_blend: int = 0,
         frame_sink=None,
         stream_chunk_frames: int | None = None,
         parallel: str | SearchGroup | None = None,
@@ -161,8 +162,7 @@ class CDGSLTXLongVideoPipeline(CDGSVideoMixin, LTXPipeline):
         step-end callback sees are `(batch * num_candidates, F_latent, 128, H / 32, W / 32)`, unpacked.
 
         Returns:
-            :class:`~cdgs_gen.pipelines.video_body.CDGSLongVideoPipelineOutput`, or ``(frames,)`` when
-            ``return_dict=False`` (as the parent).
+            :class:`~cdgs_gen.pipelines.video_body.CDGSLongVideoPipelineOutput`, or ``(frames,)`` as the parent.
         """
         args, config = self._begin_call(locals())
         device = self._start_video(args)

@@ -80,6 +80,7 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
         inversion_guidance_scale: float | str | None = None,
         image=None,
         image_position: int | str | list | None = None,
+        anchor_blend: int = 0,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
         callback_on_prune=None,
@@ -132,6 +133,9 @@ class CDGSPanoramaPipeline(CDGSPanoramaMixin, StableDiffusionPipeline):
                 panorama around it. An image lower than the panorama is centred vertically.
             image_position: the left edge of each image in px (a multiple of the VAE scale factor), or ``"left"``,
                 ``"center"``, ``"right"``; one per image (default ``"left"`` for one image). Images must not overlap.
+            anchor_blend: px of each image, along every border it shares with generated content, that are re-rendered
+                with it (a multiple of the VAE scale factor): held for a ramp of the levels (deeper, longer) and
+                then generated, so the border is blended instead of fixed. 0 (default): every image pixel is held.
             parallel: spread this one generation over the processes of a torch.distributed group (``accelerate
                 launch`` / ``torchrun``; every process makes the same call with the same seeds): ``"candidates"``
                 deals the population to the processes, ``"windows"`` splits every model call's windows (for fewer

@@ -88,6 +88,7 @@ class CDGSPanoramaXLPipeline(CDGSPanoramaMixin, StableDiffusionXLPipeline):
         inversion_guidance_scale: float | str | None = None,
         image=None,
         image_position: int | str | list | None = None,
+        anchor_blend: int = 0,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
         callback_on_prune=None,

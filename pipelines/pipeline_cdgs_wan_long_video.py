@@ -131,6 +131,7 @@ class CDGSWanLongVideoPipeline(CDGSVideoMixin, WanPipeline):
         video=None,
         image=None,
         keyframes: dict | None = None,
+        anchor_blend: int = 0,
         frame_sink=None,
         stream_chunk_frames: int | None = None,
         parallel: str | SearchGroup | None = None,

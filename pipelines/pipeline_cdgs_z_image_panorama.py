@@ -131,6 +131,7 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
         inversion_guidance_scale: float | str | None = None,
         image=None,
         image_position: int | str | list | None = None,
+        anchor_blend: int = 0,
         parallel: str | SearchGroup | None = None,
         callback_on_estimate=None,
         callback_on_prune=None,
@@ -150,8 +151,7 @@ class CDGSZImagePanoramaPipeline(FlowPanoramaMixin, ZImagePipeline):
         * ``latents`` are `(batch * num_candidates, C, H / 8, W / 8)`, float32 as the parent draws them.
 
         Returns:
-            :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or ``(images,)`` when
-            ``return_dict=False`` (as the parent).
+            :class:`~cdgs_gen.pipelines.panorama_body.CDGSPanoramaPipelineOutput`, or ``(images,)`` as the parent.
         """
         args, config = self._begin_call(locals())
         batch_size = self._start_panorama(args)

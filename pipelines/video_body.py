@@ -233,7 +233,8 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             z = z.permute(0, 2, 1, 3, 4)[:, anchor.take]  # (1, F_taken, C, h, w)
             values[:, anchor.start : anchor.start + z.shape[1]] = z.to(device, dtype)
             mask[:, anchor.start : anchor.start + z.shape[1]] = True
-        return Anchors(mask=mask, values=values)
+        anchors = Anchors(mask=mask, values=values)
+        return anchors.blended(args.blend_positions, dims=(1,)) if args.blend_positions else anchors
 
     def _check_streaming(self, args, batch: int, placed) -> None:
         """Streaming makes one video, chunk by chunk, from a batch prompt; each error names the argument."""
@@ -427,7 +428,13 @@ class CDGSVideoMixin(CDGSPipelineMixin):
         )
         if args.frame_sink is not None:
             self._check_streaming(args, batch, anchors)
-        return {"population": batch * args.num_candidates, "video_anchors": anchors}
+            if getattr(args, "anchor_blend", 0):  # the anchored frames are not streamed: nothing would show a blend
+                raise ValueError("`anchor_blend` does not apply when streaming (`frame_sink`): leave it 0.")
+        extents = [anchor.take.stop or 1 for anchor in anchors]  # a clip's latents 0..k, a still's one latent
+        return {"population": batch * args.num_candidates, "video_anchors": anchors, "anchor_extents": extents}
+
+    def _anchor_blend_unit(self) -> tuple[int, str]:
+        return self.vae_scale_factor_temporal, "frames"
 
     def _start_video(self, args):
         """The parent's call state; returns the execution device (what every long-video ``__call__`` does once its

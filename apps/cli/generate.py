@@ -94,8 +94,9 @@ def _call_kwargs(kind: str, item: Item, args: argparse.Namespace) -> dict:
     }
     if a.get("negative_prompt"):
         kw["negative_prompt"] = a["negative_prompt"]
-    if a.get("stride") is not None:
-        kw["stride"] = a["stride"]
+    for key in ("stride", "anchor_blend"):
+        if a.get(key) is not None:
+            kw[key] = a[key]
     if a.get("search"):
         kw["search"] = a["search"]
     if kind == "panorama":

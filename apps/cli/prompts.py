@@ -22,6 +22,7 @@ _COMMON_OVERRIDES = {
     "num_inference_steps": int,
     "guidance_scale": float,
     "stride": int,
+    "anchor_blend": int,  # px (panorama) or frames (video) of the anchors re-rendered at their borders
     "preset": str,
     "search": dict,
 }

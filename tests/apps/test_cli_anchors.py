@@ -105,3 +105,14 @@ def test_video_keyframes_from_the_prompt_file(tmp_path):
     assert np.abs(first.astype(float) - 200).mean() < 6  # the keyframe is frame 0 (through the MP4 codec)
     bad = _jsonl(root / "b.jsonl", {"prompt": "a subject moving", "keyframes": {"first": "anchors/key.png"}})
     assert _run("video", "--prompts", str(bad), "--out", str(tmp_path / "o2")) == 2
+
+
+def test_an_items_anchor_blend_reaches_the_pipeline_and_a_bad_one_is_refused(tmp_path, capsys):
+    root = _setup(tmp_path)
+    row = {"prompt": "a wide landscape", "image": "anchors/photo.png", "image_position": "left", "anchor_blend": 16}
+    out = tmp_path / "out"
+    assert _run("panorama", "--prompts", str(_jsonl(root / "p.jsonl", row)), "--out", str(out), steps=4) == 0
+    assert json.loads((out / "manifest.jsonl").read_text().splitlines()[0])["arguments"]["anchor_blend"] == 16
+    bad = _jsonl(root / "q.jsonl", {**row, "anchor_blend": 12})
+    assert _run("panorama", "--prompts", str(bad), "--out", str(tmp_path / "bad"), steps=4) != 0
+    assert "`anchor_blend` must be an int >= 0 px, a multiple of 8" in capsys.readouterr().err

@@ -140,3 +140,36 @@ def test_stable_diffusion_and_sdxl_pipelines_encode_with_their_vae(tmp_path):
         generator=torch.Generator().manual_seed(0),
     )
     assert torch.equal(xl_out.images[0][:, :, :8], vae_encode(xl.vae, image[None] * 2 - 1)[0])
+
+
+def test_anchor_blend_re_renders_the_images_border_and_keeps_the_rest_exact(demo):
+    image = _scene_image(demo, "day")
+    call = dict(image=image, image_position="center", generator=torch.Generator().manual_seed(3), **DEMO)
+    held = demo("a wide landscape", **call).images[0]
+    call["generator"] = torch.Generator().manual_seed(3)
+    blended = demo("a wide landscape", anchor_blend=16, **call).images[0]  # 2 latent columns on each side
+    encoded = vae_encode(demo.vae, image[None] * 2 - 1)[0]
+    assert torch.equal(held[:, :, 24:40], encoded)
+    assert torch.equal(blended[:, :, 26:38], encoded[:, :, 2:-2])  # deeper than the blend: the image's latents
+    for cols in (slice(24, 26), slice(38, 40)):  # the blend on both sides: re-rendered, no longer the image's
+        assert (blended[:, :, cols] - held[:, :, cols]).abs().max() > 1e-3
+    assert (blended[:, :, cols] - encoded[:, :, -2:]).abs().max() < 0.5  # ...but still near it (held early on)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(anchor_blend=-8), r"`anchor_blend` must be an int >= 0 px, a multiple of 8 .*got -8"),
+        (dict(anchor_blend=12), r"`anchor_blend` must be an int >= 0 px, a multiple of 8 .*got 12"),
+        (dict(anchor_blend=8, image=None), r"`anchor_blend`=8 was given without an anchor"),
+        (dict(anchor_blend=64), r"`anchor_blend` 64 px must be at most 56 here: the smallest anchor is 128 px"),
+        (dict(anchor_blend=8, method="sequential"), r"`anchor_blend` is re-rendered by a parallel composition"),
+    ],
+)
+def test_a_bad_anchor_blend_is_refused_in_one_line(demo, kwargs, match):
+    call = dict(image=_scene_image(demo), image_position="left", **DEMO)
+    call.update(kwargs)
+    if call["image"] is None:
+        call.pop("image_position")
+    with pytest.raises(ValueError, match=match):
+        demo("a wide landscape", **call)

@@ -154,3 +154,36 @@ def test_bad_streaming_arguments_are_refused(demo, kwargs, match):
     if "frame_sink" not in kwargs:
         with pytest.raises(ValueError, match=r"`stream_chunk_frames` only applies when streaming"):
             demo("a subject moving", **RUN, stream_chunk_frames=33)
+
+
+def test_anchor_blend_re_renders_the_clips_last_frames_and_keeps_the_rest(demo):
+    frames = _clip(demo, "red", 5, seed=4)  # 17 frames = latents 0..4
+    held = demo("a subject moving", video=frames, generator=torch.Generator().manual_seed(2), **RUN).frames[0]
+    blended = demo(
+        "a subject moving", video=frames, anchor_blend=8, generator=torch.Generator().manual_seed(2), **RUN
+    ).frames[0]
+    encoded = _encode(demo, frames)
+    assert torch.equal(held[:5], encoded)
+    assert torch.equal(blended[:3], encoded[:3])  # two latent frames blended: latents 3 and 4
+    assert (blended[3:5] - encoded[3:5]).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(anchor_blend=2), r"`anchor_blend` must be an int >= 0 frames, a multiple of 4 .*got 2"),
+        (dict(anchor_blend=4, image=torch.rand(3, 64, 64)), r"`anchor_blend` 4 frames must be at most 0 here"),
+        (dict(anchor_blend=8, video=torch.rand(13, 3, 64, 64)), r"`anchor_blend` 8 frames must be at most 4 here"),
+        (dict(anchor_blend=4), r"`anchor_blend`=4 was given without an anchor"),
+    ],
+)
+def test_a_bad_anchor_blend_is_refused(demo, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        demo("a subject moving", **RUN, **kwargs)
+
+
+def test_anchor_blend_is_refused_when_streaming(demo):
+    call = {**RUN, "prompt": "a subject moving", "frame_sink": lambda frames: None}
+    call.pop("output_type")
+    with pytest.raises(ValueError, match=r"`anchor_blend` does not apply when streaming"):
+        demo(**call, video=torch.rand(5, 3, 64, 64), anchor_blend=4)
