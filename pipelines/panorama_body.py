@@ -258,6 +258,21 @@ def image_anchors(vae, placed: list[PlacedImage], latent_shape: tuple[int, ...],
     return Anchors(mask=mask, values=values)
 
 
+def paste_images(decoded: torch.Tensor, placed: list[PlacedImage], anchors, factor: int) -> torch.Tensor:
+    """The decoded panorama `(N, 3, H, W)` in [-1, 1] with each placed image's own pixels where it is held exactly
+    (the VAE's round trip is not the user's photo), and over a blend the image's pixels mixed in by the share of
+    the levels each latent position was held for (``anchors.release``): the returned border is the blend's."""
+    target = torch.zeros_like(decoded[:1])
+    for image in placed:
+        h, w = image.size
+        target[..., image.top : image.top + h, image.left : image.left + w] = image.pixels.to(decoded)
+    weight = anchors.mask.to(decoded.device, decoded.dtype)
+    if anchors.release is not None:
+        weight = torch.where(anchors.exact.to(decoded.device), weight, weight * anchors.release.to(weight))
+    weight = torch.nn.functional.interpolate(weight, scale_factor=factor, mode="nearest")  # one latent px: factor^2 px
+    return weight * target + (1 - weight) * decoded
+
+
 class CDGSPanoramaMixin(CDGSPipelineMixin):
     """The panorama body both panorama pipelines run: their ``__call__`` encodes the prompts (each its own way) and
     hands the per-row conditioning, the UNet's extra keywords and the VAE decode to :meth:`_generate_panorama`."""
@@ -502,6 +517,8 @@ class CDGSPanoramaMixin(CDGSPipelineMixin):
                     args.decode_mode,
                     self.vae_scale_factor,
                 )
+            if anchors is not None:
+                image = paste_images(image, args.placed_images, anchors, self.vae_scale_factor)
             if getattr(self, "safety_checker", None) is not None:
                 image, has_nsfw = self.run_safety_checker(image, device, latent_dtype)
             if getattr(self, "watermark", None) is not None:  # SDXL's invisible watermark, when installed

@@ -129,6 +129,27 @@ def place_video_anchors(video, image, keyframes, num_frames: int, height: int, w
     return anchors
 
 
+def paste_frames(decoded: torch.Tensor, placed: list[VideoAnchor], anchors, temporal: int) -> torch.Tensor:
+    """Decoded frames `(B, 3, F, H, W)` in [-1, 1] with the user's own frames where a latent frame is held exactly
+    (a clip's frames, the image, each keyframe over the frames its latent stands for, as it is held), and over a
+    blend those frames mixed in by the share of the levels each latent frame was held for (``anchors.release``)."""
+    weight = anchors.mask.to(decoded.device, decoded.dtype).reshape(-1)  # per latent frame
+    if anchors.release is not None:
+        release = anchors.release.to(weight).reshape(-1)
+        weight = torch.where(anchors.exact.to(decoded.device).reshape(-1), weight, weight * release)
+    frames = decoded.shape[2]
+    latent_of = (torch.arange(frames, device=decoded.device) + temporal - 1) // temporal  # latent 0: frame 0 alone
+    target = torch.zeros_like(decoded[:1])
+    for anchor in placed:
+        taken = len(range(anchor.frames.shape[0])[anchor.take])  # latent frames it fixes (a clip's, or a still's one)
+        first = 0 if anchor.start == 0 else temporal * (anchor.start - 1) + 1
+        last = temporal * (anchor.start + taken - 1)
+        own = anchor.frames[-(last - first + 1) :].permute(1, 0, 2, 3)  # (3, F_anchor, H, W)
+        target[0, :, first : last + 1] = own.to(decoded)
+    pixel_weight = weight[latent_of].reshape(1, 1, frames, 1, 1)
+    return pixel_weight * target + (1 - pixel_weight) * decoded
+
+
 @dataclass
 class CDGSLongVideoPipelineOutput(BaseOutput):
     """Output of :class:`CDGSLongVideoPipeline`.
@@ -534,7 +555,8 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             return output if return_dict else (None,)
         population = batch_size * num_candidates
         latents = self._initial_latents(population, num_frames, args, dtype, device, generator, latents)
-        result = run(latents, self._video_anchors(args, latents.shape, device, latents.dtype), latent_frames)
+        anchors = self._video_anchors(args, latents.shape, device, latents.dtype)
+        result = run(latents, anchors, latent_frames)
         self._current_timestep = None
         final = result.latents.to(dtype)
         if output_type == "latent":
@@ -547,6 +569,8 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             with vae_tiling(self.vae, vae_tiling_decode):
                 for k in range(final.shape[0]):
                     decoded = self._decode_video(final[k : k + 1])
+                    if anchors is not None:
+                        decoded = paste_frames(decoded, args.video_anchors, anchors, self.vae_scale_factor_temporal)
                     videos.append(self.video_processor.postprocess_video(video=decoded, output_type=output_type))
             if output_type == "pil":
                 frames = [v[0] for v in videos]

@@ -46,21 +46,20 @@ def test_the_anchored_region_is_the_image_latent_exactly(demo, method):
     assert not torch.equal(latent[:, :, :24], torch.zeros_like(latent[:, :, :24]))
 
 
-def test_decoded_interior_is_the_vae_round_trip_and_the_rest_differs(demo):
+def test_the_decoded_image_region_is_the_users_pixels_and_a_blend_mixes_them_in(demo):
     image = _scene_image(demo, "sunset")
-    out = demo(
-        "a wide landscape",
-        image=image,
-        image_position=128,
-        generator=torch.Generator().manual_seed(2),
-        **{**DEMO, "output_type": "pt"},
-    )
-    round_trip = (demo.vae.decode(vae_encode(demo.vae, image[None] * 2 - 1)).sample[0] + 1) / 2
-    got = out.images[0][:, :, 128:256]
-    # bilinear decoding reads one latent px beyond a pixel's own: 8 px from the image's border on, it is the image's
-    assert torch.allclose(got[:, 8:-8, 8:-8], round_trip[:, 8:-8, 8:-8], atol=1e-5)
-    mse = float(((got - round_trip) ** 2).mean())
-    assert 10 * np.log10(1 / max(mse, 1e-12)) > 30  # PSNR over the whole image region, borders included
+    pixels = (image * 255).round() / 255  # what a user's 8-bit photo holds
+    call = dict(image=pixels, image_position=128, **{**DEMO, "output_type": "pt"})
+    out = demo("a wide landscape", generator=torch.Generator().manual_seed(2), **call)
+    got = out.images[0]
+    assert torch.allclose(got[:, :, 128:256], pixels, atol=1e-6)  # the photo itself, not the VAE's round trip
+    round_trip = (demo.vae.decode(vae_encode(demo.vae, pixels[None] * 2 - 1)).sample[0] + 1) / 2
+    assert (round_trip - pixels).abs().max() > 1e-3  # (which differs from it)
+    assert (got[:, :, 120:128] - got[:, :, 128:136]).abs().mean() < 0.1  # no jump where the photo is pasted
+    blended = demo("a wide landscape", anchor_blend=16, generator=torch.Generator().manual_seed(2), **call).images[0]
+    assert torch.allclose(blended[:, :, 144:240], pixels[:, :, 16:112], atol=1e-6)  # the exact core: the photo
+    edge = blended[:, :, 128:136]  # the outer blended latent column: 1/3 the photo, 2/3 what was generated there
+    assert (edge - pixels[:, :, :8]).abs().max() > 1e-3
 
 
 def test_several_images_and_a_360_degree_panorama(demo):

@@ -187,3 +187,16 @@ def test_anchor_blend_is_refused_when_streaming(demo):
     call.pop("output_type")
     with pytest.raises(ValueError, match=r"`anchor_blend` does not apply when streaming"):
         demo(**call, video=torch.rand(5, 3, 64, 64), anchor_blend=4)
+
+
+def test_the_decoded_anchored_frames_are_the_users_and_a_blend_mixes_them_in(demo):
+    frames = (_clip(demo, "green", 4, seed=5) * 255).round() / 255  # 13 frames, as an 8-bit clip holds them
+    call = dict(video=frames, **{**RUN, "output_type": "pt"})
+    got = demo("a subject moving", generator=torch.Generator().manual_seed(3), **call).frames[0]  # (49, 3, H, W)
+    assert torch.allclose(got[:13], frames, atol=1e-6)  # the clip itself, not the VAE's round trip
+    blended = demo("a subject moving", anchor_blend=4, generator=torch.Generator().manual_seed(3), **call).frames[0]
+    assert torch.allclose(blended[:9], frames[:9], atol=1e-6)  # latents 0..2 exact: frames 0..8
+    assert (blended[9:13] - frames[9:13]).abs().max() > 1e-3  # latent 3 (frames 9..12): half the clip's, half new
+    key = frames[0]
+    out = demo("a subject moving", keyframes={24: key}, generator=torch.Generator().manual_seed(0), **call).frames[0]
+    assert torch.allclose(out[21:25], key.expand(4, -1, -1, -1), atol=1e-6)  # held over the frames its latent is
