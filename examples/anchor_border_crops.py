@@ -1,12 +1,18 @@
-"""The border where a panorama continues a photo, looked at: the left 256 px of two smooth-world panoramas whose
-left 128 px are a true window of the world held as the anchor (``image_position="left"``), by the default, each with
-its horizontal-gradient picture beneath (|d/dx| averaged over the colours, scaled to its maximum). The red mark is
-the anchor's border. Seed 0 keeps every crop across the border in distribution; seed 10 is one of the four in twenty
-that do not (``anchor_bench --variants smooth``, docs/seams.md "Anchored borders").
+"""The border where generated content meets a user's anchor, looked at, with the anchors held exactly (before) and
+with ``anchor_blend`` (after), on the smooth worlds' exact demo models:
 
-    python examples/anchor_border_crops.py [--out docs/seams/anchor_border_stop40.png] [--seeds 0 10]
+* panorama: the left 256 px of smooth-world panoramas whose left 128 px are a true window of the world held as the
+  anchor (``image_position="left"``), each with its horizontal-gradient picture beneath (|d/dx| averaged over the
+  colours, scaled to its maximum); the red mark is the anchor's border. One pair of rows per seed and blend.
+* video (``--video-out``): a clip's first 13 frames held as ``video=`` and continued to 49; frames 5..24 side by side
+  (the border after frame 12, red mark), each with its |d/dt| picture beneath (the difference to the frame before,
+  scaled to the strip's maximum). One pair of rows per blend.
 
-Offline, on the smooth panorama world's exact demo model, a few seconds on 2 CPU cores.
+    python examples/anchor_border_crops.py [--out docs/seams/anchor_blend_panorama.png] [--seeds 0 10]
+        [--blend 0 16] [--video-out docs/seams/anchor_blend_video.png] [--video-blend 0 4]
+
+Offline, a few seconds on 2 CPU cores (``anchor_bench --variants smooth --anchor-blend PX FRAMES`` measures the
+same settings over 20 seeds; docs/seams.md "Anchored borders").
 """
 
 from __future__ import annotations
@@ -19,14 +25,22 @@ import torch
 from PIL import Image
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.eval.benchmarks.anchor_bench import _panorama_crop
+from cdgs_gen.eval.benchmarks.anchor_bench import _panorama_crop, _video_clip
 from cdgs_gen.eval.benchmarks.common import seeded_generators
-from cdgs_gen.synthetic import PanoramaWorld, load_demo_panorama
+from cdgs_gen.synthetic import PanoramaWorld, VideoWorld, load_demo_panorama, load_demo_video
+
+RED = torch.tensor([1.0, 0.0, 0.0])[:, None, None]
 
 
-def border_rows(pipe, world, seed: int) -> list[torch.Tensor]:
+def _gradient_picture(steps: torch.Tensor) -> torch.Tensor:
+    """|differences| `(3, H, W')` as a grey picture scaled to its maximum."""
+    grey = steps.abs().mean(0, keepdim=True).expand(3, -1, -1)
+    return grey / grey.max().clamp(min=1e-12)
+
+
+def panorama_rows(pipe, world, seed: int, blend: int) -> list[torch.Tensor]:
     """The crop and its gradient picture, `(3, 64, 256)` each, for one seed (the anchor's style cycles as in the
-    benchmark)."""
+    benchmark) and one ``anchor_blend``."""
     image = _panorama_crop(pipe, world, world.style_names()[seed % 4], seed)
     config = CDGSConfig()
     out = pipe(
@@ -40,28 +54,69 @@ def border_rows(pipe, world, seed: int) -> list[torch.Tensor]:
         search=config,
         image=[image],
         image_position=["left"],
+        anchor_blend=blend,
     )
     decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)[:, :, :256]
-    gradient = (decoded[:, :, 1:] - decoded[:, :, :-1]).abs().mean(0, keepdim=True).expand(3, -1, -1)
-    gradient = torch.nn.functional.pad(gradient / gradient.max(), (0, 1))
+    gradient = torch.nn.functional.pad(_gradient_picture(decoded[:, :, 1:] - decoded[:, :, :-1]), (0, 1))
     marked = decoded.clone()
-    marked[:, :4, 127:129] = torch.tensor([1.0, 0.0, 0.0])[:, None, None]
+    marked[:, :4, 127:129] = RED
+    if blend:  # the blend's inner edge
+        marked[:, :4, 127 - blend : 129 - blend] = RED * 0.6
     return [marked, gradient]
+
+
+def video_rows(pipe, world, seed: int, blend: int) -> list[torch.Tensor]:
+    """Frames 5..24 side by side `(3, 64, 20 * 64)` and their |d/dt| pictures, for one ``anchor_blend``."""
+    clip = _video_clip(pipe, world, world.style_names()[seed % 4], seed)  # 13 frames
+    config = CDGSConfig()
+    out = pipe(
+        "a subject moving",
+        video=clip,
+        num_frames=49,
+        num_inference_steps=50,
+        guidance_scale=1.0,
+        output_type="pt",
+        generator=seeded_generators(seed, config.population),
+        search=config,
+        max_sequence_length=32,
+        anchor_blend=blend,
+    )
+    frames = out.frames[0].float().clamp(0, 1)  # (49, 3, 64, 64)
+    shown = frames[5:25]
+    steps = _gradient_picture(torch.cat(list(frames[5:25] - frames[4:24]), -1))
+    strip = torch.cat(list(shown), -1).clone()
+    border = (13 - 5) * 64  # frame 13 is the first generated one
+    strip[:, :8, border - 2 : border + 2] = RED
+    return [strip, steps]
+
+
+def _save(rows: list[torch.Tensor], out: Path, zoom: int) -> None:
+    pixels = (torch.cat(rows, 1).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pixels).resize((pixels.shape[1] * zoom, pixels.shape[0] * zoom), Image.NEAREST).save(out)
+    print(f"wrote {out}")
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("docs/seams/anchor_border_stop40.png"))
+    parser.add_argument("--out", type=Path, default=Path("docs/seams/anchor_blend_panorama.png"))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 10])
+    parser.add_argument("--blend", type=int, nargs="+", default=[0, 16], help="anchor_blend values in px")
+    parser.add_argument("--video-out", type=Path, default=None, help="also draw a continued clip here")
+    parser.add_argument("--video-blend", type=int, nargs="+", default=[0, 4], help="anchor_blend values in frames")
+    parser.add_argument("--video-seed", type=int, default=0)
     args = parser.parse_args(argv)
     pipe = load_demo_panorama(world="smooth")
     pipe.set_progress_bar_config(disable=True)
     world = PanoramaWorld().smooth()
-    rows = [row for seed in args.seeds for row in border_rows(pipe, world, seed)]
-    pixels = (torch.cat(rows, 1).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(pixels).resize((pixels.shape[1] * 3, pixels.shape[0] * 3), Image.NEAREST).save(args.out)
-    print(f"wrote {args.out}")
+    rows = [row for seed in args.seeds for blend in args.blend for row in panorama_rows(pipe, world, seed, blend)]
+    _save(rows, args.out, 3)
+    if args.video_out is not None:
+        video = load_demo_video(world="smooth")
+        video.set_progress_bar_config(disable=True)
+        subjects = VideoWorld().smooth()
+        rows = [row for blend in args.video_blend for row in video_rows(video, subjects, args.video_seed, blend)]
+        _save(rows, args.video_out, 1)
 
 
 if __name__ == "__main__":

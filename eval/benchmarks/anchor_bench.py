@@ -2,14 +2,16 @@
 
     python -m cdgs_gen.eval.benchmarks.anchor_bench [--seeds 20] [--out runs/anchor] [--quick]
         [--variants default smooth smooth-trained] [--settings left center right "both ends" "first clip"
-        "first and last clip"] [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
+        "first frame" "first and last clip"] [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
+        [--anchor-blend PX FRAMES]
 
 Through the real pipelines and the demo models, with the multimodal prompt (it names no style, so only the anchor
 can choose one), the defaults of each method, and the world's exact likelihood as the judge:
 
 * ``one anchor``: a clean crop of one style (a true window of the world: one of its samples that the demo VAE
   decodes without clamping, decoded to pixels as a user's image would be) at the left edge, the centre or the right
-  edge of a 64 x 512 panorama, or the first 13 frames (4 latent frames) of a 49-frame video;
+  edge of a 64 x 512 panorama, or the first 13 frames (4 latent frames) of a 49-frame video, or its first frame
+  alone (``image=``, image-to-video: one latent frame);
   success = every window in distribution and in the anchor's style. The styles cycle over the seeds.
 * ``two anchors``: one-window crops of two different styles at both ends (panorama: left and right edge; video: the
   first 13 frames as ``video=`` and the last window of another subject's clip as four ``keyframes`` at frames
@@ -144,6 +146,7 @@ def run_panorama(
     variant: str = "default",
     position: str = "left",
     same_style: bool = False,
+    blend: int = 0,
 ) -> dict:
     """One anchor at ``position`` (``two``: left and right, two styles; with ``same_style`` two windows of one style,
     so nothing between them has to change and the crops across both borders can all be in distribution)."""
@@ -181,6 +184,7 @@ def run_panorama(
             search=config,
             image=images,
             image_position=positions,
+            anchor_blend=blend,
         )
         nfe += sum(out.window_evaluations.values())
         latent = out.images[0].double().cpu()
@@ -222,7 +226,17 @@ def run_panorama(
     }
 
 
-def run_video(runner: Runner, method: str, seeds: int, two: bool = False, variant: str = "default") -> dict:
+def run_video(
+    runner: Runner,
+    method: str,
+    seeds: int,
+    two: bool = False,
+    variant: str = "default",
+    blend: int = 0,
+    image_start: bool = False,
+) -> dict:
+    """The first 13 frames held as ``video=`` (``image_start``: only the first frame, as ``image=``, image-to-video;
+    ``two``: and the last window of another subject's clip as keyframes)."""
     pipe, world, threshold, strict = runner.world("video", variant)[:4]
     spec = WORLDS["video"]
     subjects = world.style_names()
@@ -230,7 +244,8 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
     b = config.population
     successes, switches, worst, exact, latents = [], [], [], [], []
     straddling, anchor_in = [], []
-    borders = [spec["window"], 9] if two else [spec["window"]]  # the clip's 4 latent frames; keyframes at 9..12
+    held = 1 if image_start else spec["window"]  # latent frames the start fixes: one image, or the clip's 4
+    borders = [held, 9] if two else [held]  # keyframes at 9..12
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
@@ -249,9 +264,11 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
             output_type="latent",
             generator=generators,
             search=config,
-            video=clip,
+            video=None if image_start else clip,
+            image=clip[0] if image_start else None,
             keyframes=keyframes,
             max_sequence_length=32,
+            anchor_blend=blend,
         )
         nfe += sum(out.window_evaluations.values())
         latent = out.frames[0].double().cpu()
@@ -266,7 +283,8 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
         straddling.append(straddling_in_distribution(world, latent, 0, borders, strict))
         anchor_in.append(bool(world.window_nll(latent[None, : spec["window"]], spec["window"]).min() <= strict))
         encoded = pipe.vae.encode((clip * 2 - 1).permute(1, 0, 2, 3)[None]).latent_dist.mode()[0].permute(1, 0, 2, 3)
-        exact.append(float((latent[: encoded.shape[0]] - encoded.double()).abs().max()))
+        encoded = encoded[:held]  # the causal VAE: the first frame alone is latent 0
+        exact.append(float((latent[:held] - encoded.double()).abs().max()))
     return {
         "success": float(np.mean(successes)),
         "switches": float(np.mean(switches)),
@@ -281,7 +299,16 @@ def run_video(runner: Runner, method: str, seeds: int, two: bool = False, varian
     }
 
 
-SETTINGS = ("left", "center", "right", "both ends", "both ends, one style", "first clip", "first and last clip")
+SETTINGS = (
+    "left",
+    "center",
+    "right",
+    "both ends",
+    "both ends, one style",
+    "first clip",
+    "first frame",
+    "first and last clip",
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -296,7 +323,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--anchors", default="true", choices=["true", "clamped"], help="true windows (default) or first draws"
     )
+    parser.add_argument(
+        "--anchor-blend",
+        type=int,
+        nargs=2,
+        default=[0, 0],
+        metavar=("PX", "FRAMES"),
+        help="the pipelines' anchor_blend: px for the panoramas, frames for the videos (0 0: anchors held exactly)",
+    )
     args = parser.parse_args(argv)
+    px, frames = args.anchor_blend
     TRUE_ANCHORS = args.anchors == "true"
     seeds = 4 if args.quick else args.seeds
     runner = Runner()
@@ -304,24 +340,31 @@ def main(argv: list[str] | None = None) -> int:
     for variant in args.variants:
         prefix = "" if variant == "default" else f"{variant} world, "
         settings = {
-            "left": ("panorama: one anchor (left)", lambda m: run_panorama(runner, m, seeds, False, variant, "left")),
+            "left": (
+                "panorama: one anchor (left)",
+                lambda m: run_panorama(runner, m, seeds, False, variant, "left", blend=px),
+            ),
             "center": (
                 "panorama: one anchor (center)",
-                lambda m: run_panorama(runner, m, seeds, False, variant, "center"),
+                lambda m: run_panorama(runner, m, seeds, False, variant, "center", blend=px),
             ),
             "right": (
                 "panorama: one anchor (right)",
-                lambda m: run_panorama(runner, m, seeds, False, variant, "right"),
+                lambda m: run_panorama(runner, m, seeds, False, variant, "right", blend=px),
             ),
             "both ends": (
                 "panorama: two anchors (both ends)",
-                lambda m: run_panorama(runner, m, seeds, True, variant, "left"),
+                lambda m: run_panorama(runner, m, seeds, True, variant, "left", blend=px),
             ),
             "both ends, one style": (
                 "panorama: two anchors of one style (both ends)",
-                lambda m: run_panorama(runner, m, seeds, True, variant, "left", same_style=True),
+                lambda m: run_panorama(runner, m, seeds, True, variant, "left", same_style=True, blend=px),
             ),
-            "first clip": ("video: first clip", lambda m: run_video(runner, m, seeds, variant=variant)),
+            "first clip": ("video: first clip", lambda m: run_video(runner, m, seeds, variant=variant, blend=frames)),
+            "first frame": (
+                "video: image-to-video (the first frame)",
+                lambda m: run_video(runner, m, seeds, variant=variant, image_start=True),
+            ),
             "first and last clip": (
                 "video: first clip and last clip",
                 lambda m: run_video(runner, m, seeds, two=True, variant=variant),
