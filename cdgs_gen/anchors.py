@@ -34,6 +34,13 @@ class Anchors:
         """Where the returned sample is the anchor's value (the mask, less the blended positions)."""
         return self.mask if self.release is None else self.mask & (self.release.to(self.mask.device) >= 1)
 
+    @property
+    def held_share(self) -> torch.Tensor:
+        """Per position, the share of a composition's levels it is held for: 1 where exact, its release where
+        blended, 0 where generated (how much of the anchor's own pixels a decoded position keeps)."""
+        mask = self.mask.to(torch.float64)
+        return mask if self.release is None else mask * self.release.to(self.mask.device)
+
     def held_at(self, level: int, first: int, num_levels: int) -> torch.Tensor:
         """The positions held at ``level`` of a composition that runs levels ``first .. num_levels``: a blended
         position with release r is held while ``level < first + ceil((num_levels - first) r)``."""

@@ -266,9 +266,7 @@ def paste_images(decoded: torch.Tensor, placed: list[PlacedImage], anchors, fact
     for image in placed:
         h, w = image.size
         target[..., image.top : image.top + h, image.left : image.left + w] = image.pixels.to(decoded)
-    weight = anchors.mask.to(decoded.device, decoded.dtype)
-    if anchors.release is not None:
-        weight = torch.where(anchors.exact.to(decoded.device), weight, weight * anchors.release.to(weight))
+    weight = anchors.held_share.to(decoded)
     weight = torch.nn.functional.interpolate(weight, scale_factor=factor, mode="nearest")  # one latent px: factor^2 px
     return weight * target + (1 - weight) * decoded
 

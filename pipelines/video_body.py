@@ -64,6 +64,11 @@ class VideoAnchor:
     start: int
     take: slice
 
+    @property
+    def latent_frames(self) -> int:
+        """How many latent frames it fixes: a clip's latents 0..k, or a still's one."""
+        return len(range(self.frames.shape[0])[self.take])
+
 
 def place_video_anchors(video, image, keyframes, num_frames: int, height: int, width: int, temporal: int):
     """Validates ``video`` / ``image`` / ``keyframes`` against the output's frames and size; each error names the
@@ -133,17 +138,13 @@ def paste_frames(decoded: torch.Tensor, placed: list[VideoAnchor], anchors, temp
     """Decoded frames `(B, 3, F, H, W)` in [-1, 1] with the user's own frames where a latent frame is held exactly
     (a clip's frames, the image, each keyframe over the frames its latent stands for, as it is held), and over a
     blend those frames mixed in by the share of the levels each latent frame was held for (``anchors.release``)."""
-    weight = anchors.mask.to(decoded.device, decoded.dtype).reshape(-1)  # per latent frame
-    if anchors.release is not None:
-        release = anchors.release.to(weight).reshape(-1)
-        weight = torch.where(anchors.exact.to(decoded.device).reshape(-1), weight, weight * release)
+    weight = anchors.held_share.to(decoded).reshape(-1)  # per latent frame
     frames = decoded.shape[2]
     latent_of = (torch.arange(frames, device=decoded.device) + temporal - 1) // temporal  # latent 0: frame 0 alone
     target = torch.zeros_like(decoded[:1])
     for anchor in placed:
-        taken = len(range(anchor.frames.shape[0])[anchor.take])  # latent frames it fixes (a clip's, or a still's one)
         first = 0 if anchor.start == 0 else temporal * (anchor.start - 1) + 1
-        last = temporal * (anchor.start + taken - 1)
+        last = temporal * (anchor.start + anchor.latent_frames - 1)
         own = anchor.frames[-(last - first + 1) :].permute(1, 0, 2, 3)  # (3, F_anchor, H, W)
         target[0, :, first : last + 1] = own.to(decoded)
     pixel_weight = weight[latent_of].reshape(1, 1, frames, 1, 1)
@@ -451,7 +452,7 @@ class CDGSVideoMixin(CDGSPipelineMixin):
             self._check_streaming(args, batch, anchors)
             if getattr(args, "anchor_blend", 0):  # the anchored frames are not streamed: nothing would show a blend
                 raise ValueError("`anchor_blend` does not apply when streaming (`frame_sink`): leave it 0.")
-        extents = [anchor.take.stop or 1 for anchor in anchors]  # a clip's latents 0..k, a still's one latent
+        extents = [anchor.latent_frames for anchor in anchors]
         return {"population": batch * args.num_candidates, "video_anchors": anchors, "anchor_extents": extents}
 
     def _anchor_blend_unit(self) -> tuple[int, str]:
