@@ -22,7 +22,7 @@ FINAL_SCORING = ("auto", "always", "never")
 SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
 COMPOSITIONS = ("overlap", "spot", "sequential")
-HELD_POSITIONS = ("replace", "reconstruction")
+HELD_POSITIONS = ("replace", "reconstruction", "anchored")
 RANKINGS = ("prunes", "inversion")
 # What the pipelines call ``num_outputs``, named in its errors so a pipeline user recognises the argument.
 _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
@@ -139,7 +139,9 @@ class CDGSConfig:
             part's reconstruction error through the model's x0 estimate: Ho et al. 2022, "Video Diffusion Models",
             Sec. 3.1, x0_b - (w_r sqrt(abar) / 2) grad_{x_b} ||x_a - x0_a(x)||^2). Needs a model that autograd runs
             through; costs a backward pass per step (counted as two window evaluations per row, phase
-            ``"guidance"``).
+            ``"guidance"``). ``"anchored"`` (the video preset's): guidance only in the windows that hold a user's
+            anchor (image, clip, keyframes), replacement elsewhere; under replacement alone a held latent frame is
+            noise to the model and the next frame jumps away from it (docs/seams.md).
         reconstruction_weight: w_r of reconstruction guidance (> 0).
         harmonize_stride: the window stride of the harmonisation pass along the chained axis: a positive int at most
             the window, or None: a quarter of the window (at least 1), four-fold overlap. A finer stride than the
@@ -237,8 +239,10 @@ class CDGSConfig:
 
     @classmethod
     def video(cls, **overrides) -> CDGSConfig:
-        """This package's default video settings (chosen on the synthetic worlds)."""
-        return cls(**overrides).validated()
+        """The default video settings: the panorama's, and the windows that hold a user's image, clip or keyframes
+        guided by reconstruction at w_r = 4 (on a Gaussian chain with the exact score 4 gives the frame after a held
+        one its conditional law, 1 half of the way: ``tests/core/test_anchored_guidance.py``)."""
+        return cls(**{"held_positions": "anchored", "reconstruction_weight": 4.0, **overrides}).validated()
 
     @classmethod
     def full_search(cls, **overrides) -> CDGSConfig:

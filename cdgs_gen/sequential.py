@@ -38,6 +38,7 @@ class _Canvas:
     clean: torch.Tensor
     finished: torch.BoolTensor
     window_scores: torch.Tensor
+    anchored: torch.BoolTensor  # `(1, *S)` the user's anchors (not the finished windows)
 
     @property
     def cumulative(self) -> torch.Tensor:
@@ -53,7 +54,7 @@ class _Canvas:
             finished = finished | anchors.mask.to(latents.device).expand_as(finished)
             clean = anchors.place(clean)
         scores = torch.zeros(latents.shape[0], 0, dtype=torch.float64, device=latents.device)
-        return cls(latents, clean, finished, scores)
+        return cls(latents, clean, finished, scores, finished.clone())
 
     def write(self, window: _Window, x: torch.Tensor) -> None:
         """Window ``window`` is finished with latents ``x`` (its held positions keep their values)."""
@@ -72,6 +73,7 @@ class _Window:
     where: tuple
     held: torch.BoolTensor
     held_values: torch.Tensor
+    holds_anchor: bool = False  # some of its positions are a user's anchor (``held_positions="anchored"`` guides it)
     # ``prune_score="disagreement"``: `(N,)` per model evaluation of the window, its Tweedie estimate's disagreement
     # with the held positions (:func:`held_disagreement`)
     disagreements: list = field(default_factory=list)
@@ -155,7 +157,7 @@ def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, l
     rows = rows_all.select(torch.arange(batch, device=latents.device) * compositor.num_windows + m)
     where = _window_index(compositor, m, latents.device)
     held = canvas.finished[where].expand(batch, *compositor.window_shape(latents.shape))
-    return _Window(k, m, rows, where, held, canvas.clean[where])
+    return _Window(k, m, rows, where, held, canvas.clean[where], bool(canvas.anchored[where].any()))
 
 
 def _denoise_window(
@@ -199,13 +201,15 @@ def held_disagreement(x0: torch.Tensor, window: _Window) -> torch.Tensor:
 
 def _window_step(predict, x, i, t, resample, window: _Window, scheduler, compositor, config, generator):
     """Step ``i`` of one window: U(t) = ``resample`` evaluations, each followed by the step and the held positions
-    inpainted at the next level, and (but the last) a jump back to level ``i`` by the exact forward kernel. With
+    inpainted at the next level, and (but the last) a jump back to level ``i`` by the exact forward kernel; the
+    evaluations guided by reconstruction where ``held_positions`` asks for it in this window. With
     ``prune_score="disagreement"`` each evaluation below the noisiest level records the window's disagreement with
     its held positions (at the noisiest level they are noise to the model too)."""
     anchor = window.anchor
+    guided = config.held_positions == "reconstruction" or (config.held_positions == "anchored" and window.holds_anchor)
     for u in range(resample):
         model_in = scheduler.model_input(x, i)
-        if config.held_positions == "reconstruction":
+        if guided:
             out = reconstruction_guided_output(
                 predict, x, i, t, window.rows, anchor, scheduler, compositor, config.reconstruction_weight
             )

@@ -33,6 +33,7 @@ from cdgs_gen.pipelines.conditioning import (
     ModelCaches,
     RowConditioning,
     callback_tensors,
+    checkpointed,
     make_cfg_predictor,
     read_back_callback,
 )
@@ -459,6 +460,9 @@ class CDGSPipelineMixin:
             # the cache hooks' `current_timestep_callback` (lambda: pipe.current_timestep) sees the level of this very
             # call, the scores' included
             self._current_timestep = t
+            if torch.is_grad_enabled():  # reconstruction guidance differentiates the call: keep its memory bounded
+                with checkpointed(caches.model):
+                    return family_call(model_in, t, kw)
             return family_call(model_in, t, kw)
 
         predict = make_cfg_predictor(self, conditioning, model_call, use_cfg=use_cfg, caches=caches, scale_at=scale_at)
@@ -520,7 +524,7 @@ class CDGSPipelineMixin:
 
         predict, score_predict, caches = predictors
         if logger.isEnabledFor(logging.INFO):  # the price before the work (cdgs-gen shows this line per item)
-            cost = planned_cost(self.scheduler, compositor, config, latents.shape[1:])
+            cost = planned_cost(self.scheduler, compositor, config, latents.shape[1:], anchors)
             logger.info("CDGS %s", cost.describe(args.method), extra={"cdgs_cost": cost})
 
         def schedule_started(first):

@@ -326,3 +326,19 @@ def prompt_batch_size(prompt, prompt_embeds, placed: bool) -> int:
     if prompt is not None:
         return len(prompt)
     return len(prompt_embeds)  # a tensor's rows, or a list of per-prompt tensors (Z-Image's)
+
+
+@contextlib.contextmanager
+def checkpointed(model):
+    """``model`` (a diffusers UNet / transformer) with gradient checkpointing on for the calls inside, as it was after:
+    a call that reconstruction guidance differentiates then keeps one block's activations at a time instead of the
+    whole forward pass's (a Wan 14B window's would not fit one GPU), for about one more forward pass of compute. A
+    model without checkpointing support is called as it is."""
+    switch = bool(getattr(model, "_supports_gradient_checkpointing", False)) and not model.is_gradient_checkpointing
+    if switch:
+        model.enable_gradient_checkpointing()
+    try:
+        yield
+    finally:
+        if switch:
+            model.disable_gradient_checkpointing()

@@ -200,3 +200,39 @@ def test_the_decoded_anchored_frames_are_the_users_and_a_blend_mixes_them_in(dem
     key = frames[0]
     out = demo("a subject moving", keyframes={24: key}, generator=torch.Generator().manual_seed(0), **call).frames[0]
     assert torch.allclose(out[21:25], key.expand(4, -1, -1, -1), atol=1e-6)  # held over the frames its latent is
+
+
+def test_the_default_guides_the_windows_that_hold_the_image_and_logs_that_price(caplog):
+    """An image-to-video start on the smooth world (exact score): the default guides the image's window by
+    reconstruction (w_r = 4), replacement elsewhere, and the logged plan counts it; the frame after the image moves
+    less from it than under replacement on every seed (the world's own step is about 0.002)."""
+    import logging
+
+    from cdgs_gen import CDGSConfig
+
+    pipe = load_demo_video(world="smooth")
+    pipe.set_progress_bar_config(disable=True)
+    world = VideoWorld().smooth()
+    steps = []
+    for seed in range(2):
+        z = world.sample("red", 4, generator=torch.Generator().manual_seed(seed)).float()
+        image = ((pipe.vae.decode(z.permute(0, 2, 1, 3, 4)).sample[0, :, 0] + 1) / 2).clamp(0, 1)
+        outs = []
+        for held_positions in ("anchored", "replace"):
+            caplog.clear()
+            with caplog.at_level(logging.INFO, logger="cdgs_gen"):
+                out = pipe(
+                    "a subject moving",
+                    image=image,
+                    search=CDGSConfig.video(held_positions=held_positions),
+                    generator=torch.Generator().manual_seed(seed),
+                    **RUN,
+                )
+            planned = [r.cdgs_cost for r in caplog.records if hasattr(r, "cdgs_cost")]
+            assert planned and planned[-1].total == sum(out.window_evaluations.values())
+            assert ("guidance" in out.window_evaluations) == (held_positions == "anchored")
+            outs.append(out.frames[0])
+        assert torch.equal(outs[0][0], outs[1][0])  # the image's latent, exactly, in both
+        steps.append([float((x[1] - x[0]).square().mean()) for x in outs])
+    assert all(guided < replaced for guided, replaced in steps), steps
+    assert sum(g for g, _ in steps) < sum(r for _, r in steps) / 5, steps
