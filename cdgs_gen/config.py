@@ -39,9 +39,9 @@ class CDGSConfig:
     schedule by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored again, and the next
     one is rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every seed in
     twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for about 2.5x
-    multidiffusion's evaluations. At a size that fits one window the call is the diffusers parent's
-    (:meth:`at_one_window`). Presets: :meth:`full_search` (the default before stop 39, about 8x), :meth:`short_search`
-    (about 2x), :meth:`paper_panorama` / :meth:`paper_video` (the paper's).
+    multidiffusion's evaluations; windows that hold a user's anchor are guided by reconstruction. At one window the
+    call is the parent's (:meth:`at_one_window`). Presets: :meth:`full_search` (the default before stop 39, about
+    8x), :meth:`short_search` (about 2x), :meth:`paper_panorama` / :meth:`paper_video` (the paper's).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -139,10 +139,11 @@ class CDGSConfig:
             part's reconstruction error through the model's x0 estimate: Ho et al. 2022, "Video Diffusion Models",
             Sec. 3.1, x0_b - (w_r sqrt(abar) / 2) grad_{x_b} ||x_a - x0_a(x)||^2). Needs a model that autograd runs
             through; costs a backward pass per step (counted as two window evaluations per row, phase
-            ``"guidance"``). ``"anchored"`` (the video preset's): guidance only in the windows that hold a user's
-            anchor (image, clip, keyframes), replacement elsewhere; under replacement alone a held latent frame is
-            noise to the model and the next frame jumps away from it (docs/seams.md).
-        reconstruction_weight: w_r of reconstruction guidance (> 0).
+            ``"guidance"``). ``"anchored"`` (default): guidance only in the windows that hold a user's anchor
+            (photo, clip, keyframes), replacement elsewhere. With either, the harmonisation pass guides the windows
+            that hold an anchor too. Under replacement a held frame is noise to the model (docs/seams.md).
+        reconstruction_weight: w_r of reconstruction guidance (> 0; default 4: on a Gaussian chain with the exact
+            score it gives the position after a held one its conditional law, 1 half of it; test_anchored_guidance).
         harmonize_stride: the window stride of the harmonisation pass along the chained axis: a positive int at most
             the window, or None: a quarter of the window (at least 1), four-fold overlap. A finer stride than the
             plan's makes the gaps between positions alike: with two-fold overlap, a gap at a window border is inside
@@ -198,8 +199,8 @@ class CDGSConfig:
     harmonize_candidates: int | None = None
     harmonize_tolerance: float | None = 2.0
     moving_windows: bool | None = None
-    held_positions: str = "replace"
-    reconstruction_weight: float = 1.0
+    held_positions: str = "anchored"
+    reconstruction_weight: float = 4.0
     search_fraction: float | None = None
     rank_by: str = "prunes"
 
@@ -239,10 +240,8 @@ class CDGSConfig:
 
     @classmethod
     def video(cls, **overrides) -> CDGSConfig:
-        """The default video settings: the panorama's, and the windows that hold a user's image, clip or keyframes
-        guided by reconstruction at w_r = 4 (on a Gaussian chain with the exact score 4 gives the frame after a held
-        one its conditional law, 1 half of the way: ``tests/core/test_anchored_guidance.py``)."""
-        return cls(**{"held_positions": "anchored", "reconstruction_weight": 4.0, **overrides}).validated()
+        """This package's default video settings (the dataclass defaults; chosen on the synthetic worlds)."""
+        return cls(**overrides).validated()
 
     @classmethod
     def full_search(cls, **overrides) -> CDGSConfig:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from .anchors import Anchors
 from .compositor import WindowCompositor
 from .config import COMPOSITIONS, METHODS, CDGSConfig  # noqa: F401  (re-exported: the search's names)
 from .multiscale import apply_global_view, global_view_weight
@@ -21,6 +22,7 @@ from .pruning import (
     splice,
     splice_paths,
 )
+from .reconstruction import guided_compose
 from .resampling import (
     ResamplingScheduler,
 )
@@ -80,8 +82,11 @@ class _Composer:
             ("moved", shift), lambda p: moved_overlap(p.length, p.window, p.stride, shift, circular=p.circular)
         )
 
-    def __call__(self, predict, model_in, t, i: int, final: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``final``: this is the run's last evaluation (the last resampling iteration of the last step)."""
+    def __call__(
+        self, predict, model_in, t, i: int, final: bool = False, held: Anchors | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``final``: this is the run's last evaluation (the last resampling iteration of the last step). ``held``:
+        the anchors held at this level, whose windows are guided by reconstruction (the overlapping grid only)."""
         window_out = None
         if self.spot:
             shift = self._next_shift(self.base.plans[self.base.chain_axis].window)
@@ -89,10 +94,15 @@ class _Composer:
                 ("spot", shift), lambda p: shifted_tiling(p.length, p.window, shift, circular=p.circular)
             )
             out = tiles.compose(predict, model_in, t)[0]
-        elif self.moving:
-            out = self._moved(final).compose(predict, model_in, t)[0]  # a prune scores on the fixed plan
         else:
-            out, window_out = self.base.compose(predict, model_in, t)
+            grid = self._moved(final) if self.moving else self.base
+            if held is None:
+                out, window_out = grid.compose(predict, model_in, t)
+            else:
+                weight = self.config.reconstruction_weight
+                out, window_out = guided_compose(grid, predict, model_in, t, i, held, self.scheduler, weight)
+            if self.moving:
+                window_out = None  # a prune scores on the fixed plan
         c = self.config
         weight = global_view_weight(i, self.scheduler.num_steps, c.global_view_weight, c.global_view_end)
         if weight > 0:
@@ -175,6 +185,9 @@ def parallel_steps(
     groups = x.shape[0] // config.population
     n = scheduler.num_steps
     compose = _Composer(compositor, scheduler, config)
+    # the harmonisation pass guides the windows that hold a user's anchor (its only held positions), as the search
+    # did under held_positions="anchored" / "reconstruction"; the parallel methods replace (their baselines' way)
+    guide = anchors is not None and phase == "harmonise" and config.held_positions != "replace"
     interrupted = False
     for i in range(first, n):
         pop.at("step", step_offset + i)
@@ -187,7 +200,8 @@ def parallel_steps(
         resample = config.resample_at(i, n)
         for u in range(resample):
             model_in = scheduler.model_input(x, i)
-            out, window_out = compose(predict, model_in, t, i, final=i == n - 1 and u == resample - 1)
+            held = Anchors(anchors.held_at(i, first, n), anchors.values) if guide else None
+            out, window_out = compose(predict, model_in, t, i, final=i == n - 1 and u == resample - 1, held=held)
             if u < resample - 1:
                 x_next = scheduler.step(out, i, x, generator, eta=config.eta)
                 if anchors is not None:

@@ -4,13 +4,12 @@ final ranking."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
 from diffusers.utils.torch_utils import randn_tensor
 
-from .compositor import WindowCompositor, WindowPredictor, WindowRows
+from .compositor import WindowCompositor, WindowRows
 from .config import CDGSConfig
 from .harmonization import _harmonize_and_finish
 from .population import Anchors, SearchHooks, SearchResult, StepRecord, curvature, finish
@@ -20,11 +19,8 @@ from .pruning import (
     refill_copies,
     refill_index,
 )
-from .resampling import (
-    ResamplingScheduler,
-    model_input_scale,
-    model_output_from_x0,
-)
+from .reconstruction import reconstruction_guided_output
+from .resampling import ResamplingScheduler
 from .short_schedule import ShortSchedule, short_levels
 
 
@@ -304,43 +300,6 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, gener
         history[-1] = record
     if hooks.prune_callback is not None:
         hooks.prune_callback(record)
-
-
-def reconstruction_guided_output(
-    predict: WindowPredictor,
-    x: torch.Tensor,
-    i: int,
-    t: torch.Tensor,
-    rows,
-    held: Anchors,
-    scheduler: ResamplingScheduler,
-    compositor: WindowCompositor,
-    weight: float,
-) -> torch.Tensor:
-    """The model output at level ``i`` for windows ``x`` whose ``held`` positions are known, with reconstruction
-    guidance (Ho et al. 2022, Sec. 3.1) on the other positions: x0_b <- x0_b - (w_r sqrt(abar) / 2) grad_{x_b}
-    ||x_a - x0_a(x)||^2, the gradient taken through the model at the VP input; returned as the model output that
-    implies the guided x0, so any scheduler step takes it. Held positions keep the model's own estimate (the loop
-    replaces them by their noised values anyway)."""
-    abar = scheduler.abar(i)
-    mask = held.mask.to(x.device)
-    if not bool(mask.any()):  # nothing held (the first window): the plain model output
-        return compositor.evaluate(predict, scheduler.model_input(x, i), t, rows)
-    with torch.enable_grad():
-        model_in = scheduler.model_input(x, i).detach().requires_grad_(True)
-        out = compositor.evaluate(predict, model_in, t, rows)
-        x0 = scheduler.predict_x0(out, model_in, abar)
-        error = (x0 - held.values.to(x0)).masked_fill(~mask, 0.0).pow(2).sum()
-        (grad,) = torch.autograd.grad(error, model_in)
-    # a backward pass costs about two forward ones: counted so that cost comparisons stay honest
-    compositor.stats.add(2 * len(rows), 0, "guidance")
-    x0 = x0.detach()
-    if abar <= 0 or abar >= 1:  # zero SNR: no gradient signal (sqrt(abar) = 0); clean: nothing to guide
-        return out.detach()
-    # the formula's gradient is taken at the VP input; a flow model's input is k times it (d/dx_vp = k d/dx_s)
-    grad = grad * model_input_scale(abar, scheduler.prediction_type)
-    guided = torch.where(mask, x0, x0 - weight * math.sqrt(abar) / 2 * grad)
-    return model_output_from_x0(guided, model_in.detach(), abar, scheduler.prediction_type).to(out.dtype)
 
 
 def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]:

@@ -92,10 +92,10 @@ def test_only_the_windows_that_hold_an_anchor_are_guided_and_without_one_it_is_r
     assert torch.equal(plain.latents, unanchored.latents) and "guidance" not in unanchored.stats.by_phase
 
 
-def test_the_video_preset_guides_anchored_windows_and_the_planned_price_counts_it():
+def test_the_default_guides_anchored_windows_and_the_planned_price_counts_it():
     config = CDGSConfig.video(harmonize_tolerance=math.inf)  # no re-render: the plan's count is the run's
     assert (config.held_positions, config.reconstruction_weight) == ("anchored", 4.0)
-    assert CDGSConfig.panorama().held_positions == "replace"
+    assert CDGSConfig.panorama() == CDGSConfig().validated() == CDGSConfig.video()
     anchors = _first_position_held()
     result, compositor = _run(config, anchors, rows=config.population)
     planned = planned_cost(_scheduler(), compositor, config, (LENGTH,), anchors)
@@ -136,3 +136,47 @@ def test_checkpointed_turns_gradient_checkpointing_on_for_the_call_and_back():
     with pytest.raises(RuntimeError), checkpointed(model):
         raise RuntimeError("the call failed")
     assert model.is_gradient_checkpointing
+
+
+def test_the_video_default_search_and_pass_keep_the_conditional_law():
+    """The whole default (the short search, then the harmonisation pass from 0.8) with one candidate: the pass guides
+    the anchored window too, so the frame after the held one keeps its conditional law; replacement loses it."""
+    expected_mean, expected_step = RHO * HELD, (1 - RHO) ** 2 * HELD**2 + 1 - RHO**2
+    for held_positions in ("replace", "anchored"):
+        config = CDGSConfig.video(held_positions=held_positions, num_candidates=1)
+        x = _run(config, _first_position_held())[0].latents
+        mean, step = float(x[:, 1].mean()), float(((x[:, 1] - x[:, 0]) ** 2).mean())
+        if held_positions == "replace":
+            assert abs(mean - expected_mean) > 0.8 and step > 10 * expected_step
+        else:
+            assert abs(mean - expected_mean) < 0.25 and step < 2 * expected_step
+
+
+def test_guided_compose_guides_exactly_the_windows_that_hold_an_anchor():
+    from cdgs_gen.reconstruction import guided_compose, guided_model_output
+
+    sched = _scheduler()
+    scheduler = ResamplingScheduler(sched)
+    predict = _exact_eps(sched)
+    compositor = WindowCompositor({1: plan_windows(LENGTH, WINDOW, STRIDE)})
+    x = torch.randn(3, LENGTH, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    i = 12
+    t = scheduler.timesteps[i]
+    nothing = Anchors(torch.zeros(1, LENGTH, dtype=torch.bool), torch.zeros(1, LENGTH, dtype=torch.float64))
+    out, windows = guided_compose(compositor, predict, x, t, i, nothing, scheduler, 4.0)
+    plain, plain_windows = compositor.compose(predict, x, t)
+    assert torch.equal(out, plain) and torch.equal(windows, plain_windows)
+    held = _first_position_held()
+    out, windows = guided_compose(compositor, predict, x, t, i, held, scheduler, 4.0)
+    m = compositor.num_windows
+    first = torch.arange(3) * m  # window 0 of each row: the only one holding position 0
+    rest = torch.tensor([r for r in range(3 * m) if r % m])
+    assert torch.equal(windows[rest], plain_windows[rest])
+    split = compositor.split
+    anchors = Anchors(split(held.mask.expand(3, -1))[first], split(held.values.expand(3, -1))[first])
+    rows = compositor.rows(3).select(first)
+    expected = guided_model_output(predict, split(x)[first], i, t, rows, anchors, scheduler, compositor, 4.0)
+    assert torch.allclose(windows[first], expected, atol=1e-12)
+    assert not torch.allclose(windows[first], plain_windows[first])
+    assert torch.allclose(out, compositor.merge(windows, 3))
+    assert compositor.stats.by_phase["guidance"] == 2 * 2 * 3  # two guided calls of three rows each

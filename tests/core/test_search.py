@@ -542,7 +542,8 @@ def test_the_sequential_disagreement_score_prunes_without_a_model_call_and_finds
     keeps the chain coherent where one candidate, or ten neither pruned nor ranked, mostly do not."""
     chain = ToyChain(10)
     trials, b = 40, 10
-    free = dict(prune_score="disagreement", harmonize_tolerance=None, harmonize_from=1.0)
+    # replacement: the chain's held ends would otherwise be guided (model calls of their own)
+    free = dict(prune_score="disagreement", harmonize_tolerance=None, harmonize_from=1.0, held_positions="replace")
     configs = {
         "one": CDGSConfig(method="sequential", num_candidates=1),
         "unranked": CDGSConfig(num_candidates=b, elite_fraction=1.0, final_scoring="never", **free),

@@ -34,11 +34,13 @@ def test_toy_chain_script_writes_json_and_plot(tmp_path, capsys):
     # the paper's cdgs costs >10x composition alone (population x resampling x pruning); the full search's B=4
     # without resampling, 4-level inversions after every window costs between B and 2B times as much, less the last
     # of the 7 windows: held at both ends (its neighbour's finished value and the goal anchor) it makes no model call;
-    # the default searches on 0.3 of the levels and renders best first: under 3x
+    # the default searches on 0.3 of the levels and renders best first (2.3x without anchors), and guides the windows
+    # that hold the chain's two ends, a fixed price a chain this short feels most: 3.06x at H = 8 (2.6x at H = 20,
+    # docs/cost.md)
     md = saved["results"]["multidiffusion"]["8"]["nfe_per_plan"]
     assert saved["results"]["cdgs (paper)"]["8"]["nfe_per_plan"] > 10 * md
     assert 4 * md * 6 / 7 < saved["results"]["full"]["8"]["nfe_per_plan"] < 8 * md
-    assert md < saved["results"]["cdgs"]["8"]["nfe_per_plan"] <= 3 * md
+    assert md < saved["results"]["cdgs"]["8"]["nfe_per_plan"] <= 3.1 * md
     assert out_png.stat().st_size > 10_000 and out_png.read_bytes()[:4] == b"\x89PNG"
 
 
