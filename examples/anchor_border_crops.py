@@ -9,7 +9,7 @@ with ``anchor_blend`` (after), on the smooth worlds' exact demo models:
   scaled to the strip's maximum). One pair of rows per blend.
 
     python examples/anchor_border_crops.py [--out docs/seams/anchor_blend_panorama.png] [--seeds 0 10]
-        [--blend 0 16] [--video-out docs/seams/anchor_blend_video.png] [--video-blend 0 4]
+        [--blend 0 16] [--video-out docs/seams/anchor_blend_video.png] [--video-blend 0 4] [--held replace anchored]
 
 Offline, a few seconds on 2 CPU cores (``anchor_bench --variants smooth --anchor-blend PX FRAMES`` measures the
 same settings over 20 seeds; docs/seams.md "Anchored borders").
@@ -38,11 +38,11 @@ def _gradient_picture(steps: torch.Tensor) -> torch.Tensor:
     return grey / grey.max().clamp(min=1e-12)
 
 
-def panorama_rows(pipe, world, seed: int, blend: int) -> list[torch.Tensor]:
+def panorama_rows(pipe, world, seed: int, blend: int, held: str = "anchored") -> list[torch.Tensor]:
     """The crop and its gradient picture, `(3, 64, 256)` each, for one seed (the anchor's style cycles as in the
-    benchmark) and one ``anchor_blend``."""
+    benchmark), one ``anchor_blend`` and one ``held_positions``."""
     image = _panorama_crop(pipe, world, world.style_names()[seed % 4], seed)
-    config = CDGSConfig()
+    config = CDGSConfig(held_positions=held)
     out = pipe(
         "a wide landscape panorama",
         height=64,
@@ -65,10 +65,11 @@ def panorama_rows(pipe, world, seed: int, blend: int) -> list[torch.Tensor]:
     return [marked, gradient]
 
 
-def video_rows(pipe, world, seed: int, blend: int) -> list[torch.Tensor]:
-    """Frames 5..24 side by side `(3, 64, 20 * 64)` and their |d/dt| pictures, for one ``anchor_blend``."""
+def video_rows(pipe, world, seed: int, blend: int, held: str = "anchored") -> list[torch.Tensor]:
+    """Frames 5..24 side by side `(3, 64, 20 * 64)` and their |d/dt| pictures, for one ``anchor_blend`` and one
+    ``held_positions``."""
     clip = _video_clip(pipe, world, world.style_names()[seed % 4], seed)  # 13 frames
-    config = CDGSConfig()
+    config = CDGSConfig(held_positions=held)
     out = pipe(
         "a subject moving",
         video=clip,
@@ -105,17 +106,23 @@ def main(argv=None) -> None:
     parser.add_argument("--video-out", type=Path, default=None, help="also draw a continued clip here")
     parser.add_argument("--video-blend", type=int, nargs="+", default=[0, 4], help="anchor_blend values in frames")
     parser.add_argument("--video-seed", type=int, default=0)
+    parser.add_argument(
+        "--held", nargs="+", default=["anchored"], choices=["replace", "anchored"],
+        help="held_positions values, one pair of rows each (replace: before stop 45)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     pipe = load_demo_panorama(world="smooth")
     pipe.set_progress_bar_config(disable=True)
     world = PanoramaWorld().smooth()
-    rows = [row for seed in args.seeds for blend in args.blend for row in panorama_rows(pipe, world, seed, blend)]
+    cases = [(seed, blend, held) for seed in args.seeds for held in args.held for blend in args.blend]
+    rows = [row for seed, blend, held in cases for row in panorama_rows(pipe, world, seed, blend, held)]
     _save(rows, args.out, 3)
     if args.video_out is not None:
         video = load_demo_video(world="smooth")
         video.set_progress_bar_config(disable=True)
         subjects = VideoWorld().smooth()
-        rows = [row for blend in args.video_blend for row in video_rows(video, subjects, args.video_seed, blend)]
+        cases = [(blend, held) for held in args.held for blend in args.video_blend]
+        rows = [row for blend, held in cases for row in video_rows(video, subjects, args.video_seed, blend, held)]
         _save(rows, args.video_out, 1)
 
 
