@@ -54,21 +54,6 @@ def guided_model_output(
     return model_output_from_x0(guided, model_in.detach(), abar, scheduler.prediction_type).to(out.dtype)
 
 
-def reconstruction_guided_output(
-    predict: WindowPredictor,
-    x: torch.Tensor,
-    i: int,
-    t: torch.Tensor,
-    rows: WindowRows,
-    held: Anchors,
-    scheduler: ResamplingScheduler,
-    compositor: WindowCompositor,
-    weight: float,
-) -> torch.Tensor:
-    """:func:`guided_model_output` for windows ``x`` at level ``i`` (the sampler's latents, before the model input)."""
-    return guided_model_output(predict, scheduler.model_input(x, i), i, t, rows, held, scheduler, compositor, weight)
-
-
 def guided_compose(
     compositor: WindowCompositor,
     predict: WindowPredictor,

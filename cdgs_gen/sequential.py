@@ -19,7 +19,7 @@ from .pruning import (
     refill_copies,
     refill_index,
 )
-from .reconstruction import reconstruction_guided_output
+from .reconstruction import guided_model_output
 from .resampling import ResamplingScheduler
 from .short_schedule import ShortSchedule, short_levels
 
@@ -206,9 +206,8 @@ def _window_step(predict, x, i, t, resample, window: _Window, scheduler, composi
     for u in range(resample):
         model_in = scheduler.model_input(x, i)
         if guided:
-            out = reconstruction_guided_output(
-                predict, x, i, t, window.rows, anchor, scheduler, compositor, config.reconstruction_weight
-            )
+            weight = config.reconstruction_weight
+            out = guided_model_output(predict, model_in, i, t, window.rows, anchor, scheduler, compositor, weight)
         else:
             out = compositor.evaluate(predict, model_in, t, window.rows)
         if config.prune_score == "disagreement" and i > 0:

@@ -250,7 +250,7 @@ def test_reconstruction_guidance_matches_the_hand_computed_gradient_on_a_gaussia
     M = sqrt(abar) S (abar S + (1 - abar) I)^-1 the model's x0 estimate is M x, so the guided estimate of the free
     position is (M x)_1 + w_r sqrt(abar) (h - (M x)_0) M_01."""
     from cdgs_gen import Anchors
-    from cdgs_gen.sequential import reconstruction_guided_output
+    from cdgs_gen.reconstruction import guided_model_output
 
     cov = torch.tensor([[1.0, 0.8], [0.8, 1.0]], dtype=torch.float64)
     sched = DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012)
@@ -270,7 +270,8 @@ def test_reconstruction_guidance_matches_the_hand_computed_gradient_on_a_gaussia
     rows = compositor.rows(2)
     t = scheduler.timesteps[i]
     for weight in (1.0, 3.0):
-        out = reconstruction_guided_output(predict, x, i, t, rows, held, scheduler, compositor, weight)
+        model_in = scheduler.model_input(x, i)
+        out = guided_model_output(predict, model_in, i, t, rows, held, scheduler, compositor, weight)
         x0 = scheduler.predict_x0(out, x, abar)
         m = abar**0.5 * cov @ torch.linalg.inv(noisy_cov)
         plain = x @ m.T
