@@ -23,6 +23,7 @@ SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
 COMPOSITIONS = ("overlap", "spot", "sequential")
 HELD_POSITIONS = ("replace", "reconstruction", "anchored")
+RECONSTRUCTION_GRADIENTS = ("finite_difference", "backward")
 RANKINGS = ("prunes", "inversion")
 # What the pipelines call ``num_outputs``, named in its errors so a pipeline user recognises the argument.
 _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
@@ -137,13 +138,16 @@ class CDGSConfig:
             anchors): ``"replace"`` (RePaint: they are replaced by the held values forward-noised, matched noise) or
             ``"reconstruction"`` (replaced, and the new positions' clean estimate follows the gradient of the held
             part's reconstruction error through the model's x0 estimate: Ho et al. 2022, "Video Diffusion Models",
-            Sec. 3.1, x0_b - (w_r sqrt(abar) / 2) grad_{x_b} ||x_a - x0_a(x)||^2). Needs a model that autograd runs
-            through; costs a backward pass per step (counted as two window evaluations per row, phase
-            ``"guidance"``). ``"anchored"`` (default): guidance only in the windows that hold a user's anchor
-            (photo, clip, keyframes), replacement elsewhere. With either, the harmonisation pass guides the windows
-            that hold an anchor too. Under replacement a held frame is noise to the model (docs/seams.md).
+            Sec. 3.1, x0_b - (w_r sqrt(abar) / 2) grad_{x_b} ||x_a - x0_a(x)||^2; its price: phase ``"guidance"``).
+            ``"anchored"`` (default): guidance only in the windows that hold a user's anchor (photo, clip,
+            keyframes), replacement elsewhere. With either, the harmonisation pass guides the windows that hold an
+            anchor too. Under replacement a held frame is noise to the model (docs/seams.md).
         reconstruction_weight: w_r of reconstruction guidance (> 0; default 4: on a Gaussian chain with the exact
             score it gives the position after a held one its conditional law, 1 half of it; test_anchored_guidance).
+        reconstruction_gradient: how guidance takes its gradient: ``"finite_difference"`` (default: one more forward
+            pass per guided row, by the symmetry of a denoiser's Jacobian; no autograd, no activations kept) or
+            ``"backward"`` (autograd; a backward pass, counted as two evaluations per row; exact for a network whose
+            Jacobian is not symmetric). See :func:`cdgs_gen.reconstruction.guided_model_output`.
         harmonize_stride: the window stride of the harmonisation pass along the chained axis: a positive int at most
             the window, or None: a quarter of the window (at least 1), four-fold overlap. A finer stride than the
             plan's makes the gaps between positions alike: with two-fold overlap, a gap at a window border is inside
@@ -201,6 +205,7 @@ class CDGSConfig:
     moving_windows: bool | None = None
     held_positions: str = "anchored"
     reconstruction_weight: float = 4.0
+    reconstruction_gradient: str = "finite_difference"
     search_fraction: float | None = None
     rank_by: str = "prunes"
 
@@ -322,12 +327,6 @@ class CDGSConfig:
                 f"`resample_schedule` must be one of {RESAMPLE_SCHEDULES} or a callable, "
                 f"got {self.resample_schedule!r}."
             )
-        if self.score_aggregation not in SCORE_AGGREGATIONS:
-            raise ValueError(
-                f"`score_aggregation` must be one of {SCORE_AGGREGATIONS}, got {self.score_aggregation!r}."
-            )
-        if self.final_scoring not in FINAL_SCORING:
-            raise ValueError(f"`final_scoring` must be one of {FINAL_SCORING}, got {self.final_scoring!r}.")
         if self.num_outputs > self.population:
             raise ValueError(
                 f"`num_outputs` ({_OUTPUTS_ALIAS}) {self.num_outputs} must be at most `num_candidates` "
@@ -338,7 +337,11 @@ class CDGSConfig:
             raise ValueError(f"`eta` must be a finite float >= 0, got {eta!r}.")
         if self.composition is not None and self.composition not in COMPOSITIONS:
             raise ValueError(f"`composition` must be None or one of {COMPOSITIONS}, got {self.composition!r}.")
-        for name, allowed in (("selection", SELECTIONS), ("prune_score", PRUNE_SCORES)):
+        for name, allowed in (
+            *(("score_aggregation", SCORE_AGGREGATIONS), ("final_scoring", FINAL_SCORING), ("rank_by", RANKINGS)),
+            *(("selection", SELECTIONS), ("prune_score", PRUNE_SCORES), ("held_positions", HELD_POSITIONS)),
+            ("reconstruction_gradient", RECONSTRUCTION_GRADIENTS),
+        ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         positive_int("prune_every", self.prune_every)
@@ -399,8 +402,6 @@ class CDGSConfig:
                 f"`harmonize_tolerance` must be None or a number >= 0 (a factor on a candidate's score; 0 renders "
                 f"every one of harmonize_candidates, math.inf only the outputs), got {t!r}."
             )
-        if self.rank_by not in RANKINGS:
-            raise ValueError(f"`rank_by` must be one of {RANKINGS}, got {self.rank_by!r}.")
         if self.harmonize_stride is not None:
             positive_int("harmonize_stride", self.harmonize_stride)
         if self.moving_windows is not None:
@@ -411,8 +412,6 @@ class CDGSConfig:
                     "`moving_windows` moves an overlapping plan; method='spotdiffusion' (composition='spot') already "
                     "shifts its tiles at every evaluation: leave it None."
                 )
-        if self.held_positions not in HELD_POSITIONS:
-            raise ValueError(f"`held_positions` must be one of {HELD_POSITIONS}, got {self.held_positions!r}.")
         w = self.reconstruction_weight
         if not (isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0):
             raise ValueError(f"`reconstruction_weight` must be a finite number > 0, got {w!r}.")

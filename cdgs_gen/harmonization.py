@@ -56,7 +56,7 @@ def _harmonize_and_finish(
         return finish(score, harmonized, scheduler, compositor, config, groups, history, pop, interrupted, ranking)
     k = config.num_outputs
     if config.renders_best_first:
-        tail = (scheduler, compositor, config, generator, hooks, pop, bar, history, ranking)
+        tail = (scheduler, compositor, config, generator, hooks, pop, bar, history, ranking, anchors)
         return _render_best_first(run, predict, clean, *tail)
     rendered = config.rendered_candidates  # the best R of the search's ranking go through the pass
     top = config.replace(num_outputs=rendered)
@@ -89,7 +89,7 @@ def _harmonize_and_finish(
 
 
 def _render_best_first(
-    run, predict, clean, scheduler, compositor, config, generator, hooks, pop, bar, history, ranking
+    run, predict, clean, scheduler, compositor, config, generator, hooks, pop, bar, history, ranking, anchors
 ) -> SearchResult:
     """Best-first rendering (``harmonize_tolerance`` set): the best ``num_outputs`` of the search's ranking go through
     the pass, and each rendered candidate is scored again the way the ranking scored it. A pass that flipped a
@@ -120,7 +120,7 @@ def _render_best_first(
             shown[where[:, 0], where[:, 1]] = -math.inf
             order = torch.sort(shown, dim=1, stable=True).indices[:, :k]
             return _rows_in_order(result, latents, order, None, pop.total(compositor.stats))
-        scored = _rendered_scores(hooks.score_predict, x, picked, scheduler, compositor, config, pop)
+        scored = _rendered_scores(hooks.score_predict, x, picked, scheduler, compositor, config, pop, anchors)
         after[where[:, 0], where[:, 1]] = scored
         kept = (after <= config.harmonize_tolerance * before).sum(dim=1)
         nxt = int(where[:, 1].max()) + 1
@@ -132,19 +132,28 @@ def _render_best_first(
     return _rows_in_order(result, latents, order, torch.gather(after, 1, order), pop.total(compositor.stats))
 
 
-def _rendered_scores(score_predict, x, picked, scheduler, compositor, config, pop) -> torch.Tensor:
+def _rendered_scores(score_predict, x, picked, scheduler, compositor, config, pop, anchors) -> torch.Tensor:
     """`(n,)` scores of rendered rows ``x`` (standing for population rows ``picked``), measured as the search's
-    ranking measured its candidates: every window's curvature (Eq. 4) at the prunes' levels (``rank_by="prunes"``)
-    or the final ranking's, aggregated by ``score_aggregation``; whole on every process."""
+    ranking measured its candidates: the curvature (Eq. 4) of every window the search scored -- all but those held
+    throughout by ``anchors``, which it skipped (scoring them here would put a photo's own curvature into the
+    score after the pass and not into the one before, and make the tolerance fire on the photo) -- at the prunes'
+    levels (``rank_by="prunes"``) or the final ranking's, aggregated by ``score_aggregation``; whole on every
+    process."""
     shared = compositor.share_candidates
     if compositor.share is not None:  # every process holds the rendered rows: the model work splits them by row
         compositor.share_candidates = x.shape[0]
     try:
         phase = "prune" if config.rank_by == "prunes" else "final"
-        rows = compositor.rows(x.shape[0], x.device)
+        n, m = x.shape[0], compositor.num_windows
+        windows, rows = compositor.split(x), compositor.rows(n, x.device)
+        scored = torch.ones(m, dtype=torch.bool, device=x.device)
+        if anchors is not None and config.rank_by == "prunes":
+            held = compositor.split(anchors.mask.to(x.device).expand_as(x)).reshape(n, m, -1)
+            scored = ~held.all(dim=2).all(dim=0)
+        keep = scored.repeat(n).nonzero().flatten()
         named = _rows_named(score_predict, picked)
-        g = curvature(named, compositor.split(x), rows, scheduler, compositor, config, phase, count_as="final")
-        local = aggregate_scores(g.reshape(x.shape[0], compositor.num_windows).double(), config.score_aggregation)
+        g = curvature(named, windows[keep], rows.select(keep), scheduler, compositor, config, phase, count_as="final")
+        local = aggregate_scores(g.reshape(n, int(scored.sum())).double(), config.score_aggregation)
         return Population(pop.share, x.shape[0]).gather(local)
     finally:
         compositor.share_candidates = shared

@@ -99,8 +99,7 @@ class _Composer:
             if held is None:
                 out, window_out = grid.compose(predict, model_in, t)
             else:
-                weight = self.config.reconstruction_weight
-                out, window_out = guided_compose(grid, predict, model_in, t, i, held, self.scheduler, weight)
+                out, window_out = guided_compose(grid, predict, model_in, t, i, held, self.scheduler, self.config)
             if self.moving:
                 window_out = None  # a prune scores on the fixed plan
         c = self.config

@@ -2,6 +2,7 @@
 known is evaluated so that its new positions follow the gradient of the held part's reconstruction error, instead of
 seeing the held values only through their noised copies (replacement). The sequential search guides the windows
 ``held_positions`` names; the harmonisation pass guides the windows that hold a user's anchor (:func:`guided_compose`).
+The gradient is read from one more forward pass (a denoiser's Jacobian is symmetric) or, on request, by autograd.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import torch
 
 from .anchors import Anchors
 from .compositor import WindowCompositor, WindowPredictor, WindowRows
+from .config import CDGSConfig
 from .resampling import ResamplingScheduler, model_input_scale, model_output_from_x0
 
 
@@ -25,33 +27,67 @@ def guided_model_output(
     scheduler: ResamplingScheduler,
     compositor: WindowCompositor,
     weight: float,
+    gradient: str = "finite_difference",
 ) -> torch.Tensor:
     """The model output at level ``i`` for windows with model input ``model_in`` whose ``held`` positions are known,
     with reconstruction guidance on the other positions: x0_b <- x0_b - (w_r sqrt(abar) / 2) grad_{x_b}
-    ||x_a - x0_a(x)||^2, the gradient taken through the model at the VP input; returned as the model output that
-    implies the guided x0, so any scheduler step takes it. Held positions keep the model's own estimate (the loop
-    replaces them by their noised values anyway). In a parallel search every process evaluates these rows itself:
-    the gradient of a row needs that row's own forward pass."""
+    ||x_a - x0_a(x)||^2, the gradient taken at the VP input; returned as the model output that implies the guided
+    x0, so any scheduler step takes it. Held positions keep the model's own estimate (the loop replaces them by
+    their noised values anyway). In a parallel search every process evaluates these rows itself: the gradient of a
+    row needs that row's own evaluation.
+
+    ``gradient``: ``"finite_difference"`` -- the gradient is 2 J^T r for the held residual r and J = d x0 / dx, and a
+    denoiser's J is symmetric (J = (I + (1 - abar) H) / sqrt(abar) for the exact score, H a Hessian), so J^T r = J r
+    is read from one more forward pass at x + h r: one evaluation per row, no autograd, no activations kept.
+    ``"backward"`` -- autograd through the model (a backward pass, counted as two evaluations per row): exact for
+    a network whose Jacobian is not symmetric, at about three times the memory of a forward pass."""
     abar = scheduler.abar(i)
     mask = held.mask.to(model_in.device)
     evaluate = compositor.evaluate if compositor.share is None else compositor._evaluate
-    if not bool(mask.any()):  # nothing held (the first window): the plain model output
+    if not bool(mask.any()) or abar <= 0 or abar >= 1:
+        # nothing held (the first window), zero SNR (sqrt(abar) = 0: no signal) or clean: the plain model output
         return evaluate(predict, model_in, t, rows)
-    with torch.enable_grad():
-        model_in = model_in.detach().requires_grad_(True)
+    if gradient == "backward":
+        with torch.enable_grad():
+            model_in = model_in.detach().requires_grad_(True)
+            out = evaluate(predict, model_in, t, rows)
+            x0 = scheduler.predict_x0(out, model_in, abar)
+            error = (x0 - held.values.to(x0)).masked_fill(~mask, 0.0).pow(2).sum()
+            (grad,) = torch.autograd.grad(error, model_in)
+        # a backward pass costs about two forward ones: counted so that cost comparisons stay honest
+        compositor.stats.add(2 * len(rows), 0, "guidance")
+        out, x0, model_in = out.detach(), x0.detach(), model_in.detach()
+    else:
         out = evaluate(predict, model_in, t, rows)
         x0 = scheduler.predict_x0(out, model_in, abar)
-        error = (x0 - held.values.to(x0)).masked_fill(~mask, 0.0).pow(2).sum()
-        (grad,) = torch.autograd.grad(error, model_in)
-    # a backward pass costs about two forward ones: counted so that cost comparisons stay honest
-    compositor.stats.add(2 * len(rows), 0, "guidance")
-    x0 = x0.detach()
-    if abar <= 0 or abar >= 1:  # zero SNR: no gradient signal (sqrt(abar) = 0); clean: nothing to guide
-        return out.detach()
+        grad = 2 * _symmetric_jacobian_product(
+            predict, model_in, x0, out.dtype, abar, held, t, rows, scheduler, evaluate
+        )
     # the formula's gradient is taken at the VP input; a flow model's input is k times it (d/dx_vp = k d/dx_s)
     grad = grad * model_input_scale(abar, scheduler.prediction_type)
     guided = torch.where(mask, x0, x0 - weight * math.sqrt(abar) / 2 * grad)
-    return model_output_from_x0(guided, model_in.detach(), abar, scheduler.prediction_type).to(out.dtype)
+    return model_output_from_x0(guided, model_in, abar, scheduler.prediction_type).to(out.dtype)
+
+
+def _symmetric_jacobian_product(predict, model_in, x0, precision, abar, held, t, rows, scheduler, evaluate):
+    """J r for the held residual r = mask (x0 - x_a) and J = d x0 / d model_in, by a forward difference along r
+    (counted under ``"guidance"``, one evaluation per row). The step h moves each row's input by sqrt(eps) of its own
+    size, eps that of the model output's dtype (``precision``: a bf16 model's output carries 3 digits whatever the
+    latents' dtype): the usual balance of truncation against rounding error."""
+    mask = held.mask.to(model_in.device)
+    residual = (x0 - held.values.to(x0)).masked_fill(~mask, 0.0)
+    dims = tuple(range(1, model_in.ndim))
+    size = model_in.double().pow(2).mean(dims, keepdim=True).sqrt().clamp(min=1e-3)
+    norm = residual.double().pow(2).mean(dims, keepdim=True).sqrt()
+    h = torch.finfo(precision).eps ** 0.5 * size / norm.clamp(min=1e-30)
+    moved_in = (model_in.double() + h * residual.double()).to(model_in.dtype)
+    moved_x0 = scheduler.predict_x0(evaluate(predict, moved_in, t, rows, "guidance"), moved_in, abar)
+    # the step as the input took it (rounded to its dtype); a row whose held part is reconstructed exactly: no gradient
+    taken = ((moved_in.double() - model_in.double()) * residual.double()).sum(dims, keepdim=True) / (
+        residual.double().pow(2).sum(dims, keepdim=True).clamp(min=1e-300)
+    )
+    product = (moved_x0.double() - x0.double()) / taken.clamp(min=1e-300)
+    return torch.where(norm > 0, product, torch.zeros_like(product)).to(x0.dtype)
 
 
 def guided_compose(
@@ -62,24 +98,33 @@ def guided_compose(
     i: int,
     held: Anchors,
     scheduler: ResamplingScheduler,
-    weight: float,
+    config: CDGSConfig,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``compositor.compose`` (split, evaluate, merge: Eq. 3) with the windows that hold a ``held`` position and a
-    free one guided by reconstruction (:func:`guided_model_output`) and the others evaluated as they are (guidance
-    would change nothing in a window held throughout). Returns the composed output and the per-window outputs."""
+    free one guided by reconstruction (:func:`guided_model_output`, at the ``config``'s weight and gradient) and the
+    free ones evaluated as they are. A window held throughout makes no model call: its output is the one that
+    implies its held values (the loop replaces every position in it by their noised values anyway). Returns the
+    composed output and the per-window outputs."""
     batch = model_in.shape[0]
     rows = compositor.rows(batch, model_in.device)
     windows = compositor.split(model_in)
     mask = compositor.split(held.mask.to(model_in.device).expand(batch, *model_in.shape[1:]))
     values = compositor.split(held.values.to(model_in).expand(batch, *model_in.shape[1:]))
-    guided = mask.flatten(1).any(dim=1) & ~mask.flatten(1).all(dim=1)
+    inside = mask.flatten(1).all(dim=1) & (scheduler.abar(i) < 1)
+    guided = mask.flatten(1).any(dim=1) & ~inside
     out = torch.empty_like(windows)
-    plain = torch.nonzero(~guided).flatten()
+    if bool(inside.any()):
+        implied = model_output_from_x0(values[inside], windows[inside], scheduler.abar(i), scheduler.prediction_type)
+        out[inside] = implied.to(out.dtype)
+    plain = torch.nonzero(~guided & ~inside).flatten()
     if plain.numel():
         out[plain] = compositor.evaluate(predict, windows[plain], t, rows.select(plain))
     some = torch.nonzero(guided).flatten()
     if some.numel():
         anchors = Anchors(mask[some], values[some])
         rows_g = rows.select(some)
-        out[some] = guided_model_output(predict, windows[some], i, t, rows_g, anchors, scheduler, compositor, weight)
+        weight, gradient = config.reconstruction_weight, config.reconstruction_gradient
+        out[some] = guided_model_output(
+            predict, windows[some], i, t, rows_g, anchors, scheduler, compositor, weight, gradient
+        )
     return compositor.merge(out, batch), out

@@ -206,8 +206,10 @@ def _window_step(predict, x, i, t, resample, window: _Window, scheduler, composi
     for u in range(resample):
         model_in = scheduler.model_input(x, i)
         if guided:
-            weight = config.reconstruction_weight
-            out = guided_model_output(predict, model_in, i, t, window.rows, anchor, scheduler, compositor, weight)
+            weight, gradient = config.reconstruction_weight, config.reconstruction_gradient
+            out = guided_model_output(
+                predict, model_in, i, t, window.rows, anchor, scheduler, compositor, weight, gradient
+            )
         else:
             out = compositor.evaluate(predict, model_in, t, window.rows)
         if config.prune_score == "disagreement" and i > 0:

@@ -83,10 +83,13 @@ def test_guiding_the_anchored_window_brings_the_next_position_to_its_conditional
 def test_only_the_windows_that_hold_an_anchor_are_guided_and_without_one_it_is_replacement():
     sequential = CDGSConfig(method="sequential", num_candidates=1, harmonize_from=1.0, held_positions="anchored")
     result, _ = _run(sequential, _first_position_held(), rows=8)
-    # one window of five holds position 0: a backward pass (two evaluations) per row and level there only
-    assert result.stats.by_phase == {"sample": 8 * 5 * STEPS, "guidance": 2 * 8 * STEPS}
+    # one window of five holds position 0: one more forward pass per row and level there only
+    assert result.stats.by_phase == {"sample": 8 * 5 * STEPS, "guidance": 8 * STEPS}
+    backward, _ = _run(sequential.replace(reconstruction_gradient="backward"), _first_position_held(), rows=8)
+    assert backward.stats.by_phase == {"sample": 8 * 5 * STEPS, "guidance": 2 * 8 * STEPS}  # a backward pass: two
+    assert torch.allclose(backward.latents, result.latents, atol=1e-6)  # the exact score's Jacobian is symmetric
     everywhere, _ = _run(sequential.replace(held_positions="reconstruction"), _first_position_held(), rows=8)
-    assert everywhere.stats.by_phase["guidance"] == 2 * 8 * 5 * STEPS  # every later window holds its neighbour
+    assert everywhere.stats.by_phase["guidance"] == 8 * 5 * STEPS  # every later window holds its neighbour
     plain, _ = _run(sequential.replace(held_positions="replace"), None, rows=8)
     unanchored, _ = _run(sequential, None, rows=8)
     assert torch.equal(plain.latents, unanchored.latents) and "guidance" not in unanchored.stats.by_phase
@@ -163,11 +166,12 @@ def test_guided_compose_guides_exactly_the_windows_that_hold_an_anchor():
     i = 12
     t = scheduler.timesteps[i]
     nothing = Anchors(torch.zeros(1, LENGTH, dtype=torch.bool), torch.zeros(1, LENGTH, dtype=torch.float64))
-    out, windows = guided_compose(compositor, predict, x, t, i, nothing, scheduler, 4.0)
+    config = CDGSConfig()
+    out, windows = guided_compose(compositor, predict, x, t, i, nothing, scheduler, config)
     plain, plain_windows = compositor.compose(predict, x, t)
     assert torch.equal(out, plain) and torch.equal(windows, plain_windows)
     held = _first_position_held()
-    out, windows = guided_compose(compositor, predict, x, t, i, held, scheduler, 4.0)
+    out, windows = guided_compose(compositor, predict, x, t, i, held, scheduler, config)
     m = compositor.num_windows
     first = torch.arange(3) * m  # window 0 of each row: the only one holding position 0
     rest = torch.tensor([r for r in range(3 * m) if r % m])
@@ -179,4 +183,55 @@ def test_guided_compose_guides_exactly_the_windows_that_hold_an_anchor():
     assert torch.allclose(windows[first], expected, atol=1e-12)
     assert not torch.allclose(windows[first], plain_windows[first])
     assert torch.allclose(out, compositor.merge(windows, 3))
-    assert compositor.stats.by_phase["guidance"] == 2 * 2 * 3  # two guided calls of three rows each
+    assert compositor.stats.by_phase["guidance"] == 2 * 3  # two guided calls of three rows, one more pass each
+
+
+def _guided(predict, x, gradient, i=12):
+    """The guided output of LENGTH-long single windows ``x`` with position 0 held at HELD, and the plain one."""
+    from cdgs_gen.reconstruction import guided_model_output
+
+    scheduler = ResamplingScheduler(_scheduler())
+    compositor = WindowCompositor({1: plan_windows(WINDOW, WINDOW, STRIDE)})
+    mask = torch.zeros_like(x, dtype=torch.bool)
+    mask[:, 0] = True
+    held = Anchors(mask, torch.full_like(x, HELD))
+    t, rows = scheduler.timesteps[i], compositor.rows(x.shape[0])
+    out = guided_model_output(predict, x, i, t, rows, held, scheduler, compositor, 4.0, gradient)
+    return out, compositor.evaluate(predict, x, t, rows)
+
+
+def test_the_finite_difference_gradient_is_the_backward_one_where_the_jacobian_is_symmetric():
+    """The exact score's x0 Jacobian is symmetric: the forward difference along the residual gives autograd's
+    guidance. A model whose Jacobian is not (eps = A x, A lower triangular) tells the two apart: the difference reads
+    J r, autograd J^T r, so ``"backward"`` stays for such a network."""
+    sched = _scheduler()
+    x = torch.randn(5, WINDOW, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    exact = _exact_eps(sched)
+    fd, plain = _guided(exact, x, "finite_difference")
+    bw, _ = _guided(exact, x, "backward")
+    assert not torch.allclose(fd, plain, atol=1e-3)  # guidance moves the output
+    assert torch.allclose(fd, bw, rtol=0, atol=1e-7 * float((bw - plain).abs().max()) + 1e-12)
+    lower = torch.tril(torch.ones(WINDOW, WINDOW, dtype=torch.float64)) * 0.5
+
+    def skewed(windows, t, rows):
+        return windows @ lower.T
+
+    fd, plain = _guided(skewed, x, "finite_difference")
+    bw, _ = _guided(skewed, x, "backward")
+    assert (fd - bw).abs().max() > 0.1 * (bw - plain).abs().max()
+
+
+def test_the_finite_difference_step_is_sized_for_the_models_precision():
+    """A model that computes in bfloat16 (latents in float32): the step is sqrt(eps) of bfloat16's, so the guided
+    output stays within a few per cent of the float64 model's; a float32-sized step would be lost in its rounding."""
+    sched = _scheduler()
+    exact = _exact_eps(sched)
+
+    def in_bfloat16(windows, t, rows):
+        return exact(windows.to(torch.bfloat16).double(), t, rows).to(torch.bfloat16)
+
+    x = torch.randn(64, WINDOW, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    reference, plain = _guided(exact, x, "finite_difference")
+    low, low_plain = _guided(in_bfloat16, x.float(), "finite_difference")
+    change, low_change = reference - plain, low.double() - low_plain.double()
+    assert float((low_change - change).norm() / change.norm()) < 0.1

@@ -95,3 +95,34 @@ def test_the_full_search_and_the_short_search_render_no_second_candidate():
     assert default.effective_search_fraction == 0.3
     assert CDGSConfig(harmonize_from=1.0).effective_search_fraction == 1.0  # no pass: every level
     assert CDGSConfig(method="sequential").effective_search_fraction == 1.0
+
+
+def test_the_score_after_the_pass_leaves_out_the_windows_a_photo_holds_as_the_search_did():
+    """The search skips a window held throughout by anchors, so its ranking has no score there; the score after
+    the pass must leave it out too, or a photo that curves more than the rest would make the tolerance fire."""
+    from cdgs_gen import Anchors
+    from cdgs_gen.harmonization import _rendered_scores
+    from cdgs_gen.population import Population, curvature, inversion_levels
+
+    scheduler = ResamplingScheduler(make_scheduler(DDPMScheduler, steps=20))
+    comp = WindowCompositor({1: plan_windows(6, 2, 2)})  # windows (0, 1), (2, 3), (4, 5)
+
+    def predict(windows, t, rows):  # a nonlinear denoiser: large values curve its inversion most
+        return torch.tanh(3 * windows) * windows
+
+    x = torch.randn(3, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    x[:, :2] = 4.0  # the photo: the most curved window
+    mask = torch.zeros(1, 6, dtype=torch.bool)
+    mask[:, :2] = True
+    config = CDGSConfig()
+    windows = comp.split(x)
+    every = curvature(predict, windows, comp.rows(3), scheduler, comp, config, "prune").reshape(3, 3).double()
+    assert bool((every[:, 0] > every[:, 1:].amax(dim=1)).all())
+    comp.stats.by_phase.clear()
+    picked = torch.arange(3)
+    scores = _rendered_scores(predict, x, picked, scheduler, comp, config, Population(None, 3), Anchors(mask, x))
+    assert torch.allclose(scores, every[:, 1:].amax(dim=1))
+    levels = len(inversion_levels(scheduler, config, "prune"))
+    assert comp.stats.by_phase["final"] == 3 * 2 * levels  # the two free windows of each row, at every level
+    unanchored = _rendered_scores(predict, x, picked, scheduler, comp, config, Population(None, 3), None)
+    assert torch.allclose(unanchored, every[:, 0])

@@ -269,16 +269,19 @@ def test_reconstruction_guidance_matches_the_hand_computed_gradient_on_a_gaussia
     held = Anchors(mask=torch.tensor([[True, False]]).expand(2, 2), values=held_value)
     rows = compositor.rows(2)
     t = scheduler.timesteps[i]
-    for weight in (1.0, 3.0):
-        model_in = scheduler.model_input(x, i)
-        out = guided_model_output(predict, model_in, i, t, rows, held, scheduler, compositor, weight)
-        x0 = scheduler.predict_x0(out, x, abar)
-        m = abar**0.5 * cov @ torch.linalg.inv(noisy_cov)
-        plain = x @ m.T
-        expected = plain[:, 1] + weight * abar**0.5 * (held_value[:, 0] - plain[:, 0]) * m[0, 1]
-        assert torch.allclose(x0[:, 1], expected, atol=1e-10)
-        assert torch.allclose(x0[:, 0], plain[:, 0], atol=1e-10)  # held: the model's own estimate
-    assert compositor.stats.by_phase["guidance"] == 2 * 2 * 2  # two calls, two rows, a backward counted twice
+    # autograd's gradient exactly; the forward difference to its rounding (the Jacobian m is symmetric here)
+    for gradient, tolerance in (("backward", 1e-10), ("finite_difference", 1e-7)):
+        for weight in (1.0, 3.0):
+            model_in = scheduler.model_input(x, i)
+            out = guided_model_output(predict, model_in, i, t, rows, held, scheduler, compositor, weight, gradient)
+            x0 = scheduler.predict_x0(out, x, abar)
+            m = abar**0.5 * cov @ torch.linalg.inv(noisy_cov)
+            plain = x @ m.T
+            expected = plain[:, 1] + weight * abar**0.5 * (held_value[:, 0] - plain[:, 0]) * m[0, 1]
+            assert torch.allclose(x0[:, 1], expected, rtol=0, atol=tolerance)
+            assert torch.allclose(x0[:, 0], plain[:, 0], atol=1e-10)  # held: the model's own estimate
+    # two calls of two rows each way: a backward pass counted twice, a forward difference once
+    assert compositor.stats.by_phase["guidance"] == 2 * 2 * 2 + 2 * 2
 
 
 def test_reconstruction_guidance_runs_through_a_pipeline_under_no_grad():
