@@ -35,17 +35,21 @@ class WindowRows:
         sample_index: `(N,)` long, the row's candidate (index into the batch of full latents).
         window_index: `(N,)` long, the row's window, flattened over all planned axes (row-major in plan order).
         starts: `(N, num_axes)` long, the row's window start along each planned axis.
+        probe: the call is not a step of these rows' schedule but a probe beside one (the forward difference of
+            reconstruction guidance, at the level just evaluated): a model with state from call to call (diffusers'
+            cache hooks) must compute it in full and leave the rows' state as the step left it.
     """
 
     sample_index: torch.LongTensor
     window_index: torch.LongTensor
     starts: torch.LongTensor
+    probe: bool = False
 
     def __len__(self) -> int:
         return int(self.sample_index.shape[0])
 
     def select(self, rows: slice | torch.Tensor) -> WindowRows:
-        return WindowRows(self.sample_index[rows], self.window_index[rows], self.starts[rows])
+        return WindowRows(self.sample_index[rows], self.window_index[rows], self.starts[rows], self.probe)
 
 
 WindowPredictor = Callable[[torch.Tensor, torch.Tensor, WindowRows], torch.Tensor]

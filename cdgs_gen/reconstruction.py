@@ -7,6 +7,7 @@ The gradient is read from one more forward pass (a denoiser's Jacobian is symmet
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -81,7 +82,8 @@ def _symmetric_jacobian_product(predict, model_in, x0, precision, abar, held, t,
     norm = residual.double().pow(2).mean(dims, keepdim=True).sqrt()
     h = torch.finfo(precision).eps ** 0.5 * size / norm.clamp(min=1e-30)
     moved_in = (model_in.double() + h * residual.double()).to(model_in.dtype)
-    moved_x0 = scheduler.predict_x0(evaluate(predict, moved_in, t, rows, "guidance"), moved_in, abar)
+    probe = dataclasses.replace(rows, probe=True)  # a cache hook would reuse the step's own output for it
+    moved_x0 = scheduler.predict_x0(evaluate(predict, moved_in, t, probe, "guidance"), moved_in, abar)
     # the step as the input took it (rounded to its dtype); a row whose held part is reconstructed exactly: no gradient
     taken = ((moved_in.double() - model_in.double()) * residual.double()).sum(dims, keepdim=True) / (
         residual.double().pow(2).sum(dims, keepdim=True).clamp(min=1e-300)

@@ -161,7 +161,9 @@ class ModelCaches:
     kept per context name), the hooks with one plain ``state`` (FasterCache, pyramid attention broadcast) by swapping
     a state per key in around the call. Every run of the schedule (each window of the sequential composition, the
     harmonisation pass) starts with fresh states (:meth:`restart`). Calls made with ``fresh=True`` (the curvature
-    scores, at other levels than the sampler's) get a new state each time, which every hook computes in full.
+    scores, at other levels than the sampler's, and the probes of reconstruction guidance, ``WindowRows.probe``:
+    a first-block cache would take a probe's small move for no change and return the step's output) get a new state
+    each time, which every hook computes in full.
 
     Memory: a state holds cached activations of its rows, so the parallel compositions keep one per row group (up to
     the whole canvas's worth), the sequential one one window's.
@@ -246,7 +248,7 @@ def make_cfg_predictor(
     def predict(windows: torch.Tensor, t: torch.Tensor, rows: WindowRows) -> torch.Tensor:
         cond, uncond = conditioning(rows)
         on = cfg_on()
-        with caches.context(rows, fresh=fresh_cache):
+        with caches.context(rows, fresh=fresh_cache or rows.probe):
             if not on:
                 return model_call(windows, t, cond)
             both = {k: torch.cat([uncond[k], cond[k]]) for k in cond}

@@ -102,3 +102,30 @@ def test_one_cache_state_per_row_group_and_fresh_ones_for_every_window(monkeypat
     windows = len(per_call) // steps
     assert windows >= 3 and len(per_call) == windows * steps
     assert per_call == list(range(steps)) * windows  # 0 .. T-1 in every window: fresh state, one per window
+
+
+def test_the_guidance_probes_of_an_anchored_call_run_in_full_beside_the_rows_cache_state(monkeypatch):
+    """An image-to-video call guides the windows that hold the image; its gradient is read from a second evaluation
+    at the same level a tiny step away (a probe). A first-block cache would take that step for no change and hand back
+    the step's own output, and count the probe as a step: every probe runs with a fresh state instead, and the
+    cached call stays the uncached one."""
+    from cdgs_gen.pipelines.conditioning import ModelCaches
+
+    seen = []
+    original = ModelCaches.context
+
+    def spy(self, rows, fresh=False):
+        seen.append((rows.probe, fresh))
+        return original(self, rows, fresh)
+
+    image = torch.rand(3, 64, 64, generator=torch.Generator().manual_seed(2))
+    settings = dict(method="cdgs", num_candidates=2, image=image)
+    reference, _ = _run(lambda p: None, settings)
+    monkeypatch.setattr(ModelCaches, "context", spy)
+    out, _ = _run(lambda p: cache_configs(p, threshold=0.2)["first-block cache (threshold 0.2)"], settings)
+    probes = [fresh for probe, fresh in seen if probe]
+    assert probes and all(probes)
+    assert any(not fresh for probe, fresh in seen if not probe)  # the steps keep their rows' states
+    # at these six levels the cache skips no step of this call, so only the probes could move it (sharing the
+    # steps' state they did: 0.021)
+    assert float((out - reference).norm() / reference.norm()) < 0.005
