@@ -13,6 +13,11 @@ the Wan 2.1 1.3B transformer and VAE (:func:`cdgs_gen.testing.checkpoint_pipelin
 a random embedding of the encoders' shape, which costs nothing the comparison depends on). Random weights measure the
 cost structure (model evaluations, seconds, memory), not image quality.
 
+Methods: multidiffusion, the CDGS default, and the default with an image (``cdgs-image``: a photo at a panorama's left
+end, one window, or a video's first frame, guided by reconstruction with the forward-difference gradient;
+``cdgs-image-backward``: the same by autograd, with diffusers' gradient checkpointing for the guided calls), so the
+seconds and the peak memory of the two gradients stand side by side.
+
 Per architecture and method, one warm-up call at one step, then one timed call (``torch.cuda.synchronize`` around
 it); the table prints seconds, window evaluations, both as multiples of multidiffusion's, and peak memory. Default
 sizes: SD 2 at 512x2048 px and T = 50, FLUX.1-dev at 1024x2048 px and T = 28, Wan at 480x832 and 161 frames (two
@@ -31,7 +36,10 @@ import torch
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
 
 ARCHS = ("sd2", "flux", "wan")
-METHODS = ("multidiffusion", "cdgs")
+METHODS = ("multidiffusion", "cdgs", "cdgs-image", "cdgs-image-backward")
+# the anchored rows: a photo at the panorama's left end (one window, random pixels) or a video's first frame, guided
+# by reconstruction with the default's forward-difference gradient, or by autograd (``reconstruction_gradient``)
+ANCHORED = {"cdgs-image": "finite_difference", "cdgs-image-backward": "backward"}
 
 
 def build(arch: str, device: str, dtype: torch.dtype, layers: int | None):
@@ -91,14 +99,27 @@ def call_arguments(arch: str, args, device: str, dtype: torch.dtype) -> dict:
     )
 
 
-def timed_call(pipe, call: dict, method: str, device: str) -> dict:
+def method_arguments(arch: str, call: dict, method: str, device: str) -> dict:
+    """``method=`` and what it needs: a population of one for multidiffusion, an image and the gradient's search
+    config for the anchored rows."""
+    if method not in ANCHORED:
+        return {"method": method, **({"num_candidates": 1} if method == "multidiffusion" else {})}
+    from cdgs_gen import CDGSConfig
+
+    side = call["height"]  # a square photo: one window of the panoramas' plans at the default sizes
+    image = torch.rand(3, side, call["width"] if arch == "wan" else side, generator=torch.Generator().manual_seed(1))
+    where = {} if arch == "wan" else {"image_position": "left"}
+    return {"image": image.to(device), "search": CDGSConfig(reconstruction_gradient=ANCHORED[method]), **where}
+
+
+def timed_call(pipe, call: dict, method: str, device: str, arch: str = "sd2") -> dict:
     cuda = device.startswith("cuda")
-    kwargs = {"num_candidates": 1} if method == "multidiffusion" else {}
+    kwargs = method_arguments(arch, call, method, device)
     if cuda:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
     start = time.perf_counter()
-    out = pipe(**call, method=method, output_type="latent", generator=torch.Generator(device).manual_seed(0), **kwargs)
+    out = pipe(**call, output_type="latent", generator=torch.Generator(device).manual_seed(0), **kwargs)
     if cuda:
         torch.cuda.synchronize()
     seconds = time.perf_counter() - start
@@ -113,7 +134,7 @@ def timed_call(pipe, call: dict, method: str, device: str) -> dict:
 def main(argv=None) -> dict:
     parser = benchmark_parser(__doc__)
     parser.add_argument("--archs", nargs="+", choices=ARCHS, default=list(ARCHS))
-    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))  # the anchored ones too
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float16", "float32"))
     parser.add_argument("--steps", type=int, default=None, help="sampling steps (default: the family's)")
@@ -130,7 +151,7 @@ def main(argv=None) -> dict:
         call = call_arguments(arch, args, args.device, dtype)
         timed_call(pipe, {**call, "num_inference_steps": 1}, "multidiffusion", args.device)  # warm-up
         for method in args.methods:
-            rows[(arch, method)] = timed_call(pipe, call, method, args.device)
+            rows[(arch, method)] = timed_call(pipe, call, method, args.device, arch)
             print(f"{arch} {method}: {rows[(arch, method)]}", flush=True)
         del pipe
         if args.device.startswith("cuda"):
