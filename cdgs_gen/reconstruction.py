@@ -41,7 +41,8 @@ def guided_model_output(
     denoiser's J is symmetric (J = (I + (1 - abar) H) / sqrt(abar) for the exact score, H a Hessian), so J^T r = J r
     is read from one more forward pass at x + h r: one evaluation per row, no autograd, no activations kept.
     ``"backward"`` -- autograd through the model (a backward pass, counted as two evaluations per row): exact for
-    a network whose Jacobian is not symmetric, at about three times the memory of a forward pass."""
+    a network whose Jacobian is not symmetric, and it keeps the forward pass's activations for the backward one
+    (the pipelines bound them by diffusers' gradient checkpointing for the call)."""
     abar = scheduler.abar(i)
     mask = held.mask.to(model_in.device)
     evaluate = compositor.evaluate if compositor.share is None else compositor._evaluate
