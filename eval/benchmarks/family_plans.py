@@ -1,6 +1,7 @@
 """Window plans and window-evaluation counts of every family at its real default size.
 
     python -m cdgs_gen.eval.benchmarks.family_plans [--kind panorama video] [--preset NAME] [--set field=value ...]
+    python -m cdgs_gen.eval.benchmarks.family_plans --anchors      # also the default with a user's anchor
 
 Each checkpoint's CDGS pipeline is built from its shipped config on the meta device
 (:func:`cdgs_gen.testing.meta_pipeline`: the real UNet / transformer and VAE, no weights) and the call is resolved by
@@ -16,7 +17,9 @@ window through the transformer (a CFG pair counts once; true CFG doubles the mod
 
 from __future__ import annotations
 
-from cdgs_gen import CDGSConfig, WindowCompositor, plan_windows
+import torch
+
+from cdgs_gen import Anchors, CDGSConfig, WindowCompositor, plan_windows
 from cdgs_gen.config import PRESETS
 from cdgs_gen.cost import planned_cost
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
@@ -51,13 +54,36 @@ VIDEO_FAMILIES = (
 )
 
 
-def _count(pipe, args, config: CDGSConfig, compositor: WindowCompositor, latent_shape) -> dict:
+# ``--anchors``: the default's rows with a user's anchor (its windows are guided; a window inside it is skipped), as
+# the pipelines pass them to ``planned_cost``: a one-window photo (panoramas) along the latent width, latent frames
+# (videos; a clip is one window, keyframes the last four latents)
+PANORAMA_ANCHORS = {
+    "photo left": lambda w, win: [(0, win)],
+    "photo centred": lambda w, win: [((w - win) // 2, (w + win) // 2)],
+    "photos at both ends": lambda w, win: [(0, win), (w - win, w)],
+}
+VIDEO_ANCHORS = {
+    "image": lambda f, win: [(0, 1)],
+    "clip": lambda f, win: [(0, win)],
+    "clip + keyframes": lambda f, win: [(0, win), (f - 4, f)],
+}
+
+
+def _anchors(latent_shape, axis: int, spans) -> Anchors:
+    """Anchors holding ``spans`` (start, end) of latent axis ``axis`` (of ``latent_shape``) whole."""
+    mask = torch.zeros(1, *latent_shape, dtype=torch.bool)
+    for a, b in spans:
+        mask.narrow(axis + 1, a, b - a).fill_(True)
+    return Anchors(mask, torch.zeros(()))
+
+
+def _count(pipe, args, config: CDGSConfig, compositor: WindowCompositor, latent_shape, anchors=None) -> dict:
     """Window evaluations of one call, by the real search on a stand-in (:func:`cdgs_gen.cost.planned_cost`: the
     count depends on the windowed axes only): ``{"evaluations": by phase, "at most": the count when the pass must
     render every candidate it may (best first), else the same total}``."""
     scheduler = type(pipe.scheduler).from_config(pipe.scheduler.config)
     pipe._set_schedule(scheduler, args.num_inference_steps, args)
-    cost = planned_cost(scheduler, compositor, config, latent_shape)
+    cost = planned_cost(scheduler, compositor, config, latent_shape, anchors)
     return {"evaluations": cost.by_phase, "at most": cost.at_most or cost.total}
 
 
@@ -74,7 +100,9 @@ def _resolve(pipe, method: str, search: CDGSConfig | None, call: dict):
     return pipe.resolve_call(method=method, **call)
 
 
-def panorama_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = None) -> list[dict]:
+def panorama_plans(
+    methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = None, with_anchors: bool = False
+) -> list[dict]:
     from cdgs_gen.pipelines.panorama_body import panorama_compositor
     from cdgs_gen.testing import meta_pipeline
 
@@ -86,6 +114,7 @@ def panorama_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None
             f = pipe.vae_scale_factor
             h, w = args.height // f, args.width // f
             compositor = panorama_compositor(h, w, args.window_size, args.stride, False, None)
+            rows_in = h if h > args.window_size else 1
             rows.append(
                 {
                     "checkpoint": name,
@@ -98,13 +127,27 @@ def panorama_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None
                     "tokens per window": _panorama_tokens(pipe, args),
                     "steps": args.num_inference_steps,
                     # an axis no window cuts does not change the count: one row stands in for it
-                    **_count(pipe, args, config, compositor, (1, h if h > args.window_size else 1, w)),
+                    **_count(pipe, args, config, compositor, (1, rows_in, w)),
                 }
             )
+            if with_anchors and method == "cdgs":
+                rows += _anchored_rows(rows[-1], pipe, args, config, compositor, (1, rows_in, w), 2,
+                                       PANORAMA_ANCHORS, w, args.window_size)  # fmt: skip
     return rows
 
 
-def video_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = None) -> list[dict]:
+def _anchored_rows(row, pipe, args, config, compositor, shape, axis, kinds, length, window) -> list[dict]:
+    """``row`` (the default's) again with each of ``kinds``' anchors along latent axis ``axis`` of ``length``."""
+    out = []
+    for label, spans in kinds.items():
+        anchors = _anchors(shape, axis, spans(length, window))
+        out.append({**row, "method": f"cdgs, {label}", **_count(pipe, args, config, compositor, shape, anchors)})
+    return out
+
+
+def video_plans(
+    methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = None, with_anchors: bool = False
+) -> list[dict]:
     from cdgs_gen.testing import meta_pipeline
 
     rows = []
@@ -131,6 +174,9 @@ def video_plans(methods=("multidiffusion", "cdgs"), search: CDGSConfig | None = 
                     **_count(pipe, args, config, compositor, (frames, 1, 1, 1)),  # windows cut time only
                 }
             )
+            if with_anchors and method == "cdgs" and compositor.num_windows > 1:
+                rows += _anchored_rows(rows[-1], pipe, args, config, compositor, (frames, 1, 1, 1), 0,
+                                       VIDEO_ANCHORS, frames, window)  # fmt: skip
     return rows
 
 
@@ -157,6 +203,7 @@ def main(argv=None):
         "--preset", default=None, choices=PRESETS, help="the cdgs row's config (default: the pipeline's)"
     )
     parser.add_argument("--set", dest="sets", nargs="*", default=[], metavar="FIELD=VALUE")
+    parser.add_argument("--anchors", action="store_true", help="also the cdgs row with a photo / image / clip")
     args = parser.parse_args(argv)
     search = None
     if args.preset or args.sets:
@@ -167,10 +214,10 @@ def main(argv=None):
             parser.error(str(error))
     out = {}
     if "panorama" in args.kind:
-        out["panorama"] = panorama_plans(search=search)
+        out["panorama"] = panorama_plans(search=search, with_anchors=args.anchors)
         print_plans(out["panorama"], "Flow-matching panoramas at their real default sizes (window evaluations)")
     if "video" in args.kind:
-        out["video"] = video_plans(search=search)
+        out["video"] = video_plans(search=search, with_anchors=args.anchors)
         print_plans(out["video"], "Wan and LTX-Video long videos (window evaluations)")
     return out
 
