@@ -18,13 +18,18 @@ can choose one), the defaults of each method, and the world's exact likelihood a
   36..48); success = at most one style switch, and every window in distribution except the ones that straddle it
   (a window that holds a transition mixes two styles, which no single-style window of this world does). Switches
   and the worst window's NLL are reported beside it. ``both ends, one style``: two windows of one style at the
-  panorama's ends, a gap of 256 px between them; success as for one anchor.
+  panorama's ends, a gap of 256 px between them; ``first and last clip, one subject``: the keyframes from another
+  clip of the clip's own subject; success for both as for one anchor.
+* ``styles kept``: the share of seeds whose first and last windows are in the anchors' styles with no switch but the
+  one between two styles, whether or not every window is in the world's distribution (a trained network's windows
+  never are, so its ``success`` reads 0 while its styles can all be kept);
 * the anchored region itself: the maximum latent difference to the encoded image (0 = exact), the PSNR of the
   decoded region against ``vae.decode(vae.encode(image))``, and the seam: the mean absolute jump between the pixel
   columns across the anchor's border against the mean jump between neighbouring columns elsewhere; and the length
   benchmark's seam measure at the anchor's border (decoded difference energy at that one gap over elsewhere, pooled
-  over the seeds, :meth:`~cdgs_gen.eval.benchmarks.world_grid.Runner.seam`), beside the same measure on the
-  world's own samples at the same gap (about 1): panorama and video alike;
+  over the seeds, :meth:`~cdgs_gen.eval.benchmarks.world_grid.Runner.seam`), beside the same measure on 100 sets of
+  as many of the world's own samples at the same gap: their median (about 1) and their 95th percentile, the bound
+  (:func:`anchor_seam`): panorama and video alike;
 * ``border crops in distribution``: the share of seeds whose every crop of one window at stride 1 that straddles an
   anchor border is under the strict threshold (the length benchmark's every-offset check, on the border's crops),
   and ``anchor in distribution``, the anchored window itself under it.
@@ -115,23 +120,44 @@ def _one_transition(report, window: int, stride: int) -> bool:
     return all(switch - reach < k <= switch + reach for k in bad)
 
 
+def _styles_kept(report, first: str, last: str) -> bool:
+    """The anchors' styles kept, whether or not every window is in the world's distribution (a trained network's
+    never are): the first window in ``first``'s style, the last in ``last``'s, and no switch beyond the one between
+    them (none when they are one style)."""
+    return report.styles[0] == first and report.styles[-1] == last and report.switches <= int(first != last)
+
+
 def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
     mse = float(((a - b) ** 2).mean())
     return math.inf if mse == 0 else 10 * math.log10(1 / mse)
 
 
-def anchor_seam(runner: Runner, name: str, variant: str, latents: list[torch.Tensor], gaps: list[int]) -> dict:
-    """The seam measure at the anchors' borders (latent positions ``gaps``) on the outputs, and on as many of the
-    world's own samples of the same length at the same gaps (the reference, about 1)."""
+WORLD_SEAM_SETS = 100  # sets of the world's own samples behind each seam bound (see anchor_seam)
+
+
+def anchor_seam(
+    runner: Runner, name: str, variant: str, latents: list[torch.Tensor], gaps: list[int], sets: int | None = None
+) -> dict:
+    """The seam measure at the anchors' borders (latent positions ``gaps``) on the outputs, pooled over them, and the
+    same measure on ``sets`` (default :data:`WORLD_SEAM_SETS`) sets of as many of the world's own samples of the same
+    length at the same gaps: their median (``anchor_seam_world``, about 1) and their 95th percentile
+    (``anchor_seam_bound``). A pooled ratio over 20 samples has heavy tails (one draw of 20 world samples at
+    image-to-video's gap read 0.66, the median of 100 such draws 0.99, their 95th percentile 1.44), so an output is
+    within the world's own samples' bound when its seam is at most the percentile that 20 of the world's own samples
+    reach, not one draw of them."""
     pipe, world = runner.world(name, variant)[:2]
     stride = WORLDS[name]["stride"]
     length = latents[0].shape[-1] if name == "panorama" else latents[0].shape[0]
     gen = torch.Generator().manual_seed(3)
     styles = world.style_names()
-    own = torch.cat([world.sample(styles[k % len(styles)], length, 1, gen) for k in range(len(latents))]).float()
+    own = []
+    for _ in range(WORLD_SEAM_SETS if sets is None else sets):
+        samples = torch.cat([world.sample(styles[k % len(styles)], length, 1, gen) for k in range(len(latents))])
+        own.append(runner.seam(name, pipe, samples.float(), stride, gaps=gaps))
     return {
         "anchor_seam": runner.seam(name, pipe, torch.stack(latents), stride, gaps=gaps),
-        "anchor_seam_world": runner.seam(name, pipe, own, stride, gaps=gaps),
+        "anchor_seam_world": float(np.median(own)),
+        "anchor_seam_bound": float(np.quantile(own, 0.95)),
     }
 
 
@@ -156,7 +182,7 @@ def run_panorama(
     config = METHODS[method]("panorama")
     b = config.population
     successes, switches, worst, exact, psnr, seam_ratio, latents = [], [], [], [], [], [], []
-    straddling, anchor_in = [], []
+    straddling, anchor_in, kept = [], [], []
     positions = [position, "right"] if two else [position]
     spans = [PANORAMA_SPANS[p] for p in positions]
     length = PANORAMA_SPANS["right"][1]
@@ -195,6 +221,7 @@ def run_panorama(
             successes.append(_one_transition(report, spec["window"], spec["stride"]))
         else:
             successes.append(in_dist and all(st == style for st in report.styles))
+        kept.append(_styles_kept(report, style, other if two else style))
         switches.append(report.switches)
         worst.append(report.worst_nll)
         straddling.append(straddling_in_distribution(world, latent, 2, borders, strict))
@@ -212,6 +239,7 @@ def run_panorama(
         seam_ratio.append(border / max(elsewhere, 1e-12))
     return {
         "success": float(np.mean(successes)),
+        "styles_kept": float(np.mean(kept)),
         "switches": float(np.mean(switches)),
         "worst_nll": float(np.mean(worst)),
         "anchor_max_latent_error": float(np.max(exact)),
@@ -234,16 +262,18 @@ def run_video(
     variant: str = "default",
     blend: int = 0,
     image_start: bool = False,
+    same_subject: bool = False,
 ) -> dict:
     """The first 13 frames held as ``video=`` (``image_start``: only the first frame, as ``image=``, image-to-video;
-    ``two``: and the last window of another subject's clip as keyframes)."""
+    ``two``: and the last window of another subject's clip as keyframes; with ``same_subject`` the last window of
+    another clip of the same subject, so nothing between them has to change)."""
     pipe, world, threshold, strict = runner.world("video", variant)[:4]
     spec = WORLDS["video"]
     subjects = world.style_names()
     config = METHODS[method]("video")
     b = config.population
     successes, switches, worst, exact, latents = [], [], [], [], []
-    straddling, anchor_in = [], []
+    straddling, anchor_in, kept = [], [], []
     held = 1 if image_start else spec["window"]  # latent frames the start fixes: one image, or the clip's 4
     borders = [held, 9] if two else [held]  # keyframes at 9..12
     start = time.perf_counter()
@@ -252,8 +282,9 @@ def run_video(
         subject = subjects[s % len(subjects)]
         clip = _video_clip(pipe, world, subject, s)
         keyframes = None
+        last_subject = subject if same_subject or not two else subjects[(s + 1) % len(subjects)]
         if two:
-            other = _video_clip(pipe, world, subjects[(s + 1) % len(subjects)], s + 1000)
+            other = _video_clip(pipe, world, last_subject, s + 1000)
             keyframes = {36 + 4 * j: other[4 * j] for j in range(4)}  # latents 9..12: the other clip's latents
         generators = seeded_generators(s, b)
         out = pipe(
@@ -274,10 +305,11 @@ def run_video(
         latent = out.frames[0].double().cpu()
         latents.append(latent)
         report = check_coherence(world, latent, 0, spec["window"], spec["stride"], threshold)
-        if two:
+        if two and not same_subject:
             successes.append(_one_transition(report, spec["window"], spec["stride"]))
         else:
             successes.append(not any(report.out_of_distribution) and all(st == subject for st in report.styles))
+        kept.append(_styles_kept(report, subject, last_subject))
         switches.append(report.switches)
         worst.append(report.worst_nll)
         straddling.append(straddling_in_distribution(world, latent, 0, borders, strict))
@@ -287,6 +319,7 @@ def run_video(
         exact.append(float((latent[:held] - encoded.double()).abs().max()))
     return {
         "success": float(np.mean(successes)),
+        "styles_kept": float(np.mean(kept)),
         "switches": float(np.mean(switches)),
         "worst_nll": float(np.mean(worst)),
         "anchor_max_latent_error": float(np.max(exact)),
@@ -308,6 +341,7 @@ SETTINGS = (
     "first clip",
     "first frame",
     "first and last clip",
+    "first and last clip, one subject",
 )
 
 
@@ -369,6 +403,10 @@ def main(argv: list[str] | None = None) -> int:
                 "video: first clip and last clip",
                 lambda m: run_video(runner, m, seeds, two=True, variant=variant),
             ),
+            "first and last clip, one subject": (
+                "video: first clip and last clip of one subject",
+                lambda m: run_video(runner, m, seeds, two=True, variant=variant, same_subject=True),
+            ),
         }
         for key in args.settings:
             setting, run = settings[key]
@@ -382,17 +420,21 @@ def main(argv: list[str] | None = None) -> int:
         lines += [
             f"### {setting}",
             "",
-            f"The world's own samples' seam at the same gap: {first['anchor_seam_world']:.2f}.",
+            f"The world's own samples' seam at the same gap, {first['seeds']} samples: median"
+            f" {first['anchor_seam_world']:.2f} and 95th percentile {first['anchor_seam_bound']:.2f} (the bound)"
+            f" over {WORLD_SEAM_SETS} sets.",
             "",
-            "| method | success | switches | worst NLL | border crops in distribution | anchor in distribution "
-            "| anchor max latent error | anchor PSNR (dB) | seam jump ratio | seam at the border | NFE | s / sample |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| method | success | styles kept | switches | worst NLL | border crops in distribution "
+            "| anchor in distribution | anchor max latent error | anchor PSNR (dB) | seam jump ratio "
+            "| seam at the border | NFE | s / sample |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for method, r in rows.items():
             psnr = f"{r['anchor_psnr_db']:.1f}" if "anchor_psnr_db" in r else "-"
             seam = f"{r['seam_jump_ratio']:.2f}" if "seam_jump_ratio" in r else "-"
             lines.append(
-                f"| {method} | {r['success']:.2f} | {r['switches']:.2f} | {r['worst_nll']:.2f} | "
+                f"| {method} | {r['success']:.2f} | {r['styles_kept']:.2f} | {r['switches']:.2f} | "
+                f"{r['worst_nll']:.2f} | "
                 f"{r['straddling_in_distribution']:.2f} | {r['anchor_in_distribution']:.2f} | "
                 f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['anchor_seam']:.2f} | {r['nfe']:.0f} | "
                 f"{r['seconds']:.2f} |"

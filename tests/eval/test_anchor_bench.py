@@ -1,9 +1,12 @@
 """The anchor benchmark's anchors are true windows of the world, and its border check catches a discontinuity."""
 
+from types import SimpleNamespace
+
 import torch
 
 from cdgs_gen.eval.benchmarks import anchor_bench
-from cdgs_gen.eval.benchmarks.anchor_bench import _true_window, straddling_in_distribution
+from cdgs_gen.eval.benchmarks.anchor_bench import _styles_kept, _true_window, anchor_seam, straddling_in_distribution
+from cdgs_gen.eval.benchmarks.world_grid import Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import PanoramaWorld, load_demo_panorama, nll_threshold
 
@@ -35,3 +38,44 @@ def test_the_border_check_passes_a_world_sample_and_fails_a_cut_between_two_styl
     cut = torch.cat([whole[..., :16], other[..., 16:]], dim=-1)
     assert not straddling_in_distribution(world, cut, 2, [16], strict)
     assert straddling_in_distribution(world, cut, 2, [40], strict)  # a border far from the cut sees one scene
+
+
+class _Worlds:
+    """The two things ``anchor_seam`` reads of a benchmark runner: the world's pipeline and the world (no calibration
+    run), and the runner's seam measure."""
+
+    seam = staticmethod(Runner.seam)
+
+    def __init__(self):
+        self.pipe, self.panorama = load_demo_panorama(world="smooth"), PanoramaWorld().smooth()
+
+    def world(self, name, variant):
+        return self.pipe, self.panorama
+
+
+def test_the_seam_bound_is_a_percentile_of_the_worlds_own_sets_and_a_step_exceeds_it():
+    runner = _Worlds()
+    styles = runner.panorama.style_names()
+    gen = torch.Generator().manual_seed(5)
+    own = [runner.panorama.sample(styles[k % 4], 64, 1, gen)[0] for k in range(8)]
+    result = anchor_seam(runner, "panorama", "smooth", own, [16], sets=40)
+    assert 0.5 < result["anchor_seam_world"] < 1.5  # the median of 40 sets of 8: about 1 (its definition)
+    assert result["anchor_seam_bound"] > result["anchor_seam_world"]  # a percentile above the median
+    assert result["anchor_seam"] <= result["anchor_seam_bound"]  # 8 more world samples: within
+    stepped = [torch.cat([z[..., :16], z[..., 16:] + 0.1], dim=-1) for z in own]  # a 13/255 step at the border
+    assert (
+        anchor_seam(runner, "panorama", "smooth", stepped, [16], sets=40)["anchor_seam"]
+        > 3 * result["anchor_seam_bound"]
+    )
+
+
+def test_styles_kept_reads_the_styles_not_the_distribution():
+    def report(styles):
+        switches = sum(a != b for a, b in zip(styles, styles[1:]))
+        return SimpleNamespace(styles=styles, switches=switches)
+
+    assert _styles_kept(report(["a", "a", "a"]), "a", "a")
+    assert not _styles_kept(report(["a", "b", "a"]), "a", "a")  # left and back: a switch where none is needed
+    assert _styles_kept(report(["a", "a", "b"]), "a", "b")  # the one switch two styles need
+    assert not _styles_kept(report(["a", "b", "a", "b"]), "a", "b")  # three where one is needed
+    assert not _styles_kept(report(["b", "b", "b"]), "a", "a")  # the anchor's style lost
