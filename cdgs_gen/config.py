@@ -24,6 +24,7 @@ PRUNE_SCORES = ("curvature", "disagreement")
 COMPOSITIONS = ("overlap", "spot", "sequential")
 HELD_POSITIONS = ("replace", "reconstruction", "anchored")
 RECONSTRUCTION_GRADIENTS = ("finite_difference", "backward")
+RECONSTRUCTION_SCHEDULES = ("rising", "constant")
 RANKINGS = ("prunes", "inversion")
 # What the pipelines call ``num_outputs``, named in its errors so a pipeline user recognises the argument.
 _OUTPUTS_ALIAS = "the pipelines' num_images_per_prompt / num_videos_per_prompt"
@@ -144,6 +145,8 @@ class CDGSConfig:
             anchor too. Under replacement a held frame is noise to the model (docs/seams.md).
         reconstruction_weight: w_r of reconstruction guidance (> 0; default 4: on a Gaussian chain with the exact
             score it gives the position after a held one its conditional law, 1 half of it; test_anchored_guidance).
+        reconstruction_schedule: ``"rising"`` (default: w_r at low noise, rising to the weight exact conditioning
+            needs at high noise, at most 4 w_r: reconstruction.rising_weight) or ``"constant"`` (w_r: stop 46).
         reconstruction_gradient: how guidance takes its gradient: ``"finite_difference"`` (default: one more forward
             pass per guided row, by the symmetry of a denoiser's Jacobian; no autograd, no activations kept) or
             ``"backward"`` (autograd; a backward pass, counted as two evaluations per row; exact for a network whose
@@ -206,6 +209,7 @@ class CDGSConfig:
     held_positions: str = "anchored"
     reconstruction_weight: float = 4.0
     reconstruction_gradient: str = "finite_difference"
+    reconstruction_schedule: str = "rising"
     search_fraction: float | None = None
     rank_by: str = "prunes"
 
@@ -337,11 +341,11 @@ class CDGSConfig:
             raise ValueError(f"`eta` must be a finite float >= 0, got {eta!r}.")
         if self.composition is not None and self.composition not in COMPOSITIONS:
             raise ValueError(f"`composition` must be None or one of {COMPOSITIONS}, got {self.composition!r}.")
-        for name, allowed in (
-            *(("score_aggregation", SCORE_AGGREGATIONS), ("final_scoring", FINAL_SCORING), ("rank_by", RANKINGS)),
-            *(("selection", SELECTIONS), ("prune_score", PRUNE_SCORES), ("held_positions", HELD_POSITIONS)),
-            ("reconstruction_gradient", RECONSTRUCTION_GRADIENTS),
-        ):
+        one_of = {"score_aggregation": SCORE_AGGREGATIONS, "final_scoring": FINAL_SCORING, "rank_by": RANKINGS}
+        one_of |= {"selection": SELECTIONS, "prune_score": PRUNE_SCORES, "held_positions": HELD_POSITIONS}
+        one_of |= {"reconstruction_gradient": RECONSTRUCTION_GRADIENTS}
+        one_of |= {"reconstruction_schedule": RECONSTRUCTION_SCHEDULES}
+        for name, allowed in one_of.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
         positive_int("prune_every", self.prune_every)
@@ -399,8 +403,8 @@ class CDGSConfig:
         t = self.harmonize_tolerance
         if t is not None and not (isinstance(t, (int, float)) and not isinstance(t, bool) and t >= 0):
             raise ValueError(
-                f"`harmonize_tolerance` must be None or a number >= 0 (a factor on a candidate's score; 0 renders "
-                f"every one of harmonize_candidates, math.inf only the outputs), got {t!r}."
+                f"`harmonize_tolerance` must be None or a number >= 0 (a factor on a candidate's score; 0 "
+                f"renders every one of harmonize_candidates, math.inf only the outputs), got {t!r}."
             )
         if self.harmonize_stride is not None:
             positive_int("harmonize_stride", self.harmonize_stride)
@@ -445,8 +449,7 @@ class CDGSConfig:
 
     @property
     def population(self) -> int:
-        """B: ``num_candidates``, or when None the method's default (4 for ``cdgs``, grown to hold every output; one
-        per output for the others)."""
+        """B: ``num_candidates``, or when None 4 for ``cdgs`` (grown to hold every output), one per output else."""
         if self.num_candidates is not None:
             return self.num_candidates
         return max(DEFAULT_POPULATION, self.num_outputs) if self.method == "cdgs" else self.num_outputs
@@ -505,8 +508,7 @@ class CDGSConfig:
     @property
     def effective_search_fraction(self) -> float:
         """``search_fraction``, or when None the method's default: 0.3 for ``cdgs`` on the sequential composition
-        with a pass to render the result (chosen on the synthetic worlds, docs/cost.md), 1 (every level)
-        otherwise."""
+        with a pass to render the result (chosen on the synthetic worlds, docs/cost.md), 1 (every level) else."""
         if self.search_fraction is not None:
             return float(self.search_fraction)
         searches_short = self.method == "cdgs" and self.effective_composition == "sequential"

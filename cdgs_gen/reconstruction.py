@@ -17,6 +17,32 @@ from .compositor import WindowCompositor, WindowPredictor, WindowRows
 from .config import CDGSConfig
 from .resampling import ResamplingScheduler, model_input_scale, model_output_from_x0
 
+# ``reconstruction_schedule="rising"``: the weight rises at most to this multiple of w_r
+RISING_CAP = 4.0
+
+
+def rising_weight(held: Anchors, weight: float, abar: float) -> torch.Tensor:
+    """`(N, 1, ...)` each row's reconstruction weight under the ``"rising"`` schedule (the default):
+    1 + (1 - abar) / (abar v), held between w_r (``weight``) and RISING_CAP w_r, with v the mean square of the row's
+    held values (the anchor's own scale); no model call.
+
+    Why: guidance moves x0_b by w sqrt(abar) J_ba r (r = x0_a - x_a the held part's residual), where exact
+    conditioning on a Gaussian moves it by J_ba J_aa^{-1} r. For a direction of data variance v the exact score's
+    J_aa is sqrt(abar) v / (abar v + 1 - abar), so the weight that conditions exactly is 1 + (1 - abar) / (abar v):
+    large at high noise, where a constant w_r under-conditions and the new positions' early layout meets the anchor
+    with a step, and falling to 1 at low noise. w_r stays the floor there: a composed estimate averages a guided
+    window with windows that do not hold the anchor, which dilute it (w_r = 4 reaches the conditional law on the
+    Gaussian chain, 1 half of it: tests/core/test_anchored_guidance.py). The anchor's mean square stands in for v:
+    a diffusers VAE scales its latents to about unit variance, where the weight exceeds w_r = 4 only below abar =
+    0.25; the synthetic worlds' anchors have 0.1-0.6, where it rises from abar 0.35-0.77 (docs/seams.md, "A rising
+    weight")."""
+    mask = held.mask
+    dims = tuple(range(1, mask.ndim))
+    values = torch.where(mask, held.values.double(), 0.0)
+    v = values.pow(2).sum(dims, keepdim=True) / mask.sum(dims, keepdim=True).clamp(min=1)
+    exact = 1 + (1 - abar) / (abar * v.clamp(min=1e-12))
+    return exact.clamp(min=weight, max=RISING_CAP * weight)
+
 
 def guided_model_output(
     predict: WindowPredictor,
@@ -29,6 +55,7 @@ def guided_model_output(
     compositor: WindowCompositor,
     weight: float,
     gradient: str = "finite_difference",
+    schedule: str = "constant",
 ) -> torch.Tensor:
     """The model output at level ``i`` for windows with model input ``model_in`` whose ``held`` positions are known,
     with reconstruction guidance on the other positions: x0_b <- x0_b - (w_r sqrt(abar) / 2) grad_{x_b}
@@ -42,7 +69,10 @@ def guided_model_output(
     is read from one more forward pass at x + h r: one evaluation per row, no autograd, no activations kept.
     ``"backward"`` -- autograd through the model (a backward pass, counted as two evaluations per row): exact for
     a network whose Jacobian is not symmetric, and it keeps the forward pass's activations for the backward one
-    (the pipelines bound them by diffusers' gradient checkpointing for the call)."""
+    (the pipelines bound them by diffusers' gradient checkpointing for the call).
+
+    ``schedule``: ``"constant"`` -- w_r = ``weight`` at every level and row; ``"rising"`` -- each row's weight
+    from the noise level and its anchor's scale (:func:`rising_weight`), ``weight`` its floor."""
     abar = scheduler.abar(i)
     mask = held.mask.to(model_in.device)
     evaluate = compositor.evaluate if compositor.share is None else compositor._evaluate
@@ -67,6 +97,8 @@ def guided_model_output(
         )
     # the formula's gradient is taken at the VP input; a flow model's input is k times it (d/dx_vp = k d/dx_s)
     grad = grad * model_input_scale(abar, scheduler.prediction_type)
+    if schedule == "rising":
+        weight = rising_weight(held, weight, abar).to(x0)
     guided = torch.where(mask, x0, x0 - weight * math.sqrt(abar) / 2 * grad)
     return model_output_from_x0(guided, model_in, abar, scheduler.prediction_type).to(out.dtype)
 
@@ -128,6 +160,7 @@ def guided_compose(
         rows_g = rows.select(some)
         weight, gradient = config.reconstruction_weight, config.reconstruction_gradient
         out[some] = guided_model_output(
-            predict, windows[some], i, t, rows_g, anchors, scheduler, compositor, weight, gradient
-        )
+            predict, windows[some], i, t, rows_g, anchors, scheduler, compositor, weight, gradient,
+            config.reconstruction_schedule,
+        )  # fmt: skip
     return compositor.merge(out, batch), out

@@ -208,8 +208,9 @@ def _window_step(predict, x, i, t, resample, window: _Window, scheduler, composi
         if guided:
             weight, gradient = config.reconstruction_weight, config.reconstruction_gradient
             out = guided_model_output(
-                predict, model_in, i, t, window.rows, anchor, scheduler, compositor, weight, gradient
-            )
+                predict, model_in, i, t, window.rows, anchor, scheduler, compositor, weight, gradient,
+                config.reconstruction_schedule,
+            )  # fmt: skip
         else:
             out = compositor.evaluate(predict, model_in, t, window.rows)
         if config.prune_score == "disagreement" and i > 0:

@@ -69,6 +69,7 @@ def test_guiding_the_anchored_window_brings_the_next_position_to_its_conditional
     expected_mean, expected_step = RHO * HELD, (1 - RHO) ** 2 * HELD**2 + 1 - RHO**2
     for held_positions, weight in (("replace", 1.0), ("anchored", 1.0), ("anchored", 4.0)):
         config = sequential.replace(held_positions=held_positions, reconstruction_weight=weight)
+        config = config.replace(reconstruction_schedule="constant")
         x = _run(config, _first_position_held())[0].latents
         mean, step = float(x[:, 1].mean()), float(((x[:, 1] - x[:, 0]) ** 2).mean())
         if held_positions == "replace":
@@ -143,16 +144,34 @@ def test_checkpointed_turns_gradient_checkpointing_on_for_the_call_and_back():
 
 def test_the_video_default_search_and_pass_keep_the_conditional_law():
     """The whole default (the short search, then the harmonisation pass from 0.8) with one candidate: the pass guides
-    the anchored window too, so the frame after the held one keeps its conditional law; replacement loses it."""
+    the anchored window too, so the frame after the held one keeps its conditional law; replacement loses it. Both
+    weight schedules keep it, for the same evaluations (the rising weight costs no model call)."""
     expected_mean, expected_step = RHO * HELD, (1 - RHO) ** 2 * HELD**2 + 1 - RHO**2
-    for held_positions in ("replace", "anchored"):
-        config = CDGSConfig.video(held_positions=held_positions, num_candidates=1)
-        x = _run(config, _first_position_held())[0].latents
+    counts = set()
+    for held_positions, schedule in (("replace", "rising"), ("anchored", "constant"), ("anchored", "rising")):
+        config = CDGSConfig.video(held_positions=held_positions, num_candidates=1, reconstruction_schedule=schedule)
+        result = _run(config, _first_position_held())[0]
+        x = result.latents
         mean, step = float(x[:, 1].mean()), float(((x[:, 1] - x[:, 0]) ** 2).mean())
         if held_positions == "replace":
             assert abs(mean - expected_mean) > 0.8 and step > 10 * expected_step
         else:
             assert abs(mean - expected_mean) < 0.25 and step < 2 * expected_step
+            counts.add(tuple(sorted(result.stats.by_phase.items())))
+    assert len(counts) == 1
+
+
+def test_the_rising_weight_conditions_harder_at_high_noise_where_the_anchor_is_small():
+    """An anchor of small scale (v = 0.01: the weight at its cap, 4 w_r, wherever abar < 0.97) pulls the next position
+    nearer its conditional mean at w_r = 1 than the constant w_r = 1 does; an anchor of unit scale barely moves."""
+    sequential = CDGSConfig(method="sequential", num_candidates=1, harmonize_from=1.0, reconstruction_weight=1.0)
+    small = _first_position_held()
+    small.values[0, 0] = 0.1
+    means = {}
+    for schedule in ("constant", "rising"):
+        x = _run(sequential.replace(reconstruction_schedule=schedule), small)[0].latents
+        means[schedule] = float(x[:, 1].mean())
+    assert abs(means["rising"] - RHO * 0.1) < 0.5 * abs(means["constant"] - RHO * 0.1)
 
 
 def test_guided_compose_guides_exactly_the_windows_that_hold_an_anchor():
@@ -179,7 +198,9 @@ def test_guided_compose_guides_exactly_the_windows_that_hold_an_anchor():
     split = compositor.split
     anchors = Anchors(split(held.mask.expand(3, -1))[first], split(held.values.expand(3, -1))[first])
     rows = compositor.rows(3).select(first)
-    expected = guided_model_output(predict, split(x)[first], i, t, rows, anchors, scheduler, compositor, 4.0)
+    expected = guided_model_output(
+        predict, split(x)[first], i, t, rows, anchors, scheduler, compositor, 4.0, schedule="adaptive"
+    )
     assert torch.allclose(windows[first], expected, atol=1e-12)
     assert not torch.allclose(windows[first], plain_windows[first])
     assert torch.allclose(out, compositor.merge(windows, 3))
@@ -235,3 +256,21 @@ def test_the_finite_difference_step_is_sized_for_the_models_precision():
     low, low_plain = _guided(in_bfloat16, x.float(), "finite_difference")
     change, low_change = reference - plain, low.double() - low_plain.double()
     assert float((low_change - change).norm() / change.norm()) < 0.1
+
+
+def test_the_rising_weight_is_the_exact_conditioning_weight_for_the_anchors_scale_between_w_r_and_four_w_r():
+    from cdgs_gen.reconstruction import rising_weight
+
+    mask = torch.tensor([[True, True, False], [True, False, False]])
+    values = torch.tensor(
+        [[0.5, -0.5, 9.0], [0.1, 9.0, 9.0]], dtype=torch.float64
+    )  # the free positions' values unused
+    held = Anchors(mask, values)
+    # v = 0.25 and 0.01, the held values' mean squares: 1 + (1 - abar) / (abar v), between 4 and 16
+    assert rising_weight(held, 4.0, 0.5).flatten().tolist() == [5.0, 16.0]
+    assert rising_weight(held, 4.0, 0.9).flatten().tolist() == pytest.approx([4.0, 1 + 0.1 / 0.009])  # 1.44 < w_r
+    assert rising_weight(held, 4.0, 0.99).flatten().tolist() == pytest.approx([4.0, 4.0])
+    levels = [float(rising_weight(held, 2.0, a)[0]) for a in (0.05, 0.2, 0.4, 0.6, 0.8, 0.95)]
+    assert levels == sorted(levels, reverse=True) and levels[0] == 8.0 and levels[-1] == 2.0
+    with pytest.raises(ValueError, match="reconstruction_schedule.*'adaptive'"):
+        CDGSConfig(reconstruction_schedule="adaptive")

@@ -236,3 +236,25 @@ def test_the_default_guides_the_windows_that_hold_the_image_and_logs_that_price(
         steps.append([float((x[1] - x[0]).square().mean()) for x in outs])
     assert all(guided < replaced for guided, replaced in steps), steps
     assert sum(g for g, _ in steps) < sum(r for _, r in steps) / 5, steps
+
+
+def test_the_weight_schedule_reaches_the_pipeline_for_the_same_evaluations():
+    """``reconstruction_schedule`` acts in the pipeline's anchored call: the rising weight (default) and the constant
+    one return different continuations of the same image, each with the image's latent exact, for the same count."""
+    from cdgs_gen import CDGSConfig
+
+    pipe = load_demo_video(world="smooth")
+    pipe.set_progress_bar_config(disable=True)
+    z = VideoWorld().smooth().sample("red", 4, generator=torch.Generator().manual_seed(0)).float()
+    image = ((pipe.vae.decode(z.permute(0, 2, 1, 3, 4)).sample[0, :, 0] + 1) / 2).clamp(0, 1)
+    outs = {}
+    for schedule in ("rising", "constant"):
+        search = CDGSConfig.video(reconstruction_schedule=schedule)
+        outs[schedule] = pipe(
+            "a subject moving", image=image, search=search, generator=torch.Generator().manual_seed(0), **RUN
+        )
+    rising, constant = outs["rising"], outs["constant"]
+    assert CDGSConfig.video().reconstruction_schedule == "rising"
+    assert rising.window_evaluations == constant.window_evaluations
+    assert torch.equal(rising.frames[0][0], constant.frames[0][0])  # the image's frame, held in both
+    assert (rising.frames[0][1:] - constant.frames[0][1:]).abs().max() > 1e-3
