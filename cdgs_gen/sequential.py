@@ -22,6 +22,7 @@ from .pruning import (
 from .reconstruction import guided_model_output
 from .resampling import ResamplingScheduler
 from .short_schedule import ShortSchedule, short_levels
+from .windows import WindowPlan
 
 
 @dataclass
@@ -109,7 +110,8 @@ def sequential_generation(
     steps = search.num_steps
     with hooks.progress_bar(m_total * steps + (n - harmonize_at if harmonize_at is not None else 0)) as bar:
         for k, m in enumerate(window_order(compositor, canvas.finished)):
-            window = _window(compositor, canvas, rows_all, k, m, latents)
+            shift = bridge_shift(compositor, canvas.finished, m)
+            window = _window(compositor, canvas, rows_all, k, m, latents, shift)
             if bool(window.held.all()):  # inside the anchors: nothing to generate, no model call
                 bar.update(steps)
                 continue
@@ -147,11 +149,12 @@ def search_schedule(scheduler: ResamplingScheduler, config: CDGSConfig):
     return scheduler if levels >= n else ShortSchedule(scheduler, short_levels(n, levels))
 
 
-def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, latents) -> _Window:
-    """Window ``m`` of every candidate, with the positions the canvas holds there."""
+def _window(compositor, canvas: _Canvas, rows_all: WindowRows, k: int, m: int, latents, shift: int = 0) -> _Window:
+    """Window ``m`` of every candidate (moved by ``shift`` positions along the chain axis: :func:`bridge_shift`),
+    with the positions the canvas holds there."""
     batch = latents.shape[0]
     rows = rows_all.select(torch.arange(batch, device=latents.device) * compositor.num_windows + m)
-    where = _window_index(compositor, m, latents.device)
+    where = _window_index(compositor, m, latents.device, shift)
     held = canvas.finished[where].expand(batch, *compositor.window_shape(latents.shape))
     return _Window(k, m, rows, where, held, canvas.clean[where], bool(canvas.anchored[where].any()))
 
@@ -305,36 +308,128 @@ def _sequential_prune(canvas: _Canvas, window: _Window, scheduler, config, gener
 
 
 def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]:
-    """The order in which the sequential loop generates the windows: outward from the first fixed (anchored) run of
-    positions along the chained axis, nearest first (around the circle for a 360-degree plan), ties left to right.
-    With nothing fixed, or a run at the left edge, that is left to right.
+    """The order in which the sequential loop generates the windows: outward from the fixed (anchored) positions
+    along the chained axis, nearest first (around the circle for a 360-degree plan), then the windows holding more
+    of them, then left to right. With nothing fixed, or only a run at the left edge, that is left to right.
 
-    Growing from one run only means the generated part is always one piece that continues the first anchor; another
-    anchor further on is met once, by the window that bridges to it (as the right end of a chain held at both ends
-    is), never by two pieces grown towards each other. ``fixed``: a bool tensor broadcastable to one latent
-    `(1, *S)`."""
+    With two anchored runs or more (two photos, a clip and keyframes), grown from each: every photo is continued by
+    content made next to it, and the pieces meet in the generated part, by a window that holds both
+    (:func:`bridge_shift`); a piece grown from the first photo alone reaches the next one with the first one's
+    content and meets it at its border. Unless the plan cannot bridge where the pieces meet (windows of 2 at stride
+    1: a window holding both sides has no position left to make), so that two neighbouring positions would be made
+    by no window together (:func:`_unmade_links`), and growing from the first run leaves no more of them: then from
+    the first run only, the second met by the window that reaches it (as before stop 48). The windows holding more
+    fixed positions come first among the nearest: on a video plan (4 frames at stride 2) the window holding three
+    keyframes before the one holding one leaves a gap that one moved window bridges. A grid of windows (a tall
+    panorama) grows from the first run.
+    ``fixed``: a bool tensor broadcastable to one latent `(1, *S)`."""
     m_total = compositor.num_windows
-    axis = compositor.chain_axis
-    plan = compositor.plans[axis]
-    dims = [d for d in range(fixed.ndim) if d != axis]
-    anchored = torch.nonzero(fixed.any(dim=dims).reshape(-1)).flatten().cpu()
+    plan = compositor.plans[compositor.chain_axis]
+    column = _fixed_columns(compositor, fixed, whole=False)
+    anchored = torch.nonzero(column).flatten()
     if anchored.numel() == 0:
         return list(range(m_total))
     gaps = torch.nonzero(anchored.diff() > 1).flatten()
-    anchored = anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored  # the first run
-    distance = []
+    first_run = anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored
+    first = _outward(plan, column, m_total, first_run)
+    if not gaps.numel() or len(compositor.plans) != 1:
+        return first
+    every = _outward(plan, column, m_total, anchored)
+    whole = _fixed_columns(compositor, fixed, whole=True)
+    unmade = _unmade_links(plan, whole, every)
+    return every if unmade == 0 or unmade < _unmade_links(plan, whole, first) else first
+
+
+def _fixed_columns(compositor: WindowCompositor, fixed: torch.Tensor, whole: bool) -> torch.Tensor:
+    """`(L,)` bool on the CPU: the chain-axis positions that are fixed in every entry (``whole``) or in any."""
+    axis = compositor.chain_axis
+    dims = [d for d in range(fixed.ndim) if d != axis]
+    if not dims:
+        return fixed.reshape(-1).cpu()
+    return (fixed.all(dim=dims) if whole else fixed.any(dim=dims)).reshape(-1).cpu()
+
+
+def _outward(plan: WindowPlan, column: torch.Tensor, m_total: int, start: torch.Tensor) -> list[int]:
+    """The windows sorted by their distance to the positions ``start``, then by fixed positions held (more first),
+    then left to right (``m`` runs over the chain plan fastest)."""
+    key = {}
     for m in range(m_total):
-        positions = plan.index[m % plan.num_windows].cpu()  # the chain plan is the fastest-varying in m
-        gap = (positions[:, None] - anchored[None, :]).abs()
+        positions = plan.index[m % plan.num_windows].cpu()
+        gap = (positions[:, None] - start[None, :]).abs()
         if plan.circular:
             gap = torch.minimum(gap, plan.length - gap)
-        distance.append(int(gap.min()))
-    return sorted(range(m_total), key=lambda m: (distance[m], m))
+        key[m] = (int(gap.min()), -int(column[positions].sum()), m)
+    return sorted(range(m_total), key=key.__getitem__)
 
 
-def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:
+def _unmade_links(plan: WindowPlan, column: torch.Tensor, order: list[int]) -> int:
+    """How many neighbouring positions (i, i + 1) no window makes together -- none holds both while one of them
+    is still free -- when the windows run in ``order``, moved as :func:`bridge_shift` moves them. Two anchored
+    neighbours are the user's and do not count. ``column``: `(L,)` bool, the positions fixed at the start."""
+    fixed, made = column.clone(), column[:-1] & column[1:]
+    if plan.circular:
+        made = torch.cat([made, (column[-1] & column[0]).reshape(1)])
+    for m in order:
+        positions = _moved(plan, m, _shift(plan, fixed, m)).cpu()
+        held = fixed[positions]
+        if bool(held.all()):
+            continue
+        links = positions[:-1][~(held[:-1] & held[1:])]  # link i joins i and i + 1 (mod L around a circle)
+        made[links] = True
+        fixed[positions] = True
+    return int((~made).sum())
+
+
+def bridge_shift(compositor: WindowCompositor, fixed: torch.Tensor, m: int) -> int:
+    """How far window ``m`` moves along the chain axis to bridge to fixed positions beyond its edge: 0 or +-s.
+
+    Why: a window whose free positions run up to its edge, where the next position is already fixed (where two
+    pieces grown from two photos meet; the far side of a 360-degree plan's wrap), would finish them without seeing
+    what they meet, and the two would meet with a step no window saw. Moved by s = half its fixed positions (at most
+    the fixed run beyond its edge), it holds both sides -- the positions it continues and the ones it meets -- and
+    inpaints between them as every window does (guided by reconstruction only where it holds a user's anchor: a
+    guided bridge measured no better on the worlds and costs one more evaluation per row, docs/seams.md, "Two
+    photos"). Its model rows stay window ``m``'s. Only with one windowed axis (a row of windows; a grid of them is
+    left as it is), on whole fixed columns / frames; ``fixed``: `(1, *S)` bool."""
+    if len(compositor.plans) != 1:
+        return 0
+    return _shift(compositor.plans[compositor.chain_axis], _fixed_columns(compositor, fixed, whole=True), m)
+
+
+def _shift(plan: WindowPlan, column: torch.Tensor, m: int) -> int:
+    """:func:`bridge_shift` on the fixed positions ``column`` `(L,)` of one plan."""
+    positions = plan.index[m].cpu()
+    held = column[positions]
+    if bool(held.all()) or not bool(held.any()):
+        return 0
+    for direction, edge_free, ahead in ((1, ~held[-1], held), (-1, ~held[0], held.flip(0))):
+        if not bool(edge_free):
+            continue
+        steps = torch.arange(1, plan.window + 1)
+        beyond = positions[-1] + steps if direction == 1 else positions[0] - steps
+        if plan.circular:
+            beyond = beyond % plan.length
+        else:
+            beyond = beyond[(beyond >= 0) & (beyond < plan.length)]
+        run_beyond = int(torch.cumprod(column[beyond].long(), 0).sum()) if beyond.numel() else 0
+        run_near = int(torch.cumprod(ahead.long(), 0).sum())  # the fixed positions it continues, from its far edge
+        if run_beyond and run_near + int((~held).sum()) == plan.window:  # fixed, then free to the edge: one piece each
+            return direction * min(run_near // 2, run_beyond)
+    return 0
+
+
+def _moved(plan: WindowPlan, m: int, shift: int) -> torch.Tensor:
+    """Window ``m``'s positions moved by ``shift`` along the plan (around the circle when it is circular)."""
+    positions = plan.index[m]
+    if shift:
+        positions = (positions + shift) % plan.length if plan.circular else positions + shift
+    return positions
+
+
+def _window_index(compositor: WindowCompositor, m: int, device, shift: int = 0) -> tuple:
     """An index tuple that picks window ``m``'s positions out of a full latent `(B, *S)`, giving `(B, *window)` (the
-    windowed axes stay in place: there is one of them, or they are adjacent, as a panorama's H and W)."""
+    windowed axes stay in place: there is one of them, or they are adjacent, as a panorama's H and W); ``shift``
+    moves it along the chain axis (:func:`bridge_shift`)."""
     counts = [p.num_windows for p in compositor.plans.values()]
     per_axis = []
     for c in reversed(counts):  # the window index is row-major over the plans, the last plan fastest
@@ -346,7 +441,8 @@ def _window_index(compositor: WindowCompositor, m: int, device) -> tuple:
     for k, (dim, plan) in enumerate(compositor.plans.items()):
         shape = [1] * len(counts)
         shape[k] = plan.window
-        index[dim] = plan.index[per_axis[k]].to(device).reshape(shape)
+        positions = _moved(plan, per_axis[k], shift if dim == compositor.chain_axis else 0)
+        index[dim] = positions.to(device).reshape(shape)
     return tuple(index)
 
 

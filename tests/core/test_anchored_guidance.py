@@ -274,3 +274,48 @@ def test_the_rising_weight_is_the_exact_conditioning_weight_for_the_anchors_scal
     assert levels == sorted(levels, reverse=True) and levels[0] == 8.0 and levels[-1] == 2.0
     with pytest.raises(ValueError, match="reconstruction_schedule.*'adaptive'"):
         CDGSConfig(reconstruction_schedule="adaptive")
+
+
+def test_the_pieces_grown_from_two_anchors_meet_in_a_window_that_holds_both_and_follow_the_chains_law(monkeypatch):
+    """x_0..3 = +2 and x_10..15 = -2 on a chain of 16, windows of 4 at stride 2: grown from both anchors, [2, 6)
+    makes x_4, x_5 and [8, 12) x_8, x_9; the window [4, 8) left would end flush against x_8 and draw x_6, x_7 from
+    x_4, x_5 alone. Moved to [5, 9) (sequential.bridge_shift) it holds x_5 and x_8 and draws x_6, x_7 between them:
+    the mean squared step where the pieces meet, E (x_8 - x_7)^2, is then the chain's law given the x_5 and x_8 the
+    sequence made (an AR(1) is Markov: Gaussian conditioning on the two ends): within a factor 2 by replacement at
+    U = 1 (the default's), 1.5 with RePaint's resampling (U up to 4); without the move it is four times that or
+    more."""
+    import cdgs_gen.sequential as sequential_module
+
+    length = 16
+    mask = torch.zeros(1, length, dtype=torch.bool)
+    mask[0, :4] = mask[0, 10:] = True
+    values = torch.zeros(1, length, dtype=torch.float64)
+    values[0, :4], values[0, 10:] = HELD, -HELD
+    anchors = Anchors(mask, values)
+    index = torch.arange(5, 9, dtype=torch.float64)  # x_5 .. x_8
+    cov = RHO ** (index[:, None] - index[None]).abs()
+    ends = [0, 3]
+    gain = (cov[2, ends] @ torch.linalg.inv(cov[ends][:, ends])).double()  # x_7 given x_5 and x_8
+    var = float(cov[2, 2] - gain @ cov[ends, 2])
+
+    def meeting_steps(max_resample):
+        sched = _scheduler()
+        compositor = WindowCompositor({1: plan_windows(length, WINDOW, STRIDE)})
+        latents = torch.randn(ROWS, length, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+        config = CDGSConfig(method="sequential", num_candidates=1, harmonize_from=1.0, max_resample=max_resample)
+        x = guided_search(
+            _exact_eps(sched), latents, ResamplingScheduler(sched), compositor, config,
+            generator=torch.Generator().manual_seed(2), anchors=anchors,
+        ).latents  # fmt: skip
+        assert torch.equal(x[mask.expand_as(x)], values.expand_as(x)[mask.expand_as(x)])  # the anchors held exactly
+        mean = gain[0] * x[:, 5] + gain[1] * x[:, 8]
+        law = float(((x[:, 8] - mean) ** 2 + var).mean())
+        return float(((x[:, 8] - x[:, 7]) ** 2).mean()), law
+
+    for max_resample, factor in ((1, 2.0), (4, 1.5)):
+        with monkeypatch.context() as patch:
+            bridged, law = meeting_steps(max_resample)
+            patch.setattr(sequential_module, "bridge_shift", lambda *args: 0)
+            flush, flush_law = meeting_steps(max_resample)
+        assert law / factor < bridged < factor * law
+        assert flush > 4 * flush_law

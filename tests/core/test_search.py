@@ -403,16 +403,24 @@ def _order(length, window, stride, fixed_positions, circular=False):
     return window_order(comp, fixed)
 
 
-def test_sequential_windows_grow_outward_from_the_first_anchor():
+def test_sequential_windows_grow_outward_from_the_anchors():
     # windows of 2 at stride 2 over 10 positions: [0,1] [2,3] [4,5] [6,7] [8,9]
     assert _order(10, 2, 2, []) == [0, 1, 2, 3, 4]  # nothing fixed: left to right
     assert _order(10, 2, 2, [0]) == [0, 1, 2, 3, 4]  # a left-edge anchor: left to right
     assert _order(10, 2, 2, [4, 5]) == [2, 1, 3, 0, 4]  # a centre anchor: outward, ties to the left first
     assert _order(10, 2, 2, [5]) == [2, 3, 1, 4, 0]  # nearest first: [6, 7] is 1 away, [2, 3] 2
     assert _order(10, 2, 2, [9]) == [4, 3, 2, 1, 0]  # a right-edge anchor: right to left
-    # two anchored runs: grown from the first only, the second met by the window that bridges to it
-    assert _order(10, 2, 2, [4, 5, 9]) == [2, 1, 3, 0, 4]
-    assert _order(10, 2, 2, [0, 9]) == [0, 1, 2, 3, 4]  # a chain held at both ends: as before, left to right
+    # two anchored runs on windows that do not overlap: no window can make the link where two pieces would meet,
+    # so grown from the first run only, the second met by the window that reaches it
+    assert _order(10, 2, 2, [4, 5, 9]) == [2, 1, 3, 4, 0]  # [8, 9] holds 9: before [0, 1], as near
+    assert _order(10, 2, 2, [0, 9]) == [0, 1, 2, 3, 4]  # a chain held at both ends: left to right
+    assert _order(6, 2, 1, [0, 5]) == [0, 1, 2, 3, 4]  # windows of 2 at stride 1: no room to bridge either
+    # windows of 4 at stride 2 over 16, the first 4 and the last 6 held: grown from both, nearest first, and the
+    # pieces meet in [4, 8), which bridge_shift moves to [5, 9)
+    assert _order(16, 4, 2, [*range(4), *range(10, 16)]) == [0, 5, 6, 1, 4, 2, 3]
+    # windows of 4 at stride 2 over 13 (a video's latent frames), the first 4 and the last 4 held: the window that
+    # holds three of the keyframes comes before the one holding one, so the gap left in the middle is bridged
+    assert _order(13, 4, 2, [0, 1, 2, 3, 9, 10, 11, 12])[:4] == [0, 5, 4, 1]
     # a 360-degree plan: the windows across the seam are next to an anchor at the left edge
     assert _order(10, 2, 2, [0], circular=True)[:3] == [0, 4, 1]  # [8, 9] is 1 away across the seam
 
@@ -579,3 +587,30 @@ def test_the_free_sequential_score_refuses_a_best_first_pass():
     assert not CDGSConfig(prune_score="disagreement", harmonize_tolerance=None).renders_best_first
     CDGSConfig(prune_score="disagreement", rank_by="inversion")  # ranked again by inversion: allowed
     CDGSConfig(method="multidiffusion", prune_score="disagreement")  # the parallel compositions' own free score
+
+
+def test_a_window_that_would_end_flush_against_fixed_positions_moves_to_bridge_to_them():
+    from cdgs_gen.sequential import bridge_shift
+
+    def shift(length, window, stride, fixed_positions, m, circular=False, plans=None):
+        comp = WindowCompositor(plans or {1: plan_windows(length, window, stride, circular=circular)})
+        shape = (1, length) if plans is None else (1, 4, length)
+        fixed = torch.zeros(*shape, dtype=torch.bool)
+        fixed[..., list(fixed_positions)] = True
+        return bridge_shift(comp, fixed, m)
+
+    first, second = range(0, 16), range(48, 64)
+    # windows of 16 at stride 8 over 64, grown from the left photo: [32, 48) holds [32, 40) and ends flush at 48
+    assert shift(64, 16, 8, [*first, *range(16, 40), *second], 4) == 4  # -> [36, 52): 4 on each side
+    assert shift(64, 16, 8, [*first, *range(16, 32), *range(40, 48), *second], 3) == 4  # [24, 40): flush at 40
+    assert shift(64, 16, 8, [*range(0, 28), *range(36, 64)], 3) == 0  # free in the middle: it bridges already
+    assert shift(64, 16, 8, [*first, *range(16, 32)], 3) == 0  # nothing fixed beyond its edge: no move
+    assert shift(64, 16, 8, [*first, *range(24, 64)], 2) == -4  # flush against the left photo: moves left
+    assert shift(64, 16, 8, [*range(24, 64)], 2) == 0  # its left edge free with nothing beyond: no move
+    assert shift(64, 16, 8, [*range(0, 56)], 6, circular=True) == 4  # flush against the start across a 360 wrap
+    assert shift(64, 16, 8, [*range(0, 56)], 6) == 0  # the panorama's end: nothing beyond
+    assert shift(13, 4, 2, [0, 1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12], 3) == 0  # one fixed position: nothing to halve
+    assert shift(64, 16, 8, [*first, *range(16, 40), *range(48, 52)], 4) == 4  # at most the run beyond: 4
+    assert shift(64, 16, 8, [*first, *range(16, 40), 48], 4) == 1
+    grid = {2: plan_windows(4, 4, 4), 3: plan_windows(64, 16, 8)}  # a grid of windows: left as it is
+    assert shift(64, 16, 8, [*first, *range(16, 40), *second], 4, plans=grid) == 0
