@@ -161,6 +161,36 @@ def anchor_seam(
     }
 
 
+WORST_GAP_SETS = 20  # sets of the world's own samples behind the worst gap's bound
+
+
+def worst_gap_seam(
+    runner: Runner, name: str, variant: str, latents: list[torch.Tensor], anchored: list[int], sets: int | None = None
+) -> dict:
+    """The seam measure at each gap of the output on its own (a gap between two latent positions that are not both
+    anchored), pooled over the seeds: the worst (``worst_gap_seam``) and where it is (``worst_gap``), beside the same
+    worst over the same gaps on ``sets`` sets of as many of the world's own samples: their 95th percentile
+    (``worst_gap_bound``). Where two styles meet the switch is somewhere: at an anchor's border that border's seam
+    shows it, anywhere else only this does."""
+    pipe, world = runner.world(name, variant)[:2]
+    length = latents[0].shape[-1] if name == "panorama" else latents[0].shape[0]
+    held = set(anchored)
+    gaps = [[g] for g in range(1, length) if not (g - 1 in held and g in held)]
+    profile = runner.seam_profile(name, pipe, torch.stack(latents), gaps)
+    gen = torch.Generator().manual_seed(5)
+    styles = world.style_names()
+    own = []
+    for _ in range(WORST_GAP_SETS if sets is None else sets):
+        samples = torch.cat([world.sample(styles[k % len(styles)], length, 1, gen) for k in range(len(latents))])
+        own.append(max(runner.seam_profile(name, pipe, samples.float(), gaps)))
+    worst = int(np.argmax(profile))
+    return {
+        "worst_gap_seam": float(profile[worst]),
+        "worst_gap": gaps[worst][0],
+        "worst_gap_bound": float(np.quantile(own, 0.95)),
+    }
+
+
 PANORAMA_SPANS = {"left": (0, 16), "center": (24, 40), "right": (48, 64)}  # latent columns of a 64 x 512 panorama
 
 
@@ -248,6 +278,7 @@ def run_panorama(
         "straddling_in_distribution": float(np.mean(straddling)),
         "anchor_in_distribution": float(np.mean(anchor_in)),
         **anchor_seam(runner, "panorama", variant, latents, borders),
+        **worst_gap_seam(runner, "panorama", variant, latents, [c for a, b in spans for c in range(a, b)]),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
@@ -326,6 +357,7 @@ def run_video(
         "straddling_in_distribution": float(np.mean(straddling)),
         "anchor_in_distribution": float(np.mean(anchor_in)),
         **anchor_seam(runner, "video", variant, latents, borders),
+        **worst_gap_seam(runner, "video", variant, latents, [*range(held), *(range(9, 13) if two else ())]),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
@@ -426,8 +458,8 @@ def main(argv: list[str] | None = None) -> int:
             "",
             "| method | success | styles kept | switches | worst NLL | border crops in distribution "
             "| anchor in distribution | anchor max latent error | anchor PSNR (dB) | seam jump ratio "
-            "| seam at the border | NFE | s / sample |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| seam at the border | worst gap's seam (bound) at | NFE | s / sample |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for method, r in rows.items():
             psnr = f"{r['anchor_psnr_db']:.1f}" if "anchor_psnr_db" in r else "-"
@@ -436,7 +468,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {method} | {r['success']:.2f} | {r['styles_kept']:.2f} | {r['switches']:.2f} | "
                 f"{r['worst_nll']:.2f} | "
                 f"{r['straddling_in_distribution']:.2f} | {r['anchor_in_distribution']:.2f} | "
-                f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['anchor_seam']:.2f} | {r['nfe']:.0f} | "
+                f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['anchor_seam']:.2f} | "
+                f"{r['worst_gap_seam']:.2f} ({r['worst_gap_bound']:.2f}) at {r['worst_gap']} | {r['nfe']:.0f} | "
                 f"{r['seconds']:.2f} |"
             )
         lines.append("")

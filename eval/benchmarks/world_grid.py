@@ -137,17 +137,24 @@ class Runner:
         """The seam ratio of decoded samples, pooled: difference energy at the plan's window boundaries (or at
         ``gaps``, latent positions: e.g. an anchor's border) over the energy elsewhere
         (:func:`~cdgs_gen.synthetic.boundary_energy`), each summed over the samples."""
-        at = elsewhere = 0.0
+        length = latents.shape[-1] if world_name == "panorama" else latents.shape[1]
+        return Runner.seam_profile(world_name, pipe, latents, [gaps or window_gaps(length, stride)])[0]
+
+    @staticmethod
+    def seam_profile(world_name: str, pipe, latents: torch.Tensor, gap_sets: list[list[int]]) -> list[float]:
+        """:meth:`seam` at each set of gaps in ``gap_sets``, every sample decoded once."""
+        at, elsewhere = [0.0] * len(gap_sets), [0.0] * len(gap_sets)
         with torch.no_grad():
             for z in latents:
                 if world_name == "panorama":  # (3, h, w) -> (3, 8h, 8w); a latent step spreads over 8 px
-                    image = pipe.vae.decode(z[None].float()).sample[0]
-                    a, e = boundary_energy(image, 2, gaps or window_gaps(z.shape[-1], stride), band=8)
+                    decoded, axis, band, offset = pipe.vae.decode(z[None].float()).sample[0], 2, 8, None
                 else:  # (F, 3, h, w) -> (3, 1 + 4 (F - 1), 8h, 8w); latent k moves over frames 4k - 3 .. 4k
-                    video = pipe.vae.decode(z.permute(1, 0, 2, 3)[None].float()).sample[0]
-                    a, e = boundary_energy(video, 1, gaps or window_gaps(z.shape[0], stride), band=4, offset=4)
-                at, elsewhere = at + a, elsewhere + e
-        return at / max(elsewhere, 1e-30)
+                    decoded = pipe.vae.decode(z.permute(1, 0, 2, 3)[None].float()).sample[0]
+                    axis, band, offset = 1, 4, 4
+                for k, gaps in enumerate(gap_sets):
+                    a, e = boundary_energy(decoded, axis, gaps, band=band, offset=offset)
+                    at[k], elsewhere[k] = at[k] + a, elsewhere[k] + e
+        return [a / max(e, 1e-30) for a, e in zip(at, elsewhere)]
 
     def judge(self, world_name: str, variant: str, samples: torch.Tensor, stride: int | None = None) -> dict:
         """Both checkers and the decoded seam ratio of finished samples `(N, *S)` (latents) of one world variant."""

@@ -5,7 +5,13 @@ from types import SimpleNamespace
 import torch
 
 from cdgs_gen.eval.benchmarks import anchor_bench
-from cdgs_gen.eval.benchmarks.anchor_bench import _styles_kept, _true_window, anchor_seam, straddling_in_distribution
+from cdgs_gen.eval.benchmarks.anchor_bench import (
+    _styles_kept,
+    _true_window,
+    anchor_seam,
+    straddling_in_distribution,
+    worst_gap_seam,
+)
 from cdgs_gen.eval.benchmarks.world_grid import Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import PanoramaWorld, load_demo_panorama, nll_threshold
@@ -45,6 +51,7 @@ class _Worlds:
     run), and the runner's seam measure."""
 
     seam = staticmethod(Runner.seam)
+    seam_profile = staticmethod(Runner.seam_profile)
 
     def __init__(self):
         self.pipe, self.panorama = load_demo_panorama(world="smooth"), PanoramaWorld().smooth()
@@ -67,6 +74,21 @@ def test_the_seam_bound_is_a_percentile_of_the_worlds_own_sets_and_a_step_exceed
         anchor_seam(runner, "panorama", "smooth", stepped, [16], sets=40)["anchor_seam"]
         > 3 * result["anchor_seam_bound"]
     )
+
+
+def test_the_worst_gap_finds_a_step_away_from_the_anchors_and_the_worlds_own_samples_stay_within_its_bound():
+    runner = _Worlds()
+    styles = runner.panorama.style_names()
+    gen = torch.Generator().manual_seed(6)
+    own = [runner.panorama.sample(styles[k % 4], 64, 1, gen)[0] for k in range(8)]
+    anchored = [*range(16), *range(48, 64)]
+    clean = worst_gap_seam(runner, "panorama", "smooth", own, anchored, sets=10)
+    assert clean["worst_gap_seam"] <= 1.5 * clean["worst_gap_bound"]  # 8 more world samples: about the bound
+    stepped = [torch.cat([z[..., :30], z[..., 30:] + 0.1], dim=-1) for z in own]  # a step in the generated part
+    result = worst_gap_seam(runner, "panorama", "smooth", stepped, anchored, sets=10)
+    assert result["worst_gap"] == 30 and result["worst_gap_seam"] > 3 * result["worst_gap_bound"]
+    inside = [torch.cat([z[..., :8], z[..., 8:] + 0.1], dim=-1) for z in own]  # inside an anchor: not its gap
+    assert worst_gap_seam(runner, "panorama", "smooth", inside, anchored, sets=10)["worst_gap"] != 8
 
 
 def test_styles_kept_reads_the_styles_not_the_distribution():
