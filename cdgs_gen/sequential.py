@@ -388,8 +388,8 @@ def bridge_shift(compositor: WindowCompositor, fixed: torch.Tensor, m: int) -> i
     what they meet, and the two would meet with a step no window saw. Moved by s = half its fixed positions (at most
     the fixed run beyond its edge), it holds both sides -- the positions it continues and the ones it meets -- and
     inpaints between them as every window does (guided by reconstruction only where it holds a user's anchor: a
-    guided bridge measured no better on the worlds and costs one more evaluation per row, docs/seams.md, "Two
-    photos"). Its model rows stay window ``m``'s. Only with one windowed axis (a row of windows; a grid of them is
+    guided bridge measured no better on the worlds and costs one more evaluation per row, docs/seams.md, "Stop
+    48"). Its model rows stay window ``m``'s. Only with one windowed axis (a row of windows; a grid of them is
     left as it is), on whole fixed columns / frames; ``fixed``: `(1, *S)` bool."""
     if len(compositor.plans) != 1:
         return 0
