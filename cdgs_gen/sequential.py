@@ -329,15 +329,20 @@ def window_order(compositor: WindowCompositor, fixed: torch.Tensor) -> list[int]
     anchored = torch.nonzero(column).flatten()
     if anchored.numel() == 0:
         return list(range(m_total))
-    gaps = torch.nonzero(anchored.diff() > 1).flatten()
-    first_run = anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored
+    first_run = _first_run(anchored)
     first = _outward(plan, column, m_total, first_run)
-    if not gaps.numel() or len(compositor.plans) != 1:
+    if first_run.numel() == anchored.numel() or len(compositor.plans) != 1:
         return first
     every = _outward(plan, column, m_total, anchored)
     whole = _fixed_columns(compositor, fixed, whole=True)
     unmade = _unmade_links(plan, whole, every)
     return every if unmade == 0 or unmade < _unmade_links(plan, whole, first) else first
+
+
+def _first_run(anchored: torch.Tensor) -> torch.Tensor:
+    """The first run of consecutive positions in the sorted positions ``anchored``."""
+    gaps = torch.nonzero(anchored.diff() > 1).flatten()
+    return anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored
 
 
 def _fixed_columns(compositor: WindowCompositor, fixed: torch.Tensor, whole: bool) -> torch.Tensor:

@@ -46,11 +46,9 @@ def _gradient_picture(steps: torch.Tensor) -> torch.Tensor:
     return grey / grey.max().clamp(min=1e-12)
 
 
-def panorama_rows(pipe, world, seed: int, blend: int, held: str = "anchored") -> list[torch.Tensor]:
-    """The crop and its gradient picture, `(3, 64, 256)` each, for one seed (the anchor's style cycles as in the
-    benchmark), one ``anchor_blend`` and one ``held_positions``."""
-    image = _panorama_crop(pipe, world, world.style_names()[seed % 4], seed)
-    config = CDGSConfig(held_positions=held)
+def _panorama(pipe, seed: int, config, images, positions, blend: int = 0, width: int = 512):
+    """A 64 x 512 panorama with ``images`` anchored at ``positions``, decoded `(3, 64, width)` (its left part), and
+    its |d/dx| picture."""
     out = pipe(
         "a wide landscape panorama",
         height=64,
@@ -60,12 +58,20 @@ def panorama_rows(pipe, world, seed: int, blend: int, held: str = "anchored") ->
         output_type="latent",
         generator=seeded_generators(seed, config.population),
         search=config,
-        image=[image],
-        image_position=["left"],
+        image=images,
+        image_position=positions,
         anchor_blend=blend,
     )
-    decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)[:, :, :256]
+    decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)[:, :, :width]
     gradient = torch.nn.functional.pad(_gradient_picture(decoded[:, :, 1:] - decoded[:, :, :-1]), (0, 1))
+    return decoded, gradient
+
+
+def panorama_rows(pipe, world, seed: int, blend: int, held: str = "anchored") -> list[torch.Tensor]:
+    """The crop and its gradient picture, `(3, 64, 256)` each, for one seed (the anchor's style cycles as in the
+    benchmark), one ``anchor_blend`` and one ``held_positions``."""
+    image = _panorama_crop(pipe, world, world.style_names()[seed % 4], seed)
+    decoded, gradient = _panorama(pipe, seed, CDGSConfig(held_positions=held), [image], ["left"], blend, width=256)
     marked = decoded.clone()
     marked[:, :4, 127:129] = RED
     if blend:  # the blend's inner edge
@@ -87,36 +93,16 @@ def two_photo_rows(pipe, world, seed: int, same_style: bool, before: bool) -> li
             compositor.plans[compositor.chain_axis],
             sequential._fixed_columns(compositor, fixed, whole=False),
             compositor.num_windows,
-            _first_run(sequential._fixed_columns(compositor, fixed, whole=False)),
+            sequential._first_run(torch.nonzero(sequential._fixed_columns(compositor, fixed, whole=False)).flatten()),
         )
         stop47.enter_context(mock.patch.object(sequential, "window_order", first_only))
         stop47.enter_context(mock.patch.object(sequential, "bridge_shift", lambda *args: 0))
-    config = CDGSConfig()
     with stop47:
-        out = pipe(
-            "a wide landscape panorama",
-            height=64,
-            width=512,
-            num_inference_steps=50,
-            guidance_scale=1.0,
-            output_type="latent",
-            generator=seeded_generators(seed, config.population),
-            search=config,
-            image=images,
-            image_position=["left", "right"],
-        )
-    decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)
-    gradient = torch.nn.functional.pad(_gradient_picture(decoded[:, :, 1:] - decoded[:, :, :-1]), (0, 1))
+        decoded, gradient = _panorama(pipe, seed, CDGSConfig(), images, ["left", "right"])
     marked = decoded.clone()
     for border in (128, 384):
         marked[:, :4, border - 1 : border + 1] = RED
     return [marked, gradient]
-
-
-def _first_run(column: torch.Tensor) -> torch.Tensor:
-    anchored = torch.nonzero(column).flatten()
-    gaps = torch.nonzero(anchored.diff() > 1).flatten()
-    return anchored[: int(gaps[0]) + 1] if gaps.numel() else anchored
 
 
 def video_rows(pipe, world, seed: int, blend: int, held: str = "anchored") -> list[torch.Tensor]:
