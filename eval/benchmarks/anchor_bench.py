@@ -2,7 +2,8 @@
 
     python -m cdgs_gen.eval.benchmarks.anchor_bench [--seeds 20] [--out runs/anchor] [--quick]
         [--variants default smooth smooth-trained] [--settings left center right "both ends" "first clip"
-        "first frame" "first and last clip"] [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
+        "first frame" "first and last clip" "both ends, long gap" "first and last clip, long gap"]
+        [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
         [--anchor-blend PX FRAMES]
 
 Through the real pipelines and the demo models, with the multimodal prompt (it names no style, so only the anchor
@@ -19,10 +20,18 @@ can choose one), the defaults of each method, and the world's exact likelihood a
   (a window that holds a transition mixes two styles, which no single-style window of this world does). Switches
   and the worst window's NLL are reported beside it. ``both ends, one style``: two windows of one style at the
   panorama's ends, a gap of 256 px between them; ``first and last clip, one subject``: the keyframes from another
-  clip of the clip's own subject; success for both as for one anchor.
+  clip of the clip's own subject; success for both as for one anchor. ``both ends, long gap`` and ``first and last
+  clip, long gap``: two styles with room between them, a 64 x 1024 panorama (768 px between the photos) and a
+  97-frame video (the keyframes at frames 84..96): at 512 px / 49 frames the crops of one window across either
+  border reach to within two columns of each other (the video's share a latent frame), so no output can have them
+  all in one style's distribution unless the two styles meet in a cut there; with the long gap they can, and the
+  transition lies between them.
 * ``styles kept``: the share of seeds whose first and last windows are in the anchors' styles with no switch but the
   one between two styles, whether or not every window is in the world's distribution (a trained network's windows
   never are, so its ``success`` reads 0 while its styles can all be kept);
+  beside it, ``through a blend``: between two styles the transition's windows may carry a third label where they
+  are a blend out of the distribution (at most one window's width of them), which a blend of two colours named as
+  the colour between them does (:func:`_styles_kept_through_blend`);
 * the anchored region itself: the maximum latent difference to the encoded image (0 = exact), the PSNR of the
   decoded region against ``vae.decode(vae.encode(image))``, and the seam: the mean absolute jump between the pixel
   columns across the anchor's border against the mean jump between neighbouring columns elsewhere; and the length
@@ -108,6 +117,11 @@ def straddling_in_distribution(world, latent: torch.Tensor, axis: int, borders: 
     return bool((world.window_nll(crops, window).min(1).values <= strict).all())
 
 
+def _reach(window: int, stride: int) -> int:
+    """Windows of the plan within one window's width: ceil(window / stride)."""
+    return -(-window // stride)
+
+
 def _one_transition(report, window: int, stride: int) -> bool:
     """At most one style switch, and the out-of-distribution windows all straddle it (within window / stride)."""
     bad = [k for k, ood in enumerate(report.out_of_distribution) if ood]
@@ -116,7 +130,7 @@ def _one_transition(report, window: int, stride: int) -> bool:
     if report.switches == 0:
         return not bad
     switch = next(k for k, (a, b) in enumerate(zip(report.styles, report.styles[1:])) if a != b)
-    reach = -(-window // stride)
+    reach = _reach(window, stride)
     return all(switch - reach < k <= switch + reach for k in bad)
 
 
@@ -125,6 +139,26 @@ def _styles_kept(report, first: str, last: str) -> bool:
     never are): the first window in ``first``'s style, the last in ``last``'s, and no switch beyond the one between
     them (none when they are one style)."""
     return report.styles[0] == first and report.styles[-1] == last and report.switches <= int(first != last)
+
+
+def _styles_kept_through_blend(report, first: str, last: str, reach: int) -> bool:
+    """As :func:`_styles_kept`, but between two styles the windows the transition passes through may carry another
+    label when they are a blend: at most ``reach`` (window / stride: one window's width) of them, consecutive,
+    between the last window of ``first``'s style and the first of ``last``'s, and each out of the world's
+    distribution (a window of a third style in distribution is a third style, not a blend). A blend of red and yellow
+    is nearest to orange; :func:`_styles_kept` counts that as a second switch."""
+    if first == last:
+        return _styles_kept(report, first, last)
+    labels = report.styles
+    lead = next((k for k, st in enumerate(labels) if st != first), len(labels))
+    tail = next((k for k, st in enumerate(reversed(labels)) if st != last), len(labels))
+    middle = range(lead, len(labels) - tail)
+    return (
+        lead >= 1
+        and tail >= 1
+        and len(middle) <= reach
+        and all(report.out_of_distribution[k] and labels[k] not in (first, last) for k in middle)
+    )
 
 
 def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -203,19 +237,22 @@ def run_panorama(
     position: str = "left",
     same_style: bool = False,
     blend: int = 0,
+    width: int = 512,
 ) -> dict:
     """One anchor at ``position`` (``two``: left and right, two styles; with ``same_style`` two windows of one style,
-    so nothing between them has to change and the crops across both borders can all be in distribution)."""
+    so nothing between them has to change and the crops across both borders can all be in distribution) on a
+    64 x ``width`` panorama (the right photo at its right end)."""
     pipe, world, threshold, strict = runner.world("panorama", variant)[:4]
     spec = WORLDS["panorama"]
     styles = world.style_names()
     config = METHODS[method]("panorama")
     b = config.population
     successes, switches, worst, exact, psnr, seam_ratio, latents = [], [], [], [], [], [], []
-    straddling, anchor_in, kept = [], [], []
+    straddling, anchor_in, kept, blend_kept = [], [], [], []
+    reach = _reach(spec["window"], spec["stride"])
     positions = [position, "right"] if two else [position]
-    spans = [PANORAMA_SPANS[p] for p in positions]
-    length = PANORAMA_SPANS["right"][1]
+    length = width // 8
+    spans = [PANORAMA_SPANS[p] if p != "right" else (length - 16, length) for p in positions]
     borders = [b for span in spans for b in span if 0 < b < length]  # latent columns where an anchored span ends
     start = time.perf_counter()
     nfe = 0.0
@@ -232,7 +269,7 @@ def run_panorama(
         out = pipe(
             spec["prompt"],
             height=64,
-            width=512,
+            width=width,
             num_inference_steps=spec["steps"],
             guidance_scale=1.0,
             output_type="latent",
@@ -252,6 +289,7 @@ def run_panorama(
         else:
             successes.append(in_dist and all(st == style for st in report.styles))
         kept.append(_styles_kept(report, style, other if two else style))
+        blend_kept.append(_styles_kept_through_blend(report, style, other if two else style, reach))
         switches.append(report.switches)
         worst.append(report.worst_nll)
         straddling.append(straddling_in_distribution(world, latent, 2, borders, strict))
@@ -270,6 +308,7 @@ def run_panorama(
     return {
         "success": float(np.mean(successes)),
         "styles_kept": float(np.mean(kept)),
+        "styles_kept_through_blend": float(np.mean(blend_kept)),
         "switches": float(np.mean(switches)),
         "worst_nll": float(np.mean(worst)),
         "anchor_max_latent_error": float(np.max(exact)),
@@ -294,6 +333,7 @@ def run_video(
     blend: int = 0,
     image_start: bool = False,
     same_subject: bool = False,
+    num_frames: int = 49,
 ) -> dict:
     """The first 13 frames held as ``video=`` (``image_start``: only the first frame, as ``image=``, image-to-video;
     ``two``: and the last window of another subject's clip as keyframes; with ``same_subject`` the last window of
@@ -304,9 +344,11 @@ def run_video(
     config = METHODS[method]("video")
     b = config.population
     successes, switches, worst, exact, latents = [], [], [], [], []
-    straddling, anchor_in, kept = [], [], []
+    straddling, anchor_in, kept, blend_kept = [], [], [], []
+    reach = _reach(spec["window"], spec["stride"])
     held = 1 if image_start else spec["window"]  # latent frames the start fixes: one image, or the clip's 4
-    borders = [held, 9] if two else [held]  # keyframes at 9..12
+    last = (num_frames - 1) // 4  # the last latent frame (the causal VAE: frame 4k is latent k)
+    borders = [held, last - 3] if two else [held]  # keyframes at the last four latents (9..12 of 49 frames)
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
@@ -316,11 +358,11 @@ def run_video(
         last_subject = subject if same_subject or not two else subjects[(s + 1) % len(subjects)]
         if two:
             other = _video_clip(pipe, world, last_subject, s + 1000)
-            keyframes = {36 + 4 * j: other[4 * j] for j in range(4)}  # latents 9..12: the other clip's latents
+            keyframes = {4 * (last - 3 + j): other[4 * j] for j in range(4)}  # the other clip's latents
         generators = seeded_generators(s, b)
         out = pipe(
             spec["prompt"],
-            num_frames=49,
+            num_frames=num_frames,
             num_inference_steps=spec["steps"],
             guidance_scale=1.0,
             output_type="latent",
@@ -341,6 +383,7 @@ def run_video(
         else:
             successes.append(not any(report.out_of_distribution) and all(st == subject for st in report.styles))
         kept.append(_styles_kept(report, subject, last_subject))
+        blend_kept.append(_styles_kept_through_blend(report, subject, last_subject, reach))
         switches.append(report.switches)
         worst.append(report.worst_nll)
         straddling.append(straddling_in_distribution(world, latent, 0, borders, strict))
@@ -348,16 +391,18 @@ def run_video(
         encoded = pipe.vae.encode((clip * 2 - 1).permute(1, 0, 2, 3)[None]).latent_dist.mode()[0].permute(1, 0, 2, 3)
         encoded = encoded[:held]  # the causal VAE: the first frame alone is latent 0
         exact.append(float((latent[:held] - encoded.double()).abs().max()))
+    anchored = [*range(held), *(range(last - 3, last + 1) if two else ())]  # latent frames the user gave
     return {
         "success": float(np.mean(successes)),
         "styles_kept": float(np.mean(kept)),
+        "styles_kept_through_blend": float(np.mean(blend_kept)),
         "switches": float(np.mean(switches)),
         "worst_nll": float(np.mean(worst)),
         "anchor_max_latent_error": float(np.max(exact)),
         "straddling_in_distribution": float(np.mean(straddling)),
         "anchor_in_distribution": float(np.mean(anchor_in)),
         **anchor_seam(runner, "video", variant, latents, borders),
-        **worst_gap_seam(runner, "video", variant, latents, [*range(held), *(range(9, 13) if two else ())]),
+        **worst_gap_seam(runner, "video", variant, latents, anchored),
         "nfe": nfe / seeds,
         "seconds": (time.perf_counter() - start) / seeds,
         "seeds": seeds,
@@ -370,10 +415,12 @@ SETTINGS = (
     "right",
     "both ends",
     "both ends, one style",
+    "both ends, long gap",
     "first clip",
     "first frame",
     "first and last clip",
     "first and last clip, one subject",
+    "first and last clip, long gap",
 )
 
 
@@ -426,6 +473,10 @@ def main(argv: list[str] | None = None) -> int:
                 "panorama: two anchors of one style (both ends)",
                 lambda m: run_panorama(runner, m, seeds, True, variant, "left", same_style=True, blend=px),
             ),
+            "both ends, long gap": (
+                "panorama: two anchors (both ends of 1024 px)",
+                lambda m: run_panorama(runner, m, seeds, True, variant, "left", blend=px, width=1024),
+            ),
             "first clip": ("video: first clip", lambda m: run_video(runner, m, seeds, variant=variant, blend=frames)),
             "first frame": (
                 "video: image-to-video (the first frame)",
@@ -438,6 +489,10 @@ def main(argv: list[str] | None = None) -> int:
             "first and last clip, one subject": (
                 "video: first clip and last clip of one subject",
                 lambda m: run_video(runner, m, seeds, two=True, variant=variant, same_subject=True),
+            ),
+            "first and last clip, long gap": (
+                "video: first clip and last clip of 97 frames",
+                lambda m: run_video(runner, m, seeds, two=True, variant=variant, num_frames=97),
             ),
         }
         for key in args.settings:
@@ -456,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
             f" {first['anchor_seam_world']:.2f} and 95th percentile {first['anchor_seam_bound']:.2f} (the bound)"
             f" over {WORLD_SEAM_SETS} sets.",
             "",
-            "| method | success | styles kept | switches | worst NLL | border crops in distribution "
+            "| method | success | styles kept (through a blend) | switches | worst NLL | border crops in distribution "
             "| anchor in distribution | anchor max latent error | anchor PSNR (dB) | seam jump ratio "
             "| seam at the border | worst gap's seam (bound) at | NFE | s / sample |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -465,7 +520,8 @@ def main(argv: list[str] | None = None) -> int:
             psnr = f"{r['anchor_psnr_db']:.1f}" if "anchor_psnr_db" in r else "-"
             seam = f"{r['seam_jump_ratio']:.2f}" if "seam_jump_ratio" in r else "-"
             lines.append(
-                f"| {method} | {r['success']:.2f} | {r['styles_kept']:.2f} | {r['switches']:.2f} | "
+                f"| {method} | {r['success']:.2f} | {r['styles_kept']:.2f} ({r['styles_kept_through_blend']:.2f}) | "
+                f"{r['switches']:.2f} | "
                 f"{r['worst_nll']:.2f} | "
                 f"{r['straddling_in_distribution']:.2f} | {r['anchor_in_distribution']:.2f} | "
                 f"{r['anchor_max_latent_error']:.1e} | {psnr} | {seam} | {r['anchor_seam']:.2f} | "

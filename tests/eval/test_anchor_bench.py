@@ -7,6 +7,7 @@ import torch
 from cdgs_gen.eval.benchmarks import anchor_bench
 from cdgs_gen.eval.benchmarks.anchor_bench import (
     _styles_kept,
+    _styles_kept_through_blend,
     _true_window,
     anchor_seam,
     straddling_in_distribution,
@@ -44,6 +45,23 @@ def test_the_border_check_passes_a_world_sample_and_fails_a_cut_between_two_styl
     cut = torch.cat([whole[..., :16], other[..., 16:]], dim=-1)
     assert not straddling_in_distribution(world, cut, 2, [16], strict)
     assert straddling_in_distribution(world, cut, 2, [40], strict)  # a border far from the cut sees one scene
+
+
+def test_two_styles_can_pass_every_border_crop_only_through_a_cut_in_the_middle_unless_the_gap_is_long():
+    """The benchmark's two-style layouts: photos at both ends of 64 latent columns leave no room for a transition
+    between the crops across their borders (only a cut at 31-33 passes), 128 columns leave 67 places for it."""
+    world = PanoramaWorld().smooth()
+    strict = nll_threshold(world, 16) + 0.5
+    styles = world.style_names()
+    gen = torch.Generator().manual_seed(0)
+    for length, borders, passing in ((64, [16, 48], {31, 32, 33}), (128, [16, 112], set(range(31, 98)))):
+        a, b = (world.sample(style, length, 1, gen)[0].double() for style in styles[:2])
+        cuts = {
+            c
+            for c in range(2, length - 1)  # a cut at 1 or L - 1 would put the photo itself in the other style
+            if straddling_in_distribution(world, torch.cat([a[..., :c], b[..., c:]], dim=-1), 2, borders, strict)
+        }
+        assert cuts == passing
 
 
 class _Worlds:
@@ -101,3 +119,29 @@ def test_styles_kept_reads_the_styles_not_the_distribution():
     assert _styles_kept(report(["a", "a", "b"]), "a", "b")  # the one switch two styles need
     assert not _styles_kept(report(["a", "b", "a", "b"]), "a", "b")  # three where one is needed
     assert not _styles_kept(report(["b", "b", "b"]), "a", "a")  # the anchor's style lost
+
+
+def test_styles_kept_through_a_blend_allows_one_windows_width_of_blended_windows_between_two_styles():
+    def report(styles, ood=None):
+        switches = sum(a != b for a, b in zip(styles, styles[1:]))
+        ood = ood if ood is not None else [False] * len(styles)
+        return SimpleNamespace(styles=styles, switches=switches, out_of_distribution=ood)
+
+    reach = 2  # window / stride of the worlds' plans
+    blended = report(["a", "a", "c", "b", "b"], [False, False, True, False, False])
+    assert not _styles_kept(blended, "a", "b")  # a blend named as a third style reads as a second switch
+    assert _styles_kept_through_blend(blended, "a", "b", reach)
+    assert _styles_kept_through_blend(report(["a", "c", "c", "b"], [False, True, True, False]), "a", "b", reach)
+    # a window of a third style in the world's distribution is a third style, not a blend
+    assert not _styles_kept_through_blend(report(["a", "a", "c", "b", "b"]), "a", "b", reach)
+    # more than one window's width of them is not one transition
+    wide = report(["a", "c", "c", "c", "b"], [False, True, True, True, False])
+    assert not _styles_kept_through_blend(wide, "a", "b", reach)
+    # back to the first style after the blend: two transitions
+    back = report(["a", "c", "a", "b", "b"], [False, True, False, False, False])
+    assert not _styles_kept_through_blend(back, "a", "b", reach)
+    assert not _styles_kept_through_blend(report(["a", "a", "a"], [False] * 3), "a", "b", reach)  # b never reached
+    assert not _styles_kept_through_blend(report(["b", "b", "b"], [False] * 3), "a", "b", reach)
+    # one style: the plain check (no blend allowed where nothing has to change)
+    assert not _styles_kept_through_blend(report(["a", "c", "a"], [False, True, False]), "a", "a", reach)
+    assert _styles_kept_through_blend(report(["a", "a", "a"]), "a", "a", reach)
