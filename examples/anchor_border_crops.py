@@ -8,14 +8,16 @@ with ``anchor_blend`` (after), on the smooth worlds' exact demo models:
   styles (one pair of rows) and of one style (the next pair), full width with |d/dx| and the borders marked; each
   drawn as the default grows the windows (from both photos, meeting in a moved window: ``window_order``,
   ``bridge_shift``) and, with ``--before``, as stop 47 did (from the first photo only, the last window flush against
-  the second photo: that order patched in for the picture).
+  the second photo: that order patched in for the picture). ``--two-photos-width 1024 --two-styles-only``: two
+  styles with room between them (docs/seams/two_photos_long.png).
 * video (``--video-out``): a clip's first 13 frames held as ``video=`` and continued to 49; frames 5..24 side by side
   (the border after frame 12, red mark), each with its |d/dt| picture beneath (the difference to the frame before,
   scaled to the strip's maximum). One pair of rows per blend.
 
     python examples/anchor_border_crops.py [--out docs/seams/anchor_blend_panorama.png] [--seeds 0 10]
         [--blend 0 16] [--video-out docs/seams/anchor_blend_video.png] [--video-blend 0 4] [--held replace anchored]
-        [--two-photos-out docs/seams/two_photos.png [--two-photos-seed 2] [--before]]
+        [--two-photos-out docs/seams/two_photos.png [--two-photos-seed 2] [--before] [--two-photos-width 512]
+        [--two-styles-only]]
 
 Offline, a few seconds on 2 CPU cores (``anchor_bench --variants smooth --anchor-blend PX FRAMES`` measures the
 same settings over 20 seeds; docs/seams.md "Anchored borders").
@@ -46,13 +48,13 @@ def _gradient_picture(steps: torch.Tensor) -> torch.Tensor:
     return grey / grey.max().clamp(min=1e-12)
 
 
-def _panorama(pipe, seed: int, config, images, positions, blend: int = 0, width: int = 512):
-    """A 64 x 512 panorama with ``images`` anchored at ``positions``, decoded `(3, 64, width)` (its left part), and
-    its |d/dx| picture."""
+def _panorama(pipe, seed: int, config, images, positions, blend: int = 0, width: int = 512, crop: int | None = None):
+    """A 64 x ``width`` panorama with ``images`` anchored at ``positions``, decoded `(3, 64, crop)` (its left part;
+    all of it by default), and its |d/dx| picture."""
     out = pipe(
         "a wide landscape panorama",
         height=64,
-        width=512,
+        width=width,
         num_inference_steps=50,
         guidance_scale=1.0,
         output_type="latent",
@@ -62,7 +64,7 @@ def _panorama(pipe, seed: int, config, images, positions, blend: int = 0, width:
         image_position=positions,
         anchor_blend=blend,
     )
-    decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)[:, :, :width]
+    decoded = ((pipe.vae.decode(out.images[:1].float()).sample[0] + 1) / 2).clamp(0, 1)[:, :, : crop or width]
     gradient = torch.nn.functional.pad(_gradient_picture(decoded[:, :, 1:] - decoded[:, :, :-1]), (0, 1))
     return decoded, gradient
 
@@ -71,7 +73,7 @@ def panorama_rows(pipe, world, seed: int, blend: int, held: str = "anchored") ->
     """The crop and its gradient picture, `(3, 64, 256)` each, for one seed (the anchor's style cycles as in the
     benchmark), one ``anchor_blend`` and one ``held_positions``."""
     image = _panorama_crop(pipe, world, world.style_names()[seed % 4], seed)
-    decoded, gradient = _panorama(pipe, seed, CDGSConfig(held_positions=held), [image], ["left"], blend, width=256)
+    decoded, gradient = _panorama(pipe, seed, CDGSConfig(held_positions=held), [image], ["left"], blend, crop=256)
     marked = decoded.clone()
     marked[:, :4, 127:129] = RED
     if blend:  # the blend's inner edge
@@ -79,9 +81,9 @@ def panorama_rows(pipe, world, seed: int, blend: int, held: str = "anchored") ->
     return [marked, gradient]
 
 
-def two_photo_rows(pipe, world, seed: int, same_style: bool, before: bool) -> list[torch.Tensor]:
-    """The whole panorama and its gradient picture, `(3, 64, 512)` each, with true windows at both ends (two styles,
-    or one with ``same_style``), as the default grows the windows or (``before``) as stop 47 did."""
+def two_photo_rows(pipe, world, seed: int, same_style: bool, before: bool, width: int = 512) -> list[torch.Tensor]:
+    """The whole panorama and its gradient picture, `(3, 64, width)` each, with true windows at both ends (two
+    styles, or one with ``same_style``), as the default grows the windows or (``before``) as stop 47 did."""
     import cdgs_gen.sequential as sequential
 
     styles = world.style_names()
@@ -98,9 +100,9 @@ def two_photo_rows(pipe, world, seed: int, same_style: bool, before: bool) -> li
         stop47.enter_context(mock.patch.object(sequential, "window_order", first_only))
         stop47.enter_context(mock.patch.object(sequential, "bridge_shift", lambda *args: 0))
     with stop47:
-        decoded, gradient = _panorama(pipe, seed, CDGSConfig(), images, ["left", "right"])
+        decoded, gradient = _panorama(pipe, seed, CDGSConfig(), images, ["left", "right"], width=width)
     marked = decoded.clone()
-    for border in (128, 384):
+    for border in (128, width - 128):
         marked[:, :4, border - 1 : border + 1] = RED
     return [marked, gradient]
 
@@ -152,6 +154,8 @@ def main(argv=None) -> None:
     parser.add_argument("--two-photos-out", type=Path, default=None, help="also draw two photos at both ends here")
     parser.add_argument("--two-photos-seed", type=int, default=2)
     parser.add_argument("--before", action="store_true", help="two photos: also stop 47's order, above each row")
+    parser.add_argument("--two-photos-width", type=int, default=512, help="two photos: the panorama's width in px")
+    parser.add_argument("--two-styles-only", action="store_true", help="two photos: leave out the one-style rows")
     parser.add_argument(
         "--held", nargs="+", default=["anchored"], choices=["replace", "anchored"],
         help="held_positions values, one pair of rows each (replace: before stop 45)",
@@ -166,9 +170,9 @@ def main(argv=None) -> None:
         _save(rows, args.out or Path("docs/seams/anchor_blend_panorama.png"), 3)
     if args.two_photos_out is not None:
         orders = [True, False] if args.before else [False]
-        cases = [(same, before) for same in (False, True) for before in orders]
-        seed = args.two_photos_seed
-        rows = [row for same, before in cases for row in two_photo_rows(pipe, world, seed, same, before)]
+        cases = [(same, before) for same in (False, True)[: 1 if args.two_styles_only else 2] for before in orders]
+        seed, width = args.two_photos_seed, args.two_photos_width
+        rows = [row for same, before in cases for row in two_photo_rows(pipe, world, seed, same, before, width)]
         _save(rows, args.two_photos_out, 2)
     if args.video_out is not None:
         video = load_demo_video(world="smooth")
