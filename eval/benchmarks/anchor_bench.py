@@ -145,8 +145,8 @@ def _styles_kept_through_blend(report, first: str, last: str, reach: int) -> boo
     """As :func:`_styles_kept`, but between two styles the windows the transition passes through may carry another
     label when they are a blend: at most ``reach`` (window / stride: one window's width) of them, consecutive,
     between the last window of ``first``'s style and the first of ``last``'s, and each out of the world's
-    distribution (a window of a third style in distribution is a third style, not a blend). A blend of red and yellow
-    is nearest to orange; :func:`_styles_kept` counts that as a second switch."""
+    distribution (a window of a third style in distribution is a third style, not a blend). A blend of red and green
+    reads as yellow; :func:`_styles_kept` counts that as a second switch."""
     if first == last:
         return _styles_kept(report, first, last)
     labels = report.styles
