@@ -225,7 +225,11 @@ def worst_gap_seam(
     }
 
 
-PANORAMA_SPANS = {"left": (0, 16), "center": (24, 40), "right": (48, 64)}  # latent columns of a 64 x 512 panorama
+def _panorama_span(position: str, length: int, window: int = 16) -> tuple[int, int]:
+    """The latent columns (start, end) a one-window photo at ``position`` holds on a panorama ``length`` columns
+    wide: (0, 16), (24, 40) and (48, 64) on 64 x 512."""
+    start = {"left": 0, "center": (length - window) // 2, "right": length - window}[position]
+    return start, start + window
 
 
 def run_panorama(
@@ -252,7 +256,7 @@ def run_panorama(
     reach = _reach(spec["window"], spec["stride"])
     positions = [position, "right"] if two else [position]
     length = width // 8
-    spans = [PANORAMA_SPANS[p] if p != "right" else (length - 16, length) for p in positions]
+    spans = [_panorama_span(p, length) for p in positions]
     borders = [b for span in spans for b in span if 0 < b < length]  # latent columns where an anchored span ends
     start = time.perf_counter()
     nfe = 0.0
@@ -348,7 +352,8 @@ def run_video(
     reach = _reach(spec["window"], spec["stride"])
     held = 1 if image_start else spec["window"]  # latent frames the start fixes: one image, or the clip's 4
     last = (num_frames - 1) // 4  # the last latent frame (the causal VAE: frame 4k is latent k)
-    borders = [held, last - 3] if two else [held]  # keyframes at the last four latents (9..12 of 49 frames)
+    keyframes_from = last - 3  # keyframes at the last four latents (9..12 of 49 frames)
+    borders = [held, keyframes_from] if two else [held]
     start = time.perf_counter()
     nfe = 0.0
     for s in range(seeds):
@@ -358,7 +363,7 @@ def run_video(
         last_subject = subject if same_subject or not two else subjects[(s + 1) % len(subjects)]
         if two:
             other = _video_clip(pipe, world, last_subject, s + 1000)
-            keyframes = {4 * (last - 3 + j): other[4 * j] for j in range(4)}  # the other clip's latents
+            keyframes = {4 * (keyframes_from + j): other[4 * j] for j in range(4)}  # the other clip's latents
         generators = seeded_generators(s, b)
         out = pipe(
             spec["prompt"],
@@ -391,7 +396,7 @@ def run_video(
         encoded = pipe.vae.encode((clip * 2 - 1).permute(1, 0, 2, 3)[None]).latent_dist.mode()[0].permute(1, 0, 2, 3)
         encoded = encoded[:held]  # the causal VAE: the first frame alone is latent 0
         exact.append(float((latent[:held] - encoded.double()).abs().max()))
-    anchored = [*range(held), *(range(last - 3, last + 1) if two else ())]  # latent frames the user gave
+    anchored = [*range(held), *(range(keyframes_from, last + 1) if two else ())]  # latent frames the user gave
     return {
         "success": float(np.mean(successes)),
         "styles_kept": float(np.mean(kept)),
