@@ -4,7 +4,7 @@
         [--variants default smooth smooth-trained] [--settings left center right "both ends" "first clip"
         "first frame" "first and last clip" "both ends, long gap" "first and last clip, long gap"]
         [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
-        [--anchor-blend PX FRAMES]
+        [--anchor-blend PX FRAMES] [--set field=value ...]
 
 Through the real pipelines and the demo models, with the multimodal prompt (it names no style, so only the anchor
 can choose one), the defaults of each method, and the world's exact likelihood as the judge:
@@ -66,10 +66,14 @@ from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
 from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
+from cdgs_gen.resolve import _field_value
 from cdgs_gen.synthetic import check_coherence
 
+# ``--set field=value``: the cdgs row's config fields changed for a run (e.g. ``inversion_steps=3``)
+CDGS_CHANGES: dict = {}
+
 METHODS = {
-    "cdgs": lambda world: CDGSConfig.panorama() if world == "panorama" else CDGSConfig.video(),
+    "cdgs": lambda world: CDGSConfig.preset("panorama" if world == "panorama" else "video", **CDGS_CHANGES),
     "multidiffusion": lambda world: CDGSConfig(method="multidiffusion", num_candidates=1),
     "sequential": lambda world: CDGSConfig(method="sequential", num_candidates=1),
 }
@@ -449,7 +453,16 @@ def main(argv: list[str] | None = None) -> int:
         metavar=("PX", "FRAMES"),
         help="the pipelines' anchor_blend: px for the panoramas, frames for the videos (0 0: anchors held exactly)",
     )
+    parser.add_argument(
+        "--set", dest="sets", nargs="*", default=[], metavar="FIELD=VALUE", help="the cdgs row's fields"
+    )
     args = parser.parse_args(argv)
+    try:
+        CDGS_CHANGES.clear()
+        CDGS_CHANGES.update({k: _field_value(k, v) for k, _, v in (item.partition("=") for item in args.sets)})
+        CDGSConfig.preset("panorama", **CDGS_CHANGES)
+    except (TypeError, ValueError) as error:
+        parser.error(str(error))
     px, frames = args.anchor_blend
     TRUE_ANCHORS = args.anchors == "true"
     seeds = 4 if args.quick else args.seeds

@@ -2,8 +2,10 @@
 
 from types import SimpleNamespace
 
+import pytest
 import torch
 
+from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks import anchor_bench
 from cdgs_gen.eval.benchmarks.anchor_bench import (
     _styles_kept,
@@ -145,3 +147,26 @@ def test_styles_kept_through_a_blend_allows_one_windows_width_of_blended_windows
     # one style: the plain check (no blend allowed where nothing has to change)
     assert not _styles_kept_through_blend(report(["a", "c", "a"], [False, True, False]), "a", "a", reach)
     assert _styles_kept_through_blend(report(["a", "a", "a"]), "a", "a", reach)
+
+
+def test_set_changes_the_cdgs_rows_config_and_refuses_an_unknown_field(monkeypatch, tmp_path, capsys):
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_run(runner, method, *args, **kwargs):
+        seen.append(anchor_bench.METHODS[method]("panorama"))
+        raise Stop  # the config is what this test reads; no world is sampled
+
+    monkeypatch.setattr(anchor_bench, "run_panorama", fake_run)
+    monkeypatch.setattr(anchor_bench, "Runner", lambda: None)
+    monkeypatch.setattr(anchor_bench, "CDGS_CHANGES", {})
+    with pytest.raises(Stop):
+        anchor_bench.main(
+            ["--settings", "left", "--methods", "cdgs", "--set", "inversion_steps=3", "--out", str(tmp_path)]
+        )
+    assert seen[0].inversion_steps == 3 and seen[0] == CDGSConfig.panorama(inversion_steps=3)
+    with pytest.raises(SystemExit) as refused:
+        anchor_bench.main(["--settings", "left", "--set", "not_a_field=1", "--out", str(tmp_path)])
+    assert refused.value.code == 2 and "not_a_field" in capsys.readouterr().err
