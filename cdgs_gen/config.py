@@ -1,7 +1,5 @@
 """The search's one configuration: :class:`CDGSConfig`, its fields, checks and presets. How a call's arguments
-become one (the precedence of ``method``, ``num_candidates``, ``search``, a preset and the flat knobs) is
-:mod:`cdgs_gen.resolve`.
-"""
+become one (the precedence of ``method``, ``num_candidates``, ``search``, a preset and the knobs): :mod:`.resolve`."""
 
 from __future__ import annotations
 
@@ -60,12 +58,12 @@ class CDGSConfig:
         exploration_end: k_e, progress fraction in [0, 1] where pruning starts.
         pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
         inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
-        inversion_steps: P as a count (default 4); overrides ``inversion_fraction`` unless None.
-        inversion_depth: the fraction of the schedule the P inversion levels of a prune span, from the clean end,
-            evenly spaced (default 0.3: P = 4 levels 49, 44, 39, 34 of T = 50, 29, 26, 23, 20 of T = 30); None: P
-            consecutive steps from the clean end (the paper's, and this package's previous default with P = 3): a
-            style switch is decided at high noise, which three clean-end steps do not see, and over half the
-            schedule a trained network's curvature was too noisy to rank by (``candidates_bench``, docs/results.md).
+        inversion_steps: P as a count, or ``"auto"`` (default; 4 before stop 50): 3 where three levels span
+            ``inversion_depth`` at a stride of 4 or more (T >= 24 at 0.3), else 4; overrides ``inversion_fraction``.
+        inversion_depth: the fraction of the schedule a prune's P levels span from the clean end, evenly spaced
+            (default 0.3: 49, 41, 33 of T = 50; 8, 7, 6, 5 of T = 9); None: P consecutive steps from the clean end
+            (the paper's): a style switch is decided at high noise, which three clean-end steps do not see, and over
+            half the schedule a trained network's curvature was too noisy to rank by (docs/results.md).
         final_inversion_depth: the same for the final ranking (default None: P consecutive steps from the clean
             end). The prunes have fixed every candidate's layout by then; what is left to choose between the
             harmonised candidates is fine detail, the seams, which the clean end sees and a deep inversion dilutes
@@ -183,7 +181,7 @@ class CDGSConfig:
     exploration_end: float = 0.2
     pruning_end: float = 0.5
     inversion_fraction: float = 0.5
-    inversion_steps: int | None = 4
+    inversion_steps: int | str | None = "auto"
     inversion_depth: float | None = 0.3
     final_inversion_depth: float | None = None
     score_aggregation: str = "max"
@@ -258,7 +256,7 @@ class CDGSConfig:
         on the synthetic worlds): the population searches every level, every candidate is harmonised, and the
         final ranking inverts every window of the harmonised candidates again."""
         full = dict(search_fraction=1.0, harmonize_population=True, rank_by="inversion", harmonize_tolerance=None)
-        return cls(**{**full, **overrides}).validated()
+        return cls(**{**full, "inversion_steps": 4, **overrides}).validated()  # P as it shipped
 
     @classmethod
     def short_search(cls, **overrides) -> CDGSConfig:
@@ -266,7 +264,7 @@ class CDGSConfig:
         default's search, its pass at U = 1 rendering the winner alone; the trained panorama network's seams are
         0.1-0.2 higher than the default's and on the toy chain the pass flips links (docs/cost.md)."""
         short = dict(search_fraction=0.3, harmonize_resample=1, harmonize_population=False, rank_by="prunes")
-        return cls(**{**short, "harmonize_tolerance": None, **overrides}).validated()
+        return cls(**{**short, "harmonize_tolerance": None, "inversion_steps": 4, **overrides}).validated()
 
     @classmethod
     def preset(cls, name: str, **overrides) -> CDGSConfig:
@@ -320,12 +318,12 @@ class CDGSConfig:
             raise ValueError(
                 f"`pruning_end` ({self.pruning_end}) must not be before `exploration_end` ({self.exploration_end})."
             )
-        if self.inversion_steps is not None and (
+        if self.inversion_steps not in (None, "auto") and (
             not isinstance(self.inversion_steps, int)
             or isinstance(self.inversion_steps, bool)
             or self.inversion_steps < 2
         ):
-            raise ValueError(f"`inversion_steps` must be None or an int >= 2, got {self.inversion_steps!r}.")
+            raise ValueError(f"`inversion_steps` must be 'auto', None or an int >= 2, got {self.inversion_steps!r}.")
         if not (callable(self.resample_schedule) or self.resample_schedule in RESAMPLE_SCHEDULES):
             raise ValueError(
                 f"`resample_schedule` must be one of {RESAMPLE_SCHEDULES} or a callable, "
@@ -460,13 +458,14 @@ class CDGSConfig:
 
     def num_inversion_steps(self, num_steps: int) -> int:
         p = self.inversion_steps if self.inversion_steps is not None else round(self.inversion_fraction * num_steps)
+        if p == "auto":  # 3 levels where they keep the depth at a stride measured to hold (stop 50), else 4
+            p = 3 if self.inversion_depth is not None and round(self.inversion_depth * num_steps / 2) >= 4 else 4
         return max(2, min(int(p), num_steps))
 
     def inversion_stride(self, num_steps: int, phase: str = "prune") -> int:
-        """Sampling steps between consecutive inversion levels of a ``phase`` score (``"prune"``, or ``"final"``:
-        the final ranking, which reads ``final_inversion_depth``): 1 (consecutive steps from the clean end) when the
-        depth is None, else the stride that spreads the P levels over that fraction of the schedule, e.g. 5 for
-        P = 4 over 0.3 of T = 50 (levels 49, 44, 39, 34), 3 for T = 30."""
+        """Steps between consecutive inversion levels of a ``phase`` score (``"prune"``, or ``"final"``, which reads
+        ``final_inversion_depth``): 1 (consecutive steps from the clean end) when the depth is None, else the stride
+        that spreads the P levels over that fraction of the schedule: 8 for P = 3 over 0.3 of T = 50, 5 for P = 4."""
         if phase not in ("prune", "final"):
             raise ValueError(f"`phase` must be 'prune' or 'final', got {phase!r}.")
         depth = self.inversion_depth if phase == "prune" else self.final_inversion_depth

@@ -345,18 +345,22 @@ def test_paper_presets_follow_the_paper():
 @pytest.mark.parametrize(
     "steps, levels",
     [
-        (50, [49, 44, 39, 34]),  # 0.3 of the panorama schedule in 4 levels
-        (30, [29, 26, 23, 20]),  # 0.3 of the video schedule
+        (50, [49, 41, 33]),  # 0.3 of the panorama schedule in 3 levels (stride 8)
+        (30, [29, 25, 21]),  # 0.3 of the video schedule (stride 4)
+        (24, [23, 19, 15]),  # the shortest schedule where 3 levels keep a stride of 4
+        (22, [21, 19, 17, 15]),  # below it: 4 levels, as before stop 50
+        (9, [8, 7, 6, 5]),  # Z-Image-Turbo's 9 steps: 4 consecutive levels, where 3 would span less
         (6, [5, 4, 3, 2]),  # a short schedule: consecutive steps
     ],
 )
-def test_the_default_inversion_spans_0_3_of_the_schedule_in_four_levels(steps, levels):
+def test_the_default_inversion_spans_0_3_of_the_schedule_in_three_levels_from_24_steps_else_four(steps, levels):
     from cdgs_gen.population import inversion_levels
 
     scheduler = ResamplingScheduler(make_scheduler(DDIMScheduler, steps=steps))
     assert inversion_levels(scheduler, CDGSConfig()) == levels
-    # the final ranking chooses among finished candidates whose layout the prunes fixed: 4 steps at the clean end
-    assert inversion_levels(scheduler, CDGSConfig(), "final") == list(range(steps - 1, steps - 5, -1))
+    # the final ranking chooses among finished candidates whose layout the prunes fixed: P steps at the clean end
+    assert inversion_levels(scheduler, CDGSConfig(), "final") == list(range(steps - 1, steps - 1 - len(levels), -1))
+    assert CDGSConfig(inversion_steps=4).num_inversion_steps(steps) == 4  # the previous default, on request
     assert inversion_levels(scheduler, CDGSConfig(final_inversion_depth=0.3), "final") == levels
     # the paper's and the consecutive form: P steps from the clean end
     p = CDGSConfig(inversion_depth=None).num_inversion_steps(steps)
@@ -378,7 +382,7 @@ def test_a_deep_inversion_curvature_is_the_ddim_inversion_through_its_levels():
     comp = WindowCompositor({1: plan_windows(8, 8, 4)})
     clean = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
     scores = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig())
-    levels = [49, 44, 39, 34]
+    levels = [49, 41, 33]
     expected = inversion_curvature(
         lambda w, t, rows: model(w, t),
         clean,
@@ -387,7 +391,8 @@ def test_a_deep_inversion_curvature_is_the_ddim_inversion_through_its_levels():
         [wrapped.timesteps[k] for k in levels],
     )
     torch.testing.assert_close(scores, expected)
-    shallow = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig(inversion_depth=None))
+    consecutive = CDGSConfig(inversion_depth=None, inversion_steps=3)  # the default's P, at consecutive steps
+    shallow = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, consecutive)
     assert not torch.allclose(scores, shallow)  # the depth is what changed
     # the final ranking's phase reads final_inversion_depth (None: consecutive steps), the same as a shallow prune
     final = score_candidates(lambda w, t, rows: model(w, t), clean, wrapped, comp, CDGSConfig(), phase="final")

@@ -621,7 +621,7 @@ def test_a_flat_knob_with_no_effect_is_refused_naming_what_would_make_it_act(pip
     for knob, value in (("exploration_end", 0.1), ("pruning_end", 0.9)):
         with pytest.raises(ValueError, match=rf"`{knob}`={value} has no effect: .*composition='overlap'"):
             pipe("a city", **FAST, **{knob: value})  # the default composition is sequential
-    with pytest.raises(ValueError, match=r"`inversion_fraction`=0.8 has no effect: inversion_steps=4"):
+    with pytest.raises(ValueError, match=r"`inversion_fraction`=0.8 has no effect: inversion_steps=auto fixes"):
         pipe("a city", **FAST, inversion_fraction=0.8)
     with pytest.raises(ValueError, match=r"`max_resample`=3 has no effect: method='multidiffusion'"):
         pipe("a city", **FAST, method="multidiffusion", max_resample=3)
