@@ -458,8 +458,8 @@ class CDGSConfig:
 
     def num_inversion_steps(self, num_steps: int) -> int:
         p = self.inversion_steps if self.inversion_steps is not None else round(self.inversion_fraction * num_steps)
-        if p == "auto":  # 3 levels where they keep the depth at a stride measured to hold (stop 50), else 4
-            p = 3 if self.inversion_depth is not None and round(self.inversion_depth * num_steps / 2) >= 4 else 4
+        if p == "auto":  # 3 levels where the depth spreads them at a stride measured to hold (stop 50), else 4
+            p = 3 if replace(self, inversion_steps=3).inversion_stride(num_steps) >= 4 else 4
         return max(2, min(int(p), num_steps))
 
     def inversion_stride(self, num_steps: int, phase: str = "prune") -> int:
