@@ -2,7 +2,7 @@
 harmonisation) at 2x length on the smooth worlds, exact and trained models, two independent seed sets.
 
     python -m cdgs_gen.eval.benchmarks.seam_bench [--seeds 32] [--kinds panorama video] [--models exact trained]
-        [--rows default pass-grid inversion] [--seed-sets 2] [--first-seed-set 0]
+        [--rows default pass-grid inversion] [--seed-sets 2] [--first-seed-set 0] [--set field=value ...]
 
 The seam ratio of one sample is noisy (a 1024-px panorama has 15 window boundaries), so the length benchmark's
 6-seed values move by +-0.2 between seed sets; this script pools 32 samples per seed set and prints, per row, the
@@ -15,6 +15,9 @@ from 0.7 with U = 3) and the same network's seamless-by-construction reference: 
 at stride window / 4 (every position averaged over four windows from pure noise; incoherent, but it says what seam
 ratio the model itself reaches when no window continues another). The seam ratio is read at the plan's gaps
 (stride 8 latent px / 2 latent frames) for every row, whatever stride the row itself ran.
+
+``--set field=value ...`` runs the default row with those config fields changed (instead of the default and the
+previous default), e.g. ``--set harmonize_from=0.7``; an unknown field or value is refused.
 
 ``--rows inversion`` adds the curvature inversions the default was chosen against: 3 consecutive steps at the clean
 end for the prunes and the final ranking (the default until stop 31), and 4 levels over 0.3 of the schedule for both
@@ -30,6 +33,7 @@ import torch
 
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
+from cdgs_gen.resolve import _field_value
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -82,9 +86,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--rows", nargs="+", default=["default"], choices=["default", "pass-grid", "inversion"])
     parser.add_argument("--seed-sets", type=int, default=2, choices=[1, 2])
     parser.add_argument("--first-seed-set", type=int, default=0, choices=[0, 1], help="1: start at the second set")
+    parser.add_argument(
+        "--set", dest="sets", nargs="*", default=[], metavar="FIELD=VALUE", help="the default row's fields, changed"
+    )
     args = parser.parse_args(argv)
     if args.seeds < 4:
         parser.error(f"--seeds must be >= 4, got {args.seeds}")
+    try:
+        changes = {k: _field_value(k, v) for k, _, v in (item.partition("=") for item in args.sets)}
+        changed = {"default": (CDGSConfig.panorama(**changes), {})}
+    except (TypeError, ValueError) as error:
+        parser.error(str(error))
+    if changes:  # the default row as changed, named by what changed
+        changed = {"default, " + " ".join(args.sets): changed["default"]}
     rows = {}
     print("| world | model | method | seed set | seam (pooled) | seam (median) | every offset | NFE x MD | s |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -104,7 +118,7 @@ def main(argv=None) -> dict:
             md_nfe = None
             rows_to_run = {"multidiffusion": (CDGSConfig(method="multidiffusion", num_candidates=1), {})}
             if "default" in args.rows:
-                rows_to_run.update(CONFIGS)
+                rows_to_run.update(changed if changes else CONFIGS)
             if "pass-grid" in args.rows:
                 rows_to_run.update(PASS_GRID)
             if "inversion" in args.rows:
