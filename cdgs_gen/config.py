@@ -16,6 +16,7 @@ METHODS_BY_KIND = {"panorama": METHODS, "video": tuple(m for m in METHODS if m !
 # B for ``num_candidates=None`` under ``method="cdgs"`` (grown to hold every output); one per output otherwise.
 DEFAULT_POPULATION = 4
 DEFAULT_SEARCH_FRACTION = 0.3
+DEFAULT_HARMONIZE_FROM = 0.75  # the pass's start (0.8 before stop 51, and still with anchors: search.py)
 FINAL_SCORING = ("auto", "always", "never")
 SELECTIONS = ("candidate", "window")
 PRUNE_SCORES = ("curvature", "disagreement")
@@ -34,14 +35,14 @@ class CDGSConfig:
 
     The defaults were chosen on the synthetic worlds (``cost_bench``, ``length_bench``, docs/cost.md): ``cdgs``
     generates the windows in sequence, each continuing the finished ones, on 0.3 of the schedule's levels, with a
-    population of B = 4, the K = 2 best kept after every window by the curvature of a 4-level inversion over 0.3 of the
-    schedule, and no resampling; then the candidate whose worst window curves least is harmonised from 0.8 of the
-    schedule by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored again, and the next
-    one is rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every seed in
-    twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for about 2.5x
-    multidiffusion's evaluations; windows that hold a user's anchor are guided by reconstruction. At one window the
-    call is the parent's (:meth:`at_one_window`). Presets: :meth:`full_search` (the default before stop 39, about
-    8x), :meth:`short_search` (about 2x), :meth:`paper_panorama` / :meth:`paper_video` (the paper's).
+    population of B = 4, the K = 2 best kept after every window by the curvature of a 3-level inversion (4 below 24
+    steps) over 0.3 of the schedule; then the candidate whose worst window curves least is harmonised from 0.75 of the
+    schedule (0.8 with anchors) by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored
+    again, the next one rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every
+    seed in twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for
+    about 2.6x multidiffusion's evaluations; windows that hold a user's anchor are guided by reconstruction. At one
+    window the call is the parent's (:meth:`at_one_window`). Presets: :meth:`full_search` (the default before stop 39,
+    about 8x), :meth:`short_search` (about 2x), :meth:`paper_panorama` / :meth:`paper_video` (the paper's).
 
     Attributes:
         method: ``"cdgs"``, ``"multidiffusion"``, ``"resample"``, ``"spotdiffusion"`` (multidiffusion on shifted
@@ -109,14 +110,14 @@ class CDGSConfig:
         resample_between: None (resample at every step, as ``resample_schedule`` says) or ``(start, end)`` progress
             fractions: U(t) iterations only at steps whose progress lies in [start, end), one elsewhere (RePaint's
             jumps at chosen noise levels only).
-        harmonize_from: sequential composition only: a progress fraction in [0, 1], 1 (no pass) or None (the
-            method's default: 0.8 for ``cdgs``, no pass for the ``sequential`` baseline). When the sequence has fixed
-            the layout, every candidate is forward-noised to that level (one exact draw) and finished by the parallel
-            composition (then the final ranking chooses among the harmonised candidates), so every position is again
-            the average of the windows covering it and the seams the sequence left where each window met the
-            finished part are denoised away (an SDEdit of the composite). Costs (1 - harmonize_from) T x M' x
-            ``harmonize_resample`` window evaluations per candidate (M' windows at ``harmonize_stride``); with
-            ``harmonize_population=False`` per returned output.
+        harmonize_from: sequential composition only: a progress fraction in [0, 1], 1 (no pass) or None (the method's
+            default: 0.75 for ``cdgs``, 0.8 with anchors (:func:`~cdgs_gen.search.guided_search`), no pass for the
+            ``sequential`` baseline). When the sequence has fixed the layout, every candidate is forward-noised to that
+            level (one exact draw) and finished by the parallel composition (then the final ranking chooses among the
+            harmonised candidates), so every position is again the average of the windows covering it and the seams the
+            sequence left where each window met the finished part are denoised away (an SDEdit of the composite). Costs
+            (1 - harmonize_from) T x M' x ``harmonize_resample`` window evaluations per candidate (M' windows at
+            ``harmonize_stride``); with ``harmonize_population=False`` per returned output.
         harmonize_resample: resampling iterations U at every step of the harmonisation pass (>= 1).
         harmonize_population: False (default): rank, then harmonise the best candidates best first (see
             ``harmonize_tolerance``); True (:meth:`full_search`): harmonise every candidate before the final
@@ -256,7 +257,7 @@ class CDGSConfig:
         on the synthetic worlds): the population searches every level, every candidate is harmonised, and the
         final ranking inverts every window of the harmonised candidates again."""
         full = dict(search_fraction=1.0, harmonize_population=True, rank_by="inversion", harmonize_tolerance=None)
-        return cls(**{**full, "inversion_steps": 4, **overrides}).validated()  # P as it shipped
+        return cls(**{**full, "inversion_steps": 4, "harmonize_from": 0.8, **overrides}).validated()  # as it shipped
 
     @classmethod
     def short_search(cls, **overrides) -> CDGSConfig:
@@ -264,7 +265,8 @@ class CDGSConfig:
         default's search, its pass at U = 1 rendering the winner alone; the trained panorama network's seams are
         0.1-0.2 higher than the default's and on the toy chain the pass flips links (docs/cost.md)."""
         short = dict(search_fraction=0.3, harmonize_resample=1, harmonize_population=False, rank_by="prunes")
-        return cls(**{**short, "harmonize_tolerance": None, "inversion_steps": 4, **overrides}).validated()
+        shipped = dict(harmonize_tolerance=None, inversion_steps=4, harmonize_from=0.8)
+        return cls(**{**short, **shipped, **overrides}).validated()
 
     @classmethod
     def preset(cls, name: str, **overrides) -> CDGSConfig:
@@ -498,11 +500,10 @@ class CDGSConfig:
 
     @property
     def effective_harmonize_from(self) -> float:
-        """``harmonize_from``, or when None the method's default: 0.8 for ``cdgs`` on the sequential composition
-        (chosen on the smooth worlds, README), 1.0 (no pass) otherwise."""
+        """``harmonize_from``, or if None ``DEFAULT_HARMONIZE_FROM`` for sequential ``cdgs``, else 1.0 (no pass)."""
         if self.harmonize_from is not None:
             return float(self.harmonize_from)
-        return 0.8 if self.method == "cdgs" and self.effective_composition == "sequential" else 1.0
+        return DEFAULT_HARMONIZE_FROM if self.method == "cdgs" and self.effective_composition == "sequential" else 1.0
 
     @property
     def effective_search_fraction(self) -> float:

@@ -51,6 +51,9 @@ from .resampling import (
 )
 from .sequential import sequential_generation
 
+# the harmonisation pass's start in a default ``cdgs`` call that holds anchors (without: DEFAULT_HARMONIZE_FROM)
+ANCHORED_HARMONIZE_FROM = 0.8
+
 
 def guided_search(
     predict: WindowPredictor,
@@ -113,6 +116,11 @@ def guided_search(
     if group is not None and not isinstance(group, SearchGroup):
         raise ValueError(f"`group` must be a cdgs_gen.SearchGroup or None, got {type(group).__name__}.")
     sequential = config.effective_composition == "sequential"
+    if anchors is not None and sequential and config.method == "cdgs" and config.harmonize_from is None:
+        # with anchors the pass starts at 0.8, not 0.75: its windows on an anchor are guided (a second forward
+        # each), the anchored figures were measured at 0.8, and 0.75 would put a photo at one end over 3x
+        # multidiffusion at 28 steps (docs/cost.md, stop 51)
+        config = replace(config, harmonize_from=ANCHORED_HARMONIZE_FROM)
     if anchors is not None and anchors.release is not None and sequential and config.effective_harmonize_from >= 1:
         raise ValueError(
             "anchors with a blend (`release`) are re-rendered by a parallel composition; the sequential "

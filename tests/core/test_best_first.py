@@ -75,6 +75,23 @@ def test_the_planned_price_brackets_what_a_best_first_run_spends():
     assert f"up to {planned.at_most}" in planned.describe("cdgs")
 
 
+def test_the_pass_starts_at_0_75_of_the_levels_and_at_0_8_in_a_call_with_anchors():
+    """The default pass's start (stop 51): level round(0.75 T) of T, and 0.8's in a call with anchors (its windows
+    on an anchor are guided, a second forward each; the anchored figures were measured at 0.8); a harmonize_from the
+    caller sets is kept with or without anchors."""
+    scheduler = make_scheduler(DDPMScheduler, steps=20)
+    comp = WindowCompositor({1: plan_windows(6, 2, 1)})
+
+    def sampled(config, anchors):  # the search's evaluations and the pass's (the search's are the same in all three)
+        return planned_cost(_timed(scheduler), comp, config, (6,), anchors).by_phase["sample"]
+
+    held = ToyChain(6).anchors()
+    default, at_075, at_08 = (CDGSConfig(harmonize_from=h) for h in (None, 0.75, 0.8))
+    assert default.harmonize_level(20) == at_075.harmonize_level(20) == 15 and at_08.harmonize_level(20) == 16
+    assert sampled(default, None) == sampled(at_075, None) > sampled(at_08, None)
+    assert sampled(default, held) == sampled(at_08, held) < sampled(at_075, held)
+
+
 def _timed(scheduler):
     copy = scheduler.__class__.from_config(scheduler.config)
     copy.set_timesteps(scheduler.num_inference_steps)

@@ -222,11 +222,12 @@ def test_seam_options_are_validated_and_act_where_they_should():
     with pytest.raises(ValueError, match="harmonize_stride"):
         CDGSConfig(harmonize_stride=0)
     # the method's default: a pass for cdgs on the sequential composition, none for the baselines
-    assert CDGSConfig().effective_harmonize_from == 0.8
+    assert CDGSConfig().effective_harmonize_from == 0.75  # 0.8 before stop 51; the presets keep it
+    assert CDGSConfig.full_search().harmonize_from == CDGSConfig.short_search().harmonize_from == 0.8
     assert CDGSConfig(method="sequential").effective_harmonize_from == 1.0
     assert CDGSConfig.paper_panorama().harmonize_level(50) is None
     assert CDGSConfig(method="multidiffusion").harmonize_level(50) is None
-    assert CDGSConfig().harmonize_level(50) == 40
+    assert [CDGSConfig().harmonize_level(n) for n in (50, 40, 30, 28, 9, 4)] == [38, 30, 22, 21, 7, 3]
     late = CDGSConfig(method="resample", max_resample=4, resample_schedule="constant", resample_between=(0.5, 1.0))
     assert [late.resample_at(i, 10) for i in range(10)] == [1] * 5 + [4] * 5
 
