@@ -58,9 +58,9 @@ class CDGSConfig:
             ``callable(step_index, num_steps) -> int``.
         exploration_end: k_e, progress fraction in [0, 1] where pruning starts.
         pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
-        inversion_fraction: P = max(2, round(inversion_fraction * T)) DDIM inversion steps for the curvature score.
-        inversion_steps: P as a count, or ``"auto"`` (default; 4 before stop 50): 3 where three levels span
-            ``inversion_depth`` at a stride of 4 or more (T >= 24 at 0.3), else 4; overrides ``inversion_fraction``.
+        inversion_fraction: P = max(2, round(inversion_fraction * T)) inversion steps when ``inversion_steps`` is None.
+        inversion_steps: P as a count (1: the noise estimate's norm on the clean window, :mod:`cdgs_gen.few_steps`), or
+            ``"auto"``: 3 where three levels span ``inversion_depth`` at a stride >= 4 (T >= 24 at 0.3), else 4.
         inversion_depth: the fraction of the schedule a prune's P levels span from the clean end, evenly spaced
             (default 0.3: 49, 41, 33 of T = 50; 8, 7, 6, 5 of T = 9); None: P consecutive steps from the clean end
             (the paper's): a style switch is decided at high noise, which three clean-end steps do not see, and over
@@ -323,9 +323,9 @@ class CDGSConfig:
         if self.inversion_steps not in (None, "auto") and (
             not isinstance(self.inversion_steps, int)
             or isinstance(self.inversion_steps, bool)
-            or self.inversion_steps < 2
+            or self.inversion_steps < 1
         ):
-            raise ValueError(f"`inversion_steps` must be 'auto', None or an int >= 2, got {self.inversion_steps!r}.")
+            raise ValueError(f"`inversion_steps` must be 'auto', None or an int >= 1, got {self.inversion_steps!r}.")
         if not (callable(self.resample_schedule) or self.resample_schedule in RESAMPLE_SCHEDULES):
             raise ValueError(
                 f"`resample_schedule` must be one of {RESAMPLE_SCHEDULES} or a callable, "
@@ -462,7 +462,7 @@ class CDGSConfig:
         p = self.inversion_steps if self.inversion_steps is not None else round(self.inversion_fraction * num_steps)
         if p == "auto":  # 3 levels where the depth spreads them at a stride measured to hold (stop 50), else 4
             p = 3 if replace(self, inversion_steps=3).inversion_stride(num_steps) >= 4 else 4
-        return max(2, min(int(p), num_steps))
+        return max(1 if isinstance(self.inversion_steps, int) else 2, min(int(p), num_steps))
 
     def inversion_stride(self, num_steps: int, phase: str = "prune") -> int:
         """Steps between consecutive inversion levels of a ``phase`` score (``"prune"``, or ``"final"``, which reads

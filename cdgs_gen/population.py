@@ -80,7 +80,7 @@ def inversion_levels(scheduler: ResamplingScheduler, config: CDGSConfig, phase: 
     stride = config.inversion_stride(n, phase)
     span = range(n - 1, max(-1, n - 1 - config.num_inversion_steps(n) * stride), -stride)
     levels = [k for k in span if scheduler.abar(k) > 0]
-    if len(levels) < 2:
+    if len(levels) < min(2, config.num_inversion_steps(n)):
         raise ValueError(
             f"the curvature score needs 2 inversion levels with noise level abar > 0; this schedule of {n} steps has "
             f"{len(levels)} among the last {config.num_inversion_steps(n)} at stride {stride}: use more "

@@ -58,10 +58,12 @@ def inversion_curvature(
 
     Returns:
         `(N,)` float32 curvature ``sum_{k>=2} ||eps_k - eps_{k-1}||_2`` (Eq. 4), one model call batch per step.
+        With one level the path has one leg, from the clean end, where the noise is zero (``eps_0 = 0``):
+        ``||eps_1||``, the model's noise estimate on the clean window itself (the few-step default's score).
     """
-    if len(abars) != len(timesteps) or len(abars) < 2:
+    if len(abars) != len(timesteps) or len(abars) < 1:
         raise ValueError(
-            f"inversion needs at least 2 levels with one timestep each, got {len(abars)} levels and "
+            f"inversion needs at least 1 level with one timestep each, got {len(abars)} levels and "
             f"{len(timesteps)} timesteps."
         )
     model_dtype = clean_windows.dtype
@@ -79,6 +81,8 @@ def inversion_curvature(
         prev_delta = math.sqrt((1 - prev_abar) / prev_abar)
         x = math.sqrt(abar) * (x / math.sqrt(prev_abar) + (delta - prev_delta) * eps)
         prev_abar, prev_eps = abar, eps
+    if len(abars) == 1:  # one leg, from eps_0 = 0 at the clean end
+        curvature = prev_eps.flatten(1).norm(dim=1)
     return curvature
 
 

@@ -49,9 +49,11 @@ def test_curvature_sums_successive_eps_differences():
     assert torch.allclose(g, torch.full((2,), 2 * 2**0.5))  # ||1-0|| + ||0-1||, L2 over each window's 2 values
 
 
-def test_inversion_needs_two_levels():
-    with pytest.raises(ValueError, match="at least 2 levels"):
-        inversion_curvature(lambda w, t, r: w, torch.zeros(1, 1), _rows(1), [0.5], [1])
+def test_inversion_needs_a_level_with_a_timestep():
+    with pytest.raises(ValueError, match="at least 1 level"):
+        inversion_curvature(lambda w, t, r: w, torch.zeros(1, 1), _rows(1), [], [])
+    with pytest.raises(ValueError, match="2 levels and 1 timesteps"):
+        inversion_curvature(lambda w, t, r: w, torch.zeros(1, 1), _rows(1), [0.5, 0.4], [1])
 
 
 @pytest.mark.parametrize(

@@ -298,7 +298,7 @@ def test_nfe_matches_the_closed_form_count(quiet):
         (dict(max_resample=-1), "max_resample"),
         (dict(exploration_end=0.6, pruning_end=0.5), "pruning_end"),
         (dict(pruning_end=1.2), "pruning_end"),
-        (dict(inversion_steps=1), "inversion_steps"),
+        (dict(inversion_steps=0), "inversion_steps"),
         (dict(inversion_steps="four"), "inversion_steps"),  # a string other than "auto"
         (dict(inversion_fraction=0), "inversion_fraction"),
         (dict(inversion_depth=0.0), "inversion_depth"),
