@@ -28,6 +28,7 @@ from cdgs_gen import (
     resolve_search,
 )
 from cdgs_gen.cost import planned_cost
+from cdgs_gen.few_steps import at_steps
 from cdgs_gen.pipelines.conditioning import (
     CallbackStepState,
     ModelCaches,
@@ -234,6 +235,8 @@ class CDGSPipelineMixin:
         if self._cdgs_num_windows(args) == 1:  # nothing to compose: the default is the parent's sampler
             config = config.at_one_window()
             args.num_candidates = config.population
+        elif (few := at_steps(config, args.num_inference_steps)) is not config and self._schedule_fits(args, few):
+            config, args.num_candidates = few, few.population  # the short schedule's default (cdgs_gen.few_steps)
         self.check_inputs(cdgs=args)
         try:
             self._check_schedule_fits(args, config)
@@ -383,6 +386,15 @@ class CDGSPipelineMixin:
                 inversion_levels(ResamplingScheduler(probe), config)
             except ValueError as error:
                 raise ValueError(f"`num_inference_steps`={args.num_inference_steps}: {error}") from None
+
+    def _schedule_fits(self, args, config: CDGSConfig) -> bool:
+        """Whether :meth:`_check_schedule_fits` lets ``config`` run (a one- or two-step schedule may have no level
+        to score at: the default then falls back as :meth:`CDGSConfig.at_few_steps` says)."""
+        try:
+            self._check_schedule_fits(args, config)
+        except ValueError:
+            return False
+        return True
 
     def _set_schedule(self, scheduler, num_inference_steps: int, args, device=None) -> None:
         """Sets ``scheduler``'s timesteps as the parent does (a pipeline whose schedule depends on the call, such as

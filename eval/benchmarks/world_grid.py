@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
 from cdgs_gen.eval.benchmarks.synthetic_bench import WORLDS as SYNTHETIC_WORLDS
+from cdgs_gen.few_steps import at_steps
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -191,7 +192,7 @@ class Runner:
         """One batched pipeline call for all seeds; coherence (both checkers), seams, NFE and seconds per sample."""
         pipe = self.world(world_name, variant)[0]
         spec = WORLDS[world_name]
-        b = config.population
+        b = at_steps(config, self.steps_of(world_name)).population  # the population the pipeline will run
         generators = seeded_generators(range(seed0, seed0 + seeds), b)
         kwargs = dict(
             num_inference_steps=self.steps_of(world_name),

@@ -67,9 +67,11 @@ def test_a_panorama_comes_with_previews_a_file_a_manifest_line_and_the_search(mo
     lines = run.lines().split("\n\n")
     assert lines[0] == "7 windows (px): 0-127, 64-191, 128-255, 192-319, 256-383, 320-447, 384-511"
     score = run.manifest["scores"][0]
-    assert lines[1] == (
-        f"Returned: the best of the 4 final candidates by the curvature of its windows once the pass rendered it, "
-        f"{score:.3f} (lower is better)."
+    # 8 steps: the short schedule's default (cdgs_gen.few_steps) renders the winner alone, ranked by its prunes
+    assert (
+        lines[1]
+        == f"Returned: the best of the 4 final candidates by the curvature of its prunes, {score:.3f} (lower is "
+        "better)."
     )
     total = run.manifest["nfe_total"]
     assert lines[2] == (

@@ -13,6 +13,7 @@ import torch
 from cdgs_gen import CDGSConfig
 from cdgs_gen.apps import cli
 from cdgs_gen.eval import evaluate
+from cdgs_gen.few_steps import at_steps
 from cdgs_gen.pipelines.pipeline_cdgs_long_video import CDGSLongVideoPipeline
 from cdgs_gen.pipelines.pipeline_cdgs_panorama import CDGSPanoramaPipeline
 from cdgs_gen.testing.tiny_components import tiny_cogvideox_components, tiny_sd_components
@@ -266,6 +267,7 @@ def video():
 
 
 SD_BASE = dict(prompt="a canyon", height=64, width=256, num_inference_steps=3, output_type="latent")
+B_AT_3 = at_steps(CDGSConfig(), 3).population  # the population of a default call at 3 steps (cdgs_gen.few_steps)
 NAN, INF = math.nan, math.inf
 SD_CASES = [
     ("num_inference_steps", 0),
@@ -327,11 +329,11 @@ def test_panorama_pipeline_refuses(sd, name, value):
 @pytest.mark.parametrize(
     "latents,needle",
     [
-        (torch.full((4, 4, 8, 32), math.nan), "NaN or infinite"),
-        (torch.full((4, 4, 8, 32), math.inf), "NaN or infinite"),
-        (torch.zeros(4, 4, 8, 40), "must have shape"),
-        (torch.zeros(3, 4, 8, 32), "must have shape"),
-        (torch.zeros(4, 4, 8, 32, dtype=torch.int64), "floating-point"),
+        (torch.full((B_AT_3, 4, 8, 32), math.nan), "NaN or infinite"),
+        (torch.full((B_AT_3, 4, 8, 32), math.inf), "NaN or infinite"),
+        (torch.zeros(B_AT_3, 4, 8, 40), "must have shape"),
+        (torch.zeros(B_AT_3 + 1, 4, 8, 32), "must have shape"),
+        (torch.zeros(B_AT_3, 4, 8, 32, dtype=torch.int64), "floating-point"),
         ("noise", "floating-point"),
     ],
 )
@@ -379,9 +381,9 @@ def test_a_frame_count_that_is_not_4k_plus_1_is_made_as_the_parent_makes_it_with
 
 def test_video_pipeline_refuses_bad_latents(video):
     with pytest.raises(ValueError, match="must have shape"):
-        video(**VIDEO_BASE, latents=torch.zeros(4, 4, 4, 8, 8))
+        video(**VIDEO_BASE, latents=torch.zeros(B_AT_3, 4, 4, 8, 8))
     with pytest.raises(ValueError, match="NaN"):
-        video(**VIDEO_BASE, latents=torch.full((4, 5, 4, 8, 8), math.nan))
+        video(**VIDEO_BASE, latents=torch.full((B_AT_3, 5, 4, 8, 8), math.nan))
 
 
 @pytest.mark.parametrize(

@@ -16,6 +16,7 @@ from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback, SDCFGC
 from pipeline_kinds import KINDS, PANORAMA, kind_params  # noqa: E402  (tests/ is on the path, as for helpers)
 
 from cdgs_gen import CDGSConfig
+from cdgs_gen.few_steps import at_steps
 
 
 @pytest.fixture(params=kind_params())
@@ -281,7 +282,7 @@ def test_callback_latents_are_the_canvas_and_an_unchanged_return_changes_nothing
     plain = kind.images(pipe(**kind.inputs(output_type="latent")))
     called = kind.images(pipe(**kind.inputs(output_type="latent"), callback_on_step_end=identity))
     assert torch.equal(plain, called)
-    population = CDGSConfig().population
+    population = at_steps(CDGSConfig(), kind.inputs()["num_inference_steps"]).population  # the call's own
     assert all(shape[1:] == plain.shape[1:] for shape in shapes)
     first_pass = next(j for j, shape in enumerate(shapes) if shape[0] != population)
     assert first_pass > 0 and all(shape[0] == population for shape in shapes[:first_pass])

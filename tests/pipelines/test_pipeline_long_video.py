@@ -57,6 +57,8 @@ def test_every_method_makes_a_long_video_from_overlapping_windows(pipe, method):
         stride=2,
         generator=_gen(),
         **({} if method == "multidiffusion" else {"max_resample": 2}),  # multidiffusion refuses it: no effect
+        # cdgs: the curvature's default as it runs from 24 steps (inversion_steps set), not the short schedule's
+        **({"search": CDGSConfig(inversion_steps=4)} if method == "cdgs" else {}),
     )
     assert out.frames.shape == (2, 9, 4, 8, 8)
     assert out.scores.shape == (1, 2) and (out.scores[:, 1:] >= out.scores[:, :-1]).all()
@@ -64,8 +66,15 @@ def test_every_method_makes_a_long_video_from_overlapping_windows(pipe, method):
         assert out.window_evaluations["sample"] % (4 * 3) == 0
     else:  # the harmonisation pass renders best first: each render 7 windows at stride 1 x U = 2 per pass step
         kwargs = dict(num_frames=33, **FAST, method=method, num_candidates=3, num_videos_per_prompt=2, stride=2)
+        best_first = dict(inversion_steps=4)
         runs = {
-            t: pipe("a dog runs", **kwargs, max_resample=2, generator=_gen(), search=CDGSConfig(harmonize_tolerance=t))
+            t: pipe(
+                "a dog runs",
+                **kwargs,
+                max_resample=2,
+                generator=_gen(),
+                search=CDGSConfig(harmonize_tolerance=t, **best_first),
+            )
             for t in (math.inf, 0.0)  # the two outputs alone; every candidate
         }
         steps = FAST["num_inference_steps"]

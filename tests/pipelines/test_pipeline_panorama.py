@@ -446,12 +446,11 @@ def test_history_records_pruning_steps(pipe):
 
 
 def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
-    """The default search: windows in sequence (stride = window / 2: 5 windows over 48 latent columns), B=4, K=2,
-    on 2 of the 6 levels (0.3 of the schedule, at least 2), pruned after each of the first four windows by 4-level
-    inversions of the finished window (0.3 of 6 steps: stride 1); then the winner harmonised from 0.75 of the
-    schedule (level round(4.5) = 4: the last two of 6 steps) at stride window / 4 (9 windows, the grid moved at every
-    evaluation) with U = 2, its last evaluation composing every offset (stride 1: 33 windows), and scored again (5
-    windows x P=4); another candidate is rendered only when the pass made the winner's score jump."""
+    """The default search at 6 steps (the short schedule's, cdgs_gen.few_steps): windows in sequence (stride =
+    window / 2: 5 windows over 48 latent columns), B=4, K=2, on 2 of the 6 levels (0.3 of the schedule, at least 2),
+    pruned after each of the first four windows by one evaluation of the finished window (the noise estimate on it);
+    then the winner alone harmonised from 0.75 of the schedule (level round(4.5) = 4: the last two of 6 steps) on the
+    fixed grid at stride window / 4 (9 windows) with U = 2, not scored again."""
     out = pipe(
         "a bay",
         height=64,
@@ -464,16 +463,11 @@ def test_default_cdgs_prunes_after_every_window_but_the_last(pipe):
     assert out.images.shape == (1, 4, 8, 48)
     pruned = [r for r in out.history if r.pruned]
     assert len(pruned) == 4 and all(len(r.scores[0]) == 4 for r in pruned)
-    # every window's 2 steps, then the pass's two steps per render
-    renders, rest = divmod(len(out.history) - 5 * 2, 2)
-    assert rest == 0 and 1 <= renders <= 4
-    # B x windows x 2 levels, no resampling; + each render's two pass steps at U = 2: three moved grids of 9 or 10
-    # windows (a moved grid may cut one more window at the ends), then every offset's 33
-    per_render = out.window_evaluations["sample"] - 4 * 5 * 2 - renders * 33
-    assert renders * 3 * 9 <= per_render <= renders * 3 * 10
-    assert out.window_evaluations["prune"] == 4 * 4 * 4  # 4 prunes x B x P=4
-    # the last window scored once finished (B x P), then every rendered candidate's 5 windows again
-    assert out.window_evaluations["final"] == 4 * 4 + renders * 5 * 4
+    assert len(out.history) == 5 * 2 + 2  # every window's 2 steps, then the pass's two
+    # B x windows x 2 levels, no resampling; + the pass's two steps at U = 2 on 9 windows
+    assert out.window_evaluations["sample"] == 4 * 5 * 2 + 2 * 2 * 9
+    assert out.window_evaluations["prune"] == 4 * 4 * 1  # 4 prunes x B x one evaluation
+    assert out.window_evaluations["final"] == 4 * 1  # the last window scored once finished; no re-score
 
 
 @pytest.mark.parametrize("method", ["multidiffusion", "cdgs"])
