@@ -63,10 +63,9 @@ import numpy as np
 import torch
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.eval.benchmarks.common import benchmark_parser, seeded_generators
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, field_changes, seeded_generators
 from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner
 from cdgs_gen.pipelines.panorama_body import vae_encode
-from cdgs_gen.resolve import _field_value
 from cdgs_gen.synthetic import check_coherence
 
 # ``--set field=value``: the cdgs row's config fields changed for a run (e.g. ``inversion_steps=3``)
@@ -459,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         CDGS_CHANGES.clear()
-        CDGS_CHANGES.update({k: _field_value(k, v) for k, _, v in (item.partition("=") for item in args.sets)})
+        CDGS_CHANGES.update(field_changes(args.sets))
         CDGSConfig.preset("panorama", **CDGS_CHANGES)
     except (TypeError, ValueError) as error:
         parser.error(str(error))

@@ -12,10 +12,18 @@ from pathlib import Path
 
 import torch
 
+from cdgs_gen.resolve import _field_value
+
 
 def benchmark_parser(doc: str) -> argparse.ArgumentParser:
     """The parser of a benchmark script: its module docstring as the description, kept as written."""
     return argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def field_changes(items: list[str]) -> dict:
+    """``--set field=value ...`` items -> {field: value}, each value read as the config field takes it (JSON first);
+    an unknown field or a bad value raises (the scripts turn it into their usage error)."""
+    return {k: _field_value(k, v) for k, _, v in (item.partition("=") for item in items)}
 
 
 def seeded_generators(seeds, population: int) -> list[torch.Generator]:

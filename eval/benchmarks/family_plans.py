@@ -22,8 +22,7 @@ import torch
 from cdgs_gen import Anchors, CDGSConfig, WindowCompositor, plan_windows
 from cdgs_gen.config import PRESETS
 from cdgs_gen.cost import planned_cost
-from cdgs_gen.eval.benchmarks.common import benchmark_parser
-from cdgs_gen.resolve import _field_value
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, field_changes
 
 # (fixture, call at the real default size, the family's default steps)
 PANORAMA_FAMILIES = [
@@ -208,7 +207,7 @@ def main(argv=None):
     search = None
     if args.preset or args.sets:
         try:
-            changes = {k: _field_value(k, v) for k, _, v in (item.partition("=") for item in args.sets)}
+            changes = field_changes(args.sets)
             search = CDGSConfig.preset(args.preset or "panorama", **changes)
         except (TypeError, ValueError) as error:
             parser.error(str(error))

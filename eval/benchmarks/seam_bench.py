@@ -32,8 +32,7 @@ import numpy as np
 import torch
 
 from cdgs_gen import CDGSConfig
-from cdgs_gen.eval.benchmarks.common import benchmark_parser
-from cdgs_gen.resolve import _field_value
+from cdgs_gen.eval.benchmarks.common import benchmark_parser, field_changes
 from cdgs_gen.synthetic import (
     PanoramaWorld,
     VideoWorld,
@@ -93,12 +92,11 @@ def main(argv=None) -> dict:
     if args.seeds < 4:
         parser.error(f"--seeds must be >= 4, got {args.seeds}")
     try:
-        changes = {k: _field_value(k, v) for k, _, v in (item.partition("=") for item in args.sets)}
-        changed = {"default": (CDGSConfig.panorama(**changes), {})}
+        changes = field_changes(args.sets)
+        changed = {"default, " + " ".join(args.sets): (CDGSConfig.panorama(**changes), {})}  # named by the change
+        default_rows = changed if changes else CONFIGS
     except (TypeError, ValueError) as error:
         parser.error(str(error))
-    if changes:  # the default row as changed, named by what changed
-        changed = {"default, " + " ".join(args.sets): changed["default"]}
     rows = {}
     print("| world | model | method | seed set | seam (pooled) | seam (median) | every offset | NFE x MD | s |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -118,7 +116,7 @@ def main(argv=None) -> dict:
             md_nfe = None
             rows_to_run = {"multidiffusion": (CDGSConfig(method="multidiffusion", num_candidates=1), {})}
             if "default" in args.rows:
-                rows_to_run.update(changed if changes else CONFIGS)
+                rows_to_run.update(default_rows)
             if "pass-grid" in args.rows:
                 rows_to_run.update(PASS_GRID)
             if "inversion" in args.rows:
