@@ -4,7 +4,7 @@
         [--variants default smooth smooth-trained] [--settings left center right "both ends" "first clip"
         "first frame" "first and last clip" "both ends, long gap" "first and last clip, long gap"]
         [--methods cdgs multidiffusion sequential] [--anchors true|clamped]
-        [--anchor-blend PX FRAMES] [--set field=value ...]
+        [--anchor-blend PX FRAMES] [--set field=value ...] [--steps N] [--first-seed 0]
 
 Through the real pipelines and the demo models, with the multimodal prompt (it names no style, so only the anchor
 can choose one), the defaults of each method, and the world's exact likelihood as the judge:
@@ -47,6 +47,11 @@ can choose one), the defaults of each method, and the world's exact likelihood a
 (``smooth``) and the networks trained on the smooth worlds (``smooth-trained``), where a seam at the border is
 costliest and a trained network's continuation least exact.
 
+``--first-seed S`` runs seeds S .. S + seeds - 1 (a second seed set: the pooled seam moves between sets).
+``--steps N`` samples every world on N steps instead of its own (50 panorama, 30 video), e.g. FLUX.1 schnell's 4,
+where the pipelines run the few-step default (:mod:`cdgs_gen.few_steps`); the flow variants (``flow``,
+``smooth-flow``, ``smooth-flow-trained``) are the worlds' flow-matching forms.
+
 Methods: ``cdgs`` (the package default), ``multidiffusion`` and ``sequential``, one batched call per method and
 setting. Writes results.json and results.md.
 """
@@ -65,6 +70,7 @@ import torch
 from cdgs_gen import CDGSConfig
 from cdgs_gen.eval.benchmarks.common import benchmark_parser, field_changes, seeded_generators
 from cdgs_gen.eval.benchmarks.world_grid import VARIANTS, WORLDS, Runner
+from cdgs_gen.few_steps import at_steps
 from cdgs_gen.pipelines.panorama_body import vae_encode
 from cdgs_gen.synthetic import check_coherence
 
@@ -84,6 +90,7 @@ METHODS = {
 # world samples drawn again (seed + 1_000_000 k) until no value is clamped. ``--anchors clamped`` keeps the first
 # draw of every seed, as this benchmark did until stop 40.
 TRUE_ANCHORS = True
+FIRST_SEED = 0  # --first-seed: a second seed set reads how much a pooled figure moves between sets
 
 
 def _true_window(world, style: str, window: int, seed: int) -> torch.Tensor:
@@ -251,9 +258,10 @@ def run_panorama(
     64 x ``width`` panorama (the right photo at its right end)."""
     pipe, world, threshold, strict = runner.world("panorama", variant)[:4]
     spec = WORLDS["panorama"]
+    steps = runner.steps_of("panorama")
     styles = world.style_names()
     config = METHODS[method]("panorama")
-    b = config.population
+    b = at_steps(config, steps).population  # the population the pipeline will run
     successes, switches, worst, exact, psnr, seam_ratio, latents = [], [], [], [], [], [], []
     straddling, anchor_in, kept, blend_kept = [], [], [], []
     reach = _reach(spec["window"], spec["stride"])
@@ -263,7 +271,7 @@ def run_panorama(
     borders = [b for span in spans for b in span if 0 < b < length]  # latent columns where an anchored span ends
     start = time.perf_counter()
     nfe = 0.0
-    for s in range(seeds):
+    for s in range(FIRST_SEED, FIRST_SEED + seeds):
         style = styles[s % len(styles)]
         images = [_panorama_crop(pipe, world, style, s)]
         if two:
@@ -277,7 +285,7 @@ def run_panorama(
             spec["prompt"],
             height=64,
             width=width,
-            num_inference_steps=spec["steps"],
+            num_inference_steps=steps,
             guidance_scale=1.0,
             output_type="latent",
             generator=generators,
@@ -347,9 +355,10 @@ def run_video(
     another clip of the same subject, so nothing between them has to change)."""
     pipe, world, threshold, strict = runner.world("video", variant)[:4]
     spec = WORLDS["video"]
+    steps = runner.steps_of("video")
     subjects = world.style_names()
     config = METHODS[method]("video")
-    b = config.population
+    b = at_steps(config, steps).population
     successes, switches, worst, exact, latents = [], [], [], [], []
     straddling, anchor_in, kept, blend_kept = [], [], [], []
     reach = _reach(spec["window"], spec["stride"])
@@ -359,7 +368,7 @@ def run_video(
     borders = [held, keyframes_from] if two else [held]
     start = time.perf_counter()
     nfe = 0.0
-    for s in range(seeds):
+    for s in range(FIRST_SEED, FIRST_SEED + seeds):
         subject = subjects[s % len(subjects)]
         clip = _video_clip(pipe, world, subject, s)
         keyframes = None
@@ -371,7 +380,7 @@ def run_video(
         out = pipe(
             spec["prompt"],
             num_frames=num_frames,
-            num_inference_steps=spec["steps"],
+            num_inference_steps=steps,
             guidance_scale=1.0,
             output_type="latent",
             generator=generators,
@@ -433,11 +442,13 @@ SETTINGS = (
 
 
 def main(argv: list[str] | None = None) -> int:
-    global TRUE_ANCHORS
+    global TRUE_ANCHORS, FIRST_SEED
     parser = benchmark_parser(__doc__)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("runs/anchor"))
     parser.add_argument("--quick", action="store_true", help="4 seeds, for a smoke run")
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
+    parser.add_argument("--steps", type=int, help="sample every world on this many steps (default: each its own)")
     parser.add_argument("--variants", nargs="+", default=["default"], choices=list(VARIANTS))
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=SETTINGS)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
@@ -464,8 +475,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     px, frames = args.anchor_blend
     TRUE_ANCHORS = args.anchors == "true"
+    FIRST_SEED = args.first_seed
     seeds = 4 if args.quick else args.seeds
-    runner = Runner()
+    runner = Runner(steps=args.steps)
     results: dict = {}
     for variant in args.variants:
         prefix = "" if variant == "default" else f"{variant} world, "

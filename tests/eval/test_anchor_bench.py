@@ -160,7 +160,7 @@ def test_set_changes_the_cdgs_rows_config_and_refuses_an_unknown_field(monkeypat
         raise Stop  # the config is what this test reads; no world is sampled
 
     monkeypatch.setattr(anchor_bench, "run_panorama", fake_run)
-    monkeypatch.setattr(anchor_bench, "Runner", lambda: None)
+    monkeypatch.setattr(anchor_bench, "Runner", lambda **kwargs: None)
     monkeypatch.setattr(anchor_bench, "CDGS_CHANGES", {})
     with pytest.raises(Stop):
         anchor_bench.main(
@@ -170,3 +170,62 @@ def test_set_changes_the_cdgs_rows_config_and_refuses_an_unknown_field(monkeypat
     with pytest.raises(SystemExit) as refused:
         anchor_bench.main(["--settings", "left", "--set", "not_a_field=1", "--out", str(tmp_path)])
     assert refused.value.code == 2 and "not_a_field" in capsys.readouterr().err
+
+
+def test_steps_samples_the_anchored_call_on_that_schedule_with_the_population_the_pipeline_runs(monkeypatch):
+    """--steps 4: the call is made at 4 steps with one generator per candidate of the few-step default (3), not the
+    world's own 50 steps and the default's 4 candidates (a mismatched generator list is refused by the pipeline)."""
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    class RecordingPipe:
+        vae = SimpleNamespace(decode=lambda z: SimpleNamespace(sample=torch.zeros(1, 3, 64, 128)))
+
+        def __call__(self, *args, **kwargs):
+            calls.append(kwargs)
+            raise Stop  # what the call was asked for is what this test reads
+
+    world = PanoramaWorld().smooth()
+    for steps, population in ((4, 3), (None, CDGSConfig.panorama().population)):
+        runner = Runner(steps=steps)
+        monkeypatch.setattr(runner, "world", lambda name, variant="default": (RecordingPipe(), world, 1.0, 1.0))
+        with pytest.raises(Stop):
+            anchor_bench.run_panorama(runner, "cdgs", 1, False, "smooth-flow", "left")
+        assert calls[-1]["num_inference_steps"] == (steps or anchor_bench.WORLDS["panorama"]["steps"])
+        assert len(calls[-1]["generator"]) == population
+
+
+def test_first_seed_draws_the_second_seed_set_not_the_first(monkeypatch):
+    """--first-seed 20 makes seed 20 the first call's seed: its generators are seed 20's (100000 * 20 + k), and the
+    anchor photo is seed 20's true window, not seed 0's."""
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    decoded = []
+
+    def decode(z):
+        decoded.append(z)
+        return SimpleNamespace(sample=torch.zeros(1, 3, 64, 128))
+
+    class RecordingPipe:
+        vae = SimpleNamespace(decode=decode)
+
+        def __call__(self, *args, **kwargs):
+            calls.append(kwargs)
+            raise Stop
+
+    world = PanoramaWorld().smooth()
+    runner = Runner()
+    monkeypatch.setattr(runner, "world", lambda name, variant="default": (RecordingPipe(), world, 1.0, 1.0))
+    for first in (0, 20):
+        monkeypatch.setattr(anchor_bench, "FIRST_SEED", first)
+        with pytest.raises(Stop):
+            anchor_bench.run_panorama(runner, "cdgs", 1, False, "smooth", "left")
+    first_set, second_set = calls
+    assert [g.initial_seed() for g in second_set["generator"]] == [100_000 * 20 + k for k in range(4)]
+    assert [g.initial_seed() for g in first_set["generator"]] == list(range(4))
+    assert len(decoded) == 2 and not torch.equal(decoded[0], decoded[1])  # each set's anchor is its own seed's
