@@ -35,12 +35,12 @@ class CDGSConfig:
 
     The defaults were chosen on the synthetic worlds (``cost_bench``, ``length_bench``, docs/cost.md): ``cdgs``
     generates the windows in sequence, each continuing the finished ones, on 0.3 of the schedule's levels, with a
-    population of B = 4, the K = 2 best kept after every window by the curvature of a 3-level inversion (4 below 24
-    steps) over 0.3 of the schedule; then the candidate whose worst window curves least is harmonised from 0.75 of the
-    schedule (0.8 with anchors) by the parallel composition (four-fold overlap, feathered weights, U = 2) and scored
-    again, the next one rendered only when the pass made its score jump (``harmonize_tolerance``) -- coherent on every
-    seed in twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for
-    about 2.6x multidiffusion's evaluations; windows that hold a user's anchor are guided by reconstruction. At one
+    population of B = 4, the K = 2 best kept after every window by the one-level score from 4 steps up (the noise
+    estimate on the clean window; the pipelines resolve ``"auto"`` so: :func:`cdgs_gen.few_steps.at_steps`); then the
+    candidate whose worst window scores best is harmonised from 0.75 of the schedule (0.8 with anchors) by the
+    parallel composition (four-fold overlap, feathered weights, U = 2), the winner alone -- coherent on every seed in
+    twenty at 1x, 2x and 4x length on the synthetic worlds but for one, and seamless on the smooth ones, for about
+    2.3-2.5x multidiffusion's evaluations; windows that hold a user's anchor are guided by reconstruction. At one
     window the call is the parent's (:meth:`at_one_window`). Presets: :meth:`full_search` (the default before stop 39,
     about 8x), :meth:`short_search` (about 2x), :meth:`paper_panorama` / :meth:`paper_video` (the paper's).
 
@@ -59,8 +59,9 @@ class CDGSConfig:
         exploration_end: k_e, progress fraction in [0, 1] where pruning starts.
         pruning_end: k_p, progress fraction in [k_e, 1] where pruning stops (1.0 prunes through the last step).
         inversion_fraction: P = max(2, round(inversion_fraction * T)) inversion steps when ``inversion_steps`` is None.
-        inversion_steps: P as a count (1: the noise estimate's norm on the clean window, :mod:`cdgs_gen.few_steps`), or
-            ``"auto"``: 3 where three levels span ``inversion_depth`` at a stride >= 4 (T >= 24 at 0.3), else 4.
+        inversion_steps: P as a count (1: the noise estimate's norm on the clean window), or ``"auto"``: 1 in the
+            pipelines' sequential ``cdgs`` from 4 steps (:mod:`cdgs_gen.few_steps`), else 3 where 3 levels span
+            ``inversion_depth`` at a stride >= 4 (T >= 24 at 0.3), else 4 (``3``: stop 51's default from 24 steps).
         inversion_depth: the fraction of the schedule a prune's P levels span from the clean end, evenly spaced
             (default 0.3: 49, 41, 33 of T = 50; 8, 7, 6, 5 of T = 9); None: P consecutive steps from the clean end
             (the paper's): a style switch is decided at high noise, which three clean-end steps do not see, and over
@@ -168,10 +169,9 @@ class CDGSConfig:
             composition with a pass, every level (1) otherwise. Needs a pass (``harmonize_from`` < 1) when below 1.
         rank_by: how the sequential composition's final ranking scores a finished candidate: ``"inversion"``
             (:meth:`full_search`: every window of the finished candidates inverted again, at
-            ``final_inversion_depth``) or ``"prunes"`` (default: each window's curvature as the prune after it
-            measured it -- a finished window never changes -- the last window's measured once it is finished,
-            aggregated by ``score_aggregation``; no second inversion). The parallel compositions always rank by
-            inversion.
+            ``final_inversion_depth``) or ``"prunes"`` (default: each window's score as the prune after it measured
+            it -- a finished window never changes -- the last window's once it is finished, aggregated by
+            ``score_aggregation``; no second inversion). The parallel compositions always rank by inversion.
     """
 
     method: str = "cdgs"

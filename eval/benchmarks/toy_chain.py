@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 
 from cdgs_gen import CDGSConfig, ResamplingScheduler, SearchHooks, guided_search
 from cdgs_gen.eval.benchmarks.common import benchmark_parser
+from cdgs_gen.few_steps import at_steps
 from cdgs_gen.toy import ToyChain
 
 # name -> config. "cdgs (paper)" is the paper's panorama table (k_e=0.2, k_p=0.5, U_T=10, P=T/2); "cdgs-end" the toy
@@ -49,7 +50,8 @@ def run_chain(horizon: int, overrides: dict, trials: int, seed: int, steps: int 
     scheduler.set_timesteps(steps)
     chain = ToyChain(horizon)
     overrides = dict(overrides)
-    config = CDGSConfig.preset(overrides.pop("preset", "panorama"), **overrides)
+    # the config as a pipeline runs it on this schedule (the default's one-level score: cdgs_gen.few_steps)
+    config = at_steps(CDGSConfig.preset(overrides.pop("preset", "panorama"), **overrides), steps)
     compositor = chain.compositor()
     generator = torch.Generator().manual_seed(seed)
     noise = torch.randn(trials * config.population, horizon, generator=generator, dtype=torch.float64)

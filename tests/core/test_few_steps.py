@@ -34,8 +34,8 @@ def test_one_inversion_level_scores_the_norm_of_the_noise_estimate_on_the_clean_
 
 
 def test_below_24_steps_the_default_scores_with_one_level_and_renders_the_winner_once_within_3x():
-    at4, at9, at28 = (at_steps(CDGSConfig(), n) for n in (4, 9, 28))
-    assert at28 == CDGSConfig() and at_steps(CDGSConfig(), 3) == CDGSConfig()  # from 24 steps on, and below 4
+    at4, at9 = (at_steps(CDGSConfig(), n) for n in (4, 9))
+    assert at_steps(CDGSConfig(), 3) == CDGSConfig()  # below 4 steps: as it was
     for few in (at4, at9):
         assert few.num_inversion_steps(4) == 1 and few.harmonize_tolerance is None
         assert (few.moving_windows, few.num_elites) == (False, 2)
@@ -49,7 +49,21 @@ def test_below_24_steps_the_default_scores_with_one_level_and_renders_the_winner
     kept = at_steps(CDGSConfig(harmonize_resample=3), 4)
     assert (kept.harmonize_resample, kept.moving_windows) == (3, None)
     for other in (CDGSConfig(method="multidiffusion"), CDGSConfig.paper_panorama(), CDGSConfig(harmonize_from=1.0)):
-        assert at_steps(other, 4) is other
+        assert at_steps(other, 4) is other and at_steps(other, 50) is other
+
+
+def test_from_24_steps_the_default_changes_only_its_score_to_one_level_and_renders_the_winner_alone():
+    """Stop 52: at 24-50 steps the default keeps its population, elites, moving grid and pass, and scores each window
+    with one model call (was three levels: 3 calls per candidate and window), the winner rendered alone."""
+    for steps in (24, 28, 30, 40, 50):
+        long = at_steps(CDGSConfig(), steps)
+        assert long == CDGSConfig(inversion_steps=1, harmonize_tolerance=None)
+        assert long.num_inversion_steps(steps) == 1 and CDGSConfig().num_inversion_steps(steps) == 3
+    # stop 51's default from 24 steps: the three levels set by the caller, its tolerance kept
+    stop51 = CDGSConfig(inversion_steps=3)
+    assert at_steps(stop51, 50) is stop51 and stop51.harmonize_tolerance == 2.0
+    assert at_steps(CDGSConfig(harmonize_tolerance=1.5), 50).harmonize_tolerance == 1.5
+    assert at_steps(CDGSConfig(num_candidates=6), 50).population == 6
 
 
 def test_the_one_level_score_prunes_the_toy_chain_at_4_steps(quiet):

@@ -58,13 +58,12 @@ def test_the_panorama_families_plan_seven_1024px_windows_at_1024x4096():
         assert cdgs["tokens per window"] == 4096  # 64 x 64 tokens: FLUX's and SD3's own 1024-px image
         md = rows[(name, "multidiffusion")]
         assert sum(md["evaluations"].values()) == 7 * md["steps"]
-    # the default search within 3x MultiDiffusion's evaluations at 28 and 40 steps (2.85x and 2.70x since stop 51's
-    # pass from 0.75: docs/cost.md); a pass that flips the search's choice for every one of the 4 candidates costs
-    # at most 6.7x (6.69x at 28 steps)
+    # the default search within 2.5x MultiDiffusion's evaluations at 28 and 40 steps (2.46x and 2.42x since stop
+    # 52's one-level score, 2.85x and 2.70x before: docs/cost.md); it renders the winner alone, so its price is fixed
     for name in ("flux1_dev", "sd35_large", "sd35_medium"):
         cdgs, md = (sum(rows[(name, m)]["evaluations"].values()) for m in ("cdgs", "multidiffusion"))
-        assert 2.0 < cdgs / md <= 3.0
-        assert cdgs < rows[(name, "cdgs")]["at most"] <= 6.7 * md
+        assert 2.0 < cdgs / md <= 2.5
+        assert cdgs == rows[(name, "cdgs")]["at most"]
 
 
 def test_the_wan_families_plan_native_clip_windows_from_81_to_321_frames():
