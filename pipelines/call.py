@@ -235,8 +235,10 @@ class CDGSPipelineMixin:
         if self._cdgs_num_windows(args) == 1:  # nothing to compose: the default is the parent's sampler
             config = config.at_one_window()
             args.num_candidates = config.population
-        elif (few := at_steps(config, args.num_inference_steps)) is not config and self._schedule_fits(args, few):
-            config, args.num_candidates = few, few.population  # the short schedule's default (cdgs_gen.few_steps)
+        elif (timed := at_steps(config, args.num_inference_steps)) is not config and self._schedule_fits(args, timed):
+            # the default on this schedule (cdgs_gen.few_steps): the one-level score, and below 24 steps its grid,
+            # population and pass
+            config, args.num_candidates = timed, timed.population
         self.check_inputs(cdgs=args)
         try:
             self._check_schedule_fits(args, config)
