@@ -8,7 +8,9 @@ The seam ratio of one sample is noisy (a 1024-px panorama has 15 window boundari
 6-seed values move by +-0.2 between seed sets; this script pools 32 samples per seed set and prints, per row, the
 pooled ratio (difference energy at the plan's window boundaries over elsewhere, on latents: the demo VAEs are
 linear, so the decoded ratio is the same to 0.01), the per-sample median, the fraction of samples whose every crop
-(stride 1) is under the world's 0.9999 quantile, and the same statistics of the world's own samples.
+(stride 1) is under the world's 0.9999 quantile, and the same statistics of the world's own samples. With two seed
+sets a third row per method pools every sample of both: one set's pooled ratio moves by about +-0.07 between draws of
+32 samples (the trained panorama network's 90% bootstrap interval), so the pooled 64 read the seam most precisely.
 
 ``--rows pass-grid`` adds the harmonisation pass's knobs that fit near 10x multidiffusion (U = 4, stride 2, from 0.7,
 from 0.7 with U = 3) and the same network's seamless-by-construction reference: multidiffusion with feathered weights
@@ -71,10 +73,18 @@ INVERSION_ROWS = {
 }
 
 
+def sample_energies(latents: torch.Tensor, axis: int, stride: int) -> list[tuple[float, float]]:
+    """Each sample's (difference energy at the plan's gaps, elsewhere)."""
+    return [tuple(map(float, boundary_energy(z, axis, window_gaps(z.shape[axis], stride)))) for z in latents]
+
+
+def pooled_ratio(energies: list[tuple[float, float]]) -> float:
+    return sum(a for a, _ in energies) / sum(e for _, e in energies)
+
+
 def seam_statistics(latents: torch.Tensor, axis: int, stride: int) -> tuple[float, float]:
-    energies = [boundary_energy(z, axis, window_gaps(z.shape[axis], stride)) for z in latents]
-    pooled = sum(a for a, _ in energies) / sum(e for _, e in energies)
-    return pooled, float(np.median([a / e for a, e in energies]))
+    energies = sample_energies(latents, axis, stride)
+    return pooled_ratio(energies), float(np.median([a / e for a, e in energies]))
 
 
 def main(argv=None) -> dict:
@@ -124,6 +134,7 @@ def main(argv=None) -> dict:
             for name, (config, extra) in rows_to_run.items():
                 extra = {k: spec["window"] // 4 if v == "quarter" else v for k, v in extra.items()}
                 sets = (0, 500_000)[args.first_seed_set : args.first_seed_set + args.seed_sets]
+                both: list[tuple[float, float]] = []  # every seed of every set, for the pooled row below
                 for seed_set in (0,) if name == "multidiffusion" else sets:
                     b = config.population
                     gens = [
@@ -148,7 +159,9 @@ def main(argv=None) -> dict:
                     md_nfe = md_nfe or nfe
                     if name == "multidiffusion":
                         continue  # the cost reference only
-                    pooled, median = seam_statistics(latents, spec["axis"], spec["stride"])
+                    energies = sample_energies(latents, spec["axis"], spec["stride"])
+                    both += energies
+                    pooled, median = pooled_ratio(energies), float(np.median([a / e for a, e in energies]))
                     every = np.mean(
                         [
                             check_every_offset(world, z, spec["axis"], spec["window"], threshold).coherent
@@ -161,6 +174,13 @@ def main(argv=None) -> dict:
                         f"{nfe / md_nfe:.1f} | {seconds:.0f} |",
                         flush=True,
                     )
+                if name != "multidiffusion" and len(sets) > 1:
+                    # a pooled ratio over 32 samples moves by about +-0.07 between draws (its 90% bootstrap interval
+                    # on the trained panorama network, stop 53), so both sets pooled read the seam most precisely
+                    label = "+".join(map(str, sets))
+                    rows[(kind, model, name, label)] = dict(pooled=pooled_ratio(both))
+                    pooled = pooled_ratio(both)
+                    print(f"| {kind} | {model} | {name} | {label} (all {len(both)}) | {pooled:.3f} | - | - | - | - |")
     return rows
 
 
