@@ -82,9 +82,13 @@ def pooled_ratio(energies: list[tuple[float, float]]) -> float:
     return sum(a for a, _ in energies) / sum(e for _, e in energies)
 
 
-def seam_statistics(latents: torch.Tensor, axis: int, stride: int) -> tuple[float, float]:
-    energies = sample_energies(latents, axis, stride)
+def energy_statistics(energies: list[tuple[float, float]]) -> tuple[float, float]:
+    """The pooled ratio and the per-sample median of samples' (at the gaps, elsewhere) energies."""
     return pooled_ratio(energies), float(np.median([a / e for a, e in energies]))
+
+
+def seam_statistics(latents: torch.Tensor, axis: int, stride: int) -> tuple[float, float]:
+    return energy_statistics(sample_energies(latents, axis, stride))
 
 
 def main(argv=None) -> dict:
@@ -161,7 +165,7 @@ def main(argv=None) -> dict:
                         continue  # the cost reference only
                     energies = sample_energies(latents, spec["axis"], spec["stride"])
                     both += energies
-                    pooled, median = pooled_ratio(energies), float(np.median([a / e for a, e in energies]))
+                    pooled, median = energy_statistics(energies)
                     every = np.mean(
                         [
                             check_every_offset(world, z, spec["axis"], spec["window"], threshold).coherent
@@ -178,8 +182,8 @@ def main(argv=None) -> dict:
                     # a pooled ratio over 32 samples moves by about +-0.07 between draws (its 90% bootstrap interval
                     # on the trained panorama network, stop 53), so both sets pooled read the seam most precisely
                     label = "+".join(map(str, sets))
-                    rows[(kind, model, name, label)] = dict(pooled=pooled_ratio(both))
                     pooled = pooled_ratio(both)
+                    rows[(kind, model, name, label)] = dict(pooled=pooled)
                     print(f"| {kind} | {model} | {name} | {label} (all {len(both)}) | {pooled:.3f} | - | - | - | - |")
     return rows
 
